@@ -1,0 +1,249 @@
+"""Tests for torchconic.solvers on small toy least-squares models."""
+import pytest
+import torch
+from torch.func import jacrev, vmap
+
+from torchconic.solvers import FitOptions, FitResult, FitStatus, fit
+
+
+class ResidualModel:
+    """Toy model built from a per-problem residual ``r(x_b, target_b) -> (P,)``.
+
+    Implements the solver protocol: ``J = df/dx = -dr/dx``.
+    """
+
+    def __init__(self, residual):
+        self.residual = residual
+        self.calls = {"normal_equations": 0, "cost": 0}
+
+    def normal_equations(self, x, target):
+        self.calls["normal_equations"] += 1
+        r = vmap(self.residual)(x, target)
+        J = -vmap(jacrev(self.residual))(x, target)
+        return J.mT @ J, (J.mT @ r.unsqueeze(-1)).squeeze(-1), (r * r).sum(-1)
+
+    def cost(self, x, target):
+        self.calls["cost"] += 1
+        r = vmap(self.residual)(x, target)
+        return (r * r).sum(-1)
+
+
+def exp_curve(x, t):
+    """y = a * exp(b t) + c for x = (a, b, c)."""
+    return x[0] * torch.exp(x[1] * t) + x[2]
+
+
+def curve_problem(dtype=torch.float64, B=8):
+    """B exponential curve fits with different true parameters; returns model, target, truth, init."""
+    t = torch.linspace(0, 2, 50, dtype=dtype)
+    k = torch.arange(B, dtype=dtype)
+    sign = 1 - 2 * (k % 2)  # keep b away from 0, where a and c become indistinguishable
+    truth = torch.stack([0.5 + 0.2 * k, sign * (0.4 + 0.1 * k), 0.3 * torch.cos(k)], -1)
+    target = vmap(lambda x: exp_curve(x, t))(truth)
+    init = truth + torch.tensor([0.2, -0.15, 0.1], dtype=dtype)
+    model = ResidualModel(lambda x, y: y - exp_curve(x, t))
+    return model, target, truth, init
+
+
+def rosenbrock(x, _):
+    return torch.stack([10 * (x[1] - x[0] ** 2), 1 - x[0]])
+
+
+def assert_finite(result: FitResult):
+    assert torch.isfinite(result.state).all() and torch.isfinite(result.cost).all()
+    assert torch.isfinite(result.history).all()
+
+
+@pytest.mark.parametrize("method", ["lm", "gn"])
+def test_curve_fit_recovers_truth(method):
+    model, target, truth, init = curve_problem()
+    result = fit(model, target, init, method=method, max_iters=50)
+    assert result.converged.all(), result.status
+    torch.testing.assert_close(result.state, truth, atol=1e-8, rtol=0)
+    assert result.iterations.dtype == torch.long and result.status.dtype == torch.long
+    T = result.history.shape[0] - 1
+    assert result.history.shape == (T + 1, 8) and T == int(result.iterations.max())
+    torch.testing.assert_close(result.history[-1], result.cost)
+    if method == "lm":
+        assert (result.history[1:] <= result.history[:-1]).all()
+        assert (result.lambda_ > 0).all()
+    else:
+        assert (result.lambda_ == 0).all()
+
+
+def test_lm_evaluates_normal_equations_only_after_accepted_steps():
+    model, target, _, init = curve_problem()
+    result = fit(model, target, init, method="lm", max_iters=50)
+    # One initial evaluation plus at most one per loop iteration.
+    assert model.calls["normal_equations"] <= 1 + result.history.shape[0] - 1
+    assert model.calls["cost"] == result.history.shape[0] - 1
+
+
+def test_rosenbrock_lm_reaches_minimum():
+    init = torch.tensor([[-1.2, 1.0]], dtype=torch.float64)
+    target = torch.zeros(1, 1, dtype=torch.float64)
+    result = fit(ResidualModel(rosenbrock), target, init, method="lm", max_iters=100)
+    assert result.converged.all()
+    torch.testing.assert_close(result.state, torch.ones(1, 2, dtype=torch.float64), atol=1e-8, rtol=0)
+    assert (result.history[1:] <= result.history[:-1]).all()
+
+
+def rank_deficient(x, y):
+    """x0 and x1 enter only as a sum (duplicated columns); x3 does not enter at all."""
+    t = torch.linspace(-1, 1, 20, dtype=x.dtype)
+    return y - ((x[0] + x[1]) * t + x[2] * t**2 + 0 * x[3])
+
+
+@pytest.mark.parametrize("method", ["lm", "gn"])
+def test_rank_deficient_model_stays_finite(method):
+    t = torch.linspace(-1, 1, 20, dtype=torch.float64)
+    target = torch.stack([1.0 * t + 0.5 * t**2, -2.0 * t + 3.0 * t**2])
+    init = torch.tensor([[0.0, 0.0, 0.0, 5.0], [1.0, -1.0, 0.0, -3.0]], dtype=torch.float64)
+    result = fit(ResidualModel(rank_deficient), target, init, method=method, max_iters=50)
+    assert_finite(result)
+    assert result.converged.all(), result.status
+    torch.testing.assert_close(result.state[:, 0] + result.state[:, 1], torch.tensor([1.0, -2.0], dtype=torch.float64))
+    torch.testing.assert_close(result.state[:, 2], torch.tensor([0.5, 3.0], dtype=torch.float64))
+    # The invisible parameter has zero rows/columns in JtJ, so it is decoupled and never moves.
+    torch.testing.assert_close(result.state[:, 3], init[:, 3], atol=1e-12, rtol=0)
+    # Regularised steps split a duplicated direction evenly (minimum-norm-like): x0 - x1 is kept.
+    torch.testing.assert_close(result.state[:, 0] - result.state[:, 1], init[:, 0] - init[:, 1])
+
+    masked = fit(ResidualModel(rank_deficient), target, init, method=method, mask=torch.tensor([True, True, True, False]))
+    assert torch.equal(masked.state[:, 3], init[:, 3])
+
+
+@pytest.mark.parametrize("method", ["lm", "gn"])
+def test_all_zero_jacobian(method):
+    target = torch.tensor([[1.0, 2.0], [0.0, 0.0]], dtype=torch.float64)
+    model = ResidualModel(lambda x, y: y - 0 * x.sum())
+    init = torch.tensor([[0.5, -1.0, 2.0], [0.0, 0.0, 0.0]], dtype=torch.float64)
+    result = fit(model, target, init, method=method)
+    assert_finite(result)
+    assert torch.equal(result.state, init)
+    assert result.converged.all() and (result.iterations == 1).all()
+    torch.testing.assert_close(result.cost, torch.tensor([5.0, 0.0], dtype=torch.float64))
+
+
+@pytest.mark.parametrize("method", ["lm", "gn"])
+def test_problems_are_independent(method):
+    model, target, truth, init = curve_problem(B=4)
+    init = init.clone()
+    init[0] = truth[0]  # already at its optimum
+    batched = fit(model, target, init, method=method, max_iters=50)
+    assert batched.iterations[0] <= 1 and batched.converged[0]
+    assert (batched.iterations[1:] > 1).all()
+    assert (batched.history[1:, 0] == batched.history[0, 0]).all()
+    for b in range(4):
+        alone = fit(model, target[b : b + 1], init[b : b + 1], method=method, max_iters=50)
+        torch.testing.assert_close(batched.state[b : b + 1], alone.state, atol=1e-12, rtol=0)
+        torch.testing.assert_close(batched.cost[b : b + 1], alone.cost, atol=1e-20, rtol=1e-9)
+        assert torch.equal(batched.iterations[b : b + 1], alone.iterations)
+        assert torch.equal(batched.status[b : b + 1], alone.status)
+        torch.testing.assert_close(batched.lambda_[b : b + 1], alone.lambda_)
+
+
+@pytest.mark.parametrize("method", ["lm", "gn"])
+def test_mask_holds_parameters_exactly(method):
+    model, target, truth, init = curve_problem()
+    mask = torch.zeros(8, 3, dtype=torch.bool)
+    mask[:, 0] = mask[:, 2] = True
+    mask[0, 1] = True  # (B, n) masks are per problem
+    result = fit(model, target, init, method=method, mask=mask, max_iters=50)
+    assert_finite(result)
+    assert torch.equal(result.state[~mask], init[~mask])
+    assert result.cost[0] < 1e-16  # problem 0 was free to reach the truth
+    shared = fit(model, target, init, method=method, mask=torch.tensor([False, True, True]))
+    assert torch.equal(shared.state[:, 0], init[:, 0])
+
+
+@pytest.mark.parametrize("method", ["lm", "gn"])
+def test_bounds_are_respected(method):
+    model, target, truth, init = curve_problem()
+    upper = torch.full((8, 3), float("inf"), dtype=torch.float64)
+    upper[:4, 2] = truth[:4, 2] - 0.2  # optimum outside the box for problems 0..3
+    lower = torch.tensor([0.0, -2.0, -1.0], dtype=torch.float64)
+    start = init.clone()
+    start[0, 2] = 10.0  # outside: clamped into the box first
+    result = fit(model, target, start, method=method, lower=lower, upper=upper, max_iters=50)
+    assert_finite(result)
+    assert ((result.state >= lower) & (result.state <= upper)).all()
+    assert torch.equal(result.state[:4, 2], upper[:4, 2])
+    torch.testing.assert_close(result.state[4:], truth[4:], atol=1e-8, rtol=0)
+    # Constrained optimum: same as holding c fixed on its bound and fitting the rest.
+    held = start.clone()
+    held[:4, 2] = upper[:4, 2]
+    ref = fit(model, target[:4], held[:4], method=method, mask=torch.tensor([True, True, False]), max_iters=50)
+    torch.testing.assert_close(result.state[:4], ref.state, atol=1e-6, rtol=0)
+
+
+def test_non_finite_trial_costs_are_rejected():
+    """Residual is NaN beyond a > 1.1: LM must back off, GN must stop FAILED at a finite state."""
+
+    def residual(x, y):
+        r = y - x[0] * torch.ones_like(y)
+        return torch.where(x[0] > 1.1, torch.full_like(r, float("nan")), r)
+
+    target = torch.full((2, 5), 1.0, dtype=torch.float64)
+    init = torch.tensor([[-5.0], [0.5]], dtype=torch.float64)
+    lm = fit(ResidualModel(residual), target * torch.tensor([[1.0], [1.05]], dtype=torch.float64), init)
+    assert_finite(lm)
+    torch.testing.assert_close(lm.state[:, 0], torch.tensor([1.0, 1.05], dtype=torch.float64))
+    gn = fit(ResidualModel(residual), target * 2, init, method="gn")
+    assert_finite(gn)
+    assert (gn.status == FitStatus.FAILED).all() and torch.equal(gn.state, init)
+
+
+def test_non_finite_initial_cost_fails_without_iterating():
+    model = ResidualModel(lambda x, y: y - x[0] * torch.log(x[1]) * torch.ones_like(y))
+    init = torch.tensor([[1.0, -1.0], [1.0, 1.0]], dtype=torch.float64)
+    result = fit(model, torch.zeros(2, 3, dtype=torch.float64), init)
+    assert result.status[0] == FitStatus.FAILED and result.iterations[0] == 0
+    assert result.status[1] == FitStatus.CONVERGED
+
+
+def test_max_iterations_status():
+    model, target, _, init = curve_problem()
+    result = fit(model, target, init, method="gn", max_iters=1)
+    assert (result.status == FitStatus.MAX_ITERATIONS).all() and not result.converged.any()
+    none = fit(model, target, init, max_iters=0)
+    assert torch.equal(none.state, init) and none.history.shape == (1, 8)
+    assert (none.iterations == 0).all()
+
+
+def test_float32():
+    model, target, truth, init = curve_problem(dtype=torch.float32)
+    for method in ("lm", "gn"):
+        result = fit(model, target, init, method=method, max_iters=50)
+        assert result.state.dtype == torch.float32 and result.lambda_.dtype == torch.float32
+        assert result.converged.all(), (method, result.status)
+        torch.testing.assert_close(result.state, truth, atol=1e-3, rtol=0)
+
+
+def test_options_and_validation():
+    model, target, _, init = curve_problem()
+    with pytest.raises(TypeError, match="unknown option 'max_iter'; known: max_iters"):
+        fit(model, target, init, max_iter=5)
+    with pytest.raises(TypeError, match="'lambda_inti'"):
+        FitOptions.from_kwargs(lambda_inti=1.0)
+    assert FitOptions.from_kwargs(FitOptions(max_iters=3), ftol=0.5) == FitOptions(max_iters=3, ftol=0.5)
+    with pytest.raises(ValueError, match="lambda_up"):
+        FitOptions(lambda_up=0.5)
+    with pytest.raises(ValueError, match="method"):
+        fit(model, target, init, method="newton")
+    with pytest.raises(ValueError, match="init"):
+        fit(model, target, init[0])
+    with pytest.raises(ValueError, match="finite"):
+        fit(model, target, init.index_fill(1, torch.tensor([0]), float("nan")))
+    with pytest.raises(ValueError, match="mask"):
+        fit(model, target, init, mask=torch.ones(4, dtype=torch.bool))
+    with pytest.raises(ValueError, match="mask"):
+        fit(model, target, init, mask=torch.ones(3))
+    with pytest.raises(ValueError, match="lower"):
+        fit(model, target, init, lower=torch.zeros(2, 3, dtype=torch.float64))
+    with pytest.raises(ValueError, match="lower <= upper"):
+        fit(model, target, init, lower=torch.ones(3, dtype=torch.float64), upper=torch.zeros(3, dtype=torch.float64))
+    with pytest.raises(ValueError, match="JtJ"):
+        bad = ResidualModel(model.residual)
+        bad.normal_equations = lambda x, y: (torch.zeros(8, 3), torch.zeros(8, 3), torch.zeros(8))
+        fit(bad, target, init)

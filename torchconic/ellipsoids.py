@@ -1,0 +1,105 @@
+"""Ellipsoids as dual quadrics, eqs (10)-(12), (16).
+
+An ellipsoid with centre ``c``, radii ``r`` and rotation ``R`` is kept in two
+equivalent forms:
+
+* ``(center, shape)`` with ``shape = R diag(r^2) R^T``: what the renderer
+  uses, because it keeps millimetre-scale centres apart from the much smaller
+  shape and so loses no digits in float32;
+* the dual quadric (eq. 16, computed directly as MODEL.md section 5 advises)
+
+.. math::
+    Q^* = T \\,\\mathrm{diag}(r_1^2, r_2^2, r_3^2, -1)\\, T^T
+        = \\begin{bmatrix} S - c c^T & -c \\\\ -c^T & -1 \\end{bmatrix},
+    \\qquad T = \\begin{bmatrix} R & c \\\\ 0 & 1 \\end{bmatrix},
+
+whose points ``X`` on the surface satisfy ``X^T (Q^*)^{-1} X = 0``.
+"""
+from __future__ import annotations
+
+from typing import Tuple
+
+import torch
+
+from .check import check_shape
+
+__all__ = [
+    "ellipsoid_shape",
+    "ellipsoid_dual_quadric",
+    "ellipsoid_to_dual_quadric",
+    "dual_quadric_to_ellipsoid",
+]
+
+
+def ellipsoid_shape(radii: torch.Tensor, rotation: torch.Tensor) -> torch.Tensor:
+    """Shape matrix ``R diag(r^2) R^T`` of an ellipsoid.
+
+    Args:
+        radii: (..., 3) radii along the ellipsoid's own axes.
+        rotation: (..., 3, 3) rotation whose columns are those axes in the world.
+
+    Returns:
+        (..., 3, 3) symmetric positive definite shape matrix.
+    """
+    check_shape(radii, ["*", "3"], "radii")
+    check_shape(rotation, ["*", "3", "3"], "rotation")
+    return (rotation * (radii * radii)[..., None, :]) @ rotation.transpose(-1, -2)
+
+
+def ellipsoid_to_dual_quadric(center: torch.Tensor, shape: torch.Tensor) -> torch.Tensor:
+    """Dual quadric of an ellipsoid given by centre and shape matrix.
+
+    Args:
+        center: (..., 3) centres.
+        shape: (..., 3, 3) shape matrices ``R diag(r^2) R^T``.
+
+    Returns:
+        (..., 4, 4) dual quadrics scaled so that ``Q*[3, 3] = -1``.
+    """
+    check_shape(center, ["*", "3"], "center")
+    check_shape(shape, ["*", "3", "3"], "shape")
+    top = torch.cat([shape - center[..., :, None] * center[..., None, :], -center[..., :, None]], dim=-1)
+    bottom = torch.cat([-center, -torch.ones_like(center[..., :1])], dim=-1)[..., None, :]
+    return torch.cat([top, bottom], dim=-2)
+
+
+def ellipsoid_dual_quadric(center: torch.Tensor, radii: torch.Tensor, rotation: torch.Tensor) -> torch.Tensor:
+    """Dual quadric ``Q* = T diag(r^2, -1) T^T`` of an ellipsoid, eqs (10)-(12), (16).
+
+    Args:
+        center: (..., 3) ellipsoid centres (mm).
+        radii: (..., 3) radii along the ellipsoid's axes.
+        rotation: (..., 3, 3) ellipsoid orientations.
+
+    Returns:
+        (..., 4, 4) dual quadrics with ``Q*[3, 3] = -1``.
+
+    Example:
+        >>> Q = ellipsoid_dual_quadric(torch.zeros(3), torch.ones(3), torch.eye(3))
+        >>> torch.allclose(Q, torch.diag(torch.tensor([1., 1., 1., -1.])))
+        True
+    """
+    return ellipsoid_to_dual_quadric(center, ellipsoid_shape(radii, rotation))
+
+
+def dual_quadric_to_ellipsoid(dual_quadric: torch.Tensor) -> Tuple[torch.Tensor, torch.Tensor]:
+    """Centre and shape matrix of the ellipsoid a dual quadric describes.
+
+    A dual quadric is defined up to scale; it is first scaled so that its
+    ``[3, 3]`` entry is ``-1``. Quadrics whose ``[3, 3]`` entry is zero (not
+    an ellipsoid) give a zero scale and are excluded by the projection's
+    validity test, which checks that the projected shape is an ellipse.
+
+    Args:
+        dual_quadric: (..., 4, 4) symmetric dual quadrics.
+
+    Returns:
+        center (..., 3) and shape (..., 3, 3).
+    """
+    check_shape(dual_quadric, ["*", "4", "4"], "dual_quadric")
+    scale = -dual_quadric[..., 3, 3]
+    safe = torch.where(scale == 0, torch.ones_like(scale), scale)
+    q = dual_quadric / safe[..., None, None]
+    center = -q[..., :3, 3]
+    shape = q[..., :3, :3] + center[..., :, None] * center[..., None, :]
+    return center, torch.where((scale == 0)[..., None, None], torch.zeros_like(shape), shape)

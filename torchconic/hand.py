@@ -1,0 +1,343 @@
+"""The articulated hand: state -> skeleton -> ellipsoids (paper sections 3.1-3.3).
+
+A :class:`HandModel` is a thin ``nn.Module`` around a hand data file (JSON,
+``torchconic/data/default_hand.json`` for the default hand; the format is
+described in that file's ``conventions`` entry and in the README). It holds
+the bone tree, lengths, rest rotations, mobility masks and ellipsoids as
+buffers, and maps a batch of reduced states ``x (B, 26)`` (eq. 4 restricted to
+the mobile entries) to joints, bone poses and ellipsoids.
+
+State layout: ``x[:, 0:3]`` is the root position ``x_sp`` in mm; then, bone by
+bone in file order, the mobile entries (``mobility[i] = 1``) of that bone's
+half-angle rotation vector (eq. 5), in x, y, z order. For the default hand:
+wrist (3), then per finger thumb..little: proximal (flexion rx, abduction rz),
+intermediate (rx), distal (rx). ``hand.dof_names`` lists them.
+"""
+from __future__ import annotations
+
+import json
+import math
+import os
+from importlib import resources
+from typing import Any, Dict, List, Optional, Tuple
+
+import torch
+from torch import nn
+
+from .check import check_shape
+from .ellipsoids import ellipsoid_shape, ellipsoid_to_dual_quadric
+from .rotations import dx_rotvec_to_rotmat, rotvec_to_rotmat
+from .skeleton import BonePoses, bone_levels, forward_kinematics
+
+__all__ = ["HandFileError", "HandModel"]
+
+FORMAT = "torchconic-hand"
+
+
+class HandFileError(ValueError):
+    """A hand data file is missing or malformed; the message is one line naming the field."""
+
+
+def _vector(value: Any, where: str, size: int, positive: bool = False) -> List[float]:
+    ok = isinstance(value, list) and len(value) == size and all(
+        isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) for v in value
+    )
+    if not ok:
+        raise HandFileError(f"{where}: expected a list of {size} finite numbers, got {json.dumps(value)[:60]}")
+    if positive and min(value) <= 0:
+        raise HandFileError(f"{where}: every entry must be positive, got {value}")
+    return [float(v) for v in value]
+
+
+def _get(entry: Dict[str, Any], key: str, where: str, default: Any = KeyError) -> Any:
+    if key not in entry:
+        if default is KeyError:
+            raise HandFileError(f"{where}.{key}: missing")
+        return default
+    return entry[key]
+
+
+def _parse(spec: Any, source: str) -> Dict[str, Any]:
+    """Validate a hand description and return its fields as plain Python lists."""
+    if not isinstance(spec, dict):
+        raise HandFileError(f"{source}: expected a JSON object at the top level")
+    if spec.get("format", FORMAT) != FORMAT:
+        raise HandFileError(f"{source}: format: expected '{FORMAT}', got {spec.get('format')!r}")
+    bones = _get(spec, "bones", source)
+    if not isinstance(bones, list) or not bones:
+        raise HandFileError(f"{source}: bones: expected a non-empty list")
+    names: List[str] = []
+    parents, lengths, mobility, rest = [], [], [], []
+    for b, bone in enumerate(bones):
+        where = f"{source}: bones[{b}]"
+        if not isinstance(bone, dict):
+            raise HandFileError(f"{where}: expected an object")
+        name = _get(bone, "name", where)
+        if not isinstance(name, str) or not name or name in names:
+            raise HandFileError(f"{where}.name: expected a new non-empty string, got {name!r}")
+        parent = _get(bone, "parent", where)
+        if parent is None:
+            if b != 0:
+                raise HandFileError(f"{where}.parent: only the first bone may be the root (null)")
+            parents.append(-1)
+        elif parent in names:
+            parents.append(names.index(parent))
+        else:
+            raise HandFileError(f"{where}.parent: {parent!r} is not a bone listed before it")
+        if b == 0 and parent is not None:
+            raise HandFileError(f"{where}.parent: the first bone must be the root (null)")
+        length = _get(bone, "length", where)
+        lengths.append(_vector([length], f"{where}.length", 1, positive=True)[0])
+        mob = _get(bone, "mobility", where)
+        if not (isinstance(mob, list) and len(mob) == 3 and all(m in (0, 1) for m in mob)):
+            raise HandFileError(f"{where}.mobility: expected three entries, each 0 or 1, got {mob!r}")
+        mobility.append([int(m) for m in mob])
+        rest.append(_vector(_get(bone, "rest_rotation", where, [0.0, 0.0, 0.0]), f"{where}.rest_rotation", 3))
+        names.append(name)
+    ellipsoids = _get(spec, "ellipsoids", source)
+    if not isinstance(ellipsoids, list) or not ellipsoids:
+        raise HandFileError(f"{source}: ellipsoids: expected a non-empty list")
+    e_bone, e_radii, e_trans, e_rot = [], [], [], []
+    for e, ell in enumerate(ellipsoids):
+        where = f"{source}: ellipsoids[{e}]"
+        if not isinstance(ell, dict):
+            raise HandFileError(f"{where}: expected an object")
+        bone = _get(ell, "bone", where)
+        if bone not in names:
+            raise HandFileError(f"{where}.bone: {bone!r} is not a bone of this hand")
+        e_bone.append(names.index(bone))
+        e_radii.append(_vector(_get(ell, "radii", where), f"{where}.radii", 3, positive=True))
+        e_trans.append(_vector(_get(ell, "translation", where, [0.0, 0.0, 0.0]), f"{where}.translation", 3))
+        e_rot.append(_vector(_get(ell, "rotation", where, [0.0, 0.0, 0.0]), f"{where}.rotation", 3))
+    position = _vector(_get(spec, "rest_position", source, [0.0, 0.0, 0.0]), f"{source}: rest_position", 3)
+    return dict(
+        names=names, parents=parents, lengths=lengths, mobility=mobility, rest=rest, position=position,
+        e_bone=e_bone, e_radii=e_radii, e_trans=e_trans, e_rot=e_rot, extra={
+            k: v for k, v in spec.items() if k not in ("bones", "ellipsoids", "rest_position", "dof")
+        },
+    )
+
+
+class HandModel(nn.Module):
+    """An articulated body of ellipsoids on a bone tree (the paper's hand by default).
+
+    Args:
+        spec: a parsed hand description (the JSON object of a hand file).
+        source: how to name the description in error messages.
+
+    Example:
+        >>> hand = HandModel.default()
+        >>> x = hand.rest_state(batch_size=2)
+        >>> hand.joints(x).shape
+        torch.Size([2, 26, 3])
+    """
+
+    def __init__(self, spec: Dict[str, Any], source: str = "hand"):
+        super().__init__()
+        p = _parse(spec, source)
+        self.bone_names: List[str] = p["names"]
+        self._extra = p["extra"]
+        f64 = torch.float64
+        self.register_buffer("parents", torch.tensor(p["parents"], dtype=torch.long))
+        self.register_buffer("lengths", torch.tensor(p["lengths"], dtype=f64))
+        self.register_buffer("mobility", torch.tensor(p["mobility"], dtype=torch.bool))
+        self.register_buffer("rest_rotations", torch.tensor(p["rest"], dtype=f64))
+        self.register_buffer("rest_position", torch.tensor(p["position"], dtype=f64))
+        self.register_buffer("ellipsoid_bone", torch.tensor(p["e_bone"], dtype=torch.long))
+        self.register_buffer("ellipsoid_radii", torch.tensor(p["e_radii"], dtype=f64))
+        self.register_buffer("ellipsoid_translation", torch.tensor(p["e_trans"], dtype=f64))
+        self.register_buffer("ellipsoid_rotation", torch.tensor(p["e_rot"], dtype=f64))
+        # Shape of each ellipsoid in its bone's frame, R^E diag(r^2) R^E^T (eqs 10-11).
+        self.register_buffer(
+            "ellipsoid_local_shape", ellipsoid_shape(self.ellipsoid_radii, rotvec_to_rotmat(self.ellipsoid_rotation))
+        )
+        # Reduced -> full state as a one-hot matrix (no in-place indexing: works under vmap/jacfwd).
+        mobile = self.mobility.reshape(-1).nonzero().squeeze(-1)
+        select = torch.zeros(mobile.numel(), self.mobility.numel(), dtype=f64)
+        select[torch.arange(mobile.numel()), mobile] = 1.0
+        self.register_buffer("_select", select)
+        # _dof_onehot[b, s, i] = 1 when state parameter s is entry i of bone b's rotation vector.
+        onehot = torch.zeros(self.mobility.shape[0], 3 + mobile.numel(), 3, dtype=f64)
+        onehot[mobile // 3, 3 + torch.arange(mobile.numel()), mobile % 3] = 1.0
+        self.register_buffer("_dof_onehot", onehot)
+        self._levels = [torch.tensor(level) for level in bone_levels(p["parents"])]
+        axes = "xyz"
+        self.dof_names: List[str] = ["position_x", "position_y", "position_z"] + [
+            f"{self.bone_names[b]}.r{axes[a]}" for b, a in zip((mobile // 3).tolist(), (mobile % 3).tolist())
+        ]
+
+    # ------------------------------------------------------------------ loading
+    @classmethod
+    def default(cls) -> "HandModel":
+        """The paper's hand: 25 bones, 26 DOF, 46 ellipsoids (``data/default_hand.json``)."""
+        text = resources.files("torchconic").joinpath("data/default_hand.json").read_text()
+        return cls(json.loads(text), source="default_hand.json")
+
+    @classmethod
+    def from_file(cls, path: "str | os.PathLike") -> "HandModel":
+        """Load a hand data file (same format as ``data/default_hand.json``).
+
+        Raises:
+            HandFileError: a one-line message naming the file and the bad field.
+        """
+        name = os.fspath(path)
+        try:
+            with open(name, encoding="utf-8") as f:
+                spec = json.load(f)
+        except FileNotFoundError:
+            raise HandFileError(f"{name}: no such file") from None
+        except (OSError, UnicodeDecodeError) as err:
+            raise HandFileError(f"{name}: cannot read: {err}") from None
+        except json.JSONDecodeError as err:
+            raise HandFileError(f"{name}: invalid JSON at line {err.lineno} column {err.colno}: {err.msg}") from None
+        return cls(spec, source=name)
+
+    def to_dict(self) -> Dict[str, Any]:
+        """The hand as a JSON-ready description, the inverse of the constructor."""
+        names = self.bone_names
+        bones = [
+            {"name": n, "parent": None if p < 0 else names[p], "length": s, "mobility": m, "rest_rotation": r}
+            for n, p, s, m, r in zip(
+                names, self.parents.tolist(), self.lengths.tolist(), self.mobility.int().tolist(),
+                self.rest_rotations.tolist(),
+            )
+        ]
+        ellipsoids = [
+            {"bone": names[b], "radii": r, "translation": t, "rotation": q}
+            for b, r, t, q in zip(
+                self.ellipsoid_bone.tolist(), self.ellipsoid_radii.tolist(),
+                self.ellipsoid_translation.tolist(), self.ellipsoid_rotation.tolist(),
+            )
+        ]
+        return {**self._extra, "format": FORMAT, "rest_position": self.rest_position.tolist(),
+                "dof": self.dof_names, "bones": bones, "ellipsoids": ellipsoids}
+
+    def save(self, path: "str | os.PathLike") -> None:
+        """Write the hand as a data file that :meth:`from_file` reads back exactly."""
+        with open(path, "w", encoding="utf-8") as f:
+            json.dump(self.to_dict(), f, indent=1)
+
+    # --------------------------------------------------------------- properties
+    @property
+    def num_bones(self) -> int:
+        return len(self.bone_names)
+
+    @property
+    def num_dof(self) -> int:
+        return 3 + self._select.shape[0]
+
+    @property
+    def num_ellipsoids(self) -> int:
+        return self.ellipsoid_bone.numel()
+
+    @property
+    def num_joints(self) -> int:
+        """The root plus one far end per bone."""
+        return self.num_bones + 1
+
+    # -------------------------------------------------------------------- state
+    def rest_state(self, batch_size: int = 1, dtype: Optional[torch.dtype] = None, device=None) -> torch.Tensor:
+        """The rest pose as a reduced state.
+
+        Returns:
+            (batch_size, num_dof): rest position and the rest values of the mobile rotation entries.
+        """
+        dtype = dtype or torch.get_default_dtype()
+        rot = self._select @ self.rest_rotations.reshape(-1)
+        x = torch.cat([self.rest_position, rot]).to(device=device or self.lengths.device, dtype=dtype)
+        return x.expand(batch_size, -1).clone()
+
+    def _check_state(self, x: torch.Tensor) -> None:
+        check_shape(x, ["B", str(self.num_dof)], "state")
+
+    def full_rotations(self, x: torch.Tensor) -> torch.Tensor:
+        """Full state's rotation vectors: the rest values with the mobile entries replaced.
+
+        Args:
+            x: (B, num_dof) reduced states.
+
+        Returns:
+            (B, num_bones, 3) half-angle rotation vectors of every bone.
+        """
+        self._check_state(x)
+        select = self._select.to(x.dtype)
+        fixed = self.rest_rotations.to(x.dtype).reshape(-1) * (1 - select.sum(0))
+        return (fixed + x[:, 3:] @ select).unflatten(-1, (self.num_bones, 3))
+
+    def bone_poses(self, x: torch.Tensor, tangents: bool = False):
+        """Global bone rotations, centres and tips, eqs (7)-(9).
+
+        Args:
+            x: (B, num_dof) reduced states.
+            tangents: also return the derivatives with respect to every state
+                parameter (D = num_dof directions), eqs (31)-(39).
+
+        Returns:
+            :class:`~torchconic.skeleton.BonePoses` ((B, NB, 3, 3), (B, NB, 3), (B, NB, 3));
+            with ``tangents`` a pair of them, the second shaped
+            ((B, NB, D, 3, 3), (B, NB, D, 3), (B, NB, D, 3)).
+        """
+        rotvecs = self.full_rotations(x)
+        local = rotvec_to_rotmat(rotvecs)
+        lengths = self.lengths.to(x.dtype)
+        if not tangents:
+            return forward_kinematics(x[:, :3], local, self.parents, lengths, self._levels)
+        B, D = x.shape[0], self.num_dof
+        d_root = torch.eye(3, D, dtype=x.dtype, device=x.device).T.expand(B, -1, -1)  # eq. (32)
+        # d R^B_b / d x_s is non-zero only for the parameters of bone b (eqs 36-39).
+        d_rot_all = dx_rotvec_to_rotmat(rotvecs)  # (B, NB, 3, 3, 3)
+        d_local = torch.einsum("bnija,nda->bndij", d_rot_all, self._dof_onehot.to(x.dtype))
+        return forward_kinematics(x[:, :3], local, self.parents, lengths, self._levels, (d_root, d_local))
+
+    def joints(self, x: torch.Tensor) -> torch.Tensor:
+        """3D joint positions in mm.
+
+        Args:
+            x: (B, num_dof) reduced states.
+
+        Returns:
+            (B, num_bones + 1, 3): index 0 is the root position, index ``b + 1`` the far end of bone ``b``
+            (bones in file order, ``hand.bone_names``).
+        """
+        poses = self.bone_poses(x)
+        return torch.cat([x[:, None, :3], poses.tips], dim=1)
+
+    def ellipsoids(self, x: torch.Tensor, tangents: bool = False):
+        """World centres and shape matrices of all ellipsoids, eq. (11).
+
+        Args:
+            x: (B, num_dof) reduced states.
+            tangents: also return their derivatives w.r.t. the state.
+
+        Returns:
+            centers (B, E, 3) and shapes (B, E, 3, 3) (``R diag(r^2) R^T``); with
+            ``tangents`` also d_centers (B, E, D, 3) and d_shapes (B, E, D, 3, 3).
+        """
+        out = self.bone_poses(x, tangents=tangents)
+        poses = out[0] if tangents else out
+        b = self.ellipsoid_bone
+        rot = poses.rotations[:, b]  # (B, E, 3, 3)
+        t_e = self.ellipsoid_translation.to(x.dtype)
+        s_e = self.ellipsoid_local_shape.to(x.dtype)
+        centers = poses.centers[:, b] + (rot @ t_e[..., None])[..., 0]
+        shapes = rot @ s_e @ rot.transpose(-1, -2)
+        if not tangents:
+            return centers, shapes
+        d_rot = out[1].rotations[:, b]  # (B, E, D, 3, 3)
+        d_centers = out[1].centers[:, b] + (d_rot @ t_e[:, None, :, None])[..., 0]  # eq. (30)
+        half = d_rot @ (s_e @ rot.transpose(-1, -2))[:, :, None]
+        return centers, shapes, d_centers, half + half.transpose(-1, -2)
+
+    def dual_quadrics(self, x: torch.Tensor) -> torch.Tensor:
+        """Dual quadrics ``Q*' = T Q* T^T`` of all ellipsoids, eqs (10)-(12), (16).
+
+        Args:
+            x: (B, num_dof) reduced states.
+
+        Returns:
+            (B, num_ellipsoids, 4, 4) with ``Q*[3, 3] = -1``.
+        """
+        return ellipsoid_to_dual_quadric(*self.ellipsoids(x))
+
+    def extra_repr(self) -> str:
+        return f"bones={self.num_bones}, dof={self.num_dof}, ellipsoids={self.num_ellipsoids}"

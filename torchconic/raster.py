@@ -1,0 +1,264 @@
+"""Conic fields to images, eqs (18)-(19): the paper's min, a soft-min, and culling.
+
+Every conic is normalised (see :mod:`torchconic.projection`), so its field at
+pixel ``m`` is ``d^T A d - 1`` with ``d = m - m0``: -1 at the centre, 0 on the
+contour. The renderer returns the alpha-like image ``alpha = -P`` (eq. 19),
+i.e. per conic ``s = 1 - d^T A d`` clamped at 0, and per pixel
+
+* **hard** (``tau = 0``): ``alpha = max_e s_e`` (the paper's min over conics);
+* **soft** (``tau > 0``): the weighted mean ``sum_e a_e w_e / sum_e w_e`` with
+  ``w_e = a_e^2 exp(a_e / tau)``. It stays in [0, 1] (a mean of values in
+  [0, 1]), is smooth where conics overlap (a conic entering at its contour has
+  weight and slope 0), equals the hard result wherever a single conic covers
+  the pixel, and differs from it by at most O(tau) (exponentially less away
+  from ties between conics);
+* optional **edge softness** ``edge_width = w > 0``: the per-conic profile
+  becomes ``(s + w)^2 / (4w)`` for ``|s| < w`` (``s`` for ``s >= w``, 0 below
+  ``-w``), a C1 ramp that lets gradients reach pixels just outside a contour
+  (up to ``d^T A d = 1 + w``). Off by default, because it moves the contour.
+
+Coordinates are centred on each conic (``d = m - m0`` with integer ``m``), so
+float32 loses no digits to the cancellation of raw ``m^T C m``.
+
+Two implementations: :func:`rasterize_dense` (every pixel x every conic, plain
+autograd; the reference) and :func:`rasterize_culled`, which evaluates only the
+pixel-conic pairs inside each conic's bounding box and carries its own analytic
+backward and forward-mode derivative: the field is linear in the conic's
+coefficients (MODEL.md section 6), ``ds/dm0 = 2 A d``, ``ds/dA = -d d^T``.
+"""
+from __future__ import annotations
+
+from typing import NamedTuple, Tuple
+
+import torch
+
+from .check import check_shape
+
+__all__ = ["PixelPairs", "rasterize_dense", "rasterize_culled", "pixel_pairs", "check_render_options"]
+
+
+def check_render_options(tau: float, edge_width: float) -> None:
+    """Validate the soft-min temperature and edge width (ValueError otherwise)."""
+    if not tau >= 0:
+        raise ValueError(f"tau must be >= 0 (0 = the paper's hard min), got {tau}")
+    if not 0 <= edge_width < 1:
+        raise ValueError(f"edge_width must be in [0, 1), got {edge_width}")
+
+
+def _profile(s: torch.Tensor, edge_width: float) -> Tuple[torch.Tensor, torch.Tensor]:
+    """Per-conic alpha from ``s = 1 - d^T A d`` and its slope d alpha / d s."""
+    if edge_width == 0:
+        inside = s > 0
+        return torch.where(inside, s, torch.zeros_like(s)), inside.to(s.dtype)
+    w = edge_width
+    ramp = (s + w).clamp(min=0)
+    full = s >= w
+    alpha = torch.where(full, s, ramp * ramp / (4 * w))
+    slope = torch.where(full, torch.ones_like(s), ramp / (2 * w))
+    return alpha, slope
+
+
+def _soft_weights(a: torch.Tensor, a_max: torch.Tensor, tau: float) -> Tuple[torch.Tensor, torch.Tensor]:
+    """Soft-min weights ``a^2 exp(a / tau)`` (shifted by the pixel's max for range) and their slope."""
+    e = torch.exp((a - a_max) / tau)
+    return a * a * e, (2 * a + a * a / tau) * e
+
+
+def rasterize_dense(
+    center: torch.Tensor,
+    precision: torch.Tensor,
+    valid: torch.Tensor,
+    image_size: Tuple[int, int],
+    tau: float = 0.0,
+    edge_width: float = 0.0,
+) -> torch.Tensor:
+    """Reference rasteriser: every conic at every pixel, differentiable by plain autograd.
+
+    Args:
+        center: (B, C, E, 2) conic centres (u, v) in pixels.
+        precision: (B, C, E, 2, 2) ``A``; the conic's field is ``d^T A d - 1``.
+        valid: (B, C, E) bool; invalid conics are left out.
+        image_size: (H, W).
+        tau: soft-min temperature, 0 for the hard min.
+        edge_width: edge softness (0: the paper's hard-edged field).
+
+    Returns:
+        (B, C, H, W) alpha images in [0, 1].
+    """
+    check_shape(center, ["B", "C", "E", "2"], "center")
+    check_shape(precision, ["B", "C", "E", "2", "2"], "precision")
+    check_render_options(tau, edge_width)
+    H, W = image_size
+    u = torch.arange(W, dtype=center.dtype, device=center.device)
+    v = torch.arange(H, dtype=center.dtype, device=center.device)
+    du = u - center[..., 0, None, None]  # (B, C, E, 1, W)
+    dv = v[:, None] - center[..., 1, None, None]  # (B, C, E, H, 1)
+    A = precision[..., None, None, :, :]
+    s = 1 - (A[..., 0, 0] * du * du + 2 * A[..., 0, 1] * du * dv + A[..., 1, 1] * dv * dv)
+    a = _profile(s, edge_width)[0] * valid[..., None, None].to(s.dtype)  # (B, C, E, H, W)
+    if tau == 0:
+        return a.amax(dim=2)
+    w = _soft_weights(a, a.detach().amax(dim=2, keepdim=True), tau)[0]
+    num, den = (a * w).sum(2), w.sum(2)
+    return torch.where(den > 0, num / torch.where(den > 0, den, torch.ones_like(den)), torch.zeros_like(den))
+
+
+class PixelPairs(NamedTuple):
+    """The (conic, pixel) pairs a culled render evaluates; all (N,) long.
+
+    Attributes:
+        conic: index into the conics flattened over (B, C, E).
+        pixel: index into the images flattened over (B, C, H, W).
+        u, v: the pixel's column and row.
+    """
+
+    conic: torch.Tensor
+    pixel: torch.Tensor
+    u: torch.Tensor
+    v: torch.Tensor
+
+
+@torch.no_grad()
+def pixel_pairs(
+    center: torch.Tensor, precision: torch.Tensor, valid: torch.Tensor, image_size: Tuple[int, int],
+    edge_width: float = 0.0,
+) -> PixelPairs:
+    """Every pixel inside the bounding box of each valid conic's support.
+
+    The ellipse ``d^T A d <= r`` spans ``|d_u| <= sqrt(r Sigma_uu)`` and
+    ``|d_v| <= sqrt(r Sigma_vv)`` with ``Sigma = A^-1``; ``r = 1 + edge_width``.
+    Costs one device-to-host sync (the number of pairs).
+
+    Args:
+        center: (B, C, E, 2); precision: (B, C, E, 2, 2); valid: (B, C, E).
+        image_size: (H, W).
+        edge_width: widens the support as the edge profile does.
+
+    Returns:
+        :class:`PixelPairs`.
+    """
+    H, W = image_size
+    B, C, E = valid.shape
+    c = center.reshape(-1, 2)
+    A = precision.reshape(-1, 2, 2)
+    det = A[:, 0, 0] * A[:, 1, 1] - A[:, 0, 1] ** 2
+    ok = valid.reshape(-1) & (det > 0)
+    det = torch.where(ok, det, torch.ones_like(det))
+    reach = 1.0 + edge_width
+    limit = float(2 * (H + W))  # no box needs to reach further than this
+    half_u = torch.sqrt((reach * A[:, 1, 1] / det).clamp(min=0)).clamp(max=limit)
+    half_v = torch.sqrt((reach * A[:, 0, 0] / det).clamp(min=0)).clamp(max=limit)
+    cu, cv = c[:, 0].clamp(-limit, W + limit), c[:, 1].clamp(-limit, H + limit)
+    u_lo = torch.ceil(cu - half_u).clamp(min=0).long()
+    u_hi = torch.floor(cu + half_u).clamp(max=W - 1).long()
+    v_lo = torch.ceil(cv - half_v).clamp(min=0).long()
+    v_hi = torch.floor(cv + half_v).clamp(max=H - 1).long()
+    nu = (u_hi - u_lo + 1).clamp(min=0)
+    nv = (v_hi - v_lo + 1).clamp(min=0)
+    count = nu * nv * ok.long()
+    total = int(count.sum())
+    conic = torch.repeat_interleave(torch.arange(count.numel(), device=c.device), count, output_size=total)
+    local = torch.arange(total, device=c.device) - (torch.cumsum(count, 0) - count)[conic]
+    width = nu[conic]
+    u = u_lo[conic] + local % width
+    v = v_lo[conic] + torch.div(local, width, rounding_mode="floor")
+    pixel = ((conic // E) * H + v) * W + u
+    return PixelPairs(conic, pixel, u, v)
+
+
+def _pair_field(center: torch.Tensor, precision: torch.Tensor, pairs: PixelPairs):
+    """Centred offsets (N, 2) and ``s = 1 - d^T A d`` (N,) of every pair."""
+    d = torch.stack([pairs.u, pairs.v], dim=-1).to(center.dtype) - center[pairs.conic]
+    Ad = (precision[pairs.conic] @ d[..., None])[..., 0]
+    return d, Ad, 1 - (d * Ad).sum(-1)
+
+
+def _blend_pairs(a: torch.Tensor, pixel: torch.Tensor, num_pixels: int, tau: float):
+    """Per-pixel hard or soft max of pair values; returns the flat image and d image / d a per pair."""
+    image = torch.zeros(num_pixels, dtype=a.dtype, device=a.device)
+    image = image.scatter_reduce(0, pixel, a, "amax", include_self=True)
+    if tau == 0:
+        # The winning conic of each pixel (eq. 23); ties go to the first pair.
+        is_max = (a == image[pixel]) & (a > 0)
+        ids = torch.arange(a.numel(), device=a.device)
+        first = torch.full((num_pixels,), a.numel(), dtype=ids.dtype, device=a.device)
+        first = first.scatter_reduce(0, pixel[is_max], ids[is_max], "amin", include_self=True)
+        return image, (is_max & (ids == first[pixel])).to(a.dtype)
+    w, dw = _soft_weights(a, image[pixel], tau)
+    num = torch.zeros_like(image).index_add(0, pixel, a * w)
+    den = torch.zeros_like(image).index_add(0, pixel, w)
+    safe = torch.where(den > 0, den, torch.ones_like(den))
+    image = torch.where(den > 0, num / safe, torch.zeros_like(num))
+    return image, (w + (a - image[pixel]) * dw) / safe[pixel]
+
+
+class _CulledRaster(torch.autograd.Function):
+    """Culled rasterisation with the analytic pixel derivative (backward and forward mode)."""
+
+    generate_vmap_rule = True
+
+    @staticmethod
+    def forward(center, precision, conic, pixel, u, v, num_pixels, tau, edge_width):
+        pairs = PixelPairs(conic, pixel, u, v)
+        _, _, s = _pair_field(center, precision, pairs)
+        a, slope = _profile(s, edge_width)
+        image, d_image_d_a = _blend_pairs(a, pixel, num_pixels, tau)
+        return image, d_image_d_a * slope
+
+    @staticmethod
+    def setup_context(ctx, inputs, output):
+        center, precision, conic, pixel, u, v = inputs[:6]
+        coeff = output[1]
+        ctx.mark_non_differentiable(coeff)
+        ctx.save_for_backward(center, precision, conic, pixel, u, v, coeff)
+        ctx.save_for_forward(center, precision, conic, pixel, u, v, coeff)
+        ctx.num_conics = center.shape[0]
+        ctx.num_pixels = inputs[6]
+
+    @staticmethod
+    def backward(ctx, grad_image, _grad_coeff):
+        center, precision, conic, pixel, u, v, coeff = ctx.saved_tensors
+        d, Ad, _ = _pair_field(center, precision, PixelPairs(conic, pixel, u, v))
+        g = coeff * grad_image[pixel]  # d loss / d s per pair
+        K = ctx.num_conics
+        grad_center = torch.zeros(K, 2, dtype=g.dtype, device=g.device).index_add(0, conic, 2 * g[:, None] * Ad)
+        outer = -g[:, None, None] * d[:, :, None] * d[:, None, :]
+        grad_precision = torch.zeros(K, 2, 2, dtype=g.dtype, device=g.device).index_add(0, conic, outer)
+        return grad_center, grad_precision, None, None, None, None, None, None, None
+
+    @staticmethod
+    def jvp(ctx, d_center, d_precision, *_):
+        center, precision, conic, pixel, u, v, coeff = ctx.saved_tensors
+        d, Ad, _ = _pair_field(center, precision, PixelPairs(conic, pixel, u, v))
+        s_dot = 2 * (Ad * d_center[conic]).sum(-1) - (d[:, :, None] * d_precision[conic] * d[:, None, :]).sum((-1, -2))
+        image_dot = torch.zeros(ctx.num_pixels, dtype=s_dot.dtype, device=s_dot.device).index_add(0, pixel, coeff * s_dot)
+        return image_dot, None
+
+
+def rasterize_culled(
+    center: torch.Tensor,
+    precision: torch.Tensor,
+    valid: torch.Tensor,
+    image_size: Tuple[int, int],
+    tau: float = 0.0,
+    edge_width: float = 0.0,
+) -> torch.Tensor:
+    """Fast rasteriser: only pixels inside each conic's bounding box are evaluated.
+
+    Same arguments and result as :func:`rasterize_dense` (and equal to it up to
+    float rounding); gradients and ``torch.func.jacfwd`` use the analytic
+    pixel derivative. Second derivatives are not supported.
+
+    Returns:
+        (B, C, H, W) alpha images in [0, 1].
+    """
+    check_shape(center, ["B", "C", "E", "2"], "center")
+    check_shape(precision, ["B", "C", "E", "2", "2"], "precision")
+    check_render_options(tau, edge_width)
+    H, W = image_size
+    B, C, _ = valid.shape
+    pairs = pixel_pairs(center.detach(), precision.detach(), valid, image_size, edge_width)
+    image, _ = _CulledRaster.apply(
+        center.reshape(-1, 2), precision.reshape(-1, 2, 2), *pairs, B * C * H * W, tau, edge_width
+    )
+    return image.view(B, C, H, W)

@@ -1,0 +1,179 @@
+"""Rotations in the paper's half-angle convention (eqs 5-6) and their derivatives.
+
+A bone's rotation is a vector ``x`` in R^3 whose direction is the rotation axis
+and whose norm is **half** the rotation angle (eq. 5):
+
+.. math::
+    q = [\\cos|x|,\\; \\mathrm{sinc}(|x|)\\, x],\\qquad \\mathrm{sinc}(t) = \\sin t / t
+
+At ``x = 0`` (the rest pose) ``sin|x| / |x|`` and the derivative terms of
+eqs (37)-(39) are 0/0; they are evaluated from their Taylor series in
+``|x|^2`` below a threshold, and both branches of every ``torch.where`` stay
+finite so that no NaN leaks into gradients (the roma recipe).
+
+Each map has its analytic derivative beside it, named for it
+(``rotvec_to_quat`` / ``dx_rotvec_to_quat``), used by the analytic Jacobian.
+
+We write eq. (6) ourselves instead of calling
+``kornia.geometry.conversions.quaternion_to_rotation_matrix``: kornia
+normalises its input first (extra work on the hot path, and a different
+derivative off the unit sphere than the one eq. (36) differentiates). The tests
+check that both agree on unit quaternions, and that ``rotvec_to_rotmat(x)``
+equals kornia's ``axis_angle_to_rotation_matrix(2 * x)``.
+"""
+from __future__ import annotations
+
+import torch
+
+from .check import check_shape
+
+__all__ = [
+    "rotvec_to_quat",
+    "dx_rotvec_to_quat",
+    "quat_to_rotmat",
+    "dq_quat_to_rotmat",
+    "rotvec_to_rotmat",
+    "dx_rotvec_to_rotmat",
+]
+
+# Below this |x|^2 the series are used. At |x| = 0.1 the truncated series below
+# are exact to ~1e-15, while the closed forms lose at most eps/|x|^2 (1e-14 in
+# float64, 6e-6 in float32) to cancellation in (cos t - sinc t) / t^2.
+_SERIES_BELOW = 1e-2
+
+
+def _sinc_and_dsinc(theta_sq: torch.Tensor):
+    """``sinc(t)`` and ``(cos t - sinc t) / t^2`` as functions of ``t^2``.
+
+    Args:
+        theta_sq: (...) squared norms ``t^2``.
+
+    Returns:
+        two tensors (...): ``sin t / t`` and ``(cos t - sin t / t) / t^2``,
+        the coefficient in eq. (38).
+    """
+    small = theta_sq < _SERIES_BELOW
+    theta = torch.sqrt(torch.where(small, torch.ones_like(theta_sq), theta_sq))
+    sinc_closed = torch.sin(theta) / theta
+    dsinc_closed = (torch.cos(theta) - sinc_closed) / torch.where(small, torch.ones_like(theta_sq), theta_sq)
+    s = torch.where(small, theta_sq, torch.zeros_like(theta_sq))
+    # sin t / t = sum (-1)^k t^2k / (2k+1)!
+    sinc_series = 1 - s / 6 * (1 - s / 20 * (1 - s / 42 * (1 - s / 72)))
+    # (cos t - sinc t) / t^2 = sum_{k>=1} (-1)^k 2k / (2k+1)! t^(2k-2)
+    dsinc_series = -1.0 / 3 + s / 30 - s * s / 840 + s * s * s / 45360
+    return torch.where(small, sinc_series, sinc_closed), torch.where(small, dsinc_series, dsinc_closed)
+
+
+def _cos_from_sq(theta_sq: torch.Tensor) -> torch.Tensor:
+    """``cos t`` as a function of ``t^2``, smooth (and NaN-free) at 0."""
+    small = theta_sq < _SERIES_BELOW
+    theta = torch.sqrt(torch.where(small, torch.ones_like(theta_sq), theta_sq))
+    s = torch.where(small, theta_sq, torch.zeros_like(theta_sq))
+    series = 1 - s / 2 * (1 - s / 12 * (1 - s / 30 * (1 - s / 56)))
+    return torch.where(small, series, torch.cos(theta))
+
+
+def rotvec_to_quat(x: torch.Tensor) -> torch.Tensor:
+    """Half-angle rotation vector to unit quaternion, eq. (5).
+
+    Args:
+        x: (..., 3) rotation vectors; the rotation angle is ``2 |x|``.
+
+    Returns:
+        (..., 4) unit quaternions ``[q0, q1, q2, q3]``, real part first.
+
+    Example:
+        >>> rotvec_to_quat(torch.zeros(3))
+        tensor([1., 0., 0., 0.])
+    """
+    check_shape(x, ["*", "3"], "rotation vector")
+    theta_sq = (x * x).sum(-1)
+    sinc, _ = _sinc_and_dsinc(theta_sq)
+    return torch.cat([_cos_from_sq(theta_sq)[..., None], sinc[..., None] * x], dim=-1)
+
+
+def dx_rotvec_to_quat(x: torch.Tensor) -> torch.Tensor:
+    """Derivative of :func:`rotvec_to_quat`, eqs (37)-(39).
+
+    Args:
+        x: (..., 3) rotation vectors.
+
+    Returns:
+        (..., 4, 3) ``J[..., l, s] = d q_l / d x_s``.
+    """
+    check_shape(x, ["*", "3"], "rotation vector")
+    theta_sq = (x * x).sum(-1)
+    sinc, dsinc = _sinc_and_dsinc(theta_sq)
+    # eq. (37): d q0 / d x_s = -sin|x| x_s / |x|
+    dq0 = -sinc[..., None] * x
+    # eqs (38)-(39): d q_l / d x_s = (cos|x| - sinc|x|) x_l x_s / |x|^2 + sinc|x| delta_ls
+    eye = torch.eye(3, dtype=x.dtype, device=x.device)
+    dqv = dsinc[..., None, None] * x[..., :, None] * x[..., None, :] + sinc[..., None, None] * eye
+    return torch.cat([dq0[..., None, :], dqv], dim=-2)
+
+
+def quat_to_rotmat(q: torch.Tensor) -> torch.Tensor:
+    """Unit quaternion to rotation matrix, eq. (6).
+
+    Args:
+        q: (..., 4) quaternions ``[q0, q1, q2, q3]`` (real part first), assumed unit.
+
+    Returns:
+        (..., 3, 3) rotation matrices acting on column vectors.
+    """
+    check_shape(q, ["*", "4"], "quaternion")
+    q0, q1, q2, q3 = q.unbind(-1)
+    rows = [
+        q0 * q0 + q1 * q1 - q2 * q2 - q3 * q3, 2 * (q1 * q2 - q0 * q3), 2 * (q1 * q3 + q0 * q2),
+        2 * (q1 * q2 + q0 * q3), q0 * q0 - q1 * q1 + q2 * q2 - q3 * q3, 2 * (q2 * q3 - q0 * q1),
+        2 * (q1 * q3 - q0 * q2), 2 * (q2 * q3 + q0 * q1), q0 * q0 - q1 * q1 - q2 * q2 + q3 * q3,
+    ]
+    return torch.stack(rows, dim=-1).unflatten(-1, (3, 3))
+
+
+def dq_quat_to_rotmat(q: torch.Tensor) -> torch.Tensor:
+    """Derivative of eq. (6) with respect to the quaternion, eq. (36).
+
+    Eq. (6) is quadratic in ``q``, so its derivative is linear in ``q``.
+
+    Args:
+        q: (..., 4) quaternions.
+
+    Returns:
+        (..., 3, 3, 4) ``J[..., i, j, l] = d R_ij / d q_l``.
+    """
+    check_shape(q, ["*", "4"], "quaternion")
+    q0, q1, q2, q3 = q.unbind(-1)
+    # Row (i, j) of eq. (6) differentiated by q0..q3, times 1/2.
+    half = [
+        [q0, q1, -q2, -q3], [-q3, q2, q1, -q0], [q2, q3, q0, q1],
+        [q3, q2, q1, q0], [q0, -q1, q2, -q3], [-q1, -q0, q3, q2],
+        [-q2, q3, -q0, q1], [q1, q0, q3, q2], [q0, -q1, -q2, q3],
+    ]
+    flat = torch.stack([torch.stack(entry, dim=-1) for entry in half], dim=-2)
+    return 2 * flat.unflatten(-2, (3, 3))
+
+
+def rotvec_to_rotmat(x: torch.Tensor) -> torch.Tensor:
+    """Half-angle rotation vector to rotation matrix, eqs (5)-(6).
+
+    Args:
+        x: (..., 3) rotation vectors (angle ``2 |x|`` about ``x / |x|``).
+
+    Returns:
+        (..., 3, 3) rotation matrices.
+    """
+    return quat_to_rotmat(rotvec_to_quat(x))
+
+
+def dx_rotvec_to_rotmat(x: torch.Tensor) -> torch.Tensor:
+    """Derivative of :func:`rotvec_to_rotmat` by the chain (36)-(39).
+
+    Args:
+        x: (..., 3) rotation vectors.
+
+    Returns:
+        (..., 3, 3, 3) ``J[..., i, j, s] = d R_ij / d x_s``.
+    """
+    q = rotvec_to_quat(x)
+    return dq_quat_to_rotmat(q) @ dx_rotvec_to_quat(x)[..., None, :, :]

@@ -1,0 +1,391 @@
+"""Batched Gauss-Newton and Levenberg-Marquardt for small dense least squares.
+
+The solver never sees images. It talks to a *model* (see
+:class:`LeastSquaresModel`) that, for a batch of ``B`` states ``x`` of ``n``
+parameters each, returns the normal equations of the residual
+``r = target - f(x)``::
+
+    JtJ, Jtr, cost = model.normal_equations(x, target)   # (B,n,n) (B,n) (B,)
+    cost = model.cost(x, target)                         # (B,), cheaper
+
+with ``J = df/dx`` and ``cost = sum r^2`` (no 1/2), so the Gauss-Newton step
+of paper eq. (3) is ``x_new = x + solve(JtJ, Jtr)``. ``target`` is passed
+through untouched.
+
+All ``B`` problems are solved in one loop. Each has its own damping, its own
+accept/reject decision and its own stopping test; a stopped problem's state is
+frozen while the others go on. Per iteration there is one host sync (the
+"anything still running / anything accepted" flags), one model call for GN
+(``normal_equations`` at the new state) and, for LM, ``cost`` at the trial
+state plus ``normal_equations`` only when some step was accepted.
+
+Example:
+    >>> result = fit(model, target, init, method="lm", max_iters=30)
+    >>> result.state, result.status
+"""
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+from enum import IntEnum
+from typing import Callable, Optional, Protocol, Tuple
+
+import torch
+from torch import Tensor
+
+from .check import check_shape
+
+__all__ = ["FitOptions", "FitResult", "FitStatus", "LeastSquaresModel", "fit"]
+
+
+class LeastSquaresModel(Protocol):
+    """What :func:`fit` needs from a model (duck typed)."""
+
+    def normal_equations(self, x: Tensor, target) -> Tuple[Tensor, Tensor, Tensor]:
+        """``x`` (B,n) -> ``JtJ`` (B,n,n), ``Jtr`` (B,n), ``cost`` (B,)."""
+
+    def cost(self, x: Tensor, target) -> Tensor:
+        """``x`` (B,n) -> ``cost`` (B,) = sum of squared residuals."""
+
+
+class FitStatus(IntEnum):
+    """Per-problem outcome codes stored in :attr:`FitResult.status`.
+
+    RUNNING: only used inside the loop; never in a returned result.
+    CONVERGED: ``ftol`` or ``xtol`` met, or (LM) a step at ``lambda_max`` was
+        still rejected, i.e. no nearby improvement exists: a local minimum
+        (possibly constrained by the mask or the bounds).
+    MAX_ITERATIONS: still improving when ``max_iters`` ran out.
+    FAILED: the model returned non-finite values that damping cannot fix
+        (non-finite cost or normal equations at the current state, or, for GN,
+        at the new state or a failed factorisation). The state is the last
+        finite one.
+    """
+
+    RUNNING = 0
+    CONVERGED = 1
+    MAX_ITERATIONS = 2
+    FAILED = 3
+
+
+@dataclass(frozen=True)
+class FitOptions:
+    """Solver settings.
+
+    Attributes:
+        max_iters: loop iterations (accepted plus rejected steps) at most.
+        ftol: stop when an accepted step changes the cost by at most
+            ``ftol * cost`` (relative decrease; GN uses its absolute value).
+        xtol: stop when a successfully computed step is shorter than
+            ``xtol * (norm(x) + xtol)`` (LM: also for a rejected step, which
+            then means no step of that size helps).
+        lambda_init: initial LM damping.
+        lambda_up: factor on lambda after a rejected LM step (> 1).
+        lambda_down: factor on lambda after an accepted LM step (in (0, 1)).
+            Plain multiplicative rule: good steps move toward Gauss-Newton,
+            bad ones toward scaled gradient descent.
+        lambda_min, lambda_max: lambda is clamped into this range. A step
+            rejected at ``lambda_max`` stops the problem as CONVERGED.
+        diag_floor: LM scaling ``D = diag(JtJ)`` is clamped below by
+            ``diag_floor * max(diag(JtJ))`` so parameters the data cannot see
+            are damped instead of making the system singular.
+        gn_ridge: GN Tikhonov term, ``gn_ridge * mean(diag(JtJ))`` added to
+            the diagonal (at least ``100 * eps`` of the dtype, so float32
+            rank-deficient systems still factorise).
+    """
+
+    max_iters: int = 20
+    ftol: float = 1e-6
+    xtol: float = 1e-6
+    lambda_init: float = 1e-3
+    lambda_up: float = 10.0
+    lambda_down: float = 0.1
+    lambda_min: float = 1e-10
+    lambda_max: float = 1e10
+    diag_floor: float = 1e-6
+    gn_ridge: float = 1e-9
+
+    def __post_init__(self) -> None:
+        rules = [
+            (isinstance(self.max_iters, int) and self.max_iters >= 0, "max_iters must be an int >= 0"),
+            (self.ftol >= 0 and self.xtol >= 0, "ftol and xtol must be >= 0"),
+            (0 < self.lambda_min <= self.lambda_init <= self.lambda_max,
+             "need 0 < lambda_min <= lambda_init <= lambda_max"),
+            (self.lambda_up > 1, "lambda_up must be > 1"),
+            (0 < self.lambda_down < 1, "lambda_down must be in (0, 1)"),
+            (self.diag_floor > 0 and self.gn_ridge >= 0, "need diag_floor > 0 and gn_ridge >= 0"),
+        ]
+        for ok, message in rules:
+            if not ok:
+                raise ValueError(f"FitOptions: {message}")
+
+    @classmethod
+    def from_kwargs(cls, base: Optional["FitOptions"] = None, **kwargs) -> "FitOptions":
+        """Build options from keyword arguments (on top of ``base`` if given).
+
+        Raises:
+            TypeError: for a key that is not an option, naming it and the known ones.
+        """
+        known = [f.name for f in dataclasses.fields(cls)]
+        for key in kwargs:
+            if key not in known:
+                raise TypeError(f"unknown option {key!r}; known: {', '.join(known)}")
+        return dataclasses.replace(base, **kwargs) if base is not None else cls(**kwargs)
+
+
+@dataclass
+class FitResult:
+    """Outcome of :func:`fit` for ``B`` problems of ``n`` parameters.
+
+    Attributes:
+        state: (B, n) final parameters (the last accepted state).
+        cost: (B,) sum of squared residuals at ``state``.
+        iterations: (B,) long, loop iterations each problem ran (accepted
+            plus rejected steps); 0 for a problem that failed at ``init``.
+        converged: (B,) bool, ``status == FitStatus.CONVERGED``.
+        status: (B,) long, :class:`FitStatus` codes.
+        history: (T+1, B) cost after each of the T loop iterations run
+            (``history[0]`` is the initial cost); a stopped problem repeats its
+            final cost. Non-increasing for LM.
+        lambda_: (B,) final LM damping (zeros for GN).
+    """
+
+    state: Tensor
+    cost: Tensor
+    iterations: Tensor
+    converged: Tensor
+    status: Tensor
+    history: Tensor
+    lambda_: Tensor
+
+
+# --- linear algebra ----------------------------------------------------------
+
+def _restrict(JtJ: Tensor, Jtr: Tensor, free: Tensor) -> Tuple[Tensor, Tensor]:
+    """Decouple fixed parameters: zero their rows/columns of JtJ (B,n,n) and entries of Jtr (B,n)."""
+    A = JtJ.masked_fill(~(free.unsqueeze(-1) & free.unsqueeze(-2)), 0)
+    return A, Jtr.masked_fill(~free, 0)
+
+
+def _lm_shift(A: Tensor, lam: Tensor, opts: FitOptions) -> Tensor:
+    """LM diagonal term lambda * D (B,n), D = diag(A) floored relative to its max."""
+    d = A.diagonal(dim1=-2, dim2=-1)
+    D = torch.maximum(d, opts.diag_floor * d.amax(-1, keepdim=True))
+    # An all-zero JtJ has no scale at all; any positive D gives the zero step.
+    return lam.unsqueeze(-1) * torch.where(D > 0, D, torch.ones_like(D))
+
+
+def _gn_shift(A: Tensor, lam: Tensor, opts: FitOptions) -> Tensor:
+    """GN Tikhonov term (B,n): tiny ridge relative to the mean diagonal (lam unused)."""
+    rel = max(opts.gn_ridge, 100 * torch.finfo(A.dtype).eps)
+    ridge = rel * A.diagonal(dim1=-2, dim2=-1).mean(-1, keepdim=True)
+    return torch.where(ridge > 0, ridge, torch.ones_like(ridge)).expand(A.shape[:-1])
+
+
+def _cholesky_step(A: Tensor, g: Tensor, free: Tensor, shift: Tensor) -> Tuple[Tensor, Tensor]:
+    """Solve (A + diag(shift)) delta = g for free entries; fixed entries get delta = 0.
+
+    Returns ``delta`` (B,n), zero where the factorisation failed, and ``ok`` (B,) bool.
+    """
+    # Fixed parameters get a unit diagonal: their decoupled equation is 1 * delta = 0.
+    A = A + torch.diag_embed(torch.where(free, shift, torch.ones_like(shift)))
+    L, info = torch.linalg.cholesky_ex(A)
+    delta = torch.cholesky_solve(g.unsqueeze(-1), L).squeeze(-1)
+    ok = (info == 0) & torch.isfinite(delta).all(-1)
+    return torch.where(ok.unsqueeze(-1) & free, delta, torch.zeros_like(delta)), ok
+
+
+def _outward(x: Tensor, direction: Tensor, lower: Tensor, upper: Tensor) -> Tensor:
+    """(B,n) bool: parameters sitting on a bound that ``direction`` would push out of the box."""
+    return ((x <= lower) & (direction < 0)) | ((x >= upper) & (direction > 0))
+
+
+@dataclass(frozen=True)
+class _Method:
+    """What differs between GN and LM: the diagonal term, and whether a step may be rejected."""
+
+    shift: Callable[[Tensor, Tensor, FitOptions], Tensor]
+    damped: bool
+
+    def step(self, JtJ: Tensor, Jtr: Tensor, free: Tensor, lam: Tensor, opts: FitOptions) -> Tuple[Tensor, Tensor]:
+        """Step (B,n) moving only ``free`` parameters, and ``ok`` (B,) (factorisation succeeded)."""
+        A, g = _restrict(JtJ, Jtr, free)
+        return _cholesky_step(A, g, free, self.shift(A, lam, opts))
+
+
+_METHODS = {"lm": _Method(_lm_shift, damped=True), "gn": _Method(_gn_shift, damped=False)}
+
+
+# --- model calls and inputs --------------------------------------------------
+
+def _normal_equations(model, x: Tensor, target) -> Tuple[Tensor, Tensor, Tensor]:
+    JtJ, Jtr, cost = model.normal_equations(x, target)
+    B, n = (str(s) for s in x.shape)
+    check_shape(JtJ, [B, n, n], "model.normal_equations JtJ")
+    check_shape(Jtr, [B, n], "model.normal_equations Jtr")
+    check_shape(cost, [B], "model.normal_equations cost")
+    return JtJ, Jtr, cost
+
+
+def _cost(model, x: Tensor, target) -> Tensor:
+    cost = model.cost(x, target)
+    check_shape(cost, [str(x.shape[0])], "model.cost")
+    return cost
+
+
+def _finite(JtJ: Tensor, Jtr: Tensor, cost: Tensor) -> Tensor:
+    """(B,) bool: the normal equations and cost of each problem are finite."""
+    return torch.isfinite(JtJ).all(-1).all(-1) & torch.isfinite(Jtr).all(-1) & torch.isfinite(cost)
+
+
+def _per_problem(value, shape: Tuple[int, int], name: str, like: Tensor, fill, dtype) -> Tensor:
+    """Broadcast an optional (n,) or (B,n) argument to (B,n) on ``like``'s device."""
+    if value is None:
+        return torch.full(shape, fill, dtype=dtype, device=like.device)
+    value = torch.as_tensor(value, device=like.device)
+    if (dtype == torch.bool) != (value.dtype == torch.bool):
+        raise ValueError(f"{name}: expected a {'bool' if dtype == torch.bool else 'floating'} tensor, got {value.dtype}")
+    if tuple(value.shape) not in (shape[1:], shape):
+        raise ValueError(f"{name}: expected shape [{shape[1]}] or [{shape[0]}, {shape[1]}], got {list(value.shape)}")
+    return value.to(dtype).expand(shape)
+
+
+def _prepare(init: Tensor, mask, lower, upper) -> Tuple[Tensor, Tensor, Tensor, Tensor]:
+    """Validate inputs; return init clamped into the bounds, mask, lower, upper, all (B,n)."""
+    if not isinstance(init, Tensor) or not init.is_floating_point():
+        raise ValueError(f"init: expected a floating point tensor of shape [B, n], got {getattr(init, 'dtype', type(init).__name__)}")
+    check_shape(init, ["B", "n"], "init")
+    if not bool(torch.isfinite(init).all()):
+        raise ValueError("init: must be finite")
+    shape = tuple(init.shape)
+    mask = _per_problem(mask, shape, "mask", init, True, torch.bool)
+    lower = _per_problem(lower, shape, "lower", init, float("-inf"), init.dtype)
+    upper = _per_problem(upper, shape, "upper", init, float("inf"), init.dtype)
+    if bool((torch.isnan(lower) | torch.isnan(upper) | (lower > upper)).any()):
+        raise ValueError("lower/upper: need lower <= upper everywhere (no NaN; use -inf/inf for no bound)")
+    return torch.clamp(init, lower, upper), mask, lower, upper
+
+
+# --- the loop ----------------------------------------------------------------
+
+def fit(
+    model: LeastSquaresModel,
+    target,
+    init: Tensor,
+    method: str = "lm",
+    mask: Optional[Tensor] = None,
+    lower: Optional[Tensor] = None,
+    upper: Optional[Tensor] = None,
+    *,
+    options: Optional[FitOptions] = None,
+    **kwargs,
+) -> FitResult:
+    """Minimise ``cost(x) = sum (target - f(x))^2`` for B problems at once.
+
+    Args:
+        model: provides ``normal_equations`` and ``cost`` (see :class:`LeastSquaresModel`).
+        target: passed to the model untouched.
+        init: (B, n) finite starting states (float32/float64, any device).
+        method: ``"lm"`` (Levenberg-Marquardt, steps can be rejected) or
+            ``"gn"`` (Gauss-Newton, paper eq. (3), every finite step taken).
+        mask: optional (n,) or (B, n) bool; only True parameters move, the
+            others stay exactly at ``init``.
+        lower, upper: optional (n,) or (B, n) bounds (-inf/inf for none).
+            ``init`` is clamped into them and every trial state is projected
+            into them. A parameter on a bound that the descent direction or
+            the step would push outward is held for that step (active set),
+            so the remaining ones still reach the constrained optimum.
+        options: a :class:`FitOptions`; ``kwargs`` override its fields
+            (e.g. ``max_iters=50``).
+
+    Returns:
+        :class:`FitResult`.
+
+    Raises:
+        TypeError: unknown option name.
+        ValueError: bad method, shapes, dtypes, non-finite init, lower > upper.
+    """
+    opts = FitOptions.from_kwargs(options, **kwargs)
+    if method not in _METHODS:
+        raise ValueError(f"method: expected one of {sorted(_METHODS)}, got {method!r}")
+    step_rule = _METHODS[method]
+    bounded = lower is not None or upper is not None
+    x, mask, lower, upper = _prepare(init, mask, lower, upper)
+    B = x.shape[0]
+    idx = dict(dtype=torch.long, device=x.device)
+
+    JtJ, Jtr, cost = _normal_equations(model, x, target)
+    status = torch.where(_finite(JtJ, Jtr, cost), FitStatus.RUNNING, FitStatus.FAILED).to(**idx)
+    lam = torch.full((B,), opts.lambda_init if step_rule.damped else 0.0, dtype=x.dtype, device=x.device)
+    iterations = torch.zeros(B, **idx)
+    history = [cost]
+
+    n_loops = opts.max_iters if bool((status == FitStatus.RUNNING).any()) else 0
+    for _ in range(n_loops):
+        # LM can accept a state whose normal equations turn out non-finite; no damping fixes that.
+        running = status == FitStatus.RUNNING
+        status = torch.where(running & ~_finite(JtJ, Jtr, cost), FitStatus.FAILED, status)
+        running = status == FitStatus.RUNNING
+        iterations += running
+
+        if bounded:
+            # Active set: a parameter on a bound that the descent direction (Jtr) or, through
+            # coupling, the step itself pushes outward is held, so the rest solve the reduced system.
+            free = mask & ~_outward(x, Jtr, lower, upper)
+            delta, _ = step_rule.step(JtJ, Jtr, free, lam, opts)
+            free = free & ~_outward(x, delta, lower, upper)
+        else:
+            free = mask
+        delta, ok = step_rule.step(JtJ, Jtr, free, lam, opts)
+        ok = ok & running
+        x_trial = torch.where(ok.unsqueeze(-1), torch.clamp(x + delta, lower, upper), x)
+
+        if step_rule.damped:
+            trial = None  # normal equations are evaluated only once a step is accepted
+            cost_trial = _cost(model, x_trial, target)
+            accepted = ok & (cost_trial < cost)  # NaN/inf trial costs compare False: rejected
+        else:
+            trial = _normal_equations(model, x_trial, target)
+            cost_trial = trial[2]
+            accepted = ok & _finite(*trial)
+
+        small_step = ok & ((x_trial - x).norm(dim=-1) <= opts.xtol * (x.norm(dim=-1) + opts.xtol))
+        small_change = accepted & ((cost - cost_trial).abs() <= opts.ftol * cost)
+        done = small_step | small_change
+        if step_rule.damped:
+            done = done | (running & ~accepted & (lam >= opts.lambda_max))
+            lam = torch.where(
+                running,
+                torch.where(accepted, lam * opts.lambda_down, lam * opts.lambda_up).clamp(opts.lambda_min, opts.lambda_max),
+                lam,
+            )
+            failed = torch.zeros_like(done)
+        else:
+            failed = running & ~accepted
+        new_status = torch.where(done, FitStatus.CONVERGED, FitStatus.RUNNING).to(**idx)
+        new_status = torch.where(failed, FitStatus.FAILED, new_status)
+        status = torch.where(running, new_status, status)
+
+        x = torch.where(accepted.unsqueeze(-1), x_trial, x)
+        cost = torch.where(accepted, cost_trial, cost)
+        history.append(cost)
+
+        any_running, any_accepted = torch.stack([(status == FitStatus.RUNNING).any(), accepted.any()]).tolist()
+        if not any_running:
+            break
+        if any_accepted:
+            if trial is None:
+                trial = _normal_equations(model, x, target)
+            JtJ = torch.where(accepted[:, None, None], trial[0], JtJ)
+            Jtr = torch.where(accepted.unsqueeze(-1), trial[1], Jtr)
+
+    status = torch.where(status == FitStatus.RUNNING, FitStatus.MAX_ITERATIONS, status).to(**idx)
+    return FitResult(
+        state=x,
+        cost=cost,
+        iterations=iterations,
+        converged=status == FitStatus.CONVERGED,
+        status=status,
+        history=torch.stack(history),
+        lambda_=lam,
+    )
