@@ -85,8 +85,10 @@ def ellipsoid_dual_quadric(center: torch.Tensor, radii: torch.Tensor, rotation: 
 def dual_quadric_to_ellipsoid(dual_quadric: torch.Tensor) -> Tuple[torch.Tensor, torch.Tensor]:
     """Centre and shape matrix of the ellipsoid a dual quadric describes.
 
-    A dual quadric is defined up to scale; it is first scaled so that its
-    ``[3, 3]`` entry is ``-1``. Quadrics whose ``[3, 3]`` entry is zero (not
+    A dual quadric is defined up to scale; it is first symmetrised,
+    ``(Q + Q^T) / 2`` (so derivatives w.r.t. ``Q`` are those of that
+    symmetric part, whichever triangle a caller perturbs), and scaled so that
+    its ``[3, 3]`` entry is ``-1``. Quadrics whose ``[3, 3]`` entry is zero (not
     an ellipsoid) give a zero scale and are excluded by the projection's
     validity test, which checks that the projected shape is an ellipse.
 
@@ -97,9 +99,10 @@ def dual_quadric_to_ellipsoid(dual_quadric: torch.Tensor) -> Tuple[torch.Tensor,
         center (..., 3) and shape (..., 3, 3).
     """
     check_shape(dual_quadric, ["*", "4", "4"], "dual_quadric")
-    scale = -dual_quadric[..., 3, 3]
+    sym = 0.5 * (dual_quadric + dual_quadric.transpose(-1, -2))
+    scale = -sym[..., 3, 3]
     safe = torch.where(scale == 0, torch.ones_like(scale), scale)
-    q = dual_quadric / safe[..., None, None]
+    q = sym / safe[..., None, None]
     center = -q[..., :3, 3]
     shape = q[..., :3, :3] + center[..., :, None] * center[..., None, :]
     return center, torch.where((scale == 0)[..., None, None], torch.zeros_like(shape), shape)

@@ -38,21 +38,45 @@ class HandFileError(ValueError):
     """A hand data file is missing or malformed; the message is one line naming the field."""
 
 
+def _is_number(v: Any) -> bool:
+    if isinstance(v, bool) or not isinstance(v, (int, float)):
+        return False
+    try:
+        return math.isfinite(float(v))
+    except OverflowError:  # a JSON integer too large for a float
+        return False
+
+
+def _shown(value: Any) -> str:
+    return " ".join(json.dumps(value, default=str).split())[:60]
+
+
 def _vector(value: Any, where: str, size: int, positive: bool = False) -> List[float]:
-    ok = isinstance(value, list) and len(value) == size and all(
-        isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) for v in value
-    )
-    if not ok:
-        raise HandFileError(f"{where}: expected a list of {size} finite numbers, got {json.dumps(value)[:60]}")
+    if not (isinstance(value, list) and len(value) == size and all(_is_number(v) for v in value)):
+        raise HandFileError(f"{where}: expected a list of {size} finite numbers, got {_shown(value)}")
     if positive and min(value) <= 0:
-        raise HandFileError(f"{where}: every entry must be positive, got {value}")
+        raise HandFileError(f"{where}: every entry must be positive, got {_shown(value)}")
     return [float(v) for v in value]
 
 
+def _positive(value: Any, where: str) -> float:
+    if not _is_number(value) or value <= 0:
+        raise HandFileError(f"{where}: expected a positive finite number, got {_shown(value)}")
+    return float(value)
+
+
+def _dof_names(bones: List[str], mobility: List[List[int]]) -> List[str]:
+    """Names of the reduced state's entries: the root position, then each bone's mobile axes."""
+    return ["position_x", "position_y", "position_z"] + [
+        f"{name}.r{axis}" for name, mob in zip(bones, mobility) for axis, m in zip("xyz", mob) if m
+    ]
+
+
 def _get(entry: Dict[str, Any], key: str, where: str, default: Any = KeyError) -> Any:
+    """``entry[key]``; ``where`` ends with ':' at the top level ("file:") and names an entry below it."""
     if key not in entry:
         if default is KeyError:
-            raise HandFileError(f"{where}.{key}: missing")
+            raise HandFileError(f"{where}{' ' if where.endswith(':') else '.'}{key}: missing")
         return default
     return entry[key]
 
@@ -63,7 +87,7 @@ def _parse(spec: Any, source: str) -> Dict[str, Any]:
         raise HandFileError(f"{source}: expected a JSON object at the top level")
     if spec.get("format", FORMAT) != FORMAT:
         raise HandFileError(f"{source}: format: expected '{FORMAT}', got {spec.get('format')!r}")
-    bones = _get(spec, "bones", source)
+    bones = _get(spec, "bones", f"{source}:")
     if not isinstance(bones, list) or not bones:
         raise HandFileError(f"{source}: bones: expected a non-empty list")
     names: List[str] = []
@@ -74,7 +98,7 @@ def _parse(spec: Any, source: str) -> Dict[str, Any]:
             raise HandFileError(f"{where}: expected an object")
         name = _get(bone, "name", where)
         if not isinstance(name, str) or not name or name in names:
-            raise HandFileError(f"{where}.name: expected a new non-empty string, got {name!r}")
+            raise HandFileError(f"{where}.name: expected a new non-empty string, got {_shown(name)}")
         parent = _get(bone, "parent", where)
         if parent is None:
             if b != 0:
@@ -83,18 +107,17 @@ def _parse(spec: Any, source: str) -> Dict[str, Any]:
         elif parent in names:
             parents.append(names.index(parent))
         else:
-            raise HandFileError(f"{where}.parent: {parent!r} is not a bone listed before it")
+            raise HandFileError(f"{where}.parent: {_shown(parent)} is not a bone listed before it")
         if b == 0 and parent is not None:
             raise HandFileError(f"{where}.parent: the first bone must be the root (null)")
-        length = _get(bone, "length", where)
-        lengths.append(_vector([length], f"{where}.length", 1, positive=True)[0])
+        lengths.append(_positive(_get(bone, "length", where), f"{where}.length"))
         mob = _get(bone, "mobility", where)
-        if not (isinstance(mob, list) and len(mob) == 3 and all(m in (0, 1) for m in mob)):
-            raise HandFileError(f"{where}.mobility: expected three entries, each 0 or 1, got {mob!r}")
+        if not (isinstance(mob, list) and len(mob) == 3 and all(type(m) is int and m in (0, 1) for m in mob)):
+            raise HandFileError(f"{where}.mobility: expected three entries, each 0 or 1, got {_shown(mob)}")
         mobility.append([int(m) for m in mob])
         rest.append(_vector(_get(bone, "rest_rotation", where, [0.0, 0.0, 0.0]), f"{where}.rest_rotation", 3))
         names.append(name)
-    ellipsoids = _get(spec, "ellipsoids", source)
+    ellipsoids = _get(spec, "ellipsoids", f"{source}:")
     if not isinstance(ellipsoids, list) or not ellipsoids:
         raise HandFileError(f"{source}: ellipsoids: expected a non-empty list")
     e_bone, e_radii, e_trans, e_rot = [], [], [], []
@@ -104,12 +127,17 @@ def _parse(spec: Any, source: str) -> Dict[str, Any]:
             raise HandFileError(f"{where}: expected an object")
         bone = _get(ell, "bone", where)
         if bone not in names:
-            raise HandFileError(f"{where}.bone: {bone!r} is not a bone of this hand")
+            raise HandFileError(f"{where}.bone: {_shown(bone)} is not a bone of this hand")
         e_bone.append(names.index(bone))
         e_radii.append(_vector(_get(ell, "radii", where), f"{where}.radii", 3, positive=True))
         e_trans.append(_vector(_get(ell, "translation", where, [0.0, 0.0, 0.0]), f"{where}.translation", 3))
         e_rot.append(_vector(_get(ell, "rotation", where, [0.0, 0.0, 0.0]), f"{where}.rotation", 3))
-    position = _vector(_get(spec, "rest_position", source, [0.0, 0.0, 0.0]), f"{source}: rest_position", 3)
+    position = _vector(_get(spec, "rest_position", f"{source}:", [0.0, 0.0, 0.0]), f"{source}: rest_position", 3)
+    dof = spec.get("dof")
+    if dof is not None:
+        expected = _dof_names(names, mobility)
+        if dof != expected:
+            raise HandFileError(f"{source}: dof: does not match the bones' mobility; expected {_shown(expected)}...")
     return dict(
         names=names, parents=parents, lengths=lengths, mobility=mobility, rest=rest, position=position,
         e_bone=e_bone, e_radii=e_radii, e_trans=e_trans, e_rot=e_rot, extra={
@@ -160,11 +188,15 @@ class HandModel(nn.Module):
         onehot = torch.zeros(self.mobility.shape[0], 3 + mobile.numel(), 3, dtype=f64)
         onehot[mobile // 3, 3 + torch.arange(mobile.numel()), mobile % 3] = 1.0
         self.register_buffer("_dof_onehot", onehot)
-        self._levels = [torch.tensor(level) for level in bone_levels(p["parents"])]
-        axes = "xyz"
-        self.dof_names: List[str] = ["position_x", "position_y", "position_z"] + [
-            f"{self.bone_names[b]}.r{axes[a]}" for b, a in zip((mobile // 3).tolist(), (mobile % 3).tolist())
-        ]
+        # Tree levels as buffers so that .to(device) moves them with the rest.
+        self._num_levels = 0
+        for level in bone_levels(p["parents"]):
+            self.register_buffer(f"_level{self._num_levels}", torch.tensor(level), persistent=False)
+            self._num_levels += 1
+        self.dof_names: List[str] = _dof_names(p["names"], p["mobility"])
+
+    def _levels(self) -> List[torch.Tensor]:
+        return [getattr(self, f"_level{i}") for i in range(self._num_levels)]
 
     # ------------------------------------------------------------------ loading
     @classmethod
@@ -281,13 +313,13 @@ class HandModel(nn.Module):
         local = rotvec_to_rotmat(rotvecs)
         lengths = self.lengths.to(x.dtype)
         if not tangents:
-            return forward_kinematics(x[:, :3], local, self.parents, lengths, self._levels)
+            return forward_kinematics(x[:, :3], local, self.parents, lengths, self._levels())
         B, D = x.shape[0], self.num_dof
         d_root = torch.eye(3, D, dtype=x.dtype, device=x.device).T.expand(B, -1, -1)  # eq. (32)
         # d R^B_b / d x_s is non-zero only for the parameters of bone b (eqs 36-39).
         d_rot_all = dx_rotvec_to_rotmat(rotvecs)  # (B, NB, 3, 3, 3)
         d_local = torch.einsum("bnija,nda->bndij", d_rot_all, self._dof_onehot.to(x.dtype))
-        return forward_kinematics(x[:, :3], local, self.parents, lengths, self._levels, (d_root, d_local))
+        return forward_kinematics(x[:, :3], local, self.parents, lengths, self._levels(), (d_root, d_local))
 
     def joints(self, x: torch.Tensor) -> torch.Tensor:
         """3D joint positions in mm.

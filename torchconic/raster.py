@@ -34,7 +34,9 @@ import torch
 
 from .check import check_shape
 
-__all__ = ["PixelPairs", "rasterize_dense", "rasterize_culled", "pixel_pairs", "check_render_options"]
+__all__ = [
+    "PixelPairs", "rasterize_dense", "rasterize_culled", "rasterize_pairs", "pixel_pairs", "check_render_options",
+]
 
 
 def check_render_options(tau: float, edge_width: float) -> None:
@@ -94,7 +96,7 @@ def rasterize_dense(
     du = u - center[..., 0, None, None]  # (B, C, E, 1, W)
     dv = v[:, None] - center[..., 1, None, None]  # (B, C, E, H, 1)
     A = precision[..., None, None, :, :]
-    s = 1 - (A[..., 0, 0] * du * du + 2 * A[..., 0, 1] * du * dv + A[..., 1, 1] * dv * dv)
+    s = 1 - (A[..., 0, 0] * du * du + (A[..., 0, 1] + A[..., 1, 0]) * du * dv + A[..., 1, 1] * dv * dv)
     a = _profile(s, edge_width)[0] * valid[..., None, None].to(s.dtype)  # (B, C, E, H, W)
     if tau == 0:
         return a.amax(dim=2)
@@ -145,14 +147,18 @@ def pixel_pairs(
     ok = valid.reshape(-1) & (det > 0)
     det = torch.where(ok, det, torch.ones_like(det))
     reach = 1.0 + edge_width
-    limit = float(2 * (H + W))  # no box needs to reach further than this
-    half_u = torch.sqrt((reach * A[:, 1, 1] / det).clamp(min=0)).clamp(max=limit)
-    half_v = torch.sqrt((reach * A[:, 0, 0] / det).clamp(min=0)).clamp(max=limit)
-    cu, cv = c[:, 0].clamp(-limit, W + limit), c[:, 1].clamp(-limit, H + limit)
-    u_lo = torch.ceil(cu - half_u).clamp(min=0).long()
-    u_hi = torch.floor(cu + half_u).clamp(max=W - 1).long()
-    v_lo = torch.ceil(cv - half_v).clamp(min=0).long()
-    v_hi = torch.floor(cv + half_v).clamp(max=H - 1).long()
+    half_u = torch.sqrt((reach * A[:, 1, 1] / det).clamp(min=0))
+    half_v = torch.sqrt((reach * A[:, 0, 0] / det).clamp(min=0))
+
+    def span(center, half, size):
+        # Clip the interval to the image before rounding: a huge ellipse centred far outside
+        # the image still covers the part of it that it overlaps (and no int overflows).
+        lo = torch.nan_to_num(center - half, nan=float(size)).clamp(0, size)
+        hi = torch.nan_to_num(center + half, nan=-1.0).clamp(-1, size - 1)
+        return torch.ceil(lo).long(), torch.floor(hi).long()
+
+    u_lo, u_hi = span(c[:, 0], half_u, W)
+    v_lo, v_hi = span(c[:, 1], half_v, H)
     nu = (u_hi - u_lo + 1).clamp(min=0)
     nv = (v_hi - v_lo + 1).clamp(min=0)
     count = nu * nv * ok.long()
@@ -192,6 +198,25 @@ def _blend_pairs(a: torch.Tensor, pixel: torch.Tensor, num_pixels: int, tau: flo
     return image, (w + (a - image[pixel]) * dw) / safe[pixel]
 
 
+def rasterize_pairs(center: torch.Tensor, precision: torch.Tensor, pairs: PixelPairs, num_pixels: int,
+                    tau: float, edge_width: float):
+    """Blend the pixel-conic pairs of a culled render into flat images.
+
+    Args:
+        center: (K, 2) conic centres; precision: (K, 2, 2); K = B * C * E.
+        pairs: from :func:`pixel_pairs`.
+        num_pixels: B * C * H * W.
+
+    Returns:
+        image (num_pixels,), coeff (N,) = d image[pixel] / d s per pair (eqs 22-23:
+        the winner's slope in hard mode), and the pairs' centred offsets d (N, 2).
+    """
+    d, _, s = _pair_field(center, precision, pairs)
+    a, slope = _profile(s, edge_width)
+    image, d_image_d_a = _blend_pairs(a, pairs.pixel, num_pixels, tau)
+    return image, d_image_d_a * slope, d
+
+
 class _CulledRaster(torch.autograd.Function):
     """Culled rasterisation with the analytic pixel derivative (backward and forward mode)."""
 
@@ -199,11 +224,9 @@ class _CulledRaster(torch.autograd.Function):
 
     @staticmethod
     def forward(center, precision, conic, pixel, u, v, num_pixels, tau, edge_width):
-        pairs = PixelPairs(conic, pixel, u, v)
-        _, _, s = _pair_field(center, precision, pairs)
-        a, slope = _profile(s, edge_width)
-        image, d_image_d_a = _blend_pairs(a, pixel, num_pixels, tau)
-        return image, d_image_d_a * slope
+        image, coeff, _ = rasterize_pairs(center, precision, PixelPairs(conic, pixel, u, v), num_pixels, tau,
+                                          edge_width)
+        return image, coeff
 
     @staticmethod
     def setup_context(ctx, inputs, output):

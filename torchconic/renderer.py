@@ -8,11 +8,12 @@ so that ``renderer(x)`` maps states ``(B, 26)`` to images ``(B, C, H, W)``.
 """
 from __future__ import annotations
 
-from typing import Literal
+from typing import Callable, Literal, Tuple
 
 import torch
 from torch import nn
 
+from . import jacobian as _jac
 from .cameras import Cameras
 from .check import check_shape
 from .ellipsoids import dual_quadric_to_ellipsoid
@@ -22,7 +23,57 @@ from .raster import check_render_options, rasterize_culled, rasterize_dense
 __all__ = ["render_conics", "render_ellipsoids", "render_dual_quadrics", "SilhouetteRenderer"]
 
 Method = Literal["culled", "dense"]
+Derivative = Literal["analytic", "autograd"]
 _RASTERIZERS = {"culled": rasterize_culled, "dense": rasterize_dense}
+
+
+def _wants_derivative(x: torch.Tensor) -> bool:
+    """True under autograd recording, forward-mode AD, or a torch.func transform."""
+    if torch.is_grad_enabled() and x.requires_grad:
+        return True
+    if torch._C._functorch.is_functorch_wrapped_tensor(x):
+        return True
+    return torch.autograd.forward_ad.unpack_dual(x).tangent is not None
+
+
+class _AnalyticRender(torch.autograd.Function):
+    """Render with the fully analytic derivative of MODEL.md section 6 (backward and forward mode).
+
+    ``linearize(params) -> Linearization``; ``params`` is (B, D) for shared parameters (a
+    hand state) or (B, E, ...) with ``groups = E`` per-ellipsoid parameter blocks.
+    """
+
+    generate_vmap_rule = True
+
+    @staticmethod
+    def forward(params, linearize: Callable, groups: int):
+        lin = linearize(params)
+        return lin.image, lin.coeff, lin.features, lin.tangents, lin.pairs.conic, lin.pairs.pixel
+
+    @staticmethod
+    def setup_context(ctx, inputs, output):
+        ctx.mark_non_differentiable(*output[1:])
+        ctx.save_for_backward(*output)
+        ctx.save_for_forward(*output)
+        ctx.groups = inputs[2]
+        ctx.param_shape = inputs[0].shape
+
+    @staticmethod
+    def _linearization(ctx) -> _jac.Linearization:
+        image, coeff, features, tangents, conic, pixel = ctx.saved_tensors
+        pairs = (conic, pixel, None, None)
+        return _jac.Linearization(image, _jac.PixelPairs(*pairs), coeff, features, tangents, ctx.groups)
+
+    @staticmethod
+    def backward(ctx, grad_image, *_):
+        grad = _jac.vjp(_AnalyticRender._linearization(ctx), grad_image)
+        return grad.reshape(ctx.param_shape), None, None
+
+    @staticmethod
+    def jvp(ctx, params_dot, *_):
+        lin = _AnalyticRender._linearization(ctx)
+        x_dot = params_dot.reshape(params_dot.shape[0], ctx.groups, -1)
+        return _jac.jvp(lin, x_dot), None, None, None, None, None
 
 
 def _rasterizer(method: str):
@@ -89,6 +140,16 @@ def render_dual_quadrics(dual_quadrics: torch.Tensor, cameras: Cameras, tau: flo
         torch.Size([1, 2, 240, 320])
     """
     check_shape(dual_quadrics, ["B", "E", "4", "4"], "dual_quadrics")
+    if method == "culled" and _wants_derivative(dual_quadrics):
+        # Analytic derivative w.r.t. each ellipsoid's own 16 entries (eqs 25-26 and the pixel moments).
+        def linearize(q):
+            centers, shapes, d_centers, d_shapes = _jac.dual_quadric_tangents(q)
+            conics, (d_m, d_a) = project_ellipsoids(centers, shapes, *_camera_tensors(cameras, q),
+                                                    (d_centers, d_shapes))
+            return _jac.linearize(conics, d_m, d_a, cameras.image_size, tau, edge_width, q.shape[1])
+
+        check_render_options(tau, edge_width)
+        return _AnalyticRender.apply(dual_quadrics, linearize, dual_quadrics.shape[1])[0]
     return render_ellipsoids(*dual_quadric_to_ellipsoid(dual_quadrics), cameras, tau, edge_width, method)
 
 
@@ -100,7 +161,11 @@ class SilhouetteRenderer(nn.Module):
         cameras: C calibrated cameras sharing one image size.
         tau: soft-min temperature over conics; 0 is the paper's exact min (eq. 19).
         edge_width: edge softness (0 = off).
-        method: ``"culled"`` (default) or ``"dense"`` (the reference path).
+        method: ``"culled"`` (default) or ``"dense"`` (the reference path, plain autograd).
+        derivative: for ``"culled"``: ``"analytic"`` (default) differentiates the whole chain
+            state -> conics -> pixels analytically (eqs 21-39) in both autograd modes;
+            ``"autograd"`` keeps the analytic pixel part but lets autograd differentiate the
+            geometry, so gradients also reach the hand's and cameras' tensors.
 
     Example:
         >>> hand = HandModel.default()
@@ -110,18 +175,21 @@ class SilhouetteRenderer(nn.Module):
     """
 
     def __init__(self, hand: nn.Module, cameras: Cameras, tau: float = 0.0, edge_width: float = 0.0,
-                 method: Method = "culled"):
+                 method: Method = "culled", derivative: Derivative = "analytic"):
         super().__init__()
         check_render_options(tau, edge_width)
         _rasterizer(method)
+        if derivative not in ("analytic", "autograd"):
+            raise ValueError(f"derivative must be 'analytic' or 'autograd', got {derivative!r}")
         self.hand = hand
         self.cameras = cameras
         self.tau = float(tau)
         self.edge_width = float(edge_width)
         self.method = method
+        self.derivative = derivative
 
     @property
-    def image_size(self):
+    def image_size(self) -> Tuple[int, int]:
         return self.cameras.image_size
 
     def conics(self, x: torch.Tensor) -> Conics:
@@ -138,8 +206,61 @@ class SilhouetteRenderer(nn.Module):
         Returns:
             (B, C, H, W) alpha images in [0, 1].
         """
+        if self.method == "culled" and self.derivative == "analytic" and _wants_derivative(x):
+            self.hand._check_state(x)
+            return _AnalyticRender.apply(x, self.linearize, 1)[0]
         return render_conics(self.conics(x), self.image_size, self.tau, self.edge_width, self.method)
+
+    @torch.no_grad()
+    def linearize(self, x: torch.Tensor) -> _jac.Linearization:
+        """Render ``x`` and keep the analytic derivative's ingredients (see :mod:`torchconic.jacobian`)."""
+        centers, shapes, d_centers, d_shapes = self.hand.ellipsoids(x, tangents=True)
+        conics, (d_m, d_a) = project_ellipsoids(centers, shapes, *_camera_tensors(self.cameras, x),
+                                                (d_centers, d_shapes))
+        return _jac.linearize(conics, d_m, d_a, self.image_size, self.tau, self.edge_width)
+
+    def jacobian(self, x: torch.Tensor, method: Literal["analytic", "jacfwd"] = "analytic") -> torch.Tensor:
+        """Dense Jacobian of the images w.r.t. the state (eq. 21); for small images and tests.
+
+        Args:
+            x: (B, num_dof).
+            method: ``"analytic"`` (eqs 21-39) or ``"jacfwd"`` (``torch.func.jacfwd`` through
+                the geometry, with the culled rasteriser's own forward-mode rule).
+
+        Returns:
+            (B, C*H*W, num_dof).
+        """
+        if method == "analytic":
+            return _jac.dense_jacobian(self.linearize(x))
+        if method != "jacfwd":
+            raise ValueError(f"method must be 'analytic' or 'jacfwd', got {method!r}")
+        def single(xi):
+            return render_conics(self.conics(xi[None]), self.image_size, self.tau, self.edge_width,
+                                 self.method).reshape(-1)
+        return torch.stack([torch.func.jacfwd(single)(xi) for xi in x])
+
+    def normal_equations(self, x: torch.Tensor, target: torch.Tensor):
+        """Gauss-Newton normal equations for ``r = target - renderer(x)`` (paper eq. 3).
+
+        Built from per-conic pixel moments (hard mode) or covered-pixel rows (soft mode),
+        never a dense (C*H*W, D) Jacobian.
+
+        Args:
+            x: (B, num_dof); target: (B, C, H, W) silhouettes or alpha images in [0, 1].
+
+        Returns:
+            JtJ (B, D, D), Jtr (B, D), cost (B,) = sum r^2.
+        """
+        check_shape(target, [str(x.shape[0]), str(len(self.cameras)), *map(str, self.image_size)], "target")
+        return _jac.normal_equations(self.linearize(x), target.to(x.dtype), self.tau)
+
+    @torch.no_grad()
+    def cost(self, x: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+        """``sum (target - renderer(x))^2`` per batch item, (B,)."""
+        r = target.to(x.dtype) - render_conics(self.conics(x), self.image_size, self.tau, self.edge_width,
+                                               self.method)
+        return (r * r).flatten(1).sum(-1)
 
     def extra_repr(self) -> str:
         return f"cameras={len(self.cameras)}, image_size={self.image_size}, tau={self.tau}, " \
-               f"edge_width={self.edge_width}, method={self.method!r}"
+               f"edge_width={self.edge_width}, method={self.method!r}, derivative={self.derivative!r}"

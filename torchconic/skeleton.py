@@ -83,8 +83,8 @@ def forward_kinematics(
         of derivatives shaped (B, NB, D, 3, 3) / (B, NB, D, 3) / (B, NB, D, 3):
         the product rule on eq. (8) gives eqs (33)-(35), and eq. (31) the centres.
     """
-    check_shape(root_position, ["B", "3"], "root_position")
-    check_shape(local_rotations, ["B", "NB", "3", "3"], "local_rotations")
+    B = check_shape(root_position, ["B", "3"], "root_position")["B"]
+    check_shape(local_rotations, [str(B), "NB", "3", "3"], "local_rotations")
     order = torch.cat(list(levels))
     rank = torch.empty_like(order)
     rank[order] = torch.arange(order.numel(), device=order.device)
