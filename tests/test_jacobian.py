@@ -92,9 +92,9 @@ def test_dense_reference_renderer_agrees(hand, cams):
     assert (fast.jacobian(x) - J_ref).abs().max() / J_ref.abs().max() < 1e-10
 
 
-@pytest.mark.parametrize("tau,edge", [(0.0, 0.0), (0.05, 0.0), (0.0, 0.3)])
-def test_normal_equations_equal_dense_products(hand, cams, tau, edge):
-    renderer = tc.SilhouetteRenderer(hand, cams, tau=tau, edge_width=edge)
+@pytest.mark.parametrize("tau,edge,sat", [(0.0, 0.0, 1.0), (0.05, 0.0, 1.0), (0.0, 0.3, 1.0), (0.0, 0.0, 0.5)])
+def test_normal_equations_equal_dense_products(hand, cams, tau, edge, sat):
+    renderer = tc.SilhouetteRenderer(hand, cams, tau=tau, edge_width=edge, saturation=sat)
     x = _poses(hand, "overlapping")
     target = (renderer(_poses(hand, "random")) > 0.2).to(DTYPE)
     JtJ, Jtr, cost = renderer.normal_equations(x, target)

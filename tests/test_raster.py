@@ -21,28 +21,29 @@ def _conics(B=2, C=2, E=6, seed=0, dtype=torch.float64):
     return center, torch.linalg.inv(cov), valid
 
 
-@pytest.mark.parametrize("tau,edge", [(0.0, 0.0), (0.05, 0.0), (0.0, 0.3), (0.1, 0.2)])
-def test_culled_equals_dense(tau, edge, dtype):
+@pytest.mark.parametrize("tau,edge,sat", [(0.0, 0.0, 1.0), (0.05, 0.0, 1.0), (0.0, 0.3, 1.0), (0.1, 0.2, 1.0),
+                                          (0.0, 0.0, 0.4), (0.05, 0.2, 0.5)])
+def test_culled_equals_dense(tau, edge, sat, dtype):
     center, precision, valid = _conics(dtype=dtype)
-    dense = rasterize_dense(center, precision, valid, (H, W), tau, edge)
-    culled = rasterize_culled(center, precision, valid, (H, W), tau, edge)
+    dense = rasterize_dense(center, precision, valid, (H, W), tau, edge, sat)
+    culled = rasterize_culled(center, precision, valid, (H, W), tau, edge, sat)
     assert culled.dtype == dtype and culled.shape == (2, 2, H, W)
     assert (culled - dense).abs().max() < (1e-12 if dtype == torch.float64 else 1e-5)
     assert culled.min() >= 0 and culled.max() <= 1
 
 
-@pytest.mark.parametrize("tau,edge", [(0.0, 0.0), (0.05, 0.0), (0.1, 0.2)])
-def test_culled_derivatives_equal_dense(tau, edge):
+@pytest.mark.parametrize("tau,edge,sat", [(0.0, 0.0, 1.0), (0.05, 0.0, 1.0), (0.1, 0.2, 1.0), (0.05, 0.1, 0.5)])
+def test_culled_derivatives_equal_dense(tau, edge, sat):
     center, precision, valid = _conics(seed=1)
     g = torch.randn(2, 2, H, W, dtype=torch.float64, generator=torch.Generator().manual_seed(2))
     grads = []
     for fn in (rasterize_dense, rasterize_culled):
         c, p = center.clone().requires_grad_(), precision.clone().requires_grad_()
-        (fn(c, p, valid, (H, W), tau, edge) * g).sum().backward()
+        (fn(c, p, valid, (H, W), tau, edge, sat) * g).sum().backward()
         grads.append((c.grad, p.grad))
     for a, b in zip(*grads):
         assert torch.allclose(a, b, atol=1e-10 * b.abs().max().item())
-    jac = [jacfwd(lambda c, p: fn(c, p, valid, (H, W), tau, edge), argnums=(0, 1))(center, precision)
+    jac = [jacfwd(lambda c, p: fn(c, p, valid, (H, W), tau, edge, sat), argnums=(0, 1))(center, precision)
            for fn in (rasterize_dense, rasterize_culled)]
     for a, b in zip(*jac):
         assert torch.allclose(a, b, atol=1e-10 * b.abs().max().item())
@@ -105,3 +106,21 @@ def test_no_valid_conics_gives_zero_image():
     center, precision, valid = _conics()
     img = rasterize_culled(center, precision, torch.zeros_like(valid), (H, W), 0.1)
     assert (img == 0).all()
+
+
+def test_saturation_flattens_the_top():
+    center = torch.tensor([[[[16.0, 12.0]]]], dtype=torch.float64)
+    precision = torch.eye(2, dtype=torch.float64).expand(1, 1, 1, 2, 2) / 64
+    valid = torch.ones(1, 1, 1, dtype=torch.bool)
+    paper = rasterize_culled(center, precision, valid, (H, W))
+    flat = rasterize_culled(center, precision, valid, (H, W), saturation=0.5)
+    assert torch.equal(flat > 0, paper > 0)  # same support
+    assert torch.allclose(flat, (paper / 0.5).clamp(max=1))
+    assert (flat == 1).sum() > 40  # a flat top, not a single peak
+
+
+@pytest.mark.parametrize("bad", [dict(tau=-1.0), dict(edge_width=1.0), dict(saturation=0.0), dict(saturation=1.5)])
+def test_bad_options_raise(bad):
+    center, precision, valid = _conics()
+    with pytest.raises(ValueError):
+        rasterize_culled(center, precision, valid, (H, W), **bad)

@@ -13,7 +13,7 @@ from .raster import rasterize_culled, rasterize_dense
 from .renderer import SilhouetteRenderer, render_conics, render_dual_quadrics, render_ellipsoids
 from .rotations import quat_to_rotmat, rotvec_to_quat, rotvec_to_rotmat
 from .skeleton import BonePoses, forward_kinematics
-from .solvers import FitOptions, FitResult, FitStatus, fit
+from .solvers import FitOptions, FitResult, FitStatus, fit, fit_staged
 
 __version__ = "0.1.0"
 
@@ -21,7 +21,7 @@ __all__ = [
     "BonePoses", "CameraFileError", "Cameras", "Conics", "FitOptions", "FitResult", "FitStatus",
     "HandFileError", "HandModel", "ShapeError", "SilhouetteRenderer", "check_shape", "conic_matrix",
     "dual_quadric_to_conic", "dual_quadric_to_ellipsoid", "ellipsoid_dual_quadric", "ellipsoid_shape",
-    "ellipsoid_to_dual_quadric", "fit", "forward_kinematics", "project_ellipsoids", "quat_to_rotmat",
+    "ellipsoid_to_dual_quadric", "fit", "fit_staged", "forward_kinematics", "project_ellipsoids", "quat_to_rotmat",
     "rasterize_culled", "rasterize_dense", "render_conics", "render_dual_quadrics", "render_ellipsoids",
     "rotvec_to_quat", "rotvec_to_rotmat",
 ]

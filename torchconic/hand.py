@@ -282,6 +282,13 @@ class HandModel(nn.Module):
     def _check_state(self, x: torch.Tensor) -> None:
         check_shape(x, ["B", str(self.num_dof)], "state")
 
+    def root_mask(self) -> torch.Tensor:
+        """(num_dof,) bool: the root's parameters (position and the root bone's rotation)."""
+        mask = torch.zeros(self.num_dof, dtype=torch.bool, device=self.lengths.device)
+        mask[:3] = True
+        mask[3:] = self._dof_onehot[0, 3:].sum(-1) > 0
+        return mask
+
     def full_rotations(self, x: torch.Tensor) -> torch.Tensor:
         """Full state's rotation vectors: the rest values with the mobile entries replaced.
 

@@ -95,14 +95,14 @@ def pixel_features(d: torch.Tensor) -> torch.Tensor:
 
 
 def linearize(conics: Conics, d_center: torch.Tensor, d_precision: torch.Tensor, image_size: Tuple[int, int],
-              tau: float, edge_width: float, num_dof_groups: int = 1) -> Linearization:
+              tau: float, edge_width: float, num_dof_groups: int = 1, saturation: float = 1.0) -> Linearization:
     """Render conics and keep what the analytic derivatives need.
 
     Args:
         conics: (B, C, E, ...) normalised conics.
         d_center: (B, C, E, D, 2), d_precision: (B, C, E, D, 2, 2): their tangents.
         image_size: (H, W).
-        tau, edge_width: as for the renderer.
+        tau, edge_width, saturation: as for the renderer.
         num_dof_groups: see :class:`Linearization`.
 
     Returns:
@@ -113,7 +113,7 @@ def linearize(conics: Conics, d_center: torch.Tensor, d_precision: torch.Tensor,
     pairs = pixel_pairs(conics.center, conics.precision, conics.valid, image_size, edge_width)
     center = conics.center.reshape(-1, 2)
     precision = conics.precision.reshape(-1, 2, 2)
-    image, coeff, d = rasterize_pairs(center, precision, pairs, B * C * H * W, tau, edge_width)
+    image, coeff, d = rasterize_pairs(center, precision, pairs, B * C * H * W, tau, edge_width, saturation)
     tangents = field_tangents(conics.precision, d_center, d_precision).flatten(0, 2)
     return Linearization(image.view(B, C, H, W), pairs, coeff, pixel_features(d), tangents, num_dof_groups)
 

@@ -15,7 +15,11 @@ i.e. per conic ``s = 1 - d^T A d`` clamped at 0, and per pixel
 * optional **edge softness** ``edge_width = w > 0``: the per-conic profile
   becomes ``(s + w)^2 / (4w)`` for ``|s| < w`` (``s`` for ``s >= w``, 0 below
   ``-w``), a C1 ramp that lets gradients reach pixels just outside a contour
-  (up to ``d^T A d = 1 + w``). Off by default, because it moves the contour.
+  (up to ``d^T A d = 1 + w``). Off by default, because it moves the contour;
+* optional **saturation** ``sigma < 1``: the profile becomes
+  ``min(a / sigma, 1)``, flat (1) inside the ellipse ``s >= sigma`` and a ramp
+  near the contour, closer to a binary silhouette than the paper's paraboloid
+  (``sigma = 1``, the default, is the paper's profile).
 
 Coordinates are centred on each conic (``d = m - m0`` with integer ``m``), so
 float32 loses no digits to the cancellation of raw ``m^T C m``.
@@ -39,25 +43,32 @@ __all__ = [
 ]
 
 
-def check_render_options(tau: float, edge_width: float) -> None:
-    """Validate the soft-min temperature and edge width (ValueError otherwise)."""
+def check_render_options(tau: float, edge_width: float, saturation: float = 1.0) -> None:
+    """Validate the soft-min temperature, edge width and saturation (ValueError otherwise)."""
     if not tau >= 0:
         raise ValueError(f"tau must be >= 0 (0 = the paper's hard min), got {tau}")
     if not 0 <= edge_width < 1:
         raise ValueError(f"edge_width must be in [0, 1), got {edge_width}")
+    if not 0 < saturation <= 1:
+        raise ValueError(f"saturation must be in (0, 1] (1 = the paper's profile), got {saturation}")
 
 
-def _profile(s: torch.Tensor, edge_width: float) -> Tuple[torch.Tensor, torch.Tensor]:
+def _profile(s: torch.Tensor, edge_width: float, saturation: float = 1.0) -> Tuple[torch.Tensor, torch.Tensor]:
     """Per-conic alpha from ``s = 1 - d^T A d`` and its slope d alpha / d s."""
     if edge_width == 0:
         inside = s > 0
-        return torch.where(inside, s, torch.zeros_like(s)), inside.to(s.dtype)
-    w = edge_width
-    ramp = (s + w).clamp(min=0)
-    full = s >= w
-    alpha = torch.where(full, s, ramp * ramp / (4 * w))
-    slope = torch.where(full, torch.ones_like(s), ramp / (2 * w))
-    return alpha, slope
+        alpha, slope = torch.where(inside, s, torch.zeros_like(s)), inside.to(s.dtype)
+    else:
+        w = edge_width
+        ramp = (s + w).clamp(min=0)
+        full = s >= w
+        alpha = torch.where(full, s, ramp * ramp / (4 * w))
+        slope = torch.where(full, torch.ones_like(s), ramp / (2 * w))
+    if saturation == 1:
+        return alpha, slope
+    below = alpha < saturation
+    return (torch.where(below, alpha / saturation, torch.ones_like(alpha)),
+            torch.where(below, slope / saturation, torch.zeros_like(slope)))
 
 
 def _soft_weights(a: torch.Tensor, a_max: torch.Tensor, tau: float) -> Tuple[torch.Tensor, torch.Tensor]:
@@ -73,6 +84,7 @@ def rasterize_dense(
     image_size: Tuple[int, int],
     tau: float = 0.0,
     edge_width: float = 0.0,
+    saturation: float = 1.0,
 ) -> torch.Tensor:
     """Reference rasteriser: every conic at every pixel, differentiable by plain autograd.
 
@@ -83,13 +95,14 @@ def rasterize_dense(
         image_size: (H, W).
         tau: soft-min temperature, 0 for the hard min.
         edge_width: edge softness (0: the paper's hard-edged field).
+        saturation: flat-top profile below 1 (1: the paper's paraboloid).
 
     Returns:
         (B, C, H, W) alpha images in [0, 1].
     """
     check_shape(center, ["B", "C", "E", "2"], "center")
     check_shape(precision, ["B", "C", "E", "2", "2"], "precision")
-    check_render_options(tau, edge_width)
+    check_render_options(tau, edge_width, saturation)
     H, W = image_size
     u = torch.arange(W, dtype=center.dtype, device=center.device)
     v = torch.arange(H, dtype=center.dtype, device=center.device)
@@ -97,7 +110,7 @@ def rasterize_dense(
     dv = v[:, None] - center[..., 1, None, None]  # (B, C, E, H, 1)
     A = precision[..., None, None, :, :]
     s = 1 - (A[..., 0, 0] * du * du + (A[..., 0, 1] + A[..., 1, 0]) * du * dv + A[..., 1, 1] * dv * dv)
-    a = _profile(s, edge_width)[0] * valid[..., None, None].to(s.dtype)  # (B, C, E, H, W)
+    a = _profile(s, edge_width, saturation)[0] * valid[..., None, None].to(s.dtype)  # (B, C, E, H, W)
     if tau == 0:
         return a.amax(dim=2)
     w = _soft_weights(a, a.detach().amax(dim=2, keepdim=True), tau)[0]
@@ -199,7 +212,7 @@ def _blend_pairs(a: torch.Tensor, pixel: torch.Tensor, num_pixels: int, tau: flo
 
 
 def rasterize_pairs(center: torch.Tensor, precision: torch.Tensor, pairs: PixelPairs, num_pixels: int,
-                    tau: float, edge_width: float):
+                    tau: float, edge_width: float, saturation: float = 1.0):
     """Blend the pixel-conic pairs of a culled render into flat images.
 
     Args:
@@ -212,7 +225,7 @@ def rasterize_pairs(center: torch.Tensor, precision: torch.Tensor, pairs: PixelP
         the winner's slope in hard mode), and the pairs' centred offsets d (N, 2).
     """
     d, _, s = _pair_field(center, precision, pairs)
-    a, slope = _profile(s, edge_width)
+    a, slope = _profile(s, edge_width, saturation)
     image, d_image_d_a = _blend_pairs(a, pairs.pixel, num_pixels, tau)
     return image, d_image_d_a * slope, d
 
@@ -223,9 +236,9 @@ class _CulledRaster(torch.autograd.Function):
     generate_vmap_rule = True
 
     @staticmethod
-    def forward(center, precision, conic, pixel, u, v, num_pixels, tau, edge_width):
+    def forward(center, precision, conic, pixel, u, v, num_pixels, tau, edge_width, saturation):
         image, coeff, _ = rasterize_pairs(center, precision, PixelPairs(conic, pixel, u, v), num_pixels, tau,
-                                          edge_width)
+                                          edge_width, saturation)
         return image, coeff
 
     @staticmethod
@@ -247,7 +260,7 @@ class _CulledRaster(torch.autograd.Function):
         grad_center = torch.zeros(K, 2, dtype=g.dtype, device=g.device).index_add(0, conic, 2 * g[:, None] * Ad)
         outer = -g[:, None, None] * d[:, :, None] * d[:, None, :]
         grad_precision = torch.zeros(K, 2, 2, dtype=g.dtype, device=g.device).index_add(0, conic, outer)
-        return grad_center, grad_precision, None, None, None, None, None, None, None
+        return grad_center, grad_precision, None, None, None, None, None, None, None, None
 
     @staticmethod
     def jvp(ctx, d_center, d_precision, *_):
@@ -265,6 +278,7 @@ def rasterize_culled(
     image_size: Tuple[int, int],
     tau: float = 0.0,
     edge_width: float = 0.0,
+    saturation: float = 1.0,
 ) -> torch.Tensor:
     """Fast rasteriser: only pixels inside each conic's bounding box are evaluated.
 
@@ -277,11 +291,11 @@ def rasterize_culled(
     """
     check_shape(center, ["B", "C", "E", "2"], "center")
     check_shape(precision, ["B", "C", "E", "2", "2"], "precision")
-    check_render_options(tau, edge_width)
+    check_render_options(tau, edge_width, saturation)
     H, W = image_size
     B, C, _ = valid.shape
     pairs = pixel_pairs(center.detach(), precision.detach(), valid, image_size, edge_width)
     image, _ = _CulledRaster.apply(
-        center.reshape(-1, 2), precision.reshape(-1, 2, 2), *pairs, B * C * H * W, tau, edge_width
+        center.reshape(-1, 2), precision.reshape(-1, 2, 2), *pairs, B * C * H * W, tau, edge_width, saturation
     )
     return image.view(B, C, H, W)

@@ -87,7 +87,7 @@ def _camera_tensors(cameras: Cameras, like: torch.Tensor):
 
 
 def render_conics(conics: Conics, image_size, tau: float = 0.0, edge_width: float = 0.0,
-                  method: Method = "culled") -> torch.Tensor:
+                  method: Method = "culled", saturation: float = 1.0) -> torch.Tensor:
     """Rasterise normalised conics.
 
     Args:
@@ -96,15 +96,17 @@ def render_conics(conics: Conics, image_size, tau: float = 0.0, edge_width: floa
         tau: soft-min temperature (0: the paper's exact min, eq. 19).
         edge_width: edge softness, 0 (off) by default; see :mod:`torchconic.raster`.
         method: ``"culled"`` (fast, analytic derivatives) or ``"dense"`` (reference).
+        saturation: flat-top profile ``min(alpha / saturation, 1)`` (1: the paper's paraboloid).
 
     Returns:
         (B, C, H, W) alpha images in [0, 1].
     """
-    return _rasterizer(method)(conics.center, conics.precision, conics.valid, image_size, tau, edge_width)
+    return _rasterizer(method)(conics.center, conics.precision, conics.valid, image_size, tau, edge_width,
+                               saturation)
 
 
 def render_ellipsoids(centers: torch.Tensor, shapes: torch.Tensor, cameras: Cameras, tau: float = 0.0,
-                      edge_width: float = 0.0, method: Method = "culled") -> torch.Tensor:
+                      edge_width: float = 0.0, method: Method = "culled", saturation: float = 1.0) -> torch.Tensor:
     """Render ellipsoids given by centre and shape matrix ``R diag(r^2) R^T``.
 
     Args:
@@ -116,11 +118,11 @@ def render_ellipsoids(centers: torch.Tensor, shapes: torch.Tensor, cameras: Came
         (B, C, H, W) alpha images: 1 at each conic's centre, 0 outside every conic.
     """
     conics = project_ellipsoids(centers, shapes, *_camera_tensors(cameras, centers))
-    return render_conics(conics, cameras.image_size, tau, edge_width, method)
+    return render_conics(conics, cameras.image_size, tau, edge_width, method, saturation)
 
 
 def render_dual_quadrics(dual_quadrics: torch.Tensor, cameras: Cameras, tau: float = 0.0,
-                         edge_width: float = 0.0, method: Method = "culled") -> torch.Tensor:
+                         edge_width: float = 0.0, method: Method = "culled", saturation: float = 1.0) -> torch.Tensor:
     """Render any ellipsoids given as dual quadrics ``Q*`` (eq. 16).
 
     Ellipsoids that contain a camera centre or cross its principal plane do
@@ -129,7 +131,7 @@ def render_dual_quadrics(dual_quadrics: torch.Tensor, cameras: Cameras, tau: flo
     Args:
         dual_quadrics: (B, E, 4, 4) symmetric, any scale.
         cameras: C cameras sharing one image size.
-        tau, edge_width, method: as for :func:`render_conics`.
+        tau, edge_width, method, saturation: as for :func:`render_conics`.
 
     Returns:
         (B, C, H, W) alpha images in [0, 1].
@@ -146,11 +148,12 @@ def render_dual_quadrics(dual_quadrics: torch.Tensor, cameras: Cameras, tau: flo
             centers, shapes, d_centers, d_shapes = _jac.dual_quadric_tangents(q)
             conics, (d_m, d_a) = project_ellipsoids(centers, shapes, *_camera_tensors(cameras, q),
                                                     (d_centers, d_shapes))
-            return _jac.linearize(conics, d_m, d_a, cameras.image_size, tau, edge_width, q.shape[1])
+            return _jac.linearize(conics, d_m, d_a, cameras.image_size, tau, edge_width, q.shape[1], saturation)
 
-        check_render_options(tau, edge_width)
+        check_render_options(tau, edge_width, saturation)
         return _AnalyticRender.apply(dual_quadrics, linearize, dual_quadrics.shape[1])[0]
-    return render_ellipsoids(*dual_quadric_to_ellipsoid(dual_quadrics), cameras, tau, edge_width, method)
+    return render_ellipsoids(*dual_quadric_to_ellipsoid(dual_quadrics), cameras, tau, edge_width, method,
+                             saturation)
 
 
 class SilhouetteRenderer(nn.Module):
@@ -161,6 +164,7 @@ class SilhouetteRenderer(nn.Module):
         cameras: C calibrated cameras sharing one image size.
         tau: soft-min temperature over conics; 0 is the paper's exact min (eq. 19).
         edge_width: edge softness (0 = off).
+        saturation: flat-top profile below 1, closer to binary silhouettes (1 = the paper's field).
         method: ``"culled"`` (default) or ``"dense"`` (the reference path, plain autograd).
         derivative: for ``"culled"``: ``"analytic"`` (default) differentiates the whole chain
             state -> conics -> pixels analytically (eqs 21-39) in both autograd modes;
@@ -175,9 +179,9 @@ class SilhouetteRenderer(nn.Module):
     """
 
     def __init__(self, hand: nn.Module, cameras: Cameras, tau: float = 0.0, edge_width: float = 0.0,
-                 method: Method = "culled", derivative: Derivative = "analytic"):
+                 method: Method = "culled", derivative: Derivative = "analytic", saturation: float = 1.0):
         super().__init__()
-        check_render_options(tau, edge_width)
+        check_render_options(tau, edge_width, saturation)
         _rasterizer(method)
         if derivative not in ("analytic", "autograd"):
             raise ValueError(f"derivative must be 'analytic' or 'autograd', got {derivative!r}")
@@ -185,6 +189,7 @@ class SilhouetteRenderer(nn.Module):
         self.cameras = cameras
         self.tau = float(tau)
         self.edge_width = float(edge_width)
+        self.saturation = float(saturation)
         self.method = method
         self.derivative = derivative
 
@@ -209,7 +214,11 @@ class SilhouetteRenderer(nn.Module):
         if self.method == "culled" and self.derivative == "analytic" and _wants_derivative(x):
             self.hand._check_state(x)
             return _AnalyticRender.apply(x, self.linearize, 1)[0]
-        return render_conics(self.conics(x), self.image_size, self.tau, self.edge_width, self.method)
+        return self._render(x)
+
+    def _render(self, x: torch.Tensor) -> torch.Tensor:
+        return render_conics(self.conics(x), self.image_size, self.tau, self.edge_width, self.method,
+                             self.saturation)
 
     @torch.no_grad()
     def linearize(self, x: torch.Tensor) -> _jac.Linearization:
@@ -217,7 +226,8 @@ class SilhouetteRenderer(nn.Module):
         centers, shapes, d_centers, d_shapes = self.hand.ellipsoids(x, tangents=True)
         conics, (d_m, d_a) = project_ellipsoids(centers, shapes, *_camera_tensors(self.cameras, x),
                                                 (d_centers, d_shapes))
-        return _jac.linearize(conics, d_m, d_a, self.image_size, self.tau, self.edge_width)
+        return _jac.linearize(conics, d_m, d_a, self.image_size, self.tau, self.edge_width,
+                              saturation=self.saturation)
 
     def jacobian(self, x: torch.Tensor, method: Literal["analytic", "jacfwd"] = "analytic") -> torch.Tensor:
         """Dense Jacobian of the images w.r.t. the state (eq. 21); for small images and tests.
@@ -235,8 +245,7 @@ class SilhouetteRenderer(nn.Module):
         if method != "jacfwd":
             raise ValueError(f"method must be 'analytic' or 'jacfwd', got {method!r}")
         def single(xi):
-            return render_conics(self.conics(xi[None]), self.image_size, self.tau, self.edge_width,
-                                 self.method).reshape(-1)
+            return self._render(xi[None]).reshape(-1)
         return torch.stack([torch.func.jacfwd(single)(xi) for xi in x])
 
     def normal_equations(self, x: torch.Tensor, target: torch.Tensor):
@@ -257,10 +266,10 @@ class SilhouetteRenderer(nn.Module):
     @torch.no_grad()
     def cost(self, x: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
         """``sum (target - renderer(x))^2`` per batch item, (B,)."""
-        r = target.to(x.dtype) - render_conics(self.conics(x), self.image_size, self.tau, self.edge_width,
-                                               self.method)
+        r = target.to(x.dtype) - self._render(x)
         return (r * r).flatten(1).sum(-1)
 
     def extra_repr(self) -> str:
         return f"cameras={len(self.cameras)}, image_size={self.image_size}, tau={self.tau}, " \
-               f"edge_width={self.edge_width}, method={self.method!r}, derivative={self.derivative!r}"
+               f"edge_width={self.edge_width}, saturation={self.saturation}, method={self.method!r}, " \
+               f"derivative={self.derivative!r}"

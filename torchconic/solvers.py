@@ -28,14 +28,14 @@ from __future__ import annotations
 import dataclasses
 from dataclasses import dataclass
 from enum import IntEnum
-from typing import Callable, Optional, Protocol, Tuple
+from typing import Callable, Optional, Protocol, Sequence, Tuple
 
 import torch
 from torch import Tensor
 
 from .check import check_shape
 
-__all__ = ["FitOptions", "FitResult", "FitStatus", "LeastSquaresModel", "fit"]
+__all__ = ["FitOptions", "FitResult", "FitStatus", "LeastSquaresModel", "fit", "fit_staged"]
 
 
 class LeastSquaresModel(Protocol):
@@ -389,3 +389,39 @@ def fit(
         history=torch.stack(history),
         lambda_=lam,
     )
+
+
+def fit_staged(
+    model: LeastSquaresModel,
+    target,
+    init: Tensor,
+    stages: Sequence[Tuple[Optional[Tensor], int]],
+    method: str = "lm",
+    lower: Optional[Tensor] = None,
+    upper: Optional[Tensor] = None,
+    **options,
+) -> FitResult:
+    """Coarse-to-fine in the parameters: one :func:`fit` per stage, each from the last one's state.
+
+    For an articulated body, first fitting the root (position and orientation)
+    with the limbs held, then everything, keeps limbs that start slightly off
+    their silhouettes from wandering into a wrong local minimum while the root
+    is still misaligned (measured in the README's basin study).
+
+    Args:
+        stages: ``(mask, max_iters)`` pairs; ``mask`` as for :func:`fit` (None: all parameters).
+        method, lower, upper, options: as for :func:`fit`, shared by all stages.
+
+    Returns:
+        :class:`FitResult` of the last stage, with ``iterations`` summed over the
+        stages and ``history`` concatenated (T_total + 1, B).
+    """
+    if not stages:
+        raise ValueError("fit_staged: need at least one (mask, max_iters) stage")
+    x, iterations, histories, result = init, None, [], None
+    for mask, max_iters in stages:
+        result = fit(model, target, x, method, mask, lower, upper, **{**options, "max_iters": max_iters})
+        x = result.state
+        iterations = result.iterations if iterations is None else iterations + result.iterations
+        histories.append(result.history if not histories else result.history[1:])
+    return dataclasses.replace(result, iterations=iterations, history=torch.cat(histories))
