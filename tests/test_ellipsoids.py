@@ -159,3 +159,22 @@ def test_gradcheck_dual_quadric_to_ellipsoid():
     c, r, R = random_ellipsoids(3, seed=11)
     Q = (ellipsoid_dual_quadric(c, r, R) * -2.5).requires_grad_(True)
     assert gradcheck(dual_quadric_to_ellipsoid, (Q,))
+
+
+def test_rigid_motion_tangents_equal_jacfwd_of_a_rigid_motion():
+    from torchconic.ellipsoids import rigid_motion_tangents
+    from torchconic.rotations import rotvec_to_rotmat
+
+    gen = torch.Generator().manual_seed(4)
+    center = torch.randn(5, 3, generator=gen, dtype=torch.float64) * 30
+    radii = 5 + 10 * torch.rand(5, 3, generator=gen, dtype=torch.float64)
+    shape = ellipsoid_shape(radii, rotvec_to_rotmat(torch.randn(5, 3, generator=gen, dtype=torch.float64)))
+
+    def moved(twist):  # rotate by omega (angle |omega|) about the origin, then translate by v
+        R = rotvec_to_rotmat(twist[:3] / 2)  # half-angle convention
+        return center @ R.T + twist[3:], R @ shape @ R.T
+
+    Jc, Js = torch.func.jacfwd(moved)(torch.zeros(6, dtype=torch.float64))
+    d_center, d_shape = rigid_motion_tangents(center, shape)
+    assert torch.allclose(d_center, Jc.permute(0, 2, 1), atol=1e-12)
+    assert torch.allclose(d_shape, Js.permute(0, 3, 1, 2), atol=1e-12)

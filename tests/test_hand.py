@@ -558,3 +558,18 @@ def test_constructor_names_source(spec):
     data["bones"][3]["length"] = -1
     with pytest.raises(HandFileError, match=r"^my spec: bones\[3\]\.length"):
         HandModel(data, source="my spec")
+
+
+def test_ellipsoid_twists_reproduce_the_paper_tangents():
+    from torchconic.ellipsoids import rigid_motion_tangents
+
+    hand = HandModel.default()
+    x = hand.rest_state(2, dtype=torch.float64)
+    x[:, 3:] += 0.3 * torch.randn(2, 23, generator=torch.Generator().manual_seed(9), dtype=torch.float64)
+    centers, shapes, d_centers, d_shapes = hand.ellipsoids(x, tangents=True)
+    c2, s2, twists = hand.ellipsoid_twists(x)
+    g_c, g_s = rigid_motion_tangents(c2, s2)
+    assert torch.equal(centers, c2) and torch.equal(shapes, s2)
+    assert torch.allclose(torch.einsum("betd,betk->bedk", twists, g_c), d_centers, atol=1e-10)
+    assert torch.allclose(torch.einsum("betd,betij->bedij", twists, g_s), d_shapes, atol=1e-9)
+    assert hand.root_mask().sum() == 6 and hand.root_mask()[:6].all()

@@ -158,3 +158,14 @@ def test_invisible_parameters_give_zero_rows(hand, cams):
 def test_jacobian_bad_method(hand, cams):
     with pytest.raises(ValueError, match="method"):
         tc.SilhouetteRenderer(hand, cams).jacobian(_poses(hand, "rest"), method="numeric")
+
+
+@pytest.mark.parametrize("kind", ["rest", "random", "overlapping"])
+def test_twist_chain_equals_paper_chain(hand, cams, kind):
+    renderer = tc.SilhouetteRenderer(hand, cams)
+    x = _poses(hand, kind)
+    fast, paper = renderer.linearize(x), renderer.linearize(x, chain="paper")
+    assert torch.equal(fast.image, paper.image)
+    assert (fast.tangents - paper.tangents).abs().max() < 1e-11 * paper.tangents.abs().max()
+    with pytest.raises(ValueError, match="chain"):
+        renderer.linearize(x, chain="euler")

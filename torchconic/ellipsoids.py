@@ -28,6 +28,7 @@ __all__ = [
     "ellipsoid_dual_quadric",
     "ellipsoid_to_dual_quadric",
     "dual_quadric_to_ellipsoid",
+    "rigid_motion_tangents",
 ]
 
 
@@ -106,3 +107,28 @@ def dual_quadric_to_ellipsoid(dual_quadric: torch.Tensor) -> Tuple[torch.Tensor,
     center = -q[..., :3, 3]
     shape = q[..., :3, :3] + center[..., :, None] * center[..., None, :]
     return center, torch.where((scale == 0)[..., None, None], torch.zeros_like(shape), shape)
+
+
+def rigid_motion_tangents(center: torch.Tensor, shape: torch.Tensor) -> Tuple[torch.Tensor, torch.Tensor]:
+    """Derivatives of ellipsoids under the 6 world-frame rigid motions (twists).
+
+    A twist ``(omega, v)`` moves a point as ``dX = omega x X + v``, so an ellipsoid's
+    centre moves by ``omega x c + v`` and its shape by ``[omega]_x S - S [omega]_x``.
+    Any motion of a rigid bone is a combination of these six, which is what makes
+    the fast Jacobian cheap: the projection is differentiated in 6 directions, not 26.
+
+    Args:
+        center: (..., 3); shape: (..., 3, 3).
+
+    Returns:
+        d_center (..., 6, 3) and d_shape (..., 6, 3, 3) for the directions
+        ``omega = e_0, e_1, e_2`` then ``v = e_0, e_1, e_2``.
+    """
+    eye = torch.eye(3, dtype=center.dtype, device=center.device)
+    gen = torch.tensor([[[0, 0, 0], [0, 0, -1], [0, 1, 0]],
+                        [[0, 0, 1], [0, 0, 0], [-1, 0, 0]],
+                        [[0, -1, 0], [1, 0, 0], [0, 0, 0]]], dtype=center.dtype, device=center.device)  # [e_t]_x
+    d_center = torch.cat([(gen @ center[..., None, :, None])[..., 0], eye.expand(*center.shape[:-1], 3, 3)], -2)
+    gs = gen @ shape[..., None, :, :]  # (..., 3, 3, 3)
+    d_shape = torch.cat([gs + gs.transpose(-1, -2), torch.zeros_like(gs)], -3)
+    return d_center, d_shape

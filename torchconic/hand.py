@@ -188,6 +188,18 @@ class HandModel(nn.Module):
         onehot = torch.zeros(self.mobility.shape[0], 3 + mobile.numel(), 3, dtype=f64)
         onehot[mobile // 3, 3 + torch.arange(mobile.numel()), mobile % 3] = 1.0
         self.register_buffer("_dof_onehot", onehot)
+        self.register_buffer("_dof_bone", mobile // 3, persistent=False)  # bone of each rotation parameter
+        self.register_buffer("_dof_axis", mobile % 3, persistent=False)
+        # _moves[b, s]: parameter s moves bone b (a position, or a rotation of b or an ancestor).
+        moves = torch.zeros(self.mobility.shape[0], 3 + mobile.numel(), dtype=torch.bool)
+        moves[:, :3] = True
+        for s, j in enumerate((mobile // 3).tolist()):
+            for b in range(len(p["parents"])):
+                a = b
+                while a >= 0 and a != j:
+                    a = p["parents"][a]
+                moves[b, 3 + s] = a == j
+        self.register_buffer("_moves", moves, persistent=False)
         # Tree levels as buffers so that .to(device) moves them with the rest.
         self._num_levels = 0
         for level in bone_levels(p["parents"]):
@@ -327,6 +339,47 @@ class HandModel(nn.Module):
         d_rot_all = dx_rotvec_to_rotmat(rotvecs)  # (B, NB, 3, 3, 3)
         d_local = torch.einsum("bnija,nda->bndij", d_rot_all, self._dof_onehot.to(x.dtype))
         return forward_kinematics(x[:, :3], local, self.parents, lengths, self._levels(), (d_root, d_local))
+
+    def ellipsoid_twists(self, x: torch.Tensor):
+        """Ellipsoids and the world-frame twist of every state parameter acting on each.
+
+        The fast alternative to ``ellipsoids(x, tangents=True)`` (tested against it): a
+        rotation parameter of bone j spins j and its descendants about j's base point
+        ``p_j`` with angular velocity ``omega = vee(R^S_{j_p} dR^B_j R^S_j^T)`` (eq. 34),
+        i.e. the twist ``(omega, p_j x omega)``; a position parameter is a pure
+        translation (eq. 32). With :func:`~torchconic.ellipsoids.rigid_motion_tangents`
+        this gives every derivative of eqs (30)-(39) from 6 directions per ellipsoid.
+
+        Args:
+            x: (B, num_dof) reduced states.
+
+        Returns:
+            centers (B, E, 3), shapes (B, E, 3, 3), and twists (B, E, 6, D): column s holds
+            ``(omega, v)`` of parameter s if it moves the ellipsoid's bone, else zeros.
+        """
+        rotvecs = self.full_rotations(x)
+        poses = forward_kinematics(x[:, :3], rotvec_to_rotmat(rotvecs), self.parents, self.lengths.to(x.dtype),
+                                   self._levels())
+        bone, axis = self._dof_bone, self._dof_axis
+        d_local = dx_rotvec_to_rotmat(rotvecs[:, bone])  # (B, Dr, 3, 3, 3)
+        d_local = torch.gather(d_local, -1, axis.view(1, -1, 1, 1, 1).expand(*d_local.shape[:-1], 1))[..., 0]
+        parent = self.parents[bone]
+        is_root = (parent < 0)[None, :, None, None]
+        eye = torch.eye(3, dtype=x.dtype, device=x.device)
+        parent_rot = torch.where(is_root, eye, poses.rotations[:, parent.clamp(min=0)])
+        omega_m = parent_rot @ d_local @ poses.rotations[:, bone].transpose(-1, -2)  # skew-symmetric
+        omega = 0.5 * torch.stack([omega_m[..., 2, 1] - omega_m[..., 1, 2], omega_m[..., 0, 2] - omega_m[..., 2, 0],
+                                   omega_m[..., 1, 0] - omega_m[..., 0, 1]], -1)  # (B, Dr, 3)
+        pivot = torch.where(is_root[..., 0], x[:, None, :3], poses.tips[:, parent.clamp(min=0)])
+        rot_twists = torch.cat([omega, torch.linalg.cross(pivot, omega)], -1)  # (B, Dr, 6)
+        pos_twists = torch.cat([torch.zeros(3, 3, dtype=x.dtype, device=x.device), eye], -1).expand(x.shape[0], 3, 6)
+        twists = torch.cat([pos_twists, rot_twists], 1).transpose(1, 2)  # (B, 6, D)
+        moves = self._moves[self.ellipsoid_bone].to(x.dtype)  # (E, D)
+        b = self.ellipsoid_bone
+        rot = poses.rotations[:, b]
+        centers = poses.centers[:, b] + (rot @ self.ellipsoid_translation.to(x.dtype)[..., None])[..., 0]
+        shapes = rot @ self.ellipsoid_local_shape.to(x.dtype) @ rot.transpose(-1, -2)
+        return centers, shapes, twists[:, None] * moves[None, :, None, :]
 
     def joints(self, x: torch.Tensor) -> torch.Tensor:
         """3D joint positions in mm.

@@ -29,7 +29,7 @@ functions of :mod:`torchconic.renderer`.
 """
 from __future__ import annotations
 
-from typing import NamedTuple, Tuple
+from typing import NamedTuple, Optional, Tuple
 
 import torch
 
@@ -95,15 +95,19 @@ def pixel_features(d: torch.Tensor) -> torch.Tensor:
 
 
 def linearize(conics: Conics, d_center: torch.Tensor, d_precision: torch.Tensor, image_size: Tuple[int, int],
-              tau: float, edge_width: float, num_dof_groups: int = 1, saturation: float = 1.0) -> Linearization:
+              tau: float, edge_width: float, num_dof_groups: int = 1, saturation: float = 1.0,
+              directions: Optional[torch.Tensor] = None) -> Linearization:
     """Render conics and keep what the analytic derivatives need.
 
     Args:
         conics: (B, C, E, ...) normalised conics.
-        d_center: (B, C, E, D, 2), d_precision: (B, C, E, D, 2, 2): their tangents.
+        d_center: (B, C, E, T, 2), d_precision: (B, C, E, T, 2, 2): their tangents in T directions.
         image_size: (H, W).
         tau, edge_width, saturation: as for the renderer.
         num_dof_groups: see :class:`Linearization`.
+        directions: optional (B, E, T, D): the parameters' derivatives as combinations of the
+            T tangent directions (e.g. the 6 rigid-motion twists of each ellipsoid's bone);
+            None when the tangents are already per parameter (T = D).
 
     Returns:
         :class:`Linearization`.
@@ -114,7 +118,10 @@ def linearize(conics: Conics, d_center: torch.Tensor, d_precision: torch.Tensor,
     center = conics.center.reshape(-1, 2)
     precision = conics.precision.reshape(-1, 2, 2)
     image, coeff, d = rasterize_pairs(center, precision, pairs, B * C * H * W, tau, edge_width, saturation)
-    tangents = field_tangents(conics.precision, d_center, d_precision).flatten(0, 2)
+    tangents = field_tangents(conics.precision, d_center, d_precision)  # (B, C, E, T, 5)
+    if directions is not None:
+        tangents = torch.einsum("bcetf,betd->bcedf", tangents, directions)
+    tangents = tangents.flatten(0, 2)
     return Linearization(image.view(B, C, H, W), pairs, coeff, pixel_features(d), tangents, num_dof_groups)
 
 
@@ -199,19 +206,27 @@ def normal_equations(lin: Linearization, target: torch.Tensor, tau: float):
     cost = (r * r).sum(-1)
     r = r.reshape(-1)
     conic, pixel = lin.pairs.conic, lin.pairs.pixel
-    cw = lin.coeff[:, None] * lin.features  # (N, 5)
     batch_of_conic = _group_of_conic(lin)
     if tau == 0:
-        # One winning conic per pixel: J^T J = sum_e W_e^T M_e W_e with 5x5 pixel moments M_e.
+        # One winning conic per pixel: J^T J = sum_e W_e^T M_e W_e with 5x5 pixel moments M_e,
+        # accumulated over the winning pairs only, in one pass: the 15 distinct entries of
+        # each symmetric M_e and the 5 entries of sum psi r.
+        win = lin.coeff.nonzero().squeeze(-1)
+        conic, pixel = conic.index_select(0, win), pixel.index_select(0, win)
+        cw = lin.coeff.index_select(0, win)[:, None] * lin.features.index_select(0, win)  # (N_win, 5)
+        i, j = torch.triu_indices(5, 5, device=cw.device)
+        terms = torch.cat([cw.index_select(1, i) * cw.index_select(1, j), cw * r.index_select(0, pixel)[:, None]], 1)
+        sums = torch.zeros(K, terms.shape[1], dtype=cw.dtype, device=cw.device).index_add(0, conic, terms)
         moments = torch.zeros(K, 5, 5, dtype=cw.dtype, device=cw.device)
-        moments = moments.index_add(0, conic, cw[:, :, None] * cw[:, None, :])
-        first = torch.zeros(K, 5, dtype=cw.dtype, device=cw.device).index_add(0, conic, cw * r[pixel, None])
+        moments[:, i, j] = sums[:, :15]
+        moments[:, j, i] = sums[:, :15]
         W = lin.tangents
         jtj_k = W @ moments @ W.transpose(-1, -2)  # (K, D, D)
-        jtr_k = (W @ first[..., None])[..., 0]
+        jtr_k = (W @ sums[:, 15:, None])[..., 0]
         JtJ = torch.zeros(B, D, D, dtype=cw.dtype, device=cw.device).index_add(0, batch_of_conic, jtj_k)
         Jtr = torch.zeros(B, D, dtype=cw.dtype, device=cw.device).index_add(0, batch_of_conic, jtr_k)
         return JtJ, Jtr, cost
+    cw = lin.coeff[:, None] * lin.features  # (N, 5)
     # Soft-min: rows of the covered pixels only (conics overlapping at a pixel are coupled).
     covered, where = torch.unique(pixel, return_inverse=True)
     rows = torch.zeros(covered.numel(), D, dtype=cw.dtype, device=cw.device).index_add(0, where, _pixel_rows(lin))

@@ -26,7 +26,7 @@ float32 loses no digits to the cancellation of raw ``m^T C m``.
 
 Two implementations: :func:`rasterize_dense` (every pixel x every conic, plain
 autograd; the reference) and :func:`rasterize_culled`, which evaluates only the
-pixel-conic pairs inside each conic's bounding box and carries its own analytic
+pixel-conic pairs inside each conic's support (exact row spans) and carries its own analytic
 backward and forward-mode derivative: the field is linear in the conic's
 coefficients (MODEL.md section 6), ``ds/dm0 = 2 A d``, ``ds/dA = -d d^T``.
 """
@@ -40,6 +40,7 @@ from .check import check_shape
 
 __all__ = [
     "PixelPairs", "rasterize_dense", "rasterize_culled", "rasterize_pairs", "pixel_pairs", "check_render_options",
+    "wants_derivative",
 ]
 
 
@@ -133,16 +134,36 @@ class PixelPairs(NamedTuple):
     v: torch.Tensor
 
 
+def wants_derivative(x: torch.Tensor) -> bool:
+    """True under autograd recording, forward-mode AD, or a torch.func transform."""
+    if torch.is_grad_enabled() and x.requires_grad:
+        return True
+    if torch._C._functorch.is_functorch_wrapped_tensor(x):
+        return True
+    return torch.autograd.forward_ad.unpack_dual(x).tangent is not None
+
+
+def _expand(counts: torch.Tensor):
+    """For segments of the given lengths: each element's segment and its index within it."""
+    total = int(counts.sum())
+    segment = torch.repeat_interleave(torch.arange(counts.numel(), device=counts.device), counts,
+                                      output_size=total)
+    offset = torch.arange(total, device=counts.device) - (torch.cumsum(counts, 0) - counts)[segment]
+    return segment, offset
+
+
 @torch.no_grad()
 def pixel_pairs(
     center: torch.Tensor, precision: torch.Tensor, valid: torch.Tensor, image_size: Tuple[int, int],
     edge_width: float = 0.0,
 ) -> PixelPairs:
-    """Every pixel inside the bounding box of each valid conic's support.
+    """Every pixel inside the support of each valid conic: exact culling, row by row.
 
-    The ellipse ``d^T A d <= r`` spans ``|d_u| <= sqrt(r Sigma_uu)`` and
-    ``|d_v| <= sqrt(r Sigma_vv)`` with ``Sigma = A^-1``; ``r = 1 + edge_width``.
-    Costs one device-to-host sync (the number of pairs).
+    The support is the ellipse ``d^T A d <= r`` with ``r = 1 + edge_width``. It spans
+    the rows ``|d_v| <= sqrt(r Sigma_vv)`` (``Sigma = A^-1``), and in the row at offset
+    ``d_v`` the columns ``|d_u + A_uv d_v / A_uu| <= sqrt(r A_uu - det(A) d_v^2) / A_uu``.
+    Only those pixels are listed, so no pair is evaluated outside its conic.
+    Costs two device-to-host syncs (the number of rows and of pairs).
 
     Args:
         center: (B, C, E, 2); precision: (B, C, E, 2, 2); valid: (B, C, E).
@@ -150,59 +171,72 @@ def pixel_pairs(
         edge_width: widens the support as the edge profile does.
 
     Returns:
-        :class:`PixelPairs`.
+        :class:`PixelPairs`, ordered by conic and, within a conic, row-major.
     """
     H, W = image_size
-    B, C, E = valid.shape
+    E = valid.shape[2]
     c = center.reshape(-1, 2)
     A = precision.reshape(-1, 2, 2)
-    det = A[:, 0, 0] * A[:, 1, 1] - A[:, 0, 1] ** 2
-    ok = valid.reshape(-1) & (det > 0)
+    a, b, cc = A[:, 0, 0], A[:, 0, 1], A[:, 1, 1]
+    det = a * cc - b * b
+    ok = valid.reshape(-1) & (det > 0) & (a > 0)
     det = torch.where(ok, det, torch.ones_like(det))
+    a = torch.where(ok, a, torch.ones_like(a))
     reach = 1.0 + edge_width
-    half_u = torch.sqrt((reach * A[:, 1, 1] / det).clamp(min=0))
-    half_v = torch.sqrt((reach * A[:, 0, 0] / det).clamp(min=0))
 
-    def span(center, half, size):
-        # Clip the interval to the image before rounding: a huge ellipse centred far outside
-        # the image still covers the part of it that it overlaps (and no int overflows).
-        lo = torch.nan_to_num(center - half, nan=float(size)).clamp(0, size)
-        hi = torch.nan_to_num(center + half, nan=-1.0).clamp(-1, size - 1)
+    def span(lo, hi, size):
+        # Clip to the image before rounding: a huge ellipse centred far outside the image
+        # still covers the part of it that it overlaps (and no integer overflows).
+        lo = torch.nan_to_num(lo, nan=float(size)).clamp(0, size)
+        hi = torch.nan_to_num(hi, nan=-1.0).clamp(-1, size - 1)
         return torch.ceil(lo).long(), torch.floor(hi).long()
 
-    u_lo, u_hi = span(c[:, 0], half_u, W)
-    v_lo, v_hi = span(c[:, 1], half_v, H)
-    nu = (u_hi - u_lo + 1).clamp(min=0)
-    nv = (v_hi - v_lo + 1).clamp(min=0)
-    count = nu * nv * ok.long()
-    total = int(count.sum())
-    conic = torch.repeat_interleave(torch.arange(count.numel(), device=c.device), count, output_size=total)
-    local = torch.arange(total, device=c.device) - (torch.cumsum(count, 0) - count)[conic]
-    width = nu[conic]
-    u = u_lo[conic] + local % width
-    v = v_lo[conic] + torch.div(local, width, rounding_mode="floor")
+    half_v = torch.sqrt((reach * a / det).clamp(min=0))
+    v_lo, v_hi = span(c[:, 1] - half_v, c[:, 1] + half_v, H)
+    rows = (v_hi - v_lo + 1).clamp(min=0) * ok.long()
+    row_conic, row_offset = _expand(rows)
+    v = v_lo[row_conic] + row_offset
+    dv = v.to(c.dtype) - c[row_conic, 1]
+    ak = a[row_conic]
+    mid = c[row_conic, 0] - b[row_conic] * dv / ak
+    half_u = torch.sqrt((reach * ak - det[row_conic] * dv * dv).clamp(min=0)) / ak
+    u_lo, u_hi = span(mid - half_u, mid + half_u, W)
+    pair_row, pair_offset = _expand((u_hi - u_lo + 1).clamp(min=0))
+    conic = row_conic[pair_row]
+    u = u_lo[pair_row] + pair_offset
+    v = v[pair_row]
     pixel = ((conic // E) * H + v) * W + u
     return PixelPairs(conic, pixel, u, v)
 
 
 def _pair_field(center: torch.Tensor, precision: torch.Tensor, pairs: PixelPairs):
-    """Centred offsets (N, 2) and ``s = 1 - d^T A d`` (N,) of every pair."""
-    d = torch.stack([pairs.u, pairs.v], dim=-1).to(center.dtype) - center[pairs.conic]
-    Ad = (precision[pairs.conic] @ d[..., None])[..., 0]
-    return d, Ad, 1 - (d * Ad).sum(-1)
+    """Centred offsets (N, 2), ``A d`` (N, 2) and ``s = 1 - d^T A d`` (N,) of every pair."""
+    # One gather of the packed per-conic parameters instead of several fancy indexings.
+    packed = torch.cat([center, precision[:, 0, :], precision[:, 1, 1:]], dim=1)  # (K, 5): cu cv a b c
+    p = packed.index_select(0, pairs.conic)
+    du = pairs.u.to(center.dtype) - p[:, 0]
+    dv = pairs.v.to(center.dtype) - p[:, 1]
+    adu = p[:, 2] * du + p[:, 3] * dv
+    adv = p[:, 3] * du + p[:, 4] * dv
+    return torch.stack([du, dv], -1), torch.stack([adu, adv], -1), 1 - (du * adu + dv * adv)
 
 
-def _blend_pairs(a: torch.Tensor, pixel: torch.Tensor, num_pixels: int, tau: float):
+def _blend_pairs(a: torch.Tensor, pixel: torch.Tensor, num_pixels: int, tau: float, need_coeff: bool = True):
     """Per-pixel hard or soft max of pair values; returns the flat image and d image / d a per pair."""
     image = torch.zeros(num_pixels, dtype=a.dtype, device=a.device)
     image = image.scatter_reduce(0, pixel, a, "amax", include_self=True)
+    if tau == 0 and not need_coeff:
+        return image, None
     if tau == 0:
-        # The winning conic of each pixel (eq. 23); ties go to the first pair.
-        is_max = (a == image[pixel]) & (a > 0)
-        ids = torch.arange(a.numel(), device=a.device)
-        first = torch.full((num_pixels,), a.numel(), dtype=ids.dtype, device=a.device)
-        first = first.scatter_reduce(0, pixel[is_max], ids[is_max], "amin", include_self=True)
-        return image, (is_max & (ids == first[pixel])).to(a.dtype)
+        # The winning conic of each pixel (eq. 23). Exact ties are rare (identical conics);
+        # only when there are more maxima than covered pixels is the first pair picked.
+        is_max = (a == image.index_select(0, pixel)) & (a > 0)
+        if int(is_max.sum()) != int((image > 0).sum()):
+            ids = torch.arange(a.numel(), device=a.device)
+            first = torch.full((num_pixels,), a.numel(), dtype=ids.dtype, device=a.device)
+            first = first.scatter_reduce(0, pixel[is_max], ids[is_max], "amin", include_self=True)
+            is_max = is_max & (ids == first.index_select(0, pixel))
+        return image, is_max.to(a.dtype)
     w, dw = _soft_weights(a, image[pixel], tau)
     num = torch.zeros_like(image).index_add(0, pixel, a * w)
     den = torch.zeros_like(image).index_add(0, pixel, w)
@@ -212,7 +246,7 @@ def _blend_pairs(a: torch.Tensor, pixel: torch.Tensor, num_pixels: int, tau: flo
 
 
 def rasterize_pairs(center: torch.Tensor, precision: torch.Tensor, pairs: PixelPairs, num_pixels: int,
-                    tau: float, edge_width: float, saturation: float = 1.0):
+                    tau: float, edge_width: float, saturation: float = 1.0, need_coeff: bool = True):
     """Blend the pixel-conic pairs of a culled render into flat images.
 
     Args:
@@ -222,11 +256,14 @@ def rasterize_pairs(center: torch.Tensor, precision: torch.Tensor, pairs: PixelP
 
     Returns:
         image (num_pixels,), coeff (N,) = d image[pixel] / d s per pair (eqs 22-23:
-        the winner's slope in hard mode), and the pairs' centred offsets d (N, 2).
+        the winner's slope in hard mode; None unless ``need_coeff``), and the pairs'
+        centred offsets d (N, 2).
     """
     d, _, s = _pair_field(center, precision, pairs)
     a, slope = _profile(s, edge_width, saturation)
-    image, d_image_d_a = _blend_pairs(a, pairs.pixel, num_pixels, tau)
+    image, d_image_d_a = _blend_pairs(a, pairs.pixel, num_pixels, tau, need_coeff)
+    if not need_coeff:
+        return image, None, d
     return image, d_image_d_a * slope, d
 
 
@@ -280,7 +317,7 @@ def rasterize_culled(
     edge_width: float = 0.0,
     saturation: float = 1.0,
 ) -> torch.Tensor:
-    """Fast rasteriser: only pixels inside each conic's bounding box are evaluated.
+    """Fast rasteriser: only pixels inside each conic's support are evaluated (exact row spans).
 
     Same arguments and result as :func:`rasterize_dense` (and equal to it up to
     float rounding); gradients and ``torch.func.jacfwd`` use the analytic
@@ -295,6 +332,10 @@ def rasterize_culled(
     H, W = image_size
     B, C, _ = valid.shape
     pairs = pixel_pairs(center.detach(), precision.detach(), valid, image_size, edge_width)
+    if not (wants_derivative(center) or wants_derivative(precision)):
+        image = rasterize_pairs(center.reshape(-1, 2), precision.reshape(-1, 2, 2), pairs, B * C * H * W, tau,
+                                edge_width, saturation, need_coeff=False)[0]
+        return image.view(B, C, H, W)
     image, _ = _CulledRaster.apply(
         center.reshape(-1, 2), precision.reshape(-1, 2, 2), *pairs, B * C * H * W, tau, edge_width, saturation
     )

@@ -16,24 +16,15 @@ from torch import nn
 from . import jacobian as _jac
 from .cameras import Cameras
 from .check import check_shape
-from .ellipsoids import dual_quadric_to_ellipsoid
+from .ellipsoids import dual_quadric_to_ellipsoid, rigid_motion_tangents
 from .projection import Conics, project_ellipsoids
-from .raster import check_render_options, rasterize_culled, rasterize_dense
+from .raster import check_render_options, rasterize_culled, rasterize_dense, wants_derivative
 
 __all__ = ["render_conics", "render_ellipsoids", "render_dual_quadrics", "SilhouetteRenderer"]
 
 Method = Literal["culled", "dense"]
 Derivative = Literal["analytic", "autograd"]
 _RASTERIZERS = {"culled": rasterize_culled, "dense": rasterize_dense}
-
-
-def _wants_derivative(x: torch.Tensor) -> bool:
-    """True under autograd recording, forward-mode AD, or a torch.func transform."""
-    if torch.is_grad_enabled() and x.requires_grad:
-        return True
-    if torch._C._functorch.is_functorch_wrapped_tensor(x):
-        return True
-    return torch.autograd.forward_ad.unpack_dual(x).tangent is not None
 
 
 class _AnalyticRender(torch.autograd.Function):
@@ -142,7 +133,7 @@ def render_dual_quadrics(dual_quadrics: torch.Tensor, cameras: Cameras, tau: flo
         torch.Size([1, 2, 240, 320])
     """
     check_shape(dual_quadrics, ["B", "E", "4", "4"], "dual_quadrics")
-    if method == "culled" and _wants_derivative(dual_quadrics):
+    if method == "culled" and wants_derivative(dual_quadrics):
         # Analytic derivative w.r.t. each ellipsoid's own 16 entries (eqs 25-26 and the pixel moments).
         def linearize(q):
             centers, shapes, d_centers, d_shapes = _jac.dual_quadric_tangents(q)
@@ -211,7 +202,7 @@ class SilhouetteRenderer(nn.Module):
         Returns:
             (B, C, H, W) alpha images in [0, 1].
         """
-        if self.method == "culled" and self.derivative == "analytic" and _wants_derivative(x):
+        if self.method == "culled" and self.derivative == "analytic" and wants_derivative(x):
             self.hand._check_state(x)
             return _AnalyticRender.apply(x, self.linearize, 1)[0]
         return self._render(x)
@@ -221,11 +212,26 @@ class SilhouetteRenderer(nn.Module):
                              self.saturation)
 
     @torch.no_grad()
-    def linearize(self, x: torch.Tensor) -> _jac.Linearization:
-        """Render ``x`` and keep the analytic derivative's ingredients (see :mod:`torchconic.jacobian`)."""
+    def linearize(self, x: torch.Tensor, chain: Literal["twist", "paper"] = "twist") -> _jac.Linearization:
+        """Render ``x`` and keep the analytic derivative's ingredients (see :mod:`torchconic.jacobian`).
+
+        Args:
+            x: (B, num_dof).
+            chain: ``"twist"`` (fast, default) differentiates each ellipsoid's projection in the
+                6 rigid-motion directions of its bone and maps them to the state with the
+                bones' twists; ``"paper"`` carries all 26 tangents through eqs (30)-(39) (the
+                reference; both agree to rounding).
+        """
+        cams = _camera_tensors(self.cameras, x)
+        if chain == "twist":
+            centers, shapes, twists = self.hand.ellipsoid_twists(x)
+            conics, (d_m, d_a) = project_ellipsoids(centers, shapes, *cams, rigid_motion_tangents(centers, shapes))
+            return _jac.linearize(conics, d_m, d_a, self.image_size, self.tau, self.edge_width,
+                                  saturation=self.saturation, directions=twists)
+        if chain != "paper":
+            raise ValueError(f"chain must be 'twist' or 'paper', got {chain!r}")
         centers, shapes, d_centers, d_shapes = self.hand.ellipsoids(x, tangents=True)
-        conics, (d_m, d_a) = project_ellipsoids(centers, shapes, *_camera_tensors(self.cameras, x),
-                                                (d_centers, d_shapes))
+        conics, (d_m, d_a) = project_ellipsoids(centers, shapes, *cams, (d_centers, d_shapes))
         return _jac.linearize(conics, d_m, d_a, self.image_size, self.tau, self.edge_width,
                               saturation=self.saturation)
 

@@ -1,0 +1,186 @@
+"""Benchmark of the renderer, one solver iteration, and tracking (a script, never a test).
+
+    python scripts/benchmark.py                 # headline table + sweep, JSON in benchmark_results/
+    python scripts/benchmark.py --quick         # headline table only, fewer repeats
+
+Every figure is the median over repeats of wall time, measured in this run. The
+reference paths (dense rasteriser with a dense Jacobian from torch.func.jvp, and
+torch.func.jacfwd through the culled rasteriser) are timed in the same run, so
+each speed-up is a ratio of numbers measured together.
+
+One solver iteration = what one LM iteration of ``tc.fit`` costs: the normal
+equations at the current state, a damped Cholesky solve, and the cost at the
+trial state.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import statistics
+import sys
+import time
+
+import numpy as np
+import torch
+
+import torchconic as tc
+from torchconic.cli import demo_cameras
+
+TARGETS = {"iteration_ms": 4.0, "tracking_fps": 25.0, "speedup_vs_jacfwd": 50.0}
+
+
+def median_ms(fn, repeats: int, warmup: int = 1) -> float:
+    for _ in range(warmup):
+        fn()
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t0)
+    return 1000 * statistics.median(times)
+
+
+def _solve(JtJ, Jtr):
+    n = JtJ.shape[-1]
+    A = JtJ + 1e-3 * torch.diag_embed(JtJ.diagonal(dim1=-2, dim2=-1)) + 1e-9 * torch.eye(n, dtype=JtJ.dtype)
+    return torch.linalg.solve(A, Jtr[..., None])[..., 0]
+
+
+def _setup(num_cameras, size, batch, dtype, device):
+    hand = tc.HandModel.default().to(device)
+    cams = demo_cameras(num_cameras, size).to(device=device, dtype=dtype)
+    gen = torch.Generator().manual_seed(0)
+    x = hand.rest_state(batch, dtype=dtype, device=device)
+    x[:, 3:] += (0.15 * torch.randn(batch, 23, generator=gen, dtype=dtype)).to(device)
+    renderer = tc.SilhouetteRenderer(hand, cams)
+    with torch.no_grad():
+        target = (renderer(x + 0.02) > 0).to(dtype)
+    return hand, cams, renderer, x, target
+
+
+def iteration_fast(renderer, x, target):
+    JtJ, Jtr, _ = renderer.normal_equations(x, target)
+    return renderer.cost(x + _solve(JtJ, Jtr), target)
+
+
+def iteration_jacfwd(renderer, x, target):
+    J = renderer.jacobian(x, method="jacfwd")
+    r = (target - renderer(x)).reshape(x.shape[0], -1)
+    JtJ, Jtr = J.transpose(1, 2) @ J, (J.transpose(1, 2) @ r[..., None])[..., 0]
+    return renderer.cost(x + _solve(JtJ, Jtr), target)
+
+
+def iteration_dense(dense, x, target):
+    """The plain reference: dense rasteriser, Jacobian column by column with torch.func.jvp."""
+    eye = torch.eye(x.shape[1], dtype=x.dtype, device=x.device)
+    cols = [torch.func.jvp(dense, (x,), (eye[k].expand_as(x),))[1].reshape(x.shape[0], -1) for k in range(x.shape[1])]
+    J = torch.stack(cols, -1)
+    with torch.no_grad():
+        r = (target - dense(x)).reshape(x.shape[0], -1)
+        JtJ, Jtr = J.transpose(1, 2) @ J, (J.transpose(1, 2) @ r[..., None])[..., 0]
+        return dense.cost(x + _solve(JtJ, Jtr), target)
+
+
+def headline(args, dtype, device):
+    hand, cams, renderer, x, target = _setup(3, (240, 320), 1, dtype, device)
+    dense = tc.SilhouetteRenderer(hand, cams, method="dense")
+    rows = {}
+    with torch.no_grad():
+        rows["render_ms"] = median_ms(lambda: renderer(x), args.repeats)
+        rows["render_dense_ms"] = median_ms(lambda: dense(x), max(3, args.repeats // 5))
+        rows["iteration_ms"] = median_ms(lambda: iteration_fast(renderer, x, target), args.repeats)
+    rows["iteration_jacfwd_ms"] = median_ms(lambda: iteration_jacfwd(renderer, x, target), max(3, args.repeats // 5))
+    if not args.quick:
+        rows["iteration_dense_ms"] = median_ms(lambda: iteration_dense(dense, x, target), 3, warmup=0)
+    rows["speedup_vs_jacfwd"] = rows["iteration_jacfwd_ms"] / rows["iteration_ms"]
+    if "iteration_dense_ms" in rows:
+        rows["speedup_vs_dense"] = rows["iteration_dense_ms"] / rows["iteration_ms"]
+    return rows
+
+
+def sweep(args, dtype, device):
+    results = []
+    configs = [(3, (120, 160), 1), (3, (240, 320), 1), (3, (480, 640), 1)]
+    configs += [(c, (240, 320), 1) for c in (1, 2, 4, 6)]
+    configs += [(3, (240, 320), b) for b in (4, 16, 64)]
+    for num_cameras, size, batch in configs:
+        _, _, renderer, x, target = _setup(num_cameras, size, batch, dtype, device)
+        with torch.no_grad():
+            render = median_ms(lambda: renderer(x), max(3, args.repeats // 2))
+            iteration = median_ms(lambda: iteration_fast(renderer, x, target), max(3, args.repeats // 2))
+        row = dict(cameras=num_cameras, height=size[0], width=size[1], batch=batch, render_ms=render,
+                   iteration_ms=iteration, poses_per_s=1000 * batch / iteration)
+        print(f"  C={num_cameras} {size[1]}x{size[0]} B={batch:3d}: render {render:8.2f} ms  "
+              f"iteration {iteration:8.2f} ms  ({row['poses_per_s']:.0f} pose-iterations/s)", flush=True)
+        results.append(row)
+    return results
+
+
+def plot(results, path):
+    """Time per iteration against work (pixels x cameras x batch), log-log, drawn with OpenCV."""
+    import cv2
+
+    img = np.full((360, 520, 3), 255, np.uint8)
+    work = np.array([r["cameras"] * r["height"] * r["width"] * r["batch"] for r in results], float)
+    ms = np.array([r["iteration_ms"] for r in results], float)
+    lx, ly = np.log10(work), np.log10(ms)
+    x0, x1, y0, y1 = lx.min() - 0.1, lx.max() + 0.1, ly.min() - 0.1, ly.max() + 0.1
+    to_px = lambda a, b: (int(60 + (a - x0) / (x1 - x0) * 440), int(320 - (b - y0) / (y1 - y0) * 290))  # noqa: E731
+    cv2.rectangle(img, (60, 30), (500, 320), (0, 0, 0), 1)
+    colours = {"size": (200, 0, 0), "cameras": (0, 150, 0), "batch": (0, 0, 200)}
+    for r, a, b in zip(results, lx, ly):
+        kind = "batch" if r["batch"] > 1 else ("cameras" if r["cameras"] != 3 else "size")
+        cv2.circle(img, to_px(a, b), 4, colours[kind], -1)
+    for i, (kind, c) in enumerate(colours.items()):
+        cv2.putText(img, f"vary {kind}", (70, 50 + 16 * i), cv2.FONT_HERSHEY_SIMPLEX, 0.4, c, 1)
+    cv2.putText(img, "log10 pixels x cameras x batch", (180, 350), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 0), 1)
+    cv2.putText(img, "log10 ms / iteration", (5, 20), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 0), 1)
+    for v in np.arange(np.ceil(x0), x1, 1.0):
+        cv2.putText(img, f"{v:.0f}", (to_px(v, y0)[0] - 5, 335), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (0, 0, 0), 1)
+    for v in np.arange(np.ceil(y0 * 2) / 2, y1, 0.5):
+        cv2.putText(img, f"{v:.1f}", (25, to_px(x0, v)[1] + 4), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (0, 0, 0), 1)
+    cv2.imwrite(path, img)
+
+
+def main(argv=None):
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--quick", action="store_true", help="headline only, fewer repeats")
+    parser.add_argument("--repeats", type=int, default=20)
+    parser.add_argument("--dtype", choices=["float32", "float64"], default="float32")
+    parser.add_argument("--device", default="cpu")
+    parser.add_argument("--out", default="benchmark_results")
+    args = parser.parse_args(argv)
+    if args.quick:
+        args.repeats = min(args.repeats, 7)
+    dtype = getattr(torch, args.dtype)
+    device = torch.device(args.device)
+    machine = f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, torch {torch.__version__}, " \
+              f"{torch.get_num_threads()} threads, {args.device}, {args.dtype}"
+    print(f"torchconic benchmark on {machine}")
+    print("Headline: default hand, 3 cameras 320x240, batch 1")
+    rows = headline(args, dtype, device)
+    for key, value in rows.items():
+        target = ""
+        if key == "iteration_ms":
+            target = f"   (target <= {TARGETS['iteration_ms']} ms)"
+        if key == "speedup_vs_jacfwd":
+            target = f"   (target >= {TARGETS['speedup_vs_jacfwd']}x)"
+        unit = "x" if key.startswith("speedup") else ""
+        print(f"  {key:24s} {value:10.2f}{unit}{target}")
+    report = {"machine": machine, "headline": rows}
+    if not args.quick:
+        print("Sweep (time per render / per solver iteration):")
+        report["sweep"] = sweep(args, dtype, device)
+        os.makedirs(args.out, exist_ok=True)
+        plot(report["sweep"], os.path.join(args.out, "scaling.png"))
+    os.makedirs(args.out, exist_ok=True)
+    with open(os.path.join(args.out, "benchmark.json"), "w") as f:
+        json.dump(report, f, indent=1)
+    print(f"wrote {args.out}/benchmark.json")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

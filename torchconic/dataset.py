@@ -1,0 +1,369 @@
+"""Tracking data folders (the README's "Data layout"): cameras, frames, images -> silhouettes.
+
+::
+
+    DATA/
+      cameras.json                  # Cameras JSON (tc.Cameras.load / save), one entry per camera
+      <camera name>/000000.png ...  # same frame file names in every camera folder
+      background/<camera name>.png  # optional: the empty scene, per camera
+      init.json                     # optional: {"state": [26]} or {"root_position": [3], "root_rotation": [3]}
+      synth.json                    # written by `torchconic synth`: how the sequence was made
+
+Frames are the image files of a camera folder (``.png .jpg .jpeg .bmp .tif .tiff .pgm .ppm``;
+other files are ignored) sorted by name with digit runs compared as numbers; a frame's name is
+its file name without the extension.
+
+Silhouettes, per camera (the method chosen is logged):
+
+* ``mask``: the images are binary masks, any non-zero pixel is hand. Chosen automatically when
+  the camera's first image has at most two grey levels, one of them 0.
+* ``background``: ``background/<camera>.png`` exists. The hand is where the image differs from it:
+  the largest channel difference, thresholded by Otsu's method (at least 20 of 255 levels, so an
+  empty scene stays empty), then a 3x3 morphological opening removes speckle.
+* ``threshold``: no background: the grey image is thresholded by Otsu's method (or at ``--threshold
+  T`` of 0-255); the side of the threshold that covers less of the image border is the hand.
+* ``field``: the grey level divided by 255 is the target field itself (the model's alpha image,
+  as ``torchconic synth`` writes it without ``--binary``; ``synth.json`` says so and ``auto`` follows).
+
+When ``cameras.json`` has ``dist`` coefficients, each silhouette is undistorted with OpenCV
+(``cv2.initUndistortRectifyMap`` with the same ``K``), so the pinhole model applies.
+Every problem raises :class:`DataError` with one line naming the file and the problem.
+"""
+from __future__ import annotations
+
+import json
+import logging
+import math
+import os
+import re
+from typing import Any, Dict, List, Optional, Sequence, Tuple
+
+import cv2
+import numpy as np
+import torch
+
+from .cameras import Cameras
+
+__all__ = ["DataError", "Dataset", "IMAGE_EXTENSIONS", "METHODS", "read_image", "silhouette_from_image"]
+
+log = logging.getLogger(__name__)
+
+IMAGE_EXTENSIONS = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".pgm", ".ppm")
+METHODS = ("auto", "mask", "background", "threshold", "field")
+BACKGROUND_FLOOR = 20  # the smallest background difference (of 255) that counts as hand
+
+
+class DataError(ValueError):
+    """A data folder is malformed; the one-line message names the file and the problem."""
+
+
+def _natural_key(name: str):
+    return [int(p) if p.isdigit() else p for p in re.split(r"(\d+)", name)]
+
+
+def read_image(path: str) -> np.ndarray:
+    """Read an image as float32 in [0, 1]: (H, W) grey or (H, W, 3) BGR (an alpha channel is dropped).
+
+    Raises:
+        DataError: unreadable file, or not a decodable image.
+    """
+    try:
+        with open(path, "rb") as f:
+            data = f.read()
+    except OSError as err:
+        raise DataError(f"{path}: cannot read: {err.strerror or err}") from None
+    image = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED) if data else None
+    if image is None:
+        raise DataError(f"{path}: cannot decode image (corrupt or not an image)")
+    if image.dtype not in (np.uint8, np.uint16):
+        raise DataError(f"{path}: unsupported pixel type {image.dtype} (expected 8 or 16 bits)")
+    scale = 255.0 if image.dtype == np.uint8 else 65535.0
+    if image.ndim == 3:
+        if image.shape[2] == 1:
+            image = image[:, :, 0]
+        elif image.shape[2] == 4:
+            image = image[:, :, :3]
+    return image.astype(np.float32) / np.float32(scale)
+
+
+def _grey(image: np.ndarray) -> np.ndarray:
+    return cv2.cvtColor(image, cv2.COLOR_BGR2GRAY) if image.ndim == 3 else image
+
+
+def _to_uint8(image: np.ndarray) -> np.ndarray:
+    return np.clip(np.rint(image * 255), 0, 255).astype(np.uint8)
+
+
+def _border_fraction(mask: np.ndarray) -> float:
+    border = np.concatenate([mask[0], mask[-1], mask[1:-1, 0], mask[1:-1, -1]])
+    return float(border.mean())
+
+
+def _is_mask(image: np.ndarray) -> bool:
+    levels = np.unique(image)
+    return len(levels) <= 2 and levels[0] == 0
+
+
+def silhouette_from_image(image: np.ndarray, method: str, background: Optional[np.ndarray] = None,
+                          threshold: Optional[float] = None) -> np.ndarray:
+    """One silhouette (H, W) float32 in [0, 1] from an image of :func:`read_image`.
+
+    Args:
+        method: ``"mask"``, ``"background"`` (needs ``background``), ``"threshold"`` or ``"field"``.
+        threshold: a fixed threshold of 0-255 for ``"background"`` and ``"threshold"``; None: Otsu.
+    """
+    if method == "mask":
+        return (image.max(axis=-1) if image.ndim == 3 else image) > 0
+    if method == "field":
+        return _grey(image).astype(np.float32)
+    if method == "background":
+        diff = np.abs(image - background)
+        diff = _to_uint8(diff.max(axis=-1) if diff.ndim == 3 else diff)
+        if threshold is None:
+            level, _ = cv2.threshold(diff, 0, 255, cv2.THRESH_BINARY | cv2.THRESH_OTSU)
+            level = max(level, BACKGROUND_FLOOR)
+        else:
+            level = threshold
+        mask = (diff > level).astype(np.uint8)
+        return cv2.morphologyEx(mask, cv2.MORPH_OPEN, np.ones((3, 3), np.uint8)) > 0
+    if method == "threshold":
+        grey = _to_uint8(_grey(image))
+        if threshold is None:
+            level, _ = cv2.threshold(grey, 0, 255, cv2.THRESH_BINARY | cv2.THRESH_OTSU)
+        else:
+            level = threshold
+        mask = grey > level
+        if grey.min() == grey.max():
+            return np.zeros_like(mask)
+        return ~mask if _border_fraction(~mask) < _border_fraction(mask) else mask
+    raise ValueError(f"unknown silhouette method {method!r}")
+
+
+class Dataset:
+    """A checked data folder. Build it with :meth:`open`.
+
+    Attributes:
+        root: the folder.
+        cameras: :class:`~torchconic.cameras.Cameras` from ``cameras.json`` (float64).
+        frames: frame names (file names without extension), in order.
+        files: ``files[c][f]``: the image file of camera ``c`` at frame ``f``.
+        synth: the ``synth.json`` entries, or ``{}``.
+    """
+
+    def __init__(self, root: str, cameras: Cameras, frames: List[str], files: List[List[str]],
+                 synth: Dict[str, Any]):
+        self.root, self.cameras, self.frames, self.files, self.synth = root, cameras, frames, files, synth
+        self.methods: Optional[List[str]] = None
+        self._threshold: Optional[float] = None
+        self._backgrounds: List[Optional[np.ndarray]] = [None] * len(cameras)
+        self._maps: List[Optional[Tuple[np.ndarray, np.ndarray]]] = [None] * len(cameras)
+
+    # ----------------------------------------------------------------- opening
+    @classmethod
+    def open(cls, root: str) -> "Dataset":
+        """Check ``root``'s layout: ``cameras.json``, one folder per camera, the same frame files.
+
+        Raises:
+            DataError, CameraFileError: one line naming the file and the problem.
+        """
+        if not os.path.isdir(root):
+            raise DataError(f"{root}: no such data folder")
+        cameras = Cameras.load(os.path.join(root, "cameras.json"))
+        if "background" in cameras.names:
+            raise DataError(f"{os.path.join(root, 'cameras.json')}: camera name 'background' is reserved "
+                            "for the background folder")
+        listings = [cls._listing(root, name) for name in cameras.names]
+        reference = listings[0]
+        for name, listing in zip(cameras.names[1:], listings[1:]):
+            if set(listing) != set(reference):
+                missing = sorted(set(reference) - set(listing), key=_natural_key)
+                extra = sorted(set(listing) - set(reference), key=_natural_key)
+                parts = [f"missing {_few(missing)}"] * bool(missing) + [f"extra {_few(extra)}"] * bool(extra)
+                raise DataError(f"{os.path.join(root, name)}: frame files differ from "
+                                f"{os.path.join(root, cameras.names[0])}: {'; '.join(parts)}")
+        frames = sorted(reference, key=_natural_key)
+        files = [[os.path.join(root, name, listing[f]) for f in frames] for name, listing in
+                 zip(cameras.names, listings)]
+        return cls(root, cameras, frames, files, cls._synth_info(root))
+
+    @staticmethod
+    def _listing(root: str, camera: str) -> Dict[str, str]:
+        """Frame name -> file name of one camera folder."""
+        folder = os.path.join(root, camera)
+        if not os.path.isdir(folder):
+            raise DataError(f"{folder}: camera folder missing (cameras.json lists camera {camera!r})")
+        listing: Dict[str, str] = {}
+        for entry in os.listdir(folder):
+            stem, ext = os.path.splitext(entry)
+            if ext.lower() not in IMAGE_EXTENSIONS or not os.path.isfile(os.path.join(folder, entry)):
+                continue
+            if stem in listing:
+                raise DataError(f"{folder}: two images for frame {stem!r}: {listing[stem]} and {entry}")
+            listing[stem] = entry
+        if not listing:
+            raise DataError(f"{folder}: no images ({' '.join(IMAGE_EXTENSIONS)})")
+        return listing
+
+    @staticmethod
+    def _synth_info(root: str) -> Dict[str, Any]:
+        path = os.path.join(root, "synth.json")
+        if not os.path.exists(path):
+            return {}
+        data = _load_json(path)
+        if not isinstance(data, dict):
+            raise DataError(f"{path}: expected a JSON object")
+        return data
+
+    def __len__(self) -> int:
+        return len(self.frames)
+
+    # ----------------------------------------------------------- silhouettes
+    def choose_methods(self, method: str = "auto", threshold: Optional[float] = None) -> List[str]:
+        """Decide, and log, how each camera's images become silhouettes (see the module docstring).
+
+        Args:
+            method: one of :data:`METHODS`; ``"auto"`` decides per camera.
+            threshold: fixed threshold (0-255) for ``background`` / ``threshold``; None: Otsu.
+
+        Returns:
+            the method of each camera.
+        """
+        if method not in METHODS:
+            raise ValueError(f"silhouette method must be one of {', '.join(METHODS)}, got {method!r}")
+        if threshold is not None and not 0 <= threshold <= 255:
+            raise ValueError(f"threshold must be within 0-255, got {threshold}")
+        self._threshold = threshold
+        methods = []
+        for c, name in enumerate(self.cameras.names):
+            bg_path = os.path.join(self.root, "background", f"{name}.png")
+            chosen = method
+            if method == "auto":
+                if os.path.exists(bg_path):
+                    chosen = "background"
+                elif self.synth.get("images") == "field":
+                    chosen = "field"
+                elif _is_mask(self._read(c, 0)):
+                    chosen = "mask"
+                else:
+                    chosen = "threshold"
+            if chosen == "background":
+                if not os.path.exists(bg_path):
+                    raise DataError(f"{bg_path}: no such background image")
+                self._backgrounds[c] = self._checked(read_image(bg_path), bg_path, c)
+            methods.append(chosen)
+            how = {"mask": "binary masks (non-zero = hand)",
+                   "background": f"background subtraction against {bg_path}",
+                   "threshold": "threshold " + ("by Otsu's method" if threshold is None else f"at {threshold:g}"),
+                   "field": "grey levels used as the field (alpha = grey / 255)"}[chosen]
+            log.info("silhouettes of %s: %s", name, how)
+        self.methods = methods
+        if self.cameras.dist is not None:
+            log.info("undistorting silhouettes with the cameras' dist coefficients")
+        return methods
+
+    @property
+    def binary(self) -> bool:
+        """True unless every camera uses the ``field`` method."""
+        return self.methods is None or any(m != "field" for m in self.methods)
+
+    def _checked(self, image: np.ndarray, path: str, c: int) -> np.ndarray:
+        H, W = self.cameras.image_size
+        if image.shape[:2] != (H, W):
+            raise DataError(f"{path}: image is {image.shape[1]}x{image.shape[0]} but cameras.json gives "
+                            f"camera {self.cameras.names[c]!r} {W}x{H}")
+        return image
+
+    def _read(self, c: int, f: int) -> np.ndarray:
+        return self._checked(read_image(self.files[c][f]), self.files[c][f], c)
+
+    def _undistort(self, image: np.ndarray, c: int) -> np.ndarray:
+        if self.cameras.dist is None:
+            return image
+        if self._maps[c] is None:
+            H, W = self.cameras.image_size
+            K = self.cameras.K[c].numpy()
+            dist = self.cameras.dist[c].numpy()
+            self._maps[c] = cv2.initUndistortRectifyMap(K, dist, None, K, (W, H), cv2.CV_32FC1)
+        return cv2.remap(image, *self._maps[c], cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
+
+    def image(self, c: int, f: int) -> np.ndarray:
+        """Camera ``c``'s input image at frame ``f``, undistorted, float32 in [0, 1]."""
+        return self._undistort(self._read(c, f), c)
+
+    def silhouettes(self, f: int) -> Tuple[np.ndarray, List[int]]:
+        """All cameras' silhouettes of frame ``f``.
+
+        Returns:
+            (C, H, W) float32 in [0, 1] (binary unless ``field``), and the cameras whose silhouette
+            is empty.
+        """
+        if self.methods is None:
+            self.choose_methods()
+        out, empty = [], []
+        for c, method in enumerate(self.methods):
+            sil = silhouette_from_image(self._read(c, f), method, self._backgrounds[c], self._threshold)
+            sil = self._undistort(sil.astype(np.float32), c)
+            if method != "field":
+                sil = (sil > 0.5).astype(np.float32)
+            if not sil.any():
+                empty.append(c)
+            out.append(sil)
+        return np.stack(out), empty
+
+    # -------------------------------------------------------------------- init
+    def init_state(self, hand, dtype: torch.dtype = torch.float64) -> Optional[torch.Tensor]:
+        """The first frame's state from ``init.json``, or None when there is none.
+
+        ``{"state": [D numbers]}`` gives it all; ``{"root_position": [3], "root_rotation": [3]}``
+        gives the root (wrist) position in mm and its half-angle rotation vector, the rest of the
+        hand at rest.
+
+        Returns:
+            (1, D) or None.
+        """
+        path = os.path.join(self.root, "init.json")
+        if not os.path.exists(path):
+            return None
+        data = _load_json(path)
+        if not isinstance(data, dict):
+            raise DataError(f"{path}: expected a JSON object")
+        x = hand.rest_state(1, dtype=dtype)
+        if "state" in data:
+            x[0] = torch.as_tensor(_vector(data["state"], hand.num_dof, f"{path}: state"), dtype=dtype)
+            return x
+        if "root_position" not in data:
+            raise DataError(f"{path}: expected a \"state\" or a \"root_position\" entry")
+        x[0, :3] = torch.as_tensor(_vector(data["root_position"], 3, f"{path}: root_position"), dtype=dtype)
+        if "root_rotation" in data:
+            rotation = _vector(data["root_rotation"], 3, f"{path}: root_rotation")
+            mobile = hand.mobility[0].tolist()
+            columns = hand.root_mask().nonzero().flatten().tolist()[3:]
+            for axis, value in enumerate(rotation):
+                if mobile[axis]:
+                    x[0, columns[sum(mobile[:axis])]] = value
+                elif value != 0:
+                    raise DataError(f"{path}: root_rotation[{axis}]: the hand's root cannot rotate about "
+                                    f"{'xyz'[axis]}")
+        return x
+
+
+def _few(names: Sequence[str], limit: int = 3) -> str:
+    shown = ", ".join(names[:limit])
+    return shown + (f" and {len(names) - limit} more" if len(names) > limit else "")
+
+
+def _load_json(path: str) -> Any:
+    try:
+        with open(path, encoding="utf-8") as f:
+            return json.load(f)
+    except json.JSONDecodeError as err:
+        raise DataError(f"{path}: invalid JSON at line {err.lineno} column {err.colno}: {err.msg}") from None
+    except (OSError, UnicodeDecodeError) as err:
+        raise DataError(f"{path}: cannot read: {err}") from None
+
+
+def _vector(value: Any, size: int, where: str) -> List[float]:
+    if not (isinstance(value, list) and len(value) == size
+            and all(type(v) in (int, float) and math.isfinite(v) for v in value)):
+        raise DataError(f"{where}: expected a list of {size} finite numbers")
+    return [float(v) for v in value]
