@@ -345,3 +345,14 @@ def test_load_missing_file(tmp_path):
         Cameras.load(path)
     assert "\n" not in str(info.value)
     assert issubclass(CameraFileError, ValueError)
+
+
+def test_downsampled_cameras_project_to_coarse_pixels():
+    cams = Cameras.around(num_cameras=2, image_size=(120, 160)).to(dtype=torch.float64)
+    coarse = cams.downsampled(2)
+    assert coarse.image_size == (60, 80)
+    pts = torch.randn(7, 3, dtype=torch.float64) * 30
+    fine_uv, coarse_uv = cams.project_points(pts), coarse.project_points(pts)
+    assert torch.allclose(coarse_uv, (fine_uv + 0.5) / 2 - 0.5, atol=1e-9)
+    with pytest.raises(ValueError, match="divisible"):
+        cams.downsampled(7)

@@ -573,3 +573,53 @@ def test_ellipsoid_twists_reproduce_the_paper_tangents():
     assert torch.allclose(torch.einsum("betd,betk->bedk", twists, g_c), d_centers, atol=1e-10)
     assert torch.allclose(torch.einsum("betd,betij->bedij", twists, g_s), d_shapes, atol=1e-9)
     assert hand.root_mask().sum() == 6 and hand.root_mask()[:6].all()
+
+
+def test_joint_limits_from_the_file():
+    hand = HandModel.default()
+    lower, upper = hand.joint_limits(dtype=torch.float64)
+    assert lower.shape == upper.shape == (26,)
+    assert torch.isinf(lower[:6]).all() and torch.isinf(upper[:6]).all()  # root free
+    assert (lower[6:] < 0).all() and (upper[6:] > 0).all() and (lower < upper).all()  # rest pose inside
+    flex = hand.dof_names.index("intermediate_index.rx")
+    assert upper[flex] == pytest.approx(math.radians(110) / 2, abs=1e-4)
+
+
+def test_joint_limits_round_trip_and_errors(tmp_path):
+    spec = json.loads(resources.files("torchconic").joinpath("data/default_hand.json").read_text())
+    spec["bones"][10]["limits"] = [[None, 0.5], [-0.1, None]]
+    path = tmp_path / "hand.json"
+    path.write_text(json.dumps(spec))
+    hand = HandModel.from_file(path)
+    lower, upper = hand.joint_limits(dtype=torch.float64)
+    k = hand.dof_names.index(spec["bones"][10]["name"] + ".rx")
+    assert lower[k] == -math.inf and upper[k] == 0.5 and lower[k + 1] == -0.1 and upper[k + 1] == math.inf
+    hand.save(tmp_path / "again.json")
+    assert torch.equal(HandModel.from_file(tmp_path / "again.json").rotation_limits, hand.rotation_limits)
+    for bad, message in ([[0.5, 0.1], [0, 1]], "lower < upper"), ([[0, 1]], "2 \\[lower, upper\\] pairs"):
+        spec["bones"][10]["limits"] = bad
+        path.write_text(json.dumps(spec))
+        with pytest.raises(HandFileError, match=message):
+            HandModel.from_file(path)
+
+
+def test_fit_with_joint_limits_never_leaves_them():
+    import torchconic as tc
+    from torchconic.cli import demo_cameras
+
+    hand = HandModel.default()
+    cams = demo_cameras(2, (60, 80)).to(dtype=torch.float64)
+    renderer = tc.SilhouetteRenderer(hand, cams)
+    lower, upper = hand.joint_limits(dtype=torch.float64)
+    truth = hand.rest_state(3, dtype=torch.float64)
+    flex = [i for i, n in enumerate(hand.dof_names) if n.startswith("intermediate")]
+    truth[:, flex] = 1.3  # beyond the 110 degree limit (0.96): the fit must stop on the bound
+    with torch.no_grad():
+        target = renderer(truth)
+    init = hand.rest_state(3, dtype=torch.float64)
+    init[:, flex] = 0.8
+    result = tc.fit(renderer, target, init, lower=lower, upper=upper, max_iters=15)
+    assert (result.state >= lower).all() and (result.state <= upper).all()
+    unbounded = tc.fit(renderer, target, init, max_iters=15)
+    assert (unbounded.state[:, flex] > upper[flex]).any()  # without the limits the fit does leave them
+    assert (result.cost < result.history[0]).all()

@@ -247,3 +247,13 @@ def test_options_and_validation():
         bad = ResidualModel(model.residual)
         bad.normal_equations = lambda x, y: (torch.zeros(8, 3), torch.zeros(8, 3), torch.zeros(8))
         fit(bad, target, init)
+
+
+def test_linearize_trials_gives_the_same_iterates():
+    model, target, _, init = curve_problem()
+    plain = fit(model, target, init, method="lm", max_iters=15)
+    calls_before = dict(model.calls)
+    fused = fit(model, target, init, method="lm", max_iters=15, linearize_trials=True)
+    assert torch.allclose(plain.state, fused.state, atol=1e-12)
+    assert torch.allclose(plain.history, fused.history, atol=1e-12)
+    assert model.calls["cost"] == calls_before["cost"]  # one normal_equations call per iteration, no cost

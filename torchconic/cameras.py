@@ -200,6 +200,22 @@ class Cameras:
         return Cameras(self.K[keep], self.R[keep], self.t[keep], self._image_size,
                        [self.names[i] for i in keep], dist)
 
+    def downsampled(self, factor: int = 2) -> Cameras:
+        """The same cameras at ``1/factor`` resolution (one image pyramid level).
+
+        Coarse pixel ``(i, j)`` covers fine pixels ``factor*i .. factor*i + factor - 1``, so with
+        pixel centres at integers ``u' = (u + 0.5) / factor - 0.5``.
+
+        Raises:
+            ValueError: if the image size is not divisible by ``factor``.
+        """
+        H, W = self._image_size
+        if factor < 1 or H % factor or W % factor:
+            raise ValueError(f"downsampled: image size {W}x{H} is not divisible by {factor}")
+        S = torch.tensor([[1.0 / factor, 0, 0.5 / factor - 0.5], [0, 1.0 / factor, 0.5 / factor - 0.5], [0, 0, 1]],
+                         dtype=self.K.dtype, device=self.K.device)
+        return Cameras(S @ self.K, self.R, self.t, (H // factor, W // factor), self.names, self.dist)
+
     def __repr__(self) -> str:
         return (f"Cameras(num_cameras={self.num_cameras}, image_size={self._image_size}, names={self.names}, "
                 f"dist={self.dist is not None}, dtype={self.dtype}, device={self.device})")

@@ -72,6 +72,22 @@ def _dof_names(bones: List[str], mobility: List[List[int]]) -> List[str]:
     ]
 
 
+def _limits(value: Any, count: int, where: str) -> List[List[float]]:
+    """``count`` [lower, upper] pairs (one per mobile entry); unlimited when absent."""
+    if value is None:
+        return [[-math.inf, math.inf]] * count
+    if not isinstance(value, list) or len(value) != count:
+        raise HandFileError(f"{where}: expected {count} [lower, upper] pairs (one per mobile entry), got {_shown(value)}")
+    # null on either side means unbounded on that side
+    pairs = [_vector([(-1) ** (k + 1) * 1e308 if b is None else b for k, b in enumerate(v)] if isinstance(v, list) else v,
+                     f"{where}[{i}]", 2) for i, v in enumerate(value)]
+    pairs = [[-math.inf if lo <= -1e308 else lo, math.inf if hi >= 1e308 else hi] for lo, hi in pairs]
+    for i, (lo, hi) in enumerate(pairs):
+        if not lo < hi:
+            raise HandFileError(f"{where}[{i}]: need lower < upper, got {_shown([lo, hi])}")
+    return pairs
+
+
 def _get(entry: Dict[str, Any], key: str, where: str, default: Any = KeyError) -> Any:
     """``entry[key]``; ``where`` ends with ':' at the top level ("file:") and names an entry below it."""
     if key not in entry:
@@ -91,7 +107,7 @@ def _parse(spec: Any, source: str) -> Dict[str, Any]:
     if not isinstance(bones, list) or not bones:
         raise HandFileError(f"{source}: bones: expected a non-empty list")
     names: List[str] = []
-    parents, lengths, mobility, rest = [], [], [], []
+    parents, lengths, mobility, rest, limits = [], [], [], [], []
     for b, bone in enumerate(bones):
         where = f"{source}: bones[{b}]"
         if not isinstance(bone, dict):
@@ -116,6 +132,7 @@ def _parse(spec: Any, source: str) -> Dict[str, Any]:
             raise HandFileError(f"{where}.mobility: expected three entries, each 0 or 1, got {_shown(mob)}")
         mobility.append([int(m) for m in mob])
         rest.append(_vector(_get(bone, "rest_rotation", where, [0.0, 0.0, 0.0]), f"{where}.rest_rotation", 3))
+        limits.extend(_limits(_get(bone, "limits", where, None), sum(mobility[-1]), f"{where}.limits"))
         names.append(name)
     ellipsoids = _get(spec, "ellipsoids", f"{source}:")
     if not isinstance(ellipsoids, list) or not ellipsoids:
@@ -139,7 +156,7 @@ def _parse(spec: Any, source: str) -> Dict[str, Any]:
         if dof != expected:
             raise HandFileError(f"{source}: dof: does not match the bones' mobility; expected {_shown(expected)}...")
     return dict(
-        names=names, parents=parents, lengths=lengths, mobility=mobility, rest=rest, position=position,
+        names=names, parents=parents, lengths=lengths, mobility=mobility, rest=rest, position=position, limits=limits,
         e_bone=e_bone, e_radii=e_radii, e_trans=e_trans, e_rot=e_rot, extra={
             k: v for k, v in spec.items() if k not in ("bones", "ellipsoids", "rest_position", "dof")
         },
@@ -171,6 +188,7 @@ class HandModel(nn.Module):
         self.register_buffer("mobility", torch.tensor(p["mobility"], dtype=torch.bool))
         self.register_buffer("rest_rotations", torch.tensor(p["rest"], dtype=f64))
         self.register_buffer("rest_position", torch.tensor(p["position"], dtype=f64))
+        self.register_buffer("rotation_limits", torch.tensor(p["limits"], dtype=f64).reshape(-1, 2))
         self.register_buffer("ellipsoid_bone", torch.tensor(p["e_bone"], dtype=torch.long))
         self.register_buffer("ellipsoid_radii", torch.tensor(p["e_radii"], dtype=f64))
         self.register_buffer("ellipsoid_translation", torch.tensor(p["e_trans"], dtype=f64))
@@ -239,13 +257,15 @@ class HandModel(nn.Module):
     def to_dict(self) -> Dict[str, Any]:
         """The hand as a JSON-ready description, the inverse of the constructor."""
         names = self.bone_names
-        bones = [
-            {"name": n, "parent": None if p < 0 else names[p], "length": s, "mobility": m, "rest_rotation": r}
-            for n, p, s, m, r in zip(
-                names, self.parents.tolist(), self.lengths.tolist(), self.mobility.int().tolist(),
-                self.rest_rotations.tolist(),
-            )
-        ]
+        limits = iter(self.rotation_limits.tolist())
+        bones = []
+        for n, p, s, m, r in zip(names, self.parents.tolist(), self.lengths.tolist(), self.mobility.int().tolist(),
+                                 self.rest_rotations.tolist()):
+            bone = {"name": n, "parent": None if p < 0 else names[p], "length": s, "mobility": m, "rest_rotation": r}
+            own = [[v if math.isfinite(v) else None for v in next(limits)] for _ in range(sum(m))]
+            if any(v is not None for pair in own for v in pair):
+                bone["limits"] = own
+            bones.append(bone)
         ellipsoids = [
             {"bone": names[b], "radii": r, "translation": t, "rotation": q}
             for b, r, t, q in zip(
@@ -293,6 +313,18 @@ class HandModel(nn.Module):
 
     def _check_state(self, x: torch.Tensor) -> None:
         check_shape(x, ["B", str(self.num_dof)], "state")
+
+    def joint_limits(self, dtype: Optional[torch.dtype] = None, device=None) -> Tuple[torch.Tensor, torch.Tensor]:
+        """Per-parameter bounds from the hand file's ``limits`` (the paper's future work).
+
+        Returns:
+            lower, upper (num_dof,): -inf/inf for the root position and for unlimited entries;
+            pass them to :func:`~torchconic.solvers.fit` as ``lower``/``upper``.
+        """
+        dtype = dtype or torch.get_default_dtype()
+        inf = torch.full((3, 2), math.inf, dtype=torch.float64) * torch.tensor([-1.0, 1.0], dtype=torch.float64)
+        both = torch.cat([inf, self.rotation_limits.cpu()]).to(device=device or self.lengths.device, dtype=dtype)
+        return both[:, 0], both[:, 1]
 
     def root_mask(self) -> torch.Tensor:
         """(num_dof,) bool: the root's parameters (position and the root bone's rotation)."""

@@ -89,6 +89,10 @@ class FitOptions:
         diag_floor: LM scaling ``D = diag(JtJ)`` is clamped below by
             ``diag_floor * max(diag(JtJ))`` so parameters the data cannot see
             are damped instead of making the system singular.
+        linearize_trials: LM evaluates ``normal_equations`` (and its cost) at every trial
+            state instead of ``cost`` first and ``normal_equations`` once a step is
+            accepted: one model call per iteration instead of two when most steps are
+            accepted, as in tracking; the iterates are the same.
         gn_ridge: GN Tikhonov term, ``gn_ridge * mean(diag(JtJ))`` added to
             the diagonal (at least ``100 * eps`` of the dtype, so float32
             rank-deficient systems still factorise).
@@ -104,6 +108,7 @@ class FitOptions:
     lambda_max: float = 1e10
     diag_floor: float = 1e-6
     gn_ridge: float = 1e-9
+    linearize_trials: bool = False
 
     def __post_init__(self) -> None:
         rules = [
@@ -340,7 +345,11 @@ def fit(
         ok = ok & running
         x_trial = torch.where(ok.unsqueeze(-1), torch.clamp(x + delta, lower, upper), x)
 
-        if step_rule.damped:
+        if step_rule.damped and opts.linearize_trials:
+            trial = _normal_equations(model, x_trial, target)  # one model call per iteration
+            cost_trial = trial[2]
+            accepted = ok & (cost_trial < cost)
+        elif step_rule.damped:
             trial = None  # normal equations are evaluated only once a step is accepted
             cost_trial = _cost(model, x_trial, target)
             accepted = ok & (cost_trial < cost)  # NaN/inf trial costs compare False: rejected

@@ -1,0 +1,126 @@
+"""Basin of convergence of the pose fit, measured (a script, not a test).
+
+    python scripts/basin.py              # 50 trials per setting, 2 cameras 160x120
+    python scripts/basin.py --trials 20  # quicker
+
+Trials are drawn as in tests/test_recovery.py: true poses with every rotation
+parameter uniform in [-0.3, 0.3], the root within +-10 mm of rest; starts
+perturbed by up to N degrees of rotation angle per rotation parameter and N mm
+per position coordinate. A trial succeeds when every 3D joint is within 0.5 mm
+of the truth. All methods are measured in the same run on the same trials:
+
+* plain:       LM on all 26 parameters from the start (the paper's method, damped);
+* staged:      LM on the 6 root parameters first, then all 26 (the library default);
+* +edge:       staged, with a soft-edged field (edge_width 0.5) for the first
+               stages, then the exact field (so the optimum stays exact);
+* +pyramid:    staged, first on a half-resolution image pyramid level
+               (kornia.geometry.transform.pyrdown of the target), then full resolution;
+* +4 hyps:     staged, solving 4 hypotheses per trial as one batch (the start and 3
+               starts with the root rotation perturbed by +-3 degrees), keeping the
+               lowest final cost.
+
+Binary targets (thresholded renders, 6 cameras) compare the paper's parabolic
+profile with the flat-top profile (saturation 0.5): mean and max joint error.
+"""
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+import time
+
+import torch
+from kornia.geometry.transform import pyrdown
+
+import torchconic as tc
+from torchconic.cli import demo_cameras
+
+DTYPE = torch.float64
+
+
+def trials(hand, num, seed, rot_deg, pos_mm):
+    gen = torch.Generator().manual_seed(seed)
+    truth = hand.rest_state(num, dtype=DTYPE)
+    truth[:, 3:] = torch.rand(num, 23, generator=gen, dtype=DTYPE) * 0.6 - 0.3
+    truth[:, :3] += torch.rand(num, 3, generator=gen, dtype=DTYPE) * 20 - 10
+    init = truth.clone()
+    init[:, 3:] += (torch.rand(num, 23, generator=gen, dtype=DTYPE) * 2 - 1) * math.radians(rot_deg) / 2
+    init[:, :3] += (torch.rand(num, 3, generator=gen, dtype=DTYPE) * 2 - 1) * pos_mm
+    return truth, init
+
+
+def staged(hand, renderer, target, init, coarse=None, first_iters=10, iters=40):
+    root = hand.root_mask()
+    if coarse is not None:  # (renderer, target) for the first stages
+        init = tc.fit_staged(coarse[0], coarse[1], init, [(root, first_iters), (None, 15)]).state
+        return tc.fit(renderer, target, init, max_iters=iters).state
+    return tc.fit_staged(renderer, target, init, [(root, first_iters), (None, iters)]).state
+
+
+def hypotheses(hand, renderer, target, init, k=4, deg=3.0):
+    B = init.shape[0]
+    starts = init.repeat(k, 1)
+    gen = torch.Generator().manual_seed(7)
+    starts[B:, 3:6] += (torch.rand((k - 1) * B, 3, generator=gen, dtype=DTYPE) * 2 - 1) * math.radians(deg) / 2
+    result = tc.fit_staged(renderer, target.repeat(k, 1, 1, 1), starts, [(hand.root_mask(), 10), (None, 40)])
+    best = result.cost.view(k, B).argmin(0)
+    return result.state.view(k, B, -1)[best, torch.arange(B)]
+
+
+def success(hand, state, truth):
+    worst = (hand.joints(state) - hand.joints(truth)).norm(dim=-1).amax(-1)
+    return (worst < 0.5).double().mean().item()
+
+
+def basin(hand, num, rot, pos):
+    cams = demo_cameras(2, (120, 160)).to(dtype=DTYPE)
+    truth, init = trials(hand, num, 0, rot, pos)
+    exact = tc.SilhouetteRenderer(hand, cams)
+    with torch.no_grad():
+        target = exact(truth)
+    coarse_cams = cams.downsampled(2)
+    methods = {
+        "plain": lambda: tc.fit(exact, target, init, max_iters=50).state,
+        "staged": lambda: staged(hand, exact, target, init),
+        "staged +edge": lambda: staged(hand, exact, target, init,
+                                       coarse=(tc.SilhouetteRenderer(hand, cams, edge_width=0.5), target)),
+        "staged +pyramid": lambda: staged(hand, exact, target, init,
+                                          coarse=(tc.SilhouetteRenderer(hand, coarse_cams), pyrdown(target))),
+        "staged +4 hyps": lambda: hypotheses(hand, exact, target, init),
+    }
+    rows = []
+    for name, run in methods.items():
+        t0 = time.perf_counter()
+        rate = success(hand, run(), truth)
+        rows.append((name, rate, time.perf_counter() - t0))
+        print(f"  {rot:4.0f} deg / {pos:3.0f} mm  {name:18s} success {rate:5.0%}   ({rows[-1][2]:.1f} s)", flush=True)
+    return rows
+
+
+def binary(hand, num):
+    cams = demo_cameras(6, (120, 160)).to(dtype=DTYPE)
+    truth, init = trials(hand, num, 1, 4.0, 4.0)
+    with torch.no_grad():
+        target = (tc.SilhouetteRenderer(hand, cams)(truth) > 0).to(DTYPE)
+    for name, sat in (("paper profile", 1.0), ("saturation 0.5", 0.5)):
+        renderer = tc.SilhouetteRenderer(hand, cams, saturation=sat)
+        err = (hand.joints(staged(hand, renderer, target, init)) - hand.joints(truth)).norm(dim=-1)
+        print(f"  binary, 6 cameras, {name:15s} mean {err.mean():.2f} mm  max {err.max():.2f} mm", flush=True)
+
+
+def main(argv=None):
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--trials", type=int, default=50)
+    args = parser.parse_args(argv)
+    torch.set_num_threads(max(1, torch.get_num_threads()))
+    hand = tc.HandModel.default()
+    print(f"Basin of convergence: {args.trials} trials, 2 cameras 160x120, float64, success = all joints < 0.5 mm")
+    for rot, pos in ((4.0, 4.0), (10.0, 10.0)):
+        basin(hand, args.trials, rot, pos)
+    print(f"Binary silhouettes ({min(args.trials, 20)} trials, 4 deg / 4 mm starts):")
+    binary(hand, min(args.trials, 20))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
