@@ -8,9 +8,11 @@ reference paths (dense rasteriser with a dense Jacobian from torch.func.jvp, and
 torch.func.jacfwd through the culled rasteriser) are timed in the same run, so
 each speed-up is a ratio of numbers measured together.
 
-One solver iteration = what one LM iteration of ``tc.fit`` costs: the normal
-equations at the current state, a damped Cholesky solve, and the cost at the
-trial state.
+One solver iteration = what one LM iteration of ``tc.fit(..., linearize_trials=True)``
+costs (the tracker's setting): render, residual and normal equations at the
+state, and the damped solve for the step (the trial's own normal equations are
+the next iteration's). The jacfwd and dense paths do the same work with their
+own Jacobians.
 """
 from __future__ import annotations
 
@@ -62,14 +64,15 @@ def _setup(num_cameras, size, batch, dtype, device):
 
 def iteration_fast(renderer, x, target):
     JtJ, Jtr, _ = renderer.normal_equations(x, target)
-    return renderer.cost(x + _solve(JtJ, Jtr), target)
+    return x + _solve(JtJ, Jtr)
 
 
 def iteration_jacfwd(renderer, x, target):
     J = renderer.jacobian(x, method="jacfwd")
-    r = (target - renderer(x)).reshape(x.shape[0], -1)
-    JtJ, Jtr = J.transpose(1, 2) @ J, (J.transpose(1, 2) @ r[..., None])[..., 0]
-    return renderer.cost(x + _solve(JtJ, Jtr), target)
+    with torch.no_grad():
+        r = (target - renderer(x)).reshape(x.shape[0], -1)
+        JtJ, Jtr = J.transpose(1, 2) @ J, (J.transpose(1, 2) @ r[..., None])[..., 0]
+        return x + _solve(JtJ, Jtr)
 
 
 def iteration_dense(dense, x, target):
@@ -80,7 +83,7 @@ def iteration_dense(dense, x, target):
     with torch.no_grad():
         r = (target - dense(x)).reshape(x.shape[0], -1)
         JtJ, Jtr = J.transpose(1, 2) @ J, (J.transpose(1, 2) @ r[..., None])[..., 0]
-        return dense.cost(x + _solve(JtJ, Jtr), target)
+        return x + _solve(JtJ, Jtr)
 
 
 def headline(args, dtype, device):

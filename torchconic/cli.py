@@ -1,25 +1,43 @@
 """The ``torchconic`` command line.
 
-``torchconic render OUT``: render the default (or ``--hand FILE``) hand at rest
-from N cameras placed around it and write ``OUT/<camera>.png`` plus
-``OUT/cameras.json``. Bad input gives a one-line ``torchconic: error: ...``
-message and exit status 2, never a traceback.
+* ``torchconic render OUT``: the hand at rest from N cameras, ``OUT/<camera>.png`` and ``OUT/cameras.json``.
+* ``torchconic synth OUT --gesture G --cameras N --frames F --size WxH [--binary] [--noise S] [--seed S]``:
+  a synthetic sequence written as a data folder plus ``ground_truth.jsonl`` (:mod:`torchconic.synth`).
+* ``torchconic fit DATA --out OUT [--iterations N] [--device cpu|cuda] [--resume | --overwrite]``:
+  frame-by-frame tracking into ``OUT/poses.jsonl`` (:mod:`torchconic.tracking`).
+* ``torchconic overlay DATA OUT``: contours and shaded views, PNGs and an MP4 per camera
+  (:mod:`torchconic.overlay`).
+* ``torchconic evaluate OUT [--truth FILE]``: 3D joint errors, text and a plot (:mod:`torchconic.evaluation`).
+* ``torchconic demo OUT``: synth, fit, evaluate and overlay a short 3-camera sequence.
+
+Bad input gives a one-line ``torchconic: error: ...`` message and exit status 2, never a
+traceback; what a command already wrote stays. Progress and the silhouette method go to
+stderr, results to stdout.
 """
 from __future__ import annotations
 
 import argparse
+import logging
 import os
 import sys
-from typing import List, Optional, Tuple
+from typing import Any, Dict, List, Optional, Tuple
 
 import numpy as np
 import torch
 
-from .cameras import CameraFileError, Cameras
+from .cameras import CameraFileError
+from .dataset import METHODS, DataError, Dataset, write_image
+from .gestures import gesture_names
 from .hand import HandFileError, HandModel
+from .poses import POSE_KEYS, TRUTH_KEYS, PoseFileError, read_records
+from .progress import ProgressBar
 from .renderer import SilhouetteRenderer
+from .synth import demo_cameras, synthesize
+from .tracking import RunError, TrackOptions, read_run, track_folder
 
 __all__ = ["main", "demo_cameras", "parse_size"]
+
+log = logging.getLogger("torchconic")
 
 
 class CommandError(Exception):
@@ -37,24 +55,32 @@ def parse_size(text: str) -> Tuple[int, int]:
     return h, w
 
 
-def demo_cameras(num_cameras: int, image_size: Tuple[int, int], distance: float = 450.0,
-                 target=(0.0, 0.0, 0.0)) -> Cameras:
-    """Cameras evenly around the default hand's long axis (y), slightly raised, palm view first."""
-    return Cameras.around(target=target, distance=distance, num_cameras=num_cameras, image_size=image_size,
-                          up=(0.0, 1.0, 0.0), start_deg=90.0, elevation_deg=10.0)
+def _positive_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}")
+    return value
 
 
 def _load_hand(path: Optional[str]) -> HandModel:
     return HandModel.default() if path is None else HandModel.from_file(path)
 
 
-def write_png(path: str, image: np.ndarray) -> None:
-    """Write an image, raising CommandError (not a silent False) when OpenCV cannot."""
-    import cv2
+def _device(name: str) -> str:
+    if name == "cuda" and not torch.cuda.is_available():
+        raise CommandError("--device cuda: CUDA is not available on this machine")
+    return name
 
-    if not cv2.imwrite(path, image):
-        raise CommandError(f"{path}: cannot write image")
 
+def _threads(count: int) -> None:
+    """``--threads N``: torch's CPU threads for the fit (see the README on why one is the default)."""
+    torch.set_num_threads(count)
+
+
+# ------------------------------------------------------------------------ commands
 
 def cmd_render(args: argparse.Namespace) -> None:
     hand = _load_hand(args.hand)
@@ -65,35 +91,254 @@ def cmd_render(args: argparse.Namespace) -> None:
     os.makedirs(args.out, exist_ok=True)
     cameras.save(os.path.join(args.out, "cameras.json"))
     for name, image in zip(cameras.names, images):
-        write_png(os.path.join(args.out, f"{name}.png"), (image.clamp(0, 1).numpy() * 255).round().astype(np.uint8))
+        write_image(os.path.join(args.out, f"{name}.png"), (image.clamp(0, 1).numpy() * 255).round().astype(np.uint8))
     print(f"wrote {len(cameras)} images and cameras.json of the rest pose to {args.out}")
+
+
+def cmd_synth(args: argparse.Namespace) -> None:
+    info = synthesize(args.out, _load_hand(args.hand), args.gesture, args.cameras, args.frames, args.size,
+                      binary=args.binary, noise=args.noise, seed=args.seed, hand_file=args.hand,
+                      overwrite=args.overwrite)
+    print(f"wrote {info['frames']} frames of {info['gesture']!r} from {len(info['cameras'])} cameras "
+          f"({info['width']}x{info['height']}, {'binary masks' if args.binary else 'field images'}) to {args.out}, "
+          f"ground truth in {os.path.join(args.out, 'ground_truth.jsonl')}")
+
+
+def _fit(data: str, out: str, hand_file: Optional[str], options: TrackOptions, device: str, resume: bool,
+         overwrite: bool) -> Dict[str, Any]:
+    hand = _load_hand(hand_file)
+    bar = ProgressBar("fit")
+    _Handler.bar = bar
+    try:
+        summary = track_folder(data, out, hand, options, hand_file=hand_file, device=device, resume=resume,
+                               overwrite=overwrite, progress=bar)
+    except KeyboardInterrupt:
+        bar.close()
+        print(f"torchconic: interrupted; the frames done are in {os.path.join(out, 'poses.jsonl')}, "
+              "rerun with --resume to continue", file=sys.stderr)
+        raise
+    finally:
+        bar.close()
+        _Handler.bar = None
+    rate = summary["frames_per_second"]
+    missing = summary["not_tracked"]
+    print(f"tracked {summary['tracked']}/{summary['frames']} frames"
+          + (f" ({summary['new_frames']} new in {summary['seconds']:.1f} s, {rate:.2f} frames/s)" if rate else
+             " (nothing new to fit)")
+          + f"; {summary['converged']} converged"
+          + (f"; not tracked: {', '.join(missing[:10])}{' ...' if len(missing) > 10 else ''}" if missing else "")
+          + f"\nposes: {summary['poses']}")
+    return summary
+
+
+def cmd_fit(args: argparse.Namespace) -> None:
+    if args.resume and args.overwrite:
+        raise CommandError("--resume and --overwrite exclude each other")
+    options = TrackOptions(iterations=args.iterations, saturation=args.saturation, dtype=args.dtype,
+                           silhouette=args.silhouette, threshold=args.threshold, limits=not args.no_limits)
+    _threads(args.threads)
+    _fit(args.data, args.out, args.hand, options, _device(args.device), args.resume, args.overwrite)
+
+
+def _evaluate(out: str, truth: Optional[str]) -> Dict[str, Any]:
+    from .evaluation import format_report, joint_errors, plot_errors, to_json
+
+    if truth is None:
+        run = read_run(out)
+        if not run.get("data"):
+            raise CommandError(f"{out}: no run.json naming the data folder; give --truth FILE")
+        truth = os.path.join(run["data"], "ground_truth.jsonl")
+    poses, dropped = read_records(os.path.join(out, "poses.jsonl"), POSE_KEYS, drop_partial=True)
+    if dropped:
+        log.info("left out the partial last line of %s", os.path.join(out, "poses.jsonl"))
+    result = joint_errors(poses, read_records(truth, TRUTH_KEYS)[0], truth)
+    report = format_report(result)
+    paths = [os.path.join(out, f"evaluation.{ext}") for ext in ("txt", "json", "png")]
+    with open(paths[0], "w", encoding="utf-8") as f:
+        f.write(report)
+    with open(paths[1], "w", encoding="utf-8") as f:
+        f.write(to_json(result))
+    write_image(paths[2], plot_errors(result))
+    print(report, end="")
+    print(f"mean joint error {result['mean_mm']:.2f} mm, max {result['max_mm']:.2f} mm over "
+          f"{result['frames_evaluated']} frames; wrote {', '.join(paths)}")
+    return result
+
+
+def cmd_evaluate(args: argparse.Namespace) -> None:
+    _evaluate(args.out, args.truth)
+
+
+def _overlay(data: str, out: str, hand_file: Optional[str], fps: float) -> Dict[str, List[str]]:
+    from .overlay import write_overlays
+
+    if hand_file is None:
+        hand_file = read_run(out).get("hand")
+    records, _ = read_records(os.path.join(out, "poses.jsonl"), POSE_KEYS, drop_partial=True)
+    if not records:
+        raise CommandError(f"{os.path.join(out, 'poses.jsonl')}: no poses to draw")
+    dataset = Dataset.open(data)
+    bar = ProgressBar("overlay")
+    try:
+        written = write_overlays(dataset, records, _load_hand(hand_file), out, fps=fps, progress=bar)
+    finally:
+        bar.close()
+    print(f"wrote {len(written['png'])} PNGs and {len(written['mp4'])} MP4s to {os.path.join(out, 'overlay')}: "
+          + ", ".join(written["mp4"]))
+    return written
+
+
+def cmd_overlay(args: argparse.Namespace) -> None:
+    if not args.fps > 0:
+        raise CommandError(f"--fps must be positive, got {args.fps}")
+    _overlay(args.data, args.out, args.hand, args.fps)
+
+
+def cmd_demo(args: argparse.Namespace) -> None:
+    data, fit = os.path.join(args.out, "data"), os.path.join(args.out, "fit")
+    _threads(args.threads)
+    print(f"1/4 synthesising a {args.frames}-frame binary {args.gesture!r} sequence from {args.cameras} cameras")
+    cmd_synth(argparse.Namespace(out=data, hand=None, gesture=args.gesture, cameras=args.cameras, frames=args.frames,
+                                 size=args.size, binary=True, noise=0.0, seed=0, overwrite=True))
+    print("2/4 tracking it")
+    _fit(data, fit, None, TrackOptions(), _device(args.device), resume=False, overwrite=True)
+    print("3/4 evaluating against the ground truth")
+    result = _evaluate(fit, None)
+    print("4/4 drawing overlays")
+    written = _overlay(data, fit, None, 25.0)
+    print(f"\ndemo done: mean 3D joint error {result['mean_mm']:.2f} mm (max {result['max_mm']:.2f} mm)\n"
+          f"  data:     {data}\n  poses:    {os.path.join(fit, 'poses.jsonl')}\n"
+          f"  errors:   {os.path.join(fit, 'evaluation.txt')}, {os.path.join(fit, 'evaluation.png')}\n"
+          f"  overlays: {os.path.join(fit, 'overlay')} (PNGs; videos {', '.join(written['mp4'])})")
+
+
+# ------------------------------------------------------------------------ parser
+
+def _threshold(text: str) -> Optional[float]:
+    if text == "otsu":
+        return None
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected 'otsu' or a number of 0-255, got {text!r}") from None
+    if not 0 <= value <= 255:
+        raise argparse.ArgumentTypeError(f"expected 'otsu' or a number of 0-255, got {text!r}")
+    return value
 
 
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="torchconic", description=__doc__.split("\n")[0])
     sub = parser.add_subparsers(dest="command", required=True)
+
     render = sub.add_parser("render", help="render the hand at rest from N cameras")
     render.add_argument("out", help="output folder")
     render.add_argument("--hand", help="hand data file (default: the built-in hand)")
-    render.add_argument("--cameras", type=int, default=3, help="number of cameras (default 3)")
+    render.add_argument("--cameras", type=_positive_int, default=3, help="number of cameras (default 3)")
     render.add_argument("--size", type=parse_size, default=(240, 320), help="image size WxH (default 320x240)")
     render.add_argument("--tau", type=float, default=0.0, help="soft-min temperature (default 0: hard)")
     render.set_defaults(run=cmd_render)
+
+    synth = sub.add_parser("synth", help="render a gesture sequence as a data folder with ground truth")
+    synth.add_argument("out", help="data folder to write")
+    synth.add_argument("--gesture", choices=gesture_names(), default="fist", help="gesture (default fist)")
+    synth.add_argument("--cameras", type=_positive_int, default=3, help="number of cameras (default 3)")
+    synth.add_argument("--frames", type=_positive_int, default=25, help="number of frames (default 25)")
+    synth.add_argument("--size", type=parse_size, default=(240, 320), help="image size WxH (default 320x240)")
+    synth.add_argument("--binary", action="store_true",
+                       help="write binary masks (default: the model's field as grey levels)")
+    synth.add_argument("--noise", type=float, default=0.0, metavar="SIGMA",
+                       help="std of Gaussian pixel noise, 1 = white (binary: re-thresholded); default 0")
+    synth.add_argument("--seed", type=int, default=0, help="seed of the noise and of the hand's placement")
+    synth.add_argument("--hand", help="hand data file (default: the built-in hand)")
+    synth.add_argument("--overwrite", action="store_true", help="replace a sequence synth wrote there before")
+    synth.set_defaults(run=cmd_synth)
+
+    fit = sub.add_parser("fit", help="track a data folder frame by frame")
+    fit.add_argument("data", help="data folder (see the README's data layout)")
+    fit.add_argument("--out", required=True, help="output folder for run.json, poses.jsonl, summary.json")
+    fit.add_argument("--hand", help="hand data file (default: the built-in hand)")
+    fit.add_argument("--iterations", type=int, default=TrackOptions.iterations,
+                     help=f"LM iterations per frame, all parameters (default {TrackOptions.iterations})")
+    fit.add_argument("--device", choices=["cpu", "cuda"], default="cpu", help="where to fit (default cpu)")
+    fit.add_argument("--resume", action="store_true", help="continue the run in OUT where it stopped")
+    fit.add_argument("--overwrite", action="store_true", help="replace the run in OUT")
+    fit.add_argument("--silhouette", choices=METHODS, default="auto",
+                     help="how images become silhouettes (default auto: see the README)")
+    fit.add_argument("--threshold", type=_threshold, default=None, metavar="otsu|T",
+                     help="threshold for the threshold/background methods (default otsu)")
+    fit.add_argument("--saturation", type=float, default=None,
+                     help="renderer profile (default 0.5 for binary silhouettes, 1 for field images)")
+    fit.add_argument("--dtype", choices=["float32", "float64"], default=TrackOptions.dtype,
+                     help=f"fit precision (default {TrackOptions.dtype})")
+    fit.add_argument("--no-limits", action="store_true", help="fit without the hand's joint limits")
+    fit.add_argument("--threads", type=_positive_int, default=1,
+                     help="torch CPU threads (default 1: fastest for small images, and on a busy machine)")
+    fit.set_defaults(run=cmd_fit)
+
+    overlay = sub.add_parser("overlay", help="draw a fit on its input: PNGs and an MP4 per camera")
+    overlay.add_argument("data", help="the data folder that was fitted")
+    overlay.add_argument("out", help="the fit's output folder (holds poses.jsonl); writes OUT/overlay/")
+    overlay.add_argument("--hand", help="hand data file (default: the fit's, from run.json)")
+    overlay.add_argument("--fps", type=float, default=25.0, help="video frame rate (default 25)")
+    overlay.set_defaults(run=cmd_overlay)
+
+    evaluate = sub.add_parser("evaluate", help="3D joint errors of a fit against ground truth")
+    evaluate.add_argument("out", help="the fit's output folder (holds poses.jsonl)")
+    evaluate.add_argument("--truth", help="ground_truth.jsonl (default: the fitted data folder's)")
+    evaluate.set_defaults(run=cmd_evaluate)
+
+    demo = sub.add_parser("demo", help="synth, fit, evaluate and overlay a short sequence")
+    demo.add_argument("out", help="output folder (data/ and fit/ inside; a previous demo there is replaced)")
+    demo.add_argument("--gesture", choices=gesture_names(), default="fist", help="gesture (default fist)")
+    demo.add_argument("--cameras", type=_positive_int, default=3, help="number of cameras (default 3)")
+    demo.add_argument("--frames", type=_positive_int, default=25, help="number of frames (default 25)")
+    demo.add_argument("--size", type=parse_size, default=(120, 160), help="image size WxH (default 160x120)")
+    demo.add_argument("--device", choices=["cpu", "cuda"], default="cpu", help="where to fit (default cpu)")
+    demo.add_argument("--threads", type=_positive_int, default=1,
+                      help="torch CPU threads (default 1: fastest for small images, and on a busy machine)")
+    demo.set_defaults(run=cmd_demo)
     return parser
+
+
+class _Handler(logging.StreamHandler):
+    """Log lines as ``torchconic: message`` on the current stderr, erasing a progress bar first."""
+
+    bar: Optional[ProgressBar] = None
+
+    def __init__(self):
+        super().__init__(sys.stderr)
+        self.setFormatter(logging.Formatter("torchconic: %(message)s"))
+
+    def emit(self, record: logging.LogRecord) -> None:
+        if self.bar is not None:
+            self.bar.clear()
+        super().emit(record)
 
 
 def main(argv: Optional[List[str]] = None) -> int:
     """Entry point of the ``torchconic`` console script; returns the exit status."""
     args = build_parser().parse_args(argv)
+    threads = torch.get_num_threads()  # --threads is undone on return, for in-process callers
+    handler = _Handler()
+    level, propagate = log.level, log.propagate  # restored on return too
+    log.addHandler(handler)
+    log.setLevel(logging.INFO)
+    log.propagate = False
     try:
         args.run(args)
-    except (CommandError, HandFileError, CameraFileError, ValueError, OSError) as err:
+    except (CommandError, HandFileError, CameraFileError, DataError, PoseFileError, RunError, ValueError,
+            OSError) as err:
         message = " ".join(str(err).split())
         print(f"torchconic: error: {message}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print("torchconic: interrupted", file=sys.stderr)
         return 130
+    finally:
+        log.removeHandler(handler)
+        log.setLevel(level)
+        log.propagate = propagate
+        torch.set_num_threads(threads)
     return 0
 
 

@@ -44,7 +44,8 @@ import torch
 
 from .cameras import Cameras
 
-__all__ = ["DataError", "Dataset", "IMAGE_EXTENSIONS", "METHODS", "read_image", "silhouette_from_image"]
+__all__ = ["DataError", "Dataset", "IMAGE_EXTENSIONS", "METHODS", "read_image", "silhouette_from_image",
+           "write_image"]
 
 log = logging.getLogger(__name__)
 
@@ -84,6 +85,12 @@ def read_image(path: str) -> np.ndarray:
         elif image.shape[2] == 4:
             image = image[:, :, :3]
     return image.astype(np.float32) / np.float32(scale)
+
+
+def write_image(path: str, image: np.ndarray) -> None:
+    """Write a uint8 image with OpenCV, raising DataError (not a silent False) when it cannot."""
+    if not cv2.imwrite(path, image):
+        raise DataError(f"{path}: cannot write image")
 
 
 def _grey(image: np.ndarray) -> np.ndarray:
@@ -176,8 +183,8 @@ class Dataset:
         reference = listings[0]
         for name, listing in zip(cameras.names[1:], listings[1:]):
             if set(listing) != set(reference):
-                missing = sorted(set(reference) - set(listing), key=_natural_key)
-                extra = sorted(set(listing) - set(reference), key=_natural_key)
+                missing = [reference[k] for k in sorted(set(reference) - set(listing), key=_natural_key)]
+                extra = [listing[k] for k in sorted(set(listing) - set(reference), key=_natural_key)]
                 parts = [f"missing {_few(missing)}"] * bool(missing) + [f"extra {_few(extra)}"] * bool(extra)
                 raise DataError(f"{os.path.join(root, name)}: frame files differ from "
                                 f"{os.path.join(root, cameras.names[0])}: {'; '.join(parts)}")

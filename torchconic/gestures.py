@@ -45,7 +45,7 @@ _FIST: Pose = {**_curl(_FINGERS, 0.75, 0.8, 0.45),
                "proximal_thumb.rx": 0.3, "proximal_thumb.rz": 0.15, "intermediate_thumb.rx": 0.4,
                "distal_thumb.rx": 0.35}
 _SPREAD: Pose = {"proximal_thumb.rz": -0.2, "proximal_index.rz": -0.12, "proximal_ring.rz": 0.08,
-                 "proximal_little.rz": 0.18}
+                 "proximal_little.rz": 0.17}
 # Solved once for the default hand: the thumb and index tips 14 mm apart (their ellipsoids touch).
 _PINCH: Pose = {"proximal_thumb.rx": 0.2, "proximal_thumb.rz": -0.037, "intermediate_thumb.rx": 0.127,
                 "distal_thumb.rx": 0.162, "proximal_index.rx": 0.365, "intermediate_index.rx": 0.401,

@@ -1,0 +1,9 @@
+"""Synthesise, fit, evaluate and draw a short 3-camera sequence: ``python scripts/demo.py OUT``.
+
+Same as ``torchconic demo``."""
+import sys
+
+from torchconic.cli import main
+
+if __name__ == "__main__":
+    sys.exit(main(["demo", *sys.argv[1:]]))

@@ -1,0 +1,9 @@
+"""3D joint errors of a fit: ``python scripts/evaluate.py OUT --truth DATA/ground_truth.jsonl``.
+
+Same as ``torchconic evaluate``."""
+import sys
+
+from torchconic.cli import main
+
+if __name__ == "__main__":
+    sys.exit(main(["evaluate", *sys.argv[1:]]))

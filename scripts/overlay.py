@@ -1,0 +1,9 @@
+"""Draw a fit on its input (PNGs and an MP4 per camera): ``python scripts/overlay.py DATA OUT``.
+
+Same as ``torchconic overlay``."""
+import sys
+
+from torchconic.cli import main
+
+if __name__ == "__main__":
+    sys.exit(main(["overlay", *sys.argv[1:]]))

@@ -1,0 +1,10 @@
+"""Render a gesture sequence as a data folder:
+``python scripts/synth.py OUT --gesture fist --cameras 3 --frames 25 --size 320x240 --binary``.
+
+Same as ``torchconic synth``."""
+import sys
+
+from torchconic.cli import main
+
+if __name__ == "__main__":
+    sys.exit(main(["synth", *sys.argv[1:]]))

@@ -1,0 +1,9 @@
+"""Track a data folder frame by frame: ``python scripts/track.py DATA --out OUT [--resume]``.
+
+Same as ``torchconic fit``."""
+import sys
+
+from torchconic.cli import main
+
+if __name__ == "__main__":
+    sys.exit(main(["fit", *sys.argv[1:]]))

@@ -1,0 +1,273 @@
+"""The ``torchconic`` command end to end: synth -> fit -> evaluate -> overlay, bad input, resume."""
+import json
+import os
+import shutil
+import subprocess
+import sys
+
+import cv2
+import numpy as np
+import pytest
+import torch
+
+from torchconic import cli
+from torchconic.poses import POSE_KEYS, read_records
+from torchconic.progress import ProgressBar
+
+FRAMES = 8
+
+
+def run(capsys, *argv):
+    """``torchconic ARGV`` in-process: (exit status, stdout, stderr)."""
+    status = cli.main([str(a) for a in argv])
+    out, err = capsys.readouterr()
+    return status, out, err
+
+
+def error_line(err):
+    """The one error line, checking that there is exactly one and no traceback."""
+    assert "Traceback" not in err
+    errors = [line for line in err.splitlines() if line.startswith("torchconic: error: ")]
+    assert len(errors) == 1, err
+    return errors[0]
+
+
+@pytest.fixture(scope="module")
+def sequence(tmp_path_factory):
+    root = tmp_path_factory.mktemp("cli")
+    data = root / "data"
+    assert cli.main(["synth", str(data), "--gesture", "spread", "--cameras", "3", "--frames", str(FRAMES),
+                     "--size", "120x90", "--binary", "--seed", "1"]) == 0
+    out = root / "fit"
+    assert cli.main(["fit", str(data), "--out", str(out)]) == 0
+    return data, out
+
+
+@pytest.fixture
+def data_copy(sequence, tmp_path):
+    data = tmp_path / "data"
+    shutil.copytree(sequence[0], data)
+    return data
+
+
+def test_synth_writes_the_data_layout(sequence):
+    data, _ = sequence
+    assert sorted(os.listdir(data)) == ["cam0", "cam1", "cam2", "cameras.json", "ground_truth.jsonl", "synth.json"]
+    assert sorted(os.listdir(data / "cam1")) == [f"{k:06d}.png" for k in range(FRAMES)]
+    image = cv2.imread(str(data / "cam0" / "000003.png"), cv2.IMREAD_UNCHANGED)
+    assert image.shape == (90, 120) and set(np.unique(image)) == {0, 255}
+    with open(data / "cameras.json") as f:
+        cameras = json.load(f)["cameras"]
+    assert [c["name"] for c in cameras] == ["cam0", "cam1", "cam2"]
+    assert set(cameras[0]) == {"name", "K", "R", "t", "width", "height"} and cameras[0]["width"] == 120
+    truth = read_records(str(data / "ground_truth.jsonl"))[0]
+    assert [list(r) for r in truth] == [["frame", "state", "joints"]] * FRAMES
+
+
+def test_synth_noise_and_field_images(tmp_path, capsys):
+    status, out, _ = run(capsys, "synth", tmp_path / "field", "--gesture", "wave", "--cameras", "2", "--frames",
+                         "2", "--size", "40x30", "--noise", "0.05", "--seed", "4")
+    assert status == 0 and "field images" in out
+    image = cv2.imread(str(tmp_path / "field" / "cam0" / "000001.png"), cv2.IMREAD_UNCHANGED)
+    assert len(np.unique(image)) > 20 and (image > 0).mean() > 0.5  # a noisy grey field
+    common = ["--cameras", "1", "--frames", "1", "--size", "160x120", "--binary", "--seed", "2"]
+    run(capsys, "synth", tmp_path / "clean", *common)
+    run(capsys, "synth", tmp_path / "noisy", *common, "--noise", "0.25")
+    clean, noisy = (cv2.imread(str(tmp_path / name / "cam0" / "000000.png"), cv2.IMREAD_UNCHANGED)
+                    for name in ("clean", "noisy"))
+    assert set(np.unique(noisy)) == {0, 255}
+    assert 0.015 < (clean != noisy).mean() < 0.03  # Phi(-2) = 2.3% of the pixels flip
+    status, _, err = run(capsys, "synth", tmp_path / "noisy", "--frames", "1")
+    assert status == 2 and "already holds a synthetic sequence; use --overwrite" in error_line(err)
+    assert np.array_equal(cv2.imread(str(tmp_path / "noisy" / "cam0" / "000000.png"), cv2.IMREAD_UNCHANGED), noisy)
+    status, _, _ = run(capsys, "synth", tmp_path / "noisy", "--frames", "1", "--cameras", "1", "--size", "40x30",
+                       "--overwrite")
+    assert status == 0 and sorted(os.listdir(tmp_path / "noisy" / "cam0")) == ["000000.png"]
+    (tmp_path / "mine").mkdir()
+    (tmp_path / "mine" / "notes.txt").write_text("keep me")
+    status, _, err = run(capsys, "synth", tmp_path / "mine", "--overwrite")
+    assert status == 2 and "is not empty and holds no synthetic sequence" in error_line(err)
+
+
+def test_fit_then_evaluate_recovers_the_joints(sequence, capsys):
+    data, out = sequence
+    records = read_records(str(out / "poses.jsonl"), POSE_KEYS)[0]
+    assert len(records) == FRAMES and all(list(r) == list(POSE_KEYS) for r in records)
+    status, text, _ = run(capsys, "evaluate", out, "--truth", data / "ground_truth.jsonl")
+    assert status == 0
+    with open(out / "evaluation.json") as f:
+        result = json.load(f)
+    assert result["mean_mm"] < 1.5 and result["max_mm"] < 6.0, (result["mean_mm"], result["max_mm"])
+    assert len(result["frames"]) == FRAMES and "overall" in text and "mean joint error" in text
+    assert cv2.imread(str(out / "evaluation.png")).shape == (360, 640, 3)
+    status, again, _ = run(capsys, "evaluate", out)  # --truth defaults to the fitted data's
+    assert status == 0 and again == text
+
+
+def test_field_images_are_fitted_exactly_with_two_cameras(tmp_path, capsys):
+    """The paper's purely simulated experiment: the model's own field images, 2 cameras."""
+    data, out = tmp_path / "data", tmp_path / "fit"
+    assert run(capsys, "synth", data, "--gesture", "pinch", "--cameras", "2", "--frames", "8", "--size", "120x90")[0] == 0
+    status, _, err = run(capsys, "fit", data, "--out", out)
+    assert status == 0 and "grey levels used as the field" in err and "saturation 1" in err
+    run(capsys, "evaluate", out)
+    with open(out / "evaluation.json") as f:
+        result = json.load(f)
+    assert result["mean_mm"] < 0.1 and result["max_mm"] < 0.5, (result["mean_mm"], result["max_mm"])
+
+
+def test_fit_logs_progress_and_the_silhouette_method(sequence, tmp_path, capsys):
+    status, out, err = run(capsys, "fit", sequence[0], "--out", tmp_path / "fit", "--iterations", "2")
+    assert status == 0
+    assert "torchconic: silhouettes of cam0: binary masks" in err
+    assert f"fit {FRAMES}/{FRAMES} [" in err and "frames/s" in err
+    assert out.startswith(f"tracked {FRAMES}/{FRAMES} frames") and "frames/s" in out and "poses.jsonl" in out
+
+
+def test_interrupted_fit_resumes_to_the_same_poses(sequence, tmp_path, capsys, monkeypatch):
+    data, full = sequence
+    out = tmp_path / "fit"
+    original = ProgressBar.__call__
+
+    def interrupt_after_three(self, done, total):
+        original(self, done, total)
+        if done == 3:
+            raise KeyboardInterrupt  # what Ctrl-C (SIGINT) does between frames
+
+    monkeypatch.setattr(ProgressBar, "__call__", interrupt_after_three)
+    status, _, err = run(capsys, "fit", data, "--out", out)
+    assert status == 130 and "rerun with --resume" in err and "Traceback" not in err
+    assert len(read_records(str(out / "poses.jsonl"), POSE_KEYS)[0]) == 3
+    monkeypatch.setattr(ProgressBar, "__call__", original)
+    status, text, err = run(capsys, "fit", data, "--out", out)
+    assert status == 2 and "already holds this run (3 of 8 frames); use --resume" in error_line(err)
+    status, text, err = run(capsys, "fit", data, "--out", out, "--resume")
+    assert status == 0 and "resuming after 3 frames" in err and "(5 new in" in text
+    assert read_records(str(out / "poses.jsonl"), POSE_KEYS)[0] == read_records(str(full / "poses.jsonl"), POSE_KEYS)[0]
+
+
+def test_fit_refuses_a_different_run_unless_overwrite(sequence, tmp_path, capsys):
+    data, full = sequence
+    out = tmp_path / "fit"
+    shutil.copytree(full, out)
+    before = (out / "poses.jsonl").read_text()
+    for extra in ([], ["--resume"]):
+        status, _, err = run(capsys, "fit", data, "--out", out, "--iterations", "3", *extra)
+        assert status == 2
+        assert f"{out}: holds a different run (iterations 30 vs 3); use --overwrite" in error_line(err)
+    assert (out / "poses.jsonl").read_text() == before  # nothing lost
+    status, _, _ = run(capsys, "fit", data, "--out", out, "--iterations", "0", "--overwrite")
+    assert status == 0 and (out / "poses.jsonl").read_text() != before
+
+
+def _edit(path, change):
+    with open(path) as f:
+        spec = json.load(f)
+    change(spec)
+    with open(path, "w") as f:
+        json.dump(spec, f)
+
+
+BAD_INPUT = {
+    "no cameras.json": (lambda d: os.remove(d / "cameras.json"), "{d}/cameras.json: no such file"),
+    "malformed cameras.json": (lambda d: (d / "cameras.json").write_text('{"cameras": [}'),
+                               "{d}/cameras.json: invalid JSON"),
+    "missing field": (lambda d: _edit(d / "cameras.json", lambda c: c["cameras"][2].pop("t")),
+                      "{d}/cameras.json: cameras[2].t: missing"),
+    "bad field": (lambda d: _edit(d / "cameras.json", lambda c: c["cameras"][0].update(K=[[1, 0], [0, 1]])),
+                  "{d}/cameras.json: cameras[0].K: expected 3x3 numbers"),
+    "camera folder missing": (lambda d: shutil.rmtree(d / "cam1"),
+                              "{d}/cam1: camera folder missing (cameras.json lists camera 'cam1')"),
+    "different frame names": (lambda d: os.rename(d / "cam2" / "000005.png", d / "cam2" / "frame5.png"),
+                              "{d}/cam2: frame files differ from {d}/cam0: missing 000005.png; extra frame5.png"),
+    "corrupt image": (lambda d: (d / "cam1" / "000000.png").write_bytes(b"\x89PNG\r\n\x1a\nbroken"),
+                      "{d}/cam1/000000.png: cannot decode image (corrupt or not an image)"),
+    "empty image file": (lambda d: (d / "cam0" / "000000.png").write_bytes(b""),
+                         "{d}/cam0/000000.png: cannot decode image (corrupt or not an image)"),
+    "wrong image size": (lambda d: cv2.imwrite(str(d / "cam2" / "000000.png"), np.zeros((60, 80), np.uint8)),
+                         "{d}/cam2/000000.png: image is 80x60 but cameras.json gives camera 'cam2' 120x90"),
+}
+
+
+@pytest.mark.parametrize("case", list(BAD_INPUT))
+def test_bad_input_gives_one_line_and_status_2(case, data_copy, tmp_path, capsys):
+    break_it, message = BAD_INPUT[case]
+    break_it(data_copy)
+    status, out, err = run(capsys, "fit", data_copy, "--out", tmp_path / "out")
+    assert status == 2
+    assert error_line(err).startswith("torchconic: error: " + message.format(d=data_copy))
+    assert not (tmp_path / "out" / "poses.jsonl").exists() or not (tmp_path / "out" / "poses.jsonl").read_text()
+
+
+def test_a_bad_image_mid_run_keeps_the_frames_before_it(data_copy, tmp_path, capsys):
+    (data_copy / "cam0" / "000002.png").write_bytes(b"not a png")
+    status, _, err = run(capsys, "fit", data_copy, "--out", tmp_path / "out", "--iterations", "1")
+    line = error_line(err)
+    assert status == 2 and f"{data_copy}/cam0/000002.png: cannot decode image" in line
+    assert "the 2 frames before it are kept in" in line and "--resume" in line
+    assert len(read_records(str(tmp_path / "out" / "poses.jsonl"), POSE_KEYS)[0]) == 2
+
+
+def test_empty_silhouette_is_not_tracked_and_the_run_goes_on(data_copy, tmp_path, capsys):
+    for frame in range(4, FRAMES):
+        for cam in ("cam0", "cam1", "cam2"):
+            os.remove(data_copy / cam / f"{frame:06d}.png")
+    cv2.imwrite(str(data_copy / "cam0" / "000001.png"), np.zeros((90, 120), np.uint8))
+    status, out, err = run(capsys, "fit", data_copy, "--out", tmp_path / "out")
+    assert status == 0
+    assert f"{data_copy}/cam0/000001.png: empty silhouette; frame 000001 not tracked" in err
+    assert "tracked 3/4 frames" in out and "not tracked: 000001" in out
+    records = read_records(str(tmp_path / "out" / "poses.jsonl"), POSE_KEYS)[0]
+    assert [r["tracked"] for r in records] == [True, False, True, True]
+    assert records[1]["state"] == records[0]["state"]
+
+
+def test_other_bad_options(sequence, tmp_path, capsys):
+    data, out = sequence
+    for argv, message in [
+        (["fit", tmp_path / "nowhere", "--out", tmp_path / "o"], f"{tmp_path}/nowhere: no such data folder"),
+        (["fit", data, "--out", tmp_path / "o", "--hand", tmp_path / "hand.json"], "hand.json: no such file"),
+        (["fit", data, "--out", tmp_path / "o", "--resume", "--overwrite"], "--resume and --overwrite exclude"),
+        (["fit", data, "--out", tmp_path / "o", "--saturation", "2"], "saturation must be in (0, 1]"),
+        (["evaluate", out, "--truth", tmp_path / "none.jsonl"], "none.jsonl: no such file"),
+        (["overlay", data, tmp_path / "empty"], "poses.jsonl: no such file"),
+    ] + ([] if torch.cuda.is_available() else [
+        (["fit", data, "--out", tmp_path / "o", "--device", "cuda"], "--device cuda: CUDA is not available")]):
+        status, _, err = run(capsys, *argv)
+        assert status == 2 and message in error_line(err), (argv, err)
+
+
+def test_overlay_writes_pngs_and_mp4s(sequence, capsys):
+    data, out = sequence
+    status, text, _ = run(capsys, "overlay", data, out, "--fps", "12")
+    assert status == 0 and "wrote 24 PNGs and 3 MP4s" in text
+    assert sorted(os.listdir(out / "overlay")) == ["cam0", "cam0.mp4", "cam1", "cam1.mp4", "cam2", "cam2.mp4"]
+    assert cv2.imread(str(out / "overlay" / "cam2" / "000007.png")).shape == (270, 720, 3)
+    video = cv2.VideoCapture(str(out / "overlay" / "cam0.mp4"))
+    assert int(video.get(cv2.CAP_PROP_FRAME_COUNT)) == FRAMES
+    video.release()
+
+
+def test_demo_runs_the_whole_job(tmp_path, capsys):
+    argv = ["demo", tmp_path / "demo", "--frames", "3", "--size", "80x60"]
+    status, text, _ = run(capsys, *argv)
+    assert status == 0 and "demo done: mean 3D joint error" in text
+    for path in ("data/cameras.json", "data/ground_truth.jsonl", "fit/poses.jsonl", "fit/evaluation.png",
+                 "fit/overlay/cam0.mp4", "fit/overlay/cam2/000002.png"):
+        assert (tmp_path / "demo" / path).exists(), path
+    assert run(capsys, *argv)[0] == 0  # a second demo replaces the first
+
+
+def test_render_still_works(tmp_path, capsys):
+    status, text, _ = run(capsys, "render", tmp_path / "r", "--cameras", "2", "--size", "40x30")
+    assert status == 0 and sorted(os.listdir(tmp_path / "r")) == ["cam0.png", "cam1.png", "cameras.json"]
+
+
+def test_module_entry_point_prints_no_traceback(tmp_path):
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    env = {**os.environ, "PYTHONPATH": root + os.pathsep + os.environ.get("PYTHONPATH", "")}
+    proc = subprocess.run([sys.executable, "-m", "torchconic.cli", "fit", str(tmp_path / "missing"), "--out",
+                           str(tmp_path / "out")], capture_output=True, text=True, env=env, timeout=120)
+    assert proc.returncode == 2
+    assert proc.stderr == f"torchconic: error: {tmp_path / 'missing'}: no such data folder\n"
+    assert proc.stdout == ""

@@ -1,0 +1,54 @@
+import numpy as np
+import pytest
+
+from torchconic.evaluation import format_report, joint_errors, plot_errors
+from torchconic.poses import PoseFileError
+
+
+def _records(offsets, tracked=None):
+    """Frames whose 3 joints are displaced by the given (3,) offsets (mm) from zero."""
+    return [{"frame": f"{k:06d}", "joints": (np.zeros((3, 3)) + np.asarray(o)).tolist(), "state": [0.0],
+             "tracked": True if tracked is None else tracked[k]} for k, o in enumerate(offsets)]
+
+
+def test_errors_per_frame_and_overall():
+    truth = _records([[0, 0, 0]] * 3)
+    poses = _records([[3, 4, 0], [0, 0, 1], [0, 0, 0]], tracked=[True, False, True])
+    poses[2]["joints"][1] = [0.0, 6.0, 0.0]  # one joint 6 mm off
+    result = joint_errors(poses, truth)
+    assert [r["mean_mm"] for r in result["frames"]] == pytest.approx([5.0, 1.0, 2.0])
+    assert [r["max_mm"] for r in result["frames"]] == pytest.approx([5.0, 1.0, 6.0])
+    assert result["mean_mm"] == pytest.approx(8 / 3) and result["max_mm"] == pytest.approx(6.0)
+    assert result["tracked"] == 2 and result["frames_evaluated"] == 3
+    report = format_report(result)
+    assert report.splitlines()[0].split() == ["frame", "mean_mm", "max_mm", "tracked"]
+    assert "000001          1.00     1.00  no" in report
+    assert report.splitlines()[-1].split() == ["overall", "2.67", "6.00", "2/3"]
+
+
+def test_frames_are_matched_by_name():
+    truth = _records([[0, 0, 0], [1, 0, 0]])[::-1]
+    assert joint_errors(_records([[0, 0, 0]]), truth)["mean_mm"] == 0.0
+
+
+def test_bad_input():
+    truth = _records([[0, 0, 0]])
+    with pytest.raises(PoseFileError, match="no frames"):
+        joint_errors([], truth)
+    with pytest.raises(PoseFileError, match="truth.jsonl: no ground truth for frame '000001'"):
+        joint_errors(_records([[0, 0, 0]] * 2), truth, "truth.jsonl")
+    short = _records([[0, 0, 0]])
+    short[0]["joints"] = short[0]["joints"][:2]
+    with pytest.raises(PoseFileError, match="3 joints, the fit has 2"):
+        joint_errors(short, truth)
+
+
+@pytest.mark.parametrize("frames", [1, 40])
+def test_plot(frames):
+    rng = np.random.default_rng(0)
+    offsets = rng.uniform(0, 5, (frames, 3))
+    tracked = [k % 7 != 3 for k in range(frames)]
+    image = plot_errors(joint_errors(_records(offsets, tracked), _records(np.zeros((frames, 3)))), size=(300, 500))
+    assert image.shape == (300, 500, 3) and image.dtype == np.uint8
+    red, blue = (image[..., 2] > 150) & (image[..., 0] < 100), (image[..., 0] > 150) & (image[..., 2] < 100)
+    assert red.sum() > 10 and blue.sum() > 10  # both curves are drawn

@@ -1,0 +1,70 @@
+import os
+
+import cv2
+import numpy as np
+import pytest
+import torch
+
+import torchconic as tc
+from torchconic.dataset import Dataset
+from torchconic.overlay import ellipsoid_colours, raycast, scaled_cameras, write_overlays
+from torchconic.poses import read_records
+from torchconic.synth import demo_cameras, synthesize
+
+
+@pytest.fixture(scope="module")
+def hand():
+    return tc.HandModel.default()
+
+
+def test_raycast_covers_exactly_the_rendered_silhouette(hand):
+    cams = demo_cameras(2, (60, 80))
+    x = hand.rest_state(1, dtype=torch.float64)
+    image = raycast(hand.dual_quadrics(x)[0], cams, ellipsoid_colours(hand))
+    assert image.shape == (2, 60, 80, 3) and image.dtype == np.uint8
+    with torch.no_grad():
+        silhouette = (tc.SilhouetteRenderer(hand, cams)(x)[0] > 0).numpy()
+    covered = (image != image[0, 0, 0]).any(-1)
+    assert (covered != silhouette).mean() < 0.002  # ray hits = conic interiors (pixel centres on a contour aside)
+    masked = raycast(hand.dual_quadrics(x)[0], cams, ellipsoid_colours(hand), masks=silhouette)
+    assert np.abs(masked.astype(int) - image).max() <= 1
+
+
+def test_raycast_shades_a_sphere_brightest_facing_the_camera():
+    cams = demo_cameras(1, (41, 41))
+    f64 = dict(dtype=torch.float64)
+    Q = tc.ellipsoid_dual_quadric(torch.zeros(1, 3, **f64), torch.full((1, 3), 150.0, **f64), torch.eye(3, **f64)[None])
+    image = raycast(Q, cams, torch.ones(1, 3, dtype=torch.float64))[0, :, :, 0].astype(int)
+    rows, cols = np.nonzero(image > 40)
+    assert abs(rows.mean() - 20) < 1.5 and abs(cols.mean() - 20) < 1.0
+    assert image[20, 20] > image[20, 20 + 8] > image[20, 20 + 13] > 40 and image[20, 20] >= 200
+
+
+def test_scaled_cameras_keep_pixel_centres(hand):
+    cams = demo_cameras(2, (30, 40))
+    big = scaled_cameras(cams, 3)
+    assert big.image_size == (90, 120)
+    point = torch.tensor([5.0, 30.0, -4.0], dtype=torch.float64)
+    assert torch.allclose(big.project_points(point), 3 * cams.project_points(point) + 1, atol=1e-9)
+
+
+def test_write_overlays_pngs_and_videos(hand, tmp_path):
+    data = str(tmp_path / "data")
+    synthesize(data, hand, "pinch", 2, 3, (60, 80), binary=True)
+    records, _ = read_records(os.path.join(data, "ground_truth.jsonl"))
+    records[1]["tracked"] = False
+    written = write_overlays(Dataset.open(data), records, hand, str(tmp_path / "out"), fps=10)
+    assert len(written["png"]) == 6 and len(written["mp4"]) == 2
+    panel = cv2.imread(str(tmp_path / "out" / "overlay" / "cam1" / "000002.png"))
+    assert panel.shape == (240, 640, 3)  # input | shaded view, drawn 4x larger than 80x60
+    left, right = panel[:, :320], panel[:, 320:]
+    green = (left[..., 1] > 180) & (left[..., 0] < 80) & (left[..., 2] < 80)
+    assert green.sum() > 200  # the model's outline
+    assert (right != right[-1, -1]).any(-1).mean() > 0.05  # the shaded hand
+    untracked = cv2.imread(str(tmp_path / "out" / "overlay" / "cam0" / "000001.png"))[:, :320]
+    assert ((untracked[..., 2] > 180) & (untracked[..., 1] < 80)).sum() > 200  # drawn in red
+    for path in written["mp4"]:
+        video = cv2.VideoCapture(path)
+        assert video.isOpened() and int(video.get(cv2.CAP_PROP_FRAME_COUNT)) == 3
+        assert int(video.get(cv2.CAP_PROP_FRAME_WIDTH)) == 640
+        video.release()

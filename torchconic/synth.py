@@ -1,0 +1,138 @@
+"""Synthetic tracking sequences (the paper's simulated experiments, section 5) written as a data folder.
+
+:func:`synthesize` renders a gesture (:mod:`torchconic.gestures`) of the hand from N cameras
+placed around it (:func:`demo_cameras`, palm view first) and writes the data
+layout of :mod:`torchconic.dataset`, plus ``ground_truth.jsonl`` and ``synth.json``:
+
+* without ``binary``: the model's alpha field, ``round(255 * alpha)`` (the paper's "purely
+  simulated" data, which the model can explain exactly);
+* with ``binary``: masks, 255 where ``alpha > 0`` (the paper's "semi-realistic" data).
+
+``noise = sigma`` adds zero-mean Gaussian noise of standard deviation ``sigma`` (intensity units,
+1 = white) to every pixel, clipped to [0, 1]; binary images are then thresholded at 1/2 again, so
+each pixel flips with probability ``Phi(-1 / (2 sigma))`` (0.6% for sigma = 0.2).
+``seed`` seeds the noise and the hand's placement: the whole sequence is moved by a random offset
+of up to 15 mm per axis and the wrist turned by up to 0.04 (half-angle radians, about 4.6 degrees)
+per axis, so that the tracker's automatic first-frame placement is exercised.
+"""
+from __future__ import annotations
+
+import json
+import os
+import shutil
+from typing import Any, Dict, Optional, Tuple
+
+import numpy as np
+import torch
+
+from .cameras import Cameras
+from .dataset import DataError, write_image
+from .gestures import gesture_states
+from .poses import append_record
+from .renderer import SilhouetteRenderer
+
+__all__ = ["demo_cameras", "synthesize"]
+
+MAX_OFFSET_MM = 15.0
+MAX_TURN = 0.04
+
+
+def demo_cameras(num_cameras: int, image_size: Tuple[int, int], distance: float = 450.0,
+                 target=(0.0, 0.0, 0.0)) -> Cameras:
+    """Cameras evenly around the default hand's long axis (y), slightly raised, palm view first."""
+    return Cameras.around(target=target, distance=distance, num_cameras=num_cameras, image_size=image_size,
+                          up=(0.0, 1.0, 0.0), start_deg=90.0, elevation_deg=10.0)
+
+
+def _prepare_folder(out: str, overwrite: bool) -> None:
+    """Refuse a non-empty ``out`` unless ``overwrite`` and it holds a previous synthetic sequence."""
+    if not os.path.exists(out):
+        return
+    if not os.path.isdir(out):
+        raise DataError(f"{out}: exists and is not a folder")
+    if not os.listdir(out):
+        return
+    info_path = os.path.join(out, "synth.json")
+    if not os.path.exists(info_path):
+        raise DataError(f"{out}: folder is not empty and holds no synthetic sequence (no synth.json); "
+                        "choose another output folder")
+    if not overwrite:
+        raise DataError(f"{out}: already holds a synthetic sequence; use --overwrite to replace it")
+    try:
+        with open(info_path, encoding="utf-8") as f:
+            cameras = json.load(f).get("cameras", [])
+    except (OSError, ValueError, AttributeError):
+        cameras = []
+    for name in cameras:
+        if isinstance(name, str) and name and os.path.isdir(os.path.join(out, name)):
+            shutil.rmtree(os.path.join(out, name))
+    for name in ("cameras.json", "ground_truth.jsonl", "synth.json"):
+        if os.path.exists(os.path.join(out, name)):
+            os.remove(os.path.join(out, name))
+
+
+def _place(states: torch.Tensor, hand, rng: np.random.Generator) -> torch.Tensor:
+    """Move the whole sequence by one random root offset and wrist turn."""
+    root = hand.root_mask().nonzero().flatten()
+    offset = torch.zeros(hand.num_dof, dtype=states.dtype)
+    offset[root[:3]] = torch.as_tensor(rng.uniform(-MAX_OFFSET_MM, MAX_OFFSET_MM, 3), dtype=states.dtype)
+    offset[root[3:]] = torch.as_tensor(rng.uniform(-MAX_TURN, MAX_TURN, len(root) - 3), dtype=states.dtype)
+    return states + offset
+
+
+def synthesize(out: str, hand, gesture: str, num_cameras: int, num_frames: int, image_size: Tuple[int, int],
+               binary: bool = False, noise: float = 0.0, seed: int = 0, hand_file: Optional[str] = None,
+               overwrite: bool = False, batch_size: int = 8) -> Dict[str, Any]:
+    """Render a gesture and write it as a data folder.
+
+    Args:
+        out: the data folder to write (created; an existing one is refused unless ``overwrite``
+            and it was written by this function).
+        hand: the :class:`~torchconic.hand.HandModel`.
+        gesture: a name of :func:`~torchconic.gestures.gesture_names`.
+        num_cameras, num_frames: >= 1.
+        image_size: (H, W).
+        binary, noise, seed: see the module docstring.
+        hand_file: recorded in ``synth.json`` (None: the built-in hand).
+
+    Returns:
+        the ``synth.json`` entries.
+    """
+    if num_cameras < 1 or num_frames < 1:
+        raise ValueError(f"need at least one camera and one frame, got {num_cameras} and {num_frames}")
+    if not noise >= 0:
+        raise ValueError(f"noise must be >= 0, got {noise}")
+    states = gesture_states(hand, gesture, num_frames)
+    _prepare_folder(out, overwrite)
+    rng = np.random.default_rng(seed)
+    states = _place(states, hand, rng)
+    cameras = demo_cameras(num_cameras, image_size)
+    renderer = SilhouetteRenderer(hand, cameras)
+    frames = [f"{k:06d}" for k in range(num_frames)]
+    for name in cameras.names:
+        os.makedirs(os.path.join(out, name), exist_ok=True)
+    cameras.save(os.path.join(out, "cameras.json"))
+    with open(os.path.join(out, "ground_truth.jsonl"), "w", encoding="utf-8") as truth:
+        for start in range(0, num_frames, batch_size):
+            x = states[start:start + batch_size]
+            with torch.no_grad():
+                images = renderer(x).numpy()  # (b, C, H, W)
+            joints = hand.joints(x)
+            for k in range(x.shape[0]):
+                frame = frames[start + k]
+                for c, name in enumerate(cameras.names):
+                    image = (images[k, c] > 0).astype(np.float64) if binary else images[k, c]
+                    if noise > 0:
+                        image = np.clip(image + rng.normal(0.0, noise, image.shape), 0.0, 1.0)
+                        if binary:
+                            image = (image > 0.5).astype(np.float64)
+                    write_image(os.path.join(out, name, f"{frame}.png"), np.rint(image * 255).astype(np.uint8))
+                append_record(truth, {"frame": frame, "state": x[k].tolist(), "joints": joints[k].tolist()})
+    info = {"format": "torchconic-synth", "version": 1, "images": "mask" if binary else "field",
+            "gesture": gesture, "frames": num_frames, "cameras": cameras.names,
+            "width": image_size[1], "height": image_size[0], "noise": noise, "seed": seed,
+            "hand": None if hand_file is None else os.path.abspath(hand_file)}
+    with open(os.path.join(out, "synth.json"), "w", encoding="utf-8") as f:
+        json.dump(info, f, indent=1)
+        f.write("\n")
+    return info
