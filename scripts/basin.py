@@ -33,20 +33,9 @@ import torch
 from kornia.geometry.transform import pyrdown
 
 import torchconic as tc
-from torchconic.cli import demo_cameras
+from torchconic.synth import demo_cameras, recovery_trials
 
 DTYPE = torch.float64
-
-
-def trials(hand, num, seed, rot_deg, pos_mm):
-    gen = torch.Generator().manual_seed(seed)
-    truth = hand.rest_state(num, dtype=DTYPE)
-    truth[:, 3:] = torch.rand(num, 23, generator=gen, dtype=DTYPE) * 0.6 - 0.3
-    truth[:, :3] += torch.rand(num, 3, generator=gen, dtype=DTYPE) * 20 - 10
-    init = truth.clone()
-    init[:, 3:] += (torch.rand(num, 23, generator=gen, dtype=DTYPE) * 2 - 1) * math.radians(rot_deg) / 2
-    init[:, :3] += (torch.rand(num, 3, generator=gen, dtype=DTYPE) * 2 - 1) * pos_mm
-    return truth, init
 
 
 def staged(hand, renderer, target, init, coarse=None, first_iters=10, iters=40):
@@ -74,7 +63,7 @@ def success(hand, state, truth):
 
 def basin(hand, num, rot, pos):
     cams = demo_cameras(2, (120, 160)).to(dtype=DTYPE)
-    truth, init = trials(hand, num, 0, rot, pos)
+    truth, init = recovery_trials(hand, num, 0, rot, pos)
     exact = tc.SilhouetteRenderer(hand, cams)
     with torch.no_grad():
         target = exact(truth)
@@ -99,7 +88,7 @@ def basin(hand, num, rot, pos):
 
 def binary(hand, num):
     cams = demo_cameras(6, (120, 160)).to(dtype=DTYPE)
-    truth, init = trials(hand, num, 1, 4.0, 4.0)
+    truth, init = recovery_trials(hand, num, 1, 4.0, 4.0)
     with torch.no_grad():
         target = (tc.SilhouetteRenderer(hand, cams)(truth) > 0).to(DTYPE)
     for name, sat in (("paper profile", 1.0), ("saturation 0.5", 0.5)):

@@ -103,6 +103,29 @@ def headline(args, dtype, device):
     return rows
 
 
+def tracking_fps(dtype, device, frames: int = 50, num_cameras: int = 3, size=(240, 320)):
+    """Frames/s of the tracker (default options) on a binary fist-closing sequence, in memory."""
+    from torchconic.gestures import gesture_states
+    from torchconic.tracking import TrackOptions, Tracker
+
+    hand = tc.HandModel.default()
+    cams = demo_cameras(num_cameras, size)
+    truth = gesture_states(hand, "fist", frames)
+    with torch.no_grad():
+        targets = (tc.SilhouetteRenderer(hand, cams)(truth) > 0).double()
+    tracker = Tracker(hand, cams, TrackOptions(dtype=str(dtype).split(".")[-1]), binary=True, device=device)
+    x, states = None, []
+    t0 = time.perf_counter()
+    for f in range(frames):
+        target = tracker.target(targets[f].numpy())
+        fit = tracker.fit(target, tracker.place(target) if x is None else x, first=x is None)
+        x = fit.state
+        states.append(x.double().cpu())
+    seconds = time.perf_counter() - t0
+    error = (hand.joints(torch.cat(states)) - hand.joints(truth)).norm(dim=-1).mean().item()
+    return frames / seconds, error
+
+
 def sweep(args, dtype, device):
     results = []
     configs = [(3, (120, 160), 1), (3, (240, 320), 1), (3, (480, 640), 1)]
@@ -153,10 +176,12 @@ def main(argv=None):
     parser.add_argument("--repeats", type=int, default=20)
     parser.add_argument("--dtype", choices=["float32", "float64"], default="float32")
     parser.add_argument("--device", default="cpu")
+    parser.add_argument("--threads", type=int, default=1, help="torch CPU threads (default 1, as torchconic fit)")
     parser.add_argument("--out", default="benchmark_results")
     args = parser.parse_args(argv)
     if args.quick:
         args.repeats = min(args.repeats, 7)
+    torch.set_num_threads(args.threads)
     dtype = getattr(torch, args.dtype)
     device = torch.device(args.device)
     machine = f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, torch {torch.__version__}, " \
@@ -172,6 +197,11 @@ def main(argv=None):
             target = f"   (target >= {TARGETS['speedup_vs_jacfwd']}x)"
         unit = "x" if key.startswith("speedup") else ""
         print(f"  {key:24s} {value:10.2f}{unit}{target}")
+    if not args.quick:
+        fps, error = tracking_fps(dtype, device)
+        rows["tracking_fps"], rows["tracking_mean_joint_error_mm"] = fps, error
+        print(f"  {'tracking_fps':24s} {fps:10.2f}   (target >= {TARGETS['tracking_fps']} frames/s; "
+              f"50-frame binary fist, mean joint error {error:.2f} mm)")
     report = {"machine": machine, "headline": rows}
     if not args.quick:
         print("Sweep (time per render / per solver iteration):")

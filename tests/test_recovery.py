@@ -6,13 +6,12 @@ position; starts perturbed by up to 4 degrees of rotation angle per rotation par
 (|dx| <= 2 degrees, the angle being 2|x|) and 4 mm per position coordinate: about one
 frame of motion at 25 frames/s. Fitting is staged: the 6 root parameters first, then all 26.
 """
-import math
 
 import pytest
 import torch
 
 import torchconic as tc
-from torchconic.cli import demo_cameras
+from torchconic.synth import demo_cameras, recovery_trials
 
 DTYPE = torch.float64
 
@@ -20,17 +19,6 @@ DTYPE = torch.float64
 @pytest.fixture(scope="module")
 def hand():
     return tc.HandModel.default()
-
-
-def _trials(hand, num, seed, rot_deg=4.0, pos_mm=4.0):
-    gen = torch.Generator().manual_seed(seed)
-    truth = hand.rest_state(num, dtype=DTYPE)
-    truth[:, 3:] = torch.rand(num, 23, generator=gen, dtype=DTYPE) * 0.6 - 0.3
-    truth[:, :3] += torch.rand(num, 3, generator=gen, dtype=DTYPE) * 20 - 10
-    init = truth.clone()
-    init[:, 3:] += (torch.rand(num, 23, generator=gen, dtype=DTYPE) * 2 - 1) * math.radians(rot_deg) / 2
-    init[:, :3] += (torch.rand(num, 3, generator=gen, dtype=DTYPE) * 2 - 1) * pos_mm
-    return truth, init
 
 
 def _fit(hand, renderer, target, init):
@@ -44,7 +32,7 @@ def _joint_errors(hand, state, truth):
 def test_recovers_model_renders_with_two_cameras(hand):
     cams = demo_cameras(2, (120, 160)).to(dtype=DTYPE)
     renderer = tc.SilhouetteRenderer(hand, cams)
-    truth, init = _trials(hand, 50, seed=0)
+    truth, init = recovery_trials(hand, 50, seed=0)
     with torch.no_grad():
         target = renderer(truth)
     result = _fit(hand, renderer, target, init)
@@ -63,7 +51,7 @@ def test_binary_targets_with_six_cameras(hand, saturation, mean_mm, max_mm):
     and 2.9 mm. The bounds leave a margin for rounding differences across machines.
     """
     cams = demo_cameras(6, (120, 160)).to(dtype=DTYPE)
-    truth, init = _trials(hand, 20, seed=1)
+    truth, init = recovery_trials(hand, 20, seed=1)
     with torch.no_grad():
         target = (tc.SilhouetteRenderer(hand, cams)(truth) > 0).to(DTYPE)
     renderer = tc.SilhouetteRenderer(hand, cams, saturation=saturation)

@@ -27,7 +27,7 @@ from torch import nn
 from .check import check_shape
 from .ellipsoids import ellipsoid_shape, ellipsoid_to_dual_quadric
 from .rotations import dx_rotvec_to_rotmat, rotvec_to_rotmat
-from .skeleton import BonePoses, bone_levels, forward_kinematics
+from .skeleton import bone_levels, forward_kinematics
 
 __all__ = ["HandFileError", "HandModel"]
 

@@ -17,6 +17,8 @@ per axis, so that the tracker's automatic first-frame placement is exercised.
 """
 from __future__ import annotations
 
+import math
+
 import json
 import os
 import shutil
@@ -31,7 +33,7 @@ from .gestures import gesture_states
 from .poses import append_record
 from .renderer import SilhouetteRenderer
 
-__all__ = ["demo_cameras", "synthesize"]
+__all__ = ["demo_cameras", "recovery_trials", "synthesize"]
 
 MAX_OFFSET_MM = 15.0
 MAX_TURN = 0.04
@@ -136,3 +138,26 @@ def synthesize(out: str, hand, gesture: str, num_cameras: int, num_frames: int, 
         json.dump(info, f, indent=1)
         f.write("\n")
     return info
+
+
+def recovery_trials(hand, num: int, seed: int, rot_deg: float = 4.0, pos_mm: float = 4.0,
+                    dtype: torch.dtype = torch.float64) -> Tuple[torch.Tensor, torch.Tensor]:
+    """Random true poses and perturbed starts, for recovery tests and basin studies.
+
+    True poses: every rotation parameter uniform in [-0.3, 0.3] (half-angle units, up to
+    +-34 degrees per axis), the root within +-10 mm of the rest position. Starts: up to
+    ``rot_deg`` degrees of rotation angle per rotation parameter (``|dx| <= rot_deg / 2``,
+    the angle being ``2|x|``) and ``pos_mm`` mm per position coordinate.
+
+    Returns:
+        truth (num, D) and init (num, D).
+    """
+    gen = torch.Generator().manual_seed(seed)
+    D = hand.num_dof
+    truth = hand.rest_state(num, dtype=dtype)
+    truth[:, 3:] = torch.rand(num, D - 3, generator=gen, dtype=dtype) * 0.6 - 0.3
+    truth[:, :3] += torch.rand(num, 3, generator=gen, dtype=dtype) * 20 - 10
+    init = truth.clone()
+    init[:, 3:] += (torch.rand(num, D - 3, generator=gen, dtype=dtype) * 2 - 1) * math.radians(rot_deg) / 2
+    init[:, :3] += (torch.rand(num, 3, generator=gen, dtype=dtype) * 2 - 1) * pos_mm
+    return truth, init

@@ -69,6 +69,9 @@ class TrackOptions:
             there than the paper's 1.0, see tests/test_recovery.py), 1.0 for field images.
         dtype: ``"float32"`` or ``"float64"`` for the fit.
         silhouette, threshold: how images become silhouettes (:meth:`Dataset.choose_methods`).
+        ftol: stop a frame's stage when an accepted step lowers the cost by less than this
+            fraction (measured on a 15-frame 3-camera fist at 320x240: 1e-3 gives the same
+            errors as 1e-6, 1.93 mm mean, at 2.8 instead of 2.0 frames/s).
         limits: keep the fit within the hand's joint limits (measured on a 40-frame 3-camera fist:
             mean joint error 2.1 mm instead of 2.6, max 26 mm instead of 39, same speed).
     """
@@ -81,6 +84,7 @@ class TrackOptions:
     silhouette: str = "auto"
     threshold: Optional[float] = None
     limits: bool = True
+    ftol: float = 1e-3
 
     def __post_init__(self) -> None:
         for name in ("iterations", "root_iterations", "first_root_iterations"):
@@ -197,8 +201,9 @@ class Tracker:
         """Fit one frame from ``init`` (1, D)."""
         o = self.options
         stages = [(self.root_mask, o.first_root_iterations if first else o.root_iterations), (None, o.iterations)]
+        # linearize_trials: one render + normal equations per LM iteration (most steps are accepted).
         result = fit_staged(self.renderer, target, init.to(self.device, self.dtype), stages, method="lm",
-                            lower=self.lower, upper=self.upper)
+                            lower=self.lower, upper=self.upper, linearize_trials=True, ftol=o.ftol)
         return FrameFit(result.state, float(result.cost[0]), int(result.iterations[0]), bool(result.converged[0]),
                         True)
 
