@@ -26,7 +26,7 @@ from torch import nn
 
 from .check import check_shape
 from .ellipsoids import ellipsoid_shape, ellipsoid_to_dual_quadric
-from .rotations import dx_rotvec_to_rotmat, rotvec_to_rotmat
+from .rotations import dx_rotvec_to_quat, dx_rotvec_to_rotmat, quat_to_rotmat, rotvec_to_quat, rotvec_to_rotmat
 from .skeleton import bone_levels, forward_kinematics
 
 __all__ = ["HandFileError", "HandModel"]
@@ -390,19 +390,21 @@ class HandModel(nn.Module):
             ``(omega, v)`` of parameter s if it moves the ellipsoid's bone, else zeros.
         """
         rotvecs = self.full_rotations(x)
-        poses = forward_kinematics(x[:, :3], rotvec_to_rotmat(rotvecs), self.parents, self.lengths.to(x.dtype),
+        quats = rotvec_to_quat(rotvecs)
+        poses = forward_kinematics(x[:, :3], quat_to_rotmat(quats), self.parents, self.lengths.to(x.dtype),
                                    self._levels())
         bone, axis = self._dof_bone, self._dof_axis
-        d_local = dx_rotvec_to_rotmat(rotvecs[:, bone])  # (B, Dr, 3, 3, 3)
-        d_local = torch.gather(d_local, -1, axis.view(1, -1, 1, 1, 1).expand(*d_local.shape[:-1], 1))[..., 0]
+        q = quats[:, bone]  # (B, Dr, 4)
+        dq = dx_rotvec_to_quat(rotvecs[:, bone])  # (B, Dr, 4, 3), eqs (37)-(39)
+        dq = torch.gather(dq, -1, axis.view(1, -1, 1, 1).expand(*dq.shape[:-1], 1))[..., 0]  # (B, Dr, 4)
+        # dR^B R^B^T = [w]_x with w = 2 vec(dq q*) (unit quaternions): the angular velocity of
+        # eq. (36) without forming dR^B; in the world, omega = R^S_{j_p} w (eq. 34).
+        w = 2 * (q[..., :1] * dq[..., 1:] - dq[..., :1] * q[..., 1:] + torch.linalg.cross(q[..., 1:], dq[..., 1:]))
         parent = self.parents[bone]
-        is_root = (parent < 0)[None, :, None, None]
+        is_root = (parent < 0)[None, :, None]
+        omega = torch.where(is_root, w, (poses.rotations[:, parent.clamp(min=0)] @ w[..., None])[..., 0])
         eye = torch.eye(3, dtype=x.dtype, device=x.device)
-        parent_rot = torch.where(is_root, eye, poses.rotations[:, parent.clamp(min=0)])
-        omega_m = parent_rot @ d_local @ poses.rotations[:, bone].transpose(-1, -2)  # skew-symmetric
-        omega = 0.5 * torch.stack([omega_m[..., 2, 1] - omega_m[..., 1, 2], omega_m[..., 0, 2] - omega_m[..., 2, 0],
-                                   omega_m[..., 1, 0] - omega_m[..., 0, 1]], -1)  # (B, Dr, 3)
-        pivot = torch.where(is_root[..., 0], x[:, None, :3], poses.tips[:, parent.clamp(min=0)])
+        pivot = torch.where(is_root, x[:, None, :3], poses.tips[:, parent.clamp(min=0)])
         rot_twists = torch.cat([omega, torch.linalg.cross(pivot, omega)], -1)  # (B, Dr, 6)
         pos_twists = torch.cat([torch.zeros(3, 3, dtype=x.dtype, device=x.device), eye], -1).expand(x.shape[0], 3, 6)
         twists = torch.cat([pos_twists, rot_twists], 1).transpose(1, 2)  # (B, 6, D)
