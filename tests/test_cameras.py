@@ -356,3 +356,12 @@ def test_downsampled_cameras_project_to_coarse_pixels():
     assert torch.allclose(coarse_uv, (fine_uv + 0.5) / 2 - 0.5, atol=1e-9)
     with pytest.raises(ValueError, match="divisible"):
         cams.downsampled(7)
+
+
+def test_upsampled_cameras_keep_pixel_centres():
+    cams = Cameras.around(num_cameras=2, image_size=(30, 40)).to(dtype=torch.float64)
+    big = cams.upsampled(3)
+    assert big.image_size == (90, 120)
+    point = torch.tensor([5.0, 30.0, -4.0], dtype=torch.float64)
+    assert torch.allclose(big.project_points(point), 3 * cams.project_points(point) + 1, atol=1e-9)
+    assert torch.allclose(big.downsampled(3).K, cams.K, atol=1e-12)

@@ -7,7 +7,7 @@ import torch
 
 import torchconic as tc
 from torchconic.dataset import Dataset
-from torchconic.overlay import ellipsoid_colours, raycast, scaled_cameras, write_overlays
+from torchconic.overlay import ellipsoid_colours, raycast, write_overlays
 from torchconic.poses import read_records
 from torchconic.synth import demo_cameras, synthesize
 
@@ -38,14 +38,6 @@ def test_raycast_shades_a_sphere_brightest_facing_the_camera():
     rows, cols = np.nonzero(image > 40)
     assert abs(rows.mean() - 20) < 1.5 and abs(cols.mean() - 20) < 1.0
     assert image[20, 20] > image[20, 20 + 8] > image[20, 20 + 13] > 40 and image[20, 20] >= 200
-
-
-def test_scaled_cameras_keep_pixel_centres(hand):
-    cams = demo_cameras(2, (30, 40))
-    big = scaled_cameras(cams, 3)
-    assert big.image_size == (90, 120)
-    point = torch.tensor([5.0, 30.0, -4.0], dtype=torch.float64)
-    assert torch.allclose(big.project_points(point), 3 * cams.project_points(point) + 1, atol=1e-9)
 
 
 def test_write_overlays_pngs_and_videos(hand, tmp_path):

@@ -212,9 +212,20 @@ class Cameras:
         H, W = self._image_size
         if factor < 1 or H % factor or W % factor:
             raise ValueError(f"downsampled: image size {W}x{H} is not divisible by {factor}")
-        S = torch.tensor([[1.0 / factor, 0, 0.5 / factor - 0.5], [0, 1.0 / factor, 0.5 / factor - 0.5], [0, 0, 1]],
-                         dtype=self.K.dtype, device=self.K.device)
-        return Cameras(S @ self.K, self.R, self.t, (H // factor, W // factor), self.names, self.dist)
+        return self._rescaled(1.0 / factor, (H // factor, W // factor))
+
+    def upsampled(self, factor: int) -> Cameras:
+        """The same cameras with images ``factor`` times larger: ``u' = (u + 0.5) * factor - 0.5``."""
+        if factor < 1:
+            raise ValueError(f"upsampled: factor must be >= 1, got {factor}")
+        H, W = self._image_size
+        return self._rescaled(float(factor), (H * factor, W * factor))
+
+    def _rescaled(self, scale: float, image_size: tuple[int, int]) -> Cameras:
+        """Pixel grid scaled by ``scale`` about the image corner, pixel centres kept consistent."""
+        shift = 0.5 * scale - 0.5
+        S = torch.tensor([[scale, 0, shift], [0, scale, shift], [0, 0, 1]], dtype=self.K.dtype, device=self.K.device)
+        return Cameras(S @ self.K, self.R, self.t, image_size, self.names, self.dist)
 
     def __repr__(self) -> str:
         return (f"Cameras(num_cameras={self.num_cameras}, image_size={self._image_size}, names={self.names}, "

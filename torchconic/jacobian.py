@@ -226,12 +226,13 @@ def normal_equations(lin: Linearization, target: torch.Tensor, tau: float):
         JtJ = torch.zeros(B, D, D, dtype=cw.dtype, device=cw.device).index_add(0, batch_of_conic, jtj_k)
         Jtr = torch.zeros(B, D, dtype=cw.dtype, device=cw.device).index_add(0, batch_of_conic, jtr_k)
         return JtJ, Jtr, cost
-    cw = lin.coeff[:, None] * lin.features  # (N, 5)
     # Soft-min: rows of the covered pixels only (conics overlapping at a pixel are coupled).
     covered, where = torch.unique(pixel, return_inverse=True)
-    rows = torch.zeros(covered.numel(), D, dtype=cw.dtype, device=cw.device).index_add(0, where, _pixel_rows(lin))
+    pair_rows = _pixel_rows(lin)
+    rows = torch.zeros(covered.numel(), D, dtype=pair_rows.dtype, device=pair_rows.device).index_add(
+        0, where, pair_rows)
     batch = covered // (lin.image.numel() // B)
-    Jtr = torch.zeros(B, D, dtype=cw.dtype, device=cw.device).index_add(0, batch, rows * r[covered, None])
+    Jtr = torch.zeros(B, D, dtype=rows.dtype, device=rows.device).index_add(0, batch, rows * r[covered, None])
     counts = torch.bincount(batch, minlength=B).tolist()
     JtJ = torch.stack([Jb.T @ Jb for Jb in rows.split(counts)])
     return JtJ, Jtr, cost

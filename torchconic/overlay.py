@@ -23,7 +23,7 @@ from .dataset import DataError, Dataset, write_image
 from .ellipsoids import dual_quadric_to_ellipsoid
 from .renderer import SilhouetteRenderer
 
-__all__ = ["ellipsoid_colours", "raycast", "scaled_cameras", "write_overlays"]
+__all__ = ["ellipsoid_colours", "raycast", "write_overlays"]
 
 # BGR colours per finger, the palm and wrist grey.
 _PALETTE = {"thumb": (80, 80, 230), "index": (60, 170, 240), "middle": (60, 220, 220), "ring": (90, 200, 90),
@@ -39,14 +39,6 @@ def ellipsoid_colours(hand) -> torch.Tensor:
         name = hand.bone_names[b]
         colours.append(next((c for finger, c in _PALETTE.items() if finger in name), _PALM))
     return torch.tensor(colours, dtype=torch.float64) / 255.0
-
-
-def scaled_cameras(cameras: Cameras, scale: int) -> Cameras:
-    """The same cameras with images ``scale`` times larger (pixel centres kept consistent)."""
-    S = torch.tensor([[scale, 0.0, (scale - 1) / 2], [0.0, scale, (scale - 1) / 2], [0.0, 0.0, 1.0]],
-                     dtype=cameras.dtype, device=cameras.device)
-    return Cameras(S @ cameras.K, cameras.R, cameras.t, (cameras.height * scale, cameras.width * scale),
-                   cameras.names)
 
 
 @torch.no_grad()
@@ -157,7 +149,7 @@ def write_overlays(dataset: Dataset, records: Sequence[Dict], hand, out: str, fp
                             f"the hand has {hand.num_dof}")
     cameras = dataset.cameras
     scale = max(1, math.ceil(240 / cameras.height))
-    big = scaled_cameras(cameras, scale)
+    big = cameras.upsampled(scale)
     renderer = SilhouetteRenderer(hand, big)
     colours = ellipsoid_colours(hand)
     folder = os.path.join(out, "overlay")
