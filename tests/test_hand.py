@@ -240,8 +240,8 @@ def test_bone_poses_tangents_equal_jacfwd(hand, pose):
     x = hand.rest_state(2, dtype=F64) if pose == "rest" else random_state(hand, batch=2, seed=6)
     poses, d = hand.bone_poses(x, tangents=True)
     plain = hand.bone_poses(x)
-    for a, b in zip(poses, plain):
-        torch.testing.assert_close(a, b, atol=0, rtol=0)
+    for a, b in zip(poses, plain):  # level-wise (with tangents) and whole-chain kinematics
+        torch.testing.assert_close(a, b, atol=1e-12, rtol=0)
     assert d.rotations.shape == (2, 25, 26, 3, 3)
     assert d.centers.shape == (2, 25, 26, 3) and d.tips.shape == (2, 25, 26, 3)
     J_rot, J_cen, J_tip = vmap(jacfwd(_single(hand.bone_poses)))(x)  # (B, 1, NB, ..., D)
@@ -255,8 +255,8 @@ def test_ellipsoids_tangents_equal_jacfwd(hand, pose):
     x = hand.rest_state(2, dtype=F64) if pose == "rest" else random_state(hand, batch=2, seed=7)
     c, S, dc, dS = hand.ellipsoids(x, tangents=True)
     c0, S0 = hand.ellipsoids(x)
-    torch.testing.assert_close(c, c0, atol=0, rtol=0)
-    torch.testing.assert_close(S, S0, atol=0, rtol=0)
+    torch.testing.assert_close(c, c0, atol=1e-12, rtol=0)  # whole-chain vs level-wise kinematics
+    torch.testing.assert_close(S, S0, atol=1e-10, rtol=0)
     E = hand.num_ellipsoids
     assert dc.shape == (2, E, 26, 3) and dS.shape == (2, E, 26, 3, 3)
     Jc, JS = vmap(jacfwd(_single(hand.ellipsoids)))(x)
@@ -569,10 +569,23 @@ def test_ellipsoid_twists_reproduce_the_paper_tangents():
     centers, shapes, d_centers, d_shapes = hand.ellipsoids(x, tangents=True)
     c2, s2, twists = hand.ellipsoid_twists(x)
     g_c, g_s = rigid_motion_tangents(c2, s2)
-    assert torch.equal(centers, c2) and torch.equal(shapes, s2)
+    assert torch.allclose(centers, c2, atol=1e-12) and torch.allclose(shapes, s2, atol=1e-10)
     assert torch.allclose(torch.einsum("betd,betk->bedk", twists, g_c), d_centers, atol=1e-10)
     assert torch.allclose(torch.einsum("betd,betij->bedij", twists, g_s), d_shapes, atol=1e-9)
     assert hand.root_mask().sum() == 6 and hand.root_mask()[:6].all()
+
+
+def test_ellipsoid_twists_float32_and_cached_constants_follow_the_buffers():
+    hand = HandModel.default()
+    x = hand.rest_state(3, dtype=torch.float64)
+    x[:, 3:] += 0.4 * torch.randn(3, 23, generator=torch.Generator().manual_seed(2), dtype=torch.float64)
+    c64, s64, t64 = hand.ellipsoid_twists(x)
+    c32, s32, t32 = hand.ellipsoid_twists(x.float())
+    assert c32.dtype == s32.dtype == t32.dtype == torch.float32
+    assert torch.allclose(c32.double(), c64, atol=1e-3) and torch.allclose(t32.double(), t64, atol=1e-3)
+    with torch.no_grad():
+        hand.lengths.mul_(2)  # an in-place change of a buffer is seen by the next call
+    assert torch.allclose(hand.ellipsoid_twists(x.float())[0].double(), hand.ellipsoids(x)[0], atol=1e-3)
 
 
 def test_joint_limits_from_the_file():

@@ -106,6 +106,21 @@ def test_normal_equations_equal_dense_products(hand, cams, tau, edge, sat):
     assert torch.allclose(renderer.cost(x, target), cost)
 
 
+@pytest.mark.parametrize("tau", [0.0, 0.05])
+def test_twist_reduced_normal_equations_equal_per_conic_ones(hand, cams, tau):
+    from torchconic import jacobian as _jac
+
+    renderer = tc.SilhouetteRenderer(hand, cams, tau=tau)
+    x = _poses(hand, "random")
+    target = (renderer(_poses(hand, "overlapping")) > 0.1).to(DTYPE)
+    twist = renderer.linearize(x)
+    assert twist.directions is not None and twist.direction_tangents.shape[1:] == (6, 5)
+    paper = renderer.linearize(x, chain="paper")
+    assert paper.directions is None
+    for fast, ref in zip(_jac.normal_equations(twist, target, tau), _jac.normal_equations(paper, target, tau)):
+        assert torch.allclose(fast, ref, rtol=1e-10, atol=1e-10 * ref.abs().max().item())
+
+
 def test_autograd_and_jacfwd_use_the_analytic_derivative(hand, cams):
     x = _poses(hand, "random")
     renderer = tc.SilhouetteRenderer(hand, cams)
@@ -165,7 +180,7 @@ def test_twist_chain_equals_paper_chain(hand, cams, kind):
     renderer = tc.SilhouetteRenderer(hand, cams)
     x = _poses(hand, kind)
     fast, paper = renderer.linearize(x), renderer.linearize(x, chain="paper")
-    assert torch.equal(fast.image, paper.image)
+    assert (fast.image - paper.image).abs().max() < 1e-10
     assert (fast.tangents - paper.tangents).abs().max() < 1e-11 * paper.tangents.abs().max()
     with pytest.raises(ValueError, match="chain"):
         renderer.linearize(x, chain="euler")

@@ -147,3 +147,41 @@ def test_shape_errors():
         project_ellipsoids(centers[..., :2], shapes, cams.K, cams.R, cams.t)
     with pytest.raises(ValueError):
         project_ellipsoids(centers, shapes, cams.K[:, :2], cams.R, cams.t)
+
+
+def _twist_scene(seed=3):
+    centers, shapes, cams = _scene(B=2, E=6, seed=seed)
+    centers = centers.clone()
+    centers[0, 0] = cams.R[0].T @ (torch.tensor([0.0, 0.0, -50.0], dtype=torch.float64) - cams.t[0])  # behind cam 0
+    centers[1, 1] = -(cams.R[1].T @ cams.t[1])  # contains camera 1's centre
+    return centers, shapes, cams
+
+
+def test_twist_projection_equals_projection_with_rigid_motion_tangents():
+    from torchconic.ellipsoids import rigid_motion_tangents
+    from torchconic.projection import project_ellipsoid_twists
+
+    centers, shapes, cams = _twist_scene()
+    ref, (ref_m, ref_a) = _project(centers, shapes, cams, rigid_motion_tangents(centers, shapes))
+    fast, (d_m, d_a) = project_ellipsoid_twists(centers, shapes, cams.K, cams.R, cams.t)
+    assert not ref.valid.all() and torch.equal(fast.valid, ref.valid)
+    for got, want in zip(fast, ref):
+        if got.dtype != torch.bool:
+            assert torch.allclose(got, want, atol=1e-10 * want.abs().max().item(), rtol=1e-10)
+    assert d_m.shape == (2, 3, 6, 6, 2) and d_a.shape == (2, 3, 6, 6, 2, 2)
+    assert torch.allclose(d_m, ref_m, atol=1e-10 * ref_m.abs().max().item())
+    assert torch.allclose(d_a, ref_a, atol=1e-10 * ref_a.abs().max().item())
+    assert (d_m[~fast.valid] == 0).all() and (d_a[~fast.valid] == 0).all()
+
+
+def test_twist_projection_float32_matches_float64():
+    from torchconic.projection import project_ellipsoid_twists
+
+    centers, shapes, cams = _twist_scene()
+    c32 = cams.to(dtype=torch.float32)
+    f64, (m64, a64) = project_ellipsoid_twists(centers, shapes, cams.K, cams.R, cams.t)
+    f32, (m32, a32) = project_ellipsoid_twists(centers.float(), shapes.float(), c32.K, c32.R, c32.t)
+    ok = f64.valid
+    assert (f32.center.double() - f64.center)[ok].abs().max() < 1e-3
+    assert ((m32.double() - m64)[ok].abs().max() / m64.abs().max()) < 1e-5
+    assert ((a32.double() - a64)[ok].abs().max() / a64.abs().max()) < 1e-4

@@ -249,3 +249,28 @@ def test_series_matches_closed_form_near_threshold():
 def test_shape_errors(fn, shape, name):
     with pytest.raises(ShapeError, match=name):
         fn(torch.zeros(shape))
+
+
+@pytest.mark.parametrize("norm", [0.0, 1e-4, THRESHOLD_NORM * 0.999, THRESHOLD_NORM * 1.001, 0.7, 2.5])
+def test_rotmat_with_rates_equals_rotmat_and_its_derivative(norm):
+    from torchconic.rotations import rotvec_to_rotmat_with_rates
+
+    x = with_norm(norm, seed=3)
+    R, rates = rotvec_to_rotmat_with_rates(x)
+    torch.testing.assert_close(R, rotvec_to_rotmat(x), atol=1e-14, rtol=0)
+    dR = dx_rotvec_to_rotmat(x)  # (3, 3, 3): d R / d x_a in the last index
+    for a in range(3):
+        w = rates[:, a]
+        skew = torch.tensor([[0, -w[2], w[1]], [w[2], 0, -w[0]], [-w[1], w[0], 0]], dtype=F64)
+        torch.testing.assert_close(dR[..., a], skew @ R, atol=1e-13, rtol=0)  # dR/dx_a = [w_a]_x R
+
+
+def test_rotmat_with_rates_batched_and_float32():
+    from torchconic.rotations import rotvec_to_rotmat_with_rates
+
+    x = random_rotvecs(4, 5, seed=7)
+    R64, w64 = rotvec_to_rotmat_with_rates(x)
+    R32, w32 = rotvec_to_rotmat_with_rates(x.float())
+    assert R64.shape == w64.shape == (4, 5, 3, 3) and R32.dtype == torch.float32
+    torch.testing.assert_close(R32.double(), R64, atol=1e-6, rtol=0)
+    torch.testing.assert_close(w32.double(), w64, atol=1e-5, rtol=0)

@@ -4,7 +4,7 @@ from torch.func import jacfwd, vmap
 
 from torchconic.check import ShapeError
 from torchconic.rotations import rotvec_to_rotmat
-from torchconic.skeleton import BonePoses, bone_levels, forward_kinematics
+from torchconic.skeleton import BonePoses, bone_chains, bone_levels, chain_kinematics, forward_kinematics
 
 F64 = torch.float64
 
@@ -111,6 +111,22 @@ def test_forward_kinematics_equals_per_bone_loop(seed, device, dtype):
     torch.testing.assert_close(poses.rotations, R, **tol(dtype))
     torch.testing.assert_close(poses.centers, c, **tol(dtype))
     torch.testing.assert_close(poses.tips, t, **tol(dtype))
+
+
+def test_bone_chains_root_first_padded_to_depth():
+    assert bone_chains([-1, 0, 0, 1, 1, 3]) == [[0, 6, 6, 6], [0, 1, 6, 6], [0, 2, 6, 6], [0, 1, 3, 6],
+                                                [0, 1, 4, 6], [0, 1, 3, 5]]
+    assert bone_chains([-1]) == [[0]]
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_chain_kinematics_equals_per_bone_loop(seed, device, dtype):
+    parents = random_tree(15, seed=seed)
+    root, local, lengths = random_inputs(parents, batch=3, seed=seed, dtype=dtype, device=device)
+    poses = chain_kinematics(root, local, torch.tensor(bone_chains(parents), device=device), lengths)
+    assert isinstance(poses, BonePoses) and poses.rotations.dtype == dtype
+    for got, want in zip(poses, reference_fk(root, local, parents, lengths)):
+        torch.testing.assert_close(got, want, **tol(dtype))
 
 
 def test_forward_kinematics_chain_in_a_line():

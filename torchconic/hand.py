@@ -26,8 +26,8 @@ from torch import nn
 
 from .check import check_shape
 from .ellipsoids import ellipsoid_shape, ellipsoid_to_dual_quadric
-from .rotations import dx_rotvec_to_quat, dx_rotvec_to_rotmat, quat_to_rotmat, rotvec_to_quat, rotvec_to_rotmat
-from .skeleton import bone_levels, forward_kinematics
+from .rotations import dx_rotvec_to_rotmat, rotvec_to_rotmat, rotvec_to_rotmat_with_rates
+from .skeleton import bone_chains, bone_levels, chain_kinematics, forward_kinematics
 
 __all__ = ["HandFileError", "HandModel"]
 
@@ -218,12 +218,36 @@ class HandModel(nn.Module):
                     a = p["parents"][a]
                 moves[b, 3 + s] = a == j
         self.register_buffer("_moves", moves, persistent=False)
+        self.register_buffer("_ellipsoid_moves", moves[self.ellipsoid_bone], persistent=False)  # (E, D)
+        # Rest values of the fixed rotation entries (the mobile ones come from the state).
+        self.register_buffer("_fixed_rotations", self.rest_rotations.reshape(-1) * (1 - select.sum(0)),
+                             persistent=False)
         # Tree levels as buffers so that .to(device) moves them with the rest.
         self._num_levels = 0
         for level in bone_levels(p["parents"]):
             self.register_buffer(f"_level{self._num_levels}", torch.tensor(level), persistent=False)
             self._num_levels += 1
+        self.register_buffer("_chains", torch.tensor(bone_chains(p["parents"])), persistent=False)
+        self.register_buffer("_mobile", mobile, persistent=False)  # flat (bone, axis) index of each rotation DOF
+        self.register_buffer("_dof_parent", self.parents[mobile // 3], persistent=False)
+        self._casts: Dict[Any, torch.Tensor] = {}
         self.dof_names: List[str] = _dof_names(p["names"], p["mobility"])
+
+    def _cast(self, name: str, like: torch.Tensor) -> torch.Tensor:
+        """Buffer ``name`` in ``like``'s dtype and device, converted once (the fast paths' constants).
+
+        The copy is keyed by the buffer's storage and version, so moving the module or
+        writing into the buffer gives a fresh one; a buffer that requires grad is not cached.
+        """
+        buf = getattr(self, name)
+        if buf.requires_grad:
+            return buf.to(dtype=like.dtype, device=like.device)
+        key = (name, like.dtype, like.device, buf.data_ptr(), buf._version)
+        cached = self._casts.get(key)
+        if cached is None:
+            self._casts = {k: v for k, v in self._casts.items() if k[0] != name or k[1:3] != key[1:3]}
+            cached = self._casts[key] = buf.to(dtype=like.dtype, device=like.device)
+        return cached
 
     def _levels(self) -> List[torch.Tensor]:
         return [getattr(self, f"_level{i}") for i in range(self._num_levels)]
@@ -364,7 +388,7 @@ class HandModel(nn.Module):
         local = rotvec_to_rotmat(rotvecs)
         lengths = self.lengths.to(x.dtype)
         if not tangents:
-            return forward_kinematics(x[:, :3], local, self.parents, lengths, self._levels())
+            return chain_kinematics(x[:, :3], local, self._chains, lengths)
         B, D = x.shape[0], self.num_dof
         d_root = torch.eye(3, D, dtype=x.dtype, device=x.device).T.expand(B, -1, -1)  # eq. (32)
         # d R^B_b / d x_s is non-zero only for the parameters of bone b (eqs 36-39).
@@ -389,31 +413,28 @@ class HandModel(nn.Module):
             centers (B, E, 3), shapes (B, E, 3, 3), and twists (B, E, 6, D): column s holds
             ``(omega, v)`` of parameter s if it moves the ellipsoid's bone, else zeros.
         """
-        rotvecs = self.full_rotations(x)
-        quats = rotvec_to_quat(rotvecs)
-        poses = forward_kinematics(x[:, :3], quat_to_rotmat(quats), self.parents, self.lengths.to(x.dtype),
-                                   self._levels())
-        bone, axis = self._dof_bone, self._dof_axis
-        q = quats[:, bone]  # (B, Dr, 4)
-        dq = dx_rotvec_to_quat(rotvecs[:, bone])  # (B, Dr, 4, 3), eqs (37)-(39)
-        dq = torch.gather(dq, -1, axis.view(1, -1, 1, 1).expand(*dq.shape[:-1], 1))[..., 0]  # (B, Dr, 4)
-        # dR^B R^B^T = [w]_x with w = 2 vec(dq q*) (unit quaternions): the angular velocity of
-        # eq. (36) without forming dR^B; in the world, omega = R^S_{j_p} w (eq. 34).
-        w = 2 * (q[..., :1] * dq[..., 1:] - dq[..., :1] * q[..., 1:] + torch.linalg.cross(q[..., 1:], dq[..., 1:]))
-        parent = self.parents[bone]
-        is_root = (parent < 0)[None, :, None]
-        omega = torch.where(is_root, w, (poses.rotations[:, parent.clamp(min=0)] @ w[..., None])[..., 0])
+        self._check_state(x)
+        B = x.shape[0]
+        select = self._cast("_select", x)
+        rotvecs = (self._cast("_fixed_rotations", x) + x[:, 3:] @ select).unflatten(-1, (self.num_bones, 3))
+        local, rates = rotvec_to_rotmat_with_rates(rotvecs)  # eqs (5)-(6), (36)-(39)
+        lengths = self._cast("lengths", x)
+        poses = chain_kinematics(x[:, :3], local, self._chains, lengths)
+        # dR^B R^B^T = [w]_x for each rotation parameter (w: column `axis` of its bone's rates);
+        # in the world, omega = R^S_{j_p} w (eq. 34), spinning about the bone's base point.
+        w = rates.transpose(-1, -2).reshape(B, -1, 3)[:, self._mobile]  # (B, Dr, 3)
         eye = torch.eye(3, dtype=x.dtype, device=x.device)
-        pivot = torch.where(is_root, x[:, None, :3], poses.tips[:, parent.clamp(min=0)])
+        parent_rot = torch.cat([poses.rotations, eye.expand(B, 1, 3, 3)], 1)[:, self._dof_parent]
+        omega = (parent_rot @ w[..., None])[..., 0]
+        pivot = torch.cat([poses.tips, x[:, None, :3]], 1)[:, self._dof_parent]  # parent -1: the root position
         rot_twists = torch.cat([omega, torch.linalg.cross(pivot, omega)], -1)  # (B, Dr, 6)
-        pos_twists = torch.cat([torch.zeros(3, 3, dtype=x.dtype, device=x.device), eye], -1).expand(x.shape[0], 3, 6)
+        pos_twists = torch.cat([torch.zeros(3, 3, dtype=x.dtype, device=x.device), eye], -1).expand(B, 3, 6)
         twists = torch.cat([pos_twists, rot_twists], 1).transpose(1, 2)  # (B, 6, D)
-        moves = self._moves[self.ellipsoid_bone].to(x.dtype)  # (E, D)
         b = self.ellipsoid_bone
         rot = poses.rotations[:, b]
-        centers = poses.centers[:, b] + (rot @ self.ellipsoid_translation.to(x.dtype)[..., None])[..., 0]
-        shapes = rot @ self.ellipsoid_local_shape.to(x.dtype) @ rot.transpose(-1, -2)
-        return centers, shapes, twists[:, None] * moves[None, :, None, :]
+        centers = poses.centers[:, b] + (rot @ self._cast("ellipsoid_translation", x)[..., None])[..., 0]
+        shapes = rot @ self._cast("ellipsoid_local_shape", x) @ rot.transpose(-1, -2)
+        return centers, shapes, twists[:, None] * self._cast("_ellipsoid_moves", x)[None, :, None, :]
 
     def joints(self, x: torch.Tensor) -> torch.Tensor:
         """3D joint positions in mm.

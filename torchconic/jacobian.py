@@ -55,6 +55,11 @@ class Linearization(NamedTuple):
         num_dof_groups: how conics share parameters: 1 when every conic of a batch item
             depends on the same D parameters (a hand state), E when conic e depends only on
             its own ellipsoid's D parameters (dual quadrics).
+        direction_tangents: optional (K, T, 5): ``W_e`` in T directions per ellipsoid (e.g. its
+            6 rigid-motion twists), with ``tangents = direction_tangents`` mapped by ``directions``.
+        directions: optional (B, E, T, D): each parameter's derivative as a combination of
+            the T directions; with them the normal equations reduce over cameras in the
+            T-dimensional space first (T x T per ellipsoid instead of D x D per conic).
     """
 
     image: torch.Tensor
@@ -63,6 +68,8 @@ class Linearization(NamedTuple):
     features: torch.Tensor
     tangents: torch.Tensor
     num_dof_groups: int
+    direction_tangents: Optional[torch.Tensor] = None
+    directions: Optional[torch.Tensor] = None
 
 
 def field_tangents(precision: torch.Tensor, d_center: torch.Tensor, d_precision: torch.Tensor) -> torch.Tensor:
@@ -91,6 +98,8 @@ def pixel_features(d: torch.Tensor) -> torch.Tensor:
         (..., 5).
     """
     du, dv = d.unbind(-1)
+    if d.dim() == 2:  # pairs: contiguous (5, N) rows, returned as an (N, 5) view (faster eager ops)
+        return torch.stack([du * du, 2 * du * dv, dv * dv, du, dv]).T
     return torch.stack([du * du, 2 * du * dv, dv * dv, du, dv], dim=-1)
 
 
@@ -118,11 +127,13 @@ def linearize(conics: Conics, d_center: torch.Tensor, d_precision: torch.Tensor,
     center = conics.center.reshape(-1, 2)
     precision = conics.precision.reshape(-1, 2, 2)
     image, coeff, d = rasterize_pairs(center, precision, pairs, B * C * H * W, tau, edge_width, saturation)
-    tangents = field_tangents(conics.precision, d_center, d_precision)  # (B, C, E, T, 5)
-    if directions is not None:
-        tangents = torch.einsum("bcetf,betd->bcedf", tangents, directions)
-    tangents = tangents.flatten(0, 2)
-    return Linearization(image.view(B, C, H, W), pairs, coeff, pixel_features(d), tangents, num_dof_groups)
+    local = field_tangents(conics.precision, d_center, d_precision)  # (B, C, E, T, 5)
+    if directions is None:
+        return Linearization(image.view(B, C, H, W), pairs, coeff, pixel_features(d), local.flatten(0, 2),
+                             num_dof_groups)
+    tangents = torch.einsum("bcetf,betd->bcedf", local, directions).flatten(0, 2)
+    return Linearization(image.view(B, C, H, W), pairs, coeff, pixel_features(d), tangents, num_dof_groups,
+                         local.flatten(0, 2), directions)
 
 
 def _group_of_conic(lin: Linearization) -> torch.Tensor:
@@ -205,26 +216,20 @@ def normal_equations(lin: Linearization, target: torch.Tensor, tau: float):
     r = (target - lin.image).reshape(B, -1)
     cost = (r * r).sum(-1)
     r = r.reshape(-1)
-    conic, pixel = lin.pairs.conic, lin.pairs.pixel
+    pixel = lin.pairs.pixel
     batch_of_conic = _group_of_conic(lin)
     if tau == 0:
-        # One winning conic per pixel: J^T J = sum_e W_e^T M_e W_e with 5x5 pixel moments M_e,
-        # accumulated over the winning pairs only, in one pass: the 15 distinct entries of
-        # each symmetric M_e and the 5 entries of sum psi r.
-        win = lin.coeff.nonzero().squeeze(-1)
-        conic, pixel = conic.index_select(0, win), pixel.index_select(0, win)
-        cw = lin.coeff.index_select(0, win)[:, None] * lin.features.index_select(0, win)  # (N_win, 5)
-        i, j = torch.triu_indices(5, 5, device=cw.device)
-        terms = torch.cat([cw.index_select(1, i) * cw.index_select(1, j), cw * r.index_select(0, pixel)[:, None]], 1)
-        sums = torch.zeros(K, terms.shape[1], dtype=cw.dtype, device=cw.device).index_add(0, conic, terms)
-        moments = torch.zeros(K, 5, 5, dtype=cw.dtype, device=cw.device)
-        moments[:, i, j] = sums[:, :15]
-        moments[:, j, i] = sums[:, :15]
+        # One winning conic per pixel: J^T J = sum_e W_e^T M_e W_e with 5x5 pixel moments
+        # M_e = sum c^2 psi psi^T over the pixels e wins, accumulated with sum c psi r
+        # (losing pairs have c = 0).
+        moments, g = _winner_moments(lin, r.index_select(0, pixel), K)
+        if lin.directions is not None:
+            return (*_reduced_normal_equations(lin, moments, g), cost)
         W = lin.tangents
         jtj_k = W @ moments @ W.transpose(-1, -2)  # (K, D, D)
-        jtr_k = (W @ sums[:, 15:, None])[..., 0]
-        JtJ = torch.zeros(B, D, D, dtype=cw.dtype, device=cw.device).index_add(0, batch_of_conic, jtj_k)
-        Jtr = torch.zeros(B, D, dtype=cw.dtype, device=cw.device).index_add(0, batch_of_conic, jtr_k)
+        jtr_k = (W @ g)[..., 0]
+        JtJ = torch.zeros(B, D, D, dtype=W.dtype, device=W.device).index_add(0, batch_of_conic, jtj_k)
+        Jtr = torch.zeros(B, D, dtype=W.dtype, device=W.device).index_add(0, batch_of_conic, jtr_k)
         return JtJ, Jtr, cost
     # Soft-min: rows of the covered pixels only (conics overlapping at a pixel are coupled).
     covered, where = torch.unique(pixel, return_inverse=True)
@@ -236,6 +241,60 @@ def normal_equations(lin: Linearization, target: torch.Tensor, tau: float):
     counts = torch.bincount(batch, minlength=B).tolist()
     JtJ = torch.stack([Jb.T @ Jb for Jb in rows.split(counts)])
     return JtJ, Jtr, cost
+
+
+# The 5x5 moment matrix of psi = [du^2, 2 du dv, dv^2, du, dv] from the 12 monomial sums
+# [du^4, du^3 dv, du^2 dv^2, du dv^3, dv^4, du^3, du^2 dv, du dv^2, dv^3, du^2, du dv, dv^2]:
+# (row, column) -> (monomial, factor), upper triangle.
+_MOMENT_TERMS = {(0, 0): (0, 1), (0, 1): (1, 2), (0, 2): (2, 1), (0, 3): (5, 1), (0, 4): (6, 1),
+                 (1, 1): (2, 4), (1, 2): (3, 2), (1, 3): (6, 2), (1, 4): (7, 2),
+                 (2, 2): (4, 1), (2, 3): (7, 1), (2, 4): (8, 1),
+                 (3, 3): (9, 1), (3, 4): (10, 1), (4, 4): (11, 1)}
+
+
+def _moment_map() -> list:
+    """(12, 25) nested list: monomial sums -> the flattened symmetric 5x5 moments."""
+    L = [[0.0] * 25 for _ in range(12)]
+    for (i, j), (m, factor) in _MOMENT_TERMS.items():
+        L[m][5 * i + j] = L[m][5 * j + i] = float(factor)
+    return L
+
+
+_MOMENT_MAP = _moment_map()
+
+
+def _winner_moments(lin: Linearization, r_pair: torch.Tensor, K: int):
+    """Per conic ``M = sum c^2 psi psi^T`` (K, 5, 5) and ``g = sum c r psi`` (K, 5, 1).
+
+    The sums run over every pair (losing pairs have ``c = 0``), row-wise in a (17, N) layout:
+    12 monomials of the centred offsets (degree 2-4) weighted by ``c^2`` and the 5 features
+    weighted by ``c r``, reduced by conic segments in one op (pairs are sorted by conic).
+    """
+    du2, uv2, dv2, du, dv = lin.features.unbind(1)  # contiguous rows when from pixel_features
+    uv = du * dv
+    rows = torch.stack([du2 * du2, du2 * uv, du2 * dv2, uv * dv2, dv2 * dv2, du2 * du, du2 * dv, dv2 * du,
+                        dv2 * dv, du2, uv, dv2, du2, uv2, dv2, du, dv])  # (17, N)
+    c = lin.coeff
+    rows[:12] *= c * c
+    rows[12:] *= c * r_pair
+    counts = torch.bincount(lin.pairs.conic, minlength=K)
+    sums = torch.segment_reduce(rows, "sum", lengths=counts.expand(rows.shape[0], K), axis=1)  # (17, K)
+    moments = (sums[:12].T @ torch.tensor(_MOMENT_MAP, dtype=rows.dtype, device=rows.device)).view(K, 5, 5)
+    return moments, sums[12:].T[..., None]
+
+
+def _reduced_normal_equations(lin: Linearization, moments: torch.Tensor, g: torch.Tensor):
+    """``J^T J`` and ``J^T r`` through the T directions (the twists): per ellipsoid
+    ``m_e = sum_c w_ce M_ce w_ce^T`` (T x T, summed over cameras), then
+    ``J^T J = sum_e V_e^T m_e V_e`` with ``V_e`` (T, D) the directions, as one product."""
+    B, E, T, D = lin.directions.shape
+    w = lin.direction_tangents.view(B, -1, E, T, 5)
+    m = (w @ moments.view(B, -1, E, 5, 5) @ w.transpose(-1, -2)).sum(1)  # (B, E, T, T)
+    gt = (w @ g.view(B, -1, E, 5, 1)).sum(1)  # (B, E, T, 1)
+    V = lin.directions.reshape(B, E * T, D)
+    JtJ = V.transpose(1, 2) @ (m @ lin.directions).reshape(B, E * T, D)
+    Jtr = (V.transpose(1, 2) @ gt.reshape(B, E * T, 1))[..., 0]
+    return JtJ, Jtr
 
 
 def dual_quadric_tangents(dual_quadric: torch.Tensor):

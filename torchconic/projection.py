@@ -41,7 +41,7 @@ import torch
 
 from .check import check_shape
 
-__all__ = ["Conics", "project_ellipsoids", "conic_matrix", "dual_quadric_to_conic"]
+__all__ = ["Conics", "project_ellipsoids", "project_ellipsoid_twists", "conic_matrix", "dual_quadric_to_conic"]
 
 # Relative margin on kappa / z^2 below which an ellipsoid counts as touching the principal plane.
 _MIN_KAPPA = 1e-6
@@ -151,6 +151,82 @@ def project_ellipsoids(
     d_precision = -A @ d_cov @ A  # d(Sigma^-1) = -A dSigma A
     keep = valid[..., None, None].to(centers.dtype)
     return conics, ((d_mu + d_delta) * keep, d_precision * keep[..., None])
+
+
+def _twist_generators(R: torch.Tensor, t: torch.Tensor) -> Tuple[torch.Tensor, torch.Tensor]:
+    """The 6 world twists seen from each camera: ``dX_cam = W X_cam + u``.
+
+    A world twist ``(omega, v)`` is ``(R omega, R v + t x R omega)`` in camera coordinates,
+    so for ``omega = e_j``: ``W = [R e_j]_x``, ``u = -W t``; for ``v = e_j``: ``W = 0``, ``u = R e_j``.
+
+    Returns:
+        W (C, 6, 3, 3) and u (C, 6, 3), directions ordered as in
+        :func:`~torchconic.ellipsoids.rigid_motion_tangents`.
+    """
+    cols = R.transpose(-1, -2)  # (C, 3, 3): row j is R e_j
+    c0, c1, c2 = cols.unbind(-1)
+    z = torch.zeros_like(c0)
+    skew = torch.stack([z, -c2, c1, c2, z, -c0, -c1, c0, z], -1).unflatten(-1, (3, 3))  # (C, 3, 3, 3)
+    W = torch.cat([skew, torch.zeros_like(skew)], 1)
+    u = torch.cat([-(skew @ t[:, None, :, None])[..., 0], cols], 1)
+    return W, u
+
+
+def project_ellipsoid_twists(centers: torch.Tensor, shapes: torch.Tensor, K: torch.Tensor, R: torch.Tensor,
+                             t: torch.Tensor):
+    """Conics and their derivatives under the 6 world twists of each ellipsoid (the fast path).
+
+    Equal to ``project_ellipsoids(centers, shapes, K, R, t, rigid_motion_tangents(centers, shapes))``
+    in far fewer ops. The pixel frame centred on ``mu`` is held fixed (it is only a choice of
+    coordinates), so with ``K' = K - [0 | mu]`` the dual conic ``C* = K' (x x^T - S) K'^T =
+    z^2 e3 e3^T - K' S K'^T`` (eq. 15; ``K' x = z e3``) moves, for ``dx = W x + u`` and
+    ``dS = W S + (W S)^T``, by ``dC* = N + N^T`` with ``N = z (K' dx) e3^T - K' W S K'^T``
+    (eq. 26), and the normalisation gives ``d kappa = dC*_33``,
+    ``d delta = (dC*_{:2,3} - delta d kappa) / kappa`` and
+    ``d Sigma = -dC*_{:2,:2} / kappa - (Sigma - delta delta^T) d kappa / kappa + sym(d delta delta^T)``.
+
+    Args:
+        centers: (B, E, 3); shapes: (B, E, 3, 3); K, R: (C, 3, 3); t: (C, 3).
+
+    Returns:
+        :class:`Conics` (B, C, E, ...) and ``(d_center (B, C, E, 6, 2), d_precision (B, C, E, 6, 2, 2))``.
+    """
+    check_shape(centers, ["B", "E", "3"], "centers")
+    check_shape(shapes, ["B", "E", "3", "3"], "shapes")
+    x = centers[:, None] @ R.transpose(-1, -2)[None] + t[None, :, None]  # (B, C, E, 3)
+    Rc = R[None, :, None]
+    S = Rc @ shapes[:, None] @ Rc.transpose(-1, -2)  # (B, C, E, 3, 3)
+    z = x[..., 2]
+    in_front = z > 0
+    z_safe = torch.where(in_front, z, torch.ones_like(z))
+    mu = (x @ K[None, :, :2].transpose(-1, -2)) / z_safe[..., None]  # (B, C, E, 2)
+    Kp = K[None, :, None] - torch.nn.functional.pad(mu[..., None], (2, 0, 0, 1))  # K' = K - [0 | mu]
+    SKt = S @ Kp.transpose(-1, -2)
+    G = Kp @ SKt  # K' S K'^T
+    kappa = z_safe * z_safe - G[..., 2, 2]
+    valid = in_front & (kappa > _MIN_KAPPA * z_safe * z_safe)
+    kappa = torch.where(valid, kappa, z_safe * z_safe)[..., None]
+    delta = -G[..., :2, 2] / kappa
+    spread = G[..., :2, :2] / kappa[..., None]  # Sigma - delta delta^T
+    cov = spread + delta[..., :, None] * delta[..., None, :]
+    precision, valid = _inverse_2x2(cov, valid)
+    conics = Conics(mu + delta, cov, precision, valid, z)
+    W, u = _twist_generators(R, t)
+    W, u = W[None, :, None], u[None, :, None]  # (1, C, 1, 6, 3, 3), (1, C, 1, 6, 3)
+    dx = (W @ x[..., None, :, None])[..., 0] + u  # (B, C, E, 6, 3)
+    Kp6 = Kp[..., None, :, :]
+    N = -(Kp6 @ W @ SKt[..., None, :, :])
+    N[..., 2] += z[..., None, None] * (Kp6 @ dx[..., None])[..., 0]  # z (K' dx) e3^T
+    d_kappa = 2 * N[..., 2, 2]
+    rel = (d_kappa / kappa)[..., None, None]
+    d_delta = (N[..., :2, 2] + N[..., 2, :2] - delta[..., None, :] * d_kappa[..., None]) / kappa[..., None]
+    top = N[..., :2, :2]
+    outer = d_delta[..., :, None] * delta[..., None, None, :]
+    d_cov = -(top + top.transpose(-1, -2)) / kappa[..., None, None] - spread[..., None, :, :] * rel + outer \
+        + outer.transpose(-1, -2)
+    A = precision[..., None, :, :]
+    keep = valid[..., None, None].to(x.dtype)
+    return conics, (d_delta * keep, -(A @ d_cov @ A) * keep[..., None])
 
 
 def conic_matrix(center: torch.Tensor, precision: torch.Tensor) -> torch.Tensor:

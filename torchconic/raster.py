@@ -195,30 +195,37 @@ def pixel_pairs(
     v_lo, v_hi = span(c[:, 1] - half_v, c[:, 1] + half_v, H)
     rows = (v_hi - v_lo + 1).clamp(min=0) * ok.long()
     row_conic, row_offset = _expand(rows)
-    v = v_lo[row_conic] + row_offset
-    dv = v.to(c.dtype) - c[row_conic, 1]
-    ak = a[row_conic]
-    mid = c[row_conic, 0] - b[row_conic] * dv / ak
-    half_u = torch.sqrt((reach * ak - det[row_conic] * dv * dv).clamp(min=0)) / ak
+    # One gather of the packed per-conic values per row (instead of one per value).
+    per_conic = torch.stack([c[:, 0], c[:, 1], b / a, det, reach * a, 1 / a, v_lo.to(c.dtype)], 1)
+    cu, cv, slope, det_r, ra, inv_a, v_lo_r = per_conic.index_select(0, row_conic).unbind(1)
+    v = v_lo_r.long() + row_offset
+    dv = v.to(c.dtype) - cv
+    half_u = torch.sqrt((ra - det_r * dv * dv).clamp(min=0)) * inv_a
+    mid = cu - slope * dv
     u_lo, u_hi = span(mid - half_u, mid + half_u, W)
     pair_row, pair_offset = _expand((u_hi - u_lo + 1).clamp(min=0))
-    conic = row_conic[pair_row]
-    u = u_lo[pair_row] + pair_offset
-    v = v[pair_row]
-    pixel = ((conic // E) * H + v) * W + u
-    return PixelPairs(conic, pixel, u, v)
+    # And one gather of the packed per-row integers per pair.
+    row_start = (row_conic // E * H + v) * W + u_lo  # the pixel index of the row's first pair
+    conic, pixel, u, v = torch.stack([row_conic, row_start, u_lo, v], 1).index_select(0, pair_row).unbind(1)
+    return PixelPairs(conic, pixel + pair_offset, u + pair_offset, v)
 
 
-def _pair_field(center: torch.Tensor, precision: torch.Tensor, pairs: PixelPairs):
-    """Centred offsets (N, 2), ``A d`` (N, 2) and ``s = 1 - d^T A d`` (N,) of every pair."""
+def _pair_field(center: torch.Tensor, precision: torch.Tensor, pairs: PixelPairs, need_ad: bool = True):
+    """Centred offsets (N, 2), ``A d`` (N, 2; None unless ``need_ad``) and ``s = 1 - d^T A d`` (N,).
+
+    Pair quantities are computed as contiguous (N,) rows and returned as (N, 2) transposed
+    views of (2, N) buffers: eager ops over a small last dimension are several times slower.
+    """
     # One gather of the packed per-conic parameters instead of several fancy indexings.
-    packed = torch.cat([center, precision[:, 0, :], precision[:, 1, 1:]], dim=1)  # (K, 5): cu cv a b c
-    p = packed.index_select(0, pairs.conic)
-    du = pairs.u.to(center.dtype) - p[:, 0]
-    dv = pairs.v.to(center.dtype) - p[:, 1]
-    adu = p[:, 2] * du + p[:, 3] * dv
-    adv = p[:, 3] * du + p[:, 4] * dv
-    return torch.stack([du, dv], -1), torch.stack([adu, adv], -1), 1 - (du * adu + dv * adv)
+    packed = torch.stack([center[:, 0], center[:, 1], precision[:, 0, 0], precision[:, 0, 1], precision[:, 1, 1]])
+    cu, cv, a, b, c = packed.index_select(1, pairs.conic).unbind(0)  # (5, N) -> rows
+    du = pairs.u.to(center.dtype) - cu
+    dv = pairs.v.to(center.dtype) - cv
+    adu = a * du + b * dv
+    adv = b * du + c * dv
+    s = 1 - (du * adu + dv * adv)
+    d = torch.stack([du, dv]).T
+    return d, (torch.stack([adu, adv]).T if need_ad else None), s
 
 
 def _blend_pairs(a: torch.Tensor, pixel: torch.Tensor, num_pixels: int, tau: float, need_coeff: bool = True):
@@ -228,15 +235,14 @@ def _blend_pairs(a: torch.Tensor, pixel: torch.Tensor, num_pixels: int, tau: flo
     if tau == 0 and not need_coeff:
         return image, None
     if tau == 0:
-        # The winning conic of each pixel (eq. 23). Exact ties are rare (identical conics);
-        # only when there are more maxima than covered pixels is the first pair picked.
-        is_max = (a == image.index_select(0, pixel)) & (a > 0)
-        if int(is_max.sum()) != int((image > 0).sum()):
-            ids = torch.arange(a.numel(), device=a.device)
-            first = torch.full((num_pixels,), a.numel(), dtype=ids.dtype, device=a.device)
-            first = first.scatter_reduce(0, pixel[is_max], ids[is_max], "amin", include_self=True)
-            is_max = is_max & (ids == first.index_select(0, pixel))
-        return image, is_max.to(a.dtype)
+        # The winning conic of each pixel (eq. 23): the first pair reaching the pixel's max
+        # (exact ties are rare: identical conics), found with a second scatter rather than a
+        # check that would need the covered-pixel count (a host sync and two full-image passes).
+        ids = torch.arange(a.numel(), device=a.device)
+        candidate = torch.where((a == image.index_select(0, pixel)) & (a > 0), ids, a.numel())
+        first = torch.full((num_pixels,), a.numel(), dtype=ids.dtype, device=a.device)
+        first = first.scatter_reduce_(0, pixel, candidate, "amin")
+        return image, (first.index_select(0, pixel) == ids).to(a.dtype)
     w, dw = _soft_weights(a, image[pixel], tau)
     num = torch.zeros_like(image).index_add(0, pixel, a * w)
     den = torch.zeros_like(image).index_add(0, pixel, w)
@@ -259,7 +265,7 @@ def rasterize_pairs(center: torch.Tensor, precision: torch.Tensor, pairs: PixelP
         the winner's slope in hard mode; None unless ``need_coeff``), and the pairs'
         centred offsets d (N, 2).
     """
-    d, _, s = _pair_field(center, precision, pairs)
+    d, _, s = _pair_field(center, precision, pairs, need_ad=False)
     a, slope = _profile(s, edge_width, saturation)
     image, d_image_d_a = _blend_pairs(a, pairs.pixel, num_pixels, tau, need_coeff)
     if not need_coeff:

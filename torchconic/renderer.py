@@ -16,8 +16,8 @@ from torch import nn
 from . import jacobian as _jac
 from .cameras import Cameras
 from .check import check_shape
-from .ellipsoids import dual_quadric_to_ellipsoid, rigid_motion_tangents
-from .projection import Conics, project_ellipsoids
+from .ellipsoids import dual_quadric_to_ellipsoid
+from .projection import Conics, project_ellipsoid_twists, project_ellipsoids
 from .raster import check_render_options, rasterize_culled, rasterize_dense, wants_derivative
 
 __all__ = ["render_conics", "render_ellipsoids", "render_dual_quadrics", "SilhouetteRenderer"]
@@ -225,7 +225,7 @@ class SilhouetteRenderer(nn.Module):
         cams = _camera_tensors(self.cameras, x)
         if chain == "twist":
             centers, shapes, twists = self.hand.ellipsoid_twists(x)
-            conics, (d_m, d_a) = project_ellipsoids(centers, shapes, *cams, rigid_motion_tangents(centers, shapes))
+            conics, (d_m, d_a) = project_ellipsoid_twists(centers, shapes, *cams)
             return _jac.linearize(conics, d_m, d_a, self.image_size, self.tau, self.edge_width,
                                   saturation=self.saturation, directions=twists)
         if chain != "paper":

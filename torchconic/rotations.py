@@ -34,6 +34,7 @@ __all__ = [
     "dq_quat_to_rotmat",
     "rotvec_to_rotmat",
     "dx_rotvec_to_rotmat",
+    "rotvec_to_rotmat_with_rates",
 ]
 
 # Below this |x|^2 the series are used. At |x| = 0.1 the truncated series below
@@ -62,6 +63,49 @@ def _sinc_and_dsinc(theta_sq: torch.Tensor):
     # (cos t - sinc t) / t^2 = sum_{k>=1} (-1)^k 2k / (2k+1)! t^(2k-2)
     dsinc_series = -1.0 / 3 + s / 30 - s * s / 840 + s * s * s / 45360
     return torch.where(small, sinc_series, sinc_closed), torch.where(small, dsinc_series, dsinc_closed)
+
+
+# Taylor coefficients in s = t^2 of cos t, sin t / t and (cos t - sin t / t) / t^2 (degree 4),
+# one column each, so that the three series cost one matrix product.
+_SERIES = (
+    (1.0, 1.0, -1.0 / 3),
+    (-1.0 / 2, -1.0 / 6, 1.0 / 30),
+    (1.0 / 24, 1.0 / 120, -1.0 / 840),
+    (-1.0 / 720, -1.0 / 5040, 1.0 / 45360),
+    (1.0 / 40320, 1.0 / 362880, -1.0 / 3991680),
+)
+
+
+def _half_angle_terms(theta_sq: torch.Tensor) -> torch.Tensor:
+    """``[cos t, sin t / t, (cos t - sin t / t) / t^2]`` from ``t^2`` in few ops (the fast paths).
+
+    Same values as :func:`_cos_from_sq` and :func:`_sinc_and_dsinc` (series below
+    the same threshold, finite on both branches).
+
+    Args:
+        theta_sq: (..., 1) squared norms.
+
+    Returns:
+        (..., 3).
+    """
+    small = theta_sq < _SERIES_BELOW
+    one = torch.ones_like(theta_sq)
+    t_sq = torch.where(small, one, theta_sq)
+    theta = torch.sqrt(t_sq)
+    cos, sinc = torch.cos(theta), torch.sin(theta) / theta
+    closed = torch.cat([cos, sinc, (cos - sinc) / t_sq], -1)
+    s = torch.where(small, theta_sq, torch.zeros_like(theta_sq))
+    s2 = s * s
+    powers = torch.cat([one, s, s2, s2 * s, s2 * s2], -1)
+    series = powers @ torch.tensor(_SERIES, dtype=theta_sq.dtype, device=theta_sq.device)
+    return torch.where(small, series, closed)
+
+
+def _skew(v: torch.Tensor) -> torch.Tensor:
+    """``[v]_x`` (..., 3, 3) of vectors (..., 3): ``[v]_x w = v x w``."""
+    v0, v1, v2 = v.unbind(-1)
+    z = torch.zeros_like(v0)
+    return torch.stack([z, -v2, v1, v2, z, -v0, -v1, v0, z], -1).unflatten(-1, (3, 3))
 
 
 def _cos_from_sq(theta_sq: torch.Tensor) -> torch.Tensor:
@@ -177,3 +221,31 @@ def dx_rotvec_to_rotmat(x: torch.Tensor) -> torch.Tensor:
     """
     q = rotvec_to_quat(x)
     return dq_quat_to_rotmat(q) @ dx_rotvec_to_quat(x)[..., None, :, :]
+
+
+def rotvec_to_rotmat_with_rates(x: torch.Tensor):
+    r"""Rotation matrices and their angular-velocity Jacobians in few ops (the fast Jacobian).
+
+    With ``q = [c, s x]`` (eq. 5: ``c = cos|x|``, ``s = sinc|x|``) the matrix is eq. (6)
+    in Rodrigues form, ``R = I + 2 c [v]_x + 2 [v]_x^2`` with ``v = s x``, and differentiating
+    along ``x_a`` gives ``dR/dx_a R^T = [w_a]_x`` with ``w_a = 2 vec(dq q*)`` (eqs 37-39):
+
+    .. math::  w = 2 \big((c\,\dot s + s^2)\, x x^T + c s I + s [v]_x\big) e_a,
+
+    ``\dot s = (\cos|x| - \mathrm{sinc}|x|) / |x|^2`` (eq. 38's coefficient).
+
+    Args:
+        x: (..., 3) half-angle rotation vectors.
+
+    Returns:
+        R (..., 3, 3) equal to :func:`rotvec_to_rotmat`, and rates (..., 3, 3) whose column
+        ``a`` is ``w_a``.
+    """
+    check_shape(x, ["*", "3"], "rotation vector")
+    cos, sinc, dsinc = _half_angle_terms((x * x).sum(-1, keepdim=True))[..., None].unbind(-2)
+    vx = _skew(sinc * x)
+    eye = torch.eye(3, dtype=x.dtype, device=x.device)
+    rot = eye + 2 * (cos[..., None] * vx + vx @ vx)
+    xxt = x[..., :, None] * x[..., None, :]
+    rates = 2 * ((cos * dsinc + sinc * sinc)[..., None] * xxt + (cos * sinc)[..., None] * eye + sinc[..., None] * vx)
+    return rot, rates

@@ -10,6 +10,10 @@ rotations from the root down) its centre is (eq. 9)
 
 Bones are processed one tree level at a time, so the cost is a handful of
 batched ops per level (six for a hand) instead of a Python loop over bones.
+:func:`chain_kinematics` is the fast path without tangents: every bone gathers
+its whole root-to-bone chain at once (padded with identities), so the cost is
+one product per tree level over all bones together and no per-level
+bookkeeping; it is tested equal to :func:`forward_kinematics`.
 """
 from __future__ import annotations
 
@@ -19,7 +23,7 @@ import torch
 
 from .check import check_shape
 
-__all__ = ["BonePoses", "bone_levels", "forward_kinematics"]
+__all__ = ["BonePoses", "bone_levels", "bone_chains", "forward_kinematics", "chain_kinematics"]
 
 
 class BonePoses(NamedTuple):
@@ -57,6 +61,55 @@ def bone_levels(parents: Sequence[int]) -> List[List[int]]:
             raise ValueError(f"bone {b}: its parent {p} must be listed before it")
         depth.append(0 if p < 0 else depth[p] + 1)
     return [[b for b in range(len(parents)) if depth[b] == d] for d in range(max(depth) + 1)]
+
+
+def bone_chains(parents: Sequence[int]) -> List[List[int]]:
+    """Each bone's chain of ancestors, root first and the bone itself last.
+
+    Args:
+        parents: length NB, as for :func:`bone_levels`.
+
+    Returns:
+        NB lists, all padded to the tree's depth with ``NB`` (an identity slot, see
+        :func:`chain_kinematics`).
+    """
+    depth = len(bone_levels(parents))
+    chains = []
+    for b in range(len(parents)):
+        chain = [b]
+        while parents[chain[0]] >= 0:
+            chain.insert(0, parents[chain[0]])
+        chains.append(chain + [len(parents)] * (depth - len(chain)))
+    return chains
+
+
+def chain_kinematics(
+    root_position: torch.Tensor, local_rotations: torch.Tensor, chains: torch.Tensor, lengths: torch.Tensor
+) -> BonePoses:
+    """Global bone poses, eqs (8)-(9), from whole chains at once (the fast path).
+
+    ``R^S_b`` is the product of the local rotations along the bone's chain (eq. 8),
+    computed for all bones together with one batched product per tree level; the tips
+    are ``x_sp`` plus the sum of ``s_m R^S_m e2`` over the chain (eq. 9).
+
+    Args:
+        root_position: (B, 3).
+        local_rotations: (B, NB, 3, 3).
+        chains: (NB, depth) long, from :func:`bone_chains`.
+        lengths: (NB,).
+
+    Returns:
+        :class:`BonePoses`, equal to :func:`forward_kinematics`'s.
+    """
+    B, NB = local_rotations.shape[:2]
+    eye = torch.eye(3, dtype=local_rotations.dtype, device=local_rotations.device).expand(B, 1, 3, 3)
+    links = torch.cat([local_rotations, eye], 1)[:, chains]  # (B, NB, depth, 3, 3)
+    rotations = links[:, :, 0]
+    for k in range(1, chains.shape[1]):
+        rotations = rotations @ links[:, :, k]
+    steps = lengths[:, None] * rotations[..., :, 1]  # s_b R^S_b e2, (B, NB, 3)
+    tips = root_position[:, None] + torch.cat([steps, torch.zeros_like(steps[:, :1])], 1)[:, chains].sum(2)
+    return BonePoses(rotations, tips - 0.5 * steps, tips)
 
 
 def forward_kinematics(

@@ -333,9 +333,10 @@ def fit(
         running = status == FitStatus.RUNNING
         iterations += running
 
-        if bounded:
+        if bounded and bool(((x <= lower) | (x >= upper)).any()):
             # Active set: a parameter on a bound that the descent direction (Jtr) or, through
             # coupling, the step itself pushes outward is held, so the rest solve the reduced system.
+            # (With no parameter on a bound nothing is held: the extra solve is skipped.)
             free = mask & ~_outward(x, Jtr, lower, upper)
             delta, _ = step_rule.step(JtJ, Jtr, free, lam, opts)
             free = free & ~_outward(x, delta, lower, upper)
