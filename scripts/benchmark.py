@@ -28,6 +28,7 @@ import numpy as np
 import torch
 
 import torchconic as tc
+from torchconic.allocator import keep_freed_memory
 from torchconic.cli import demo_cameras
 
 TARGETS = {"iteration_ms": 4.0, "tracking_fps": 25.0, "speedup_vs_jacfwd": 50.0}
@@ -179,6 +180,7 @@ def main(argv=None):
     parser.add_argument("--threads", type=int, default=1, help="torch CPU threads (default 1, as torchconic fit)")
     parser.add_argument("--out", default="benchmark_results")
     args = parser.parse_args(argv)
+    keep_freed_memory()  # as the torchconic command does (torchconic/allocator.py)
     if args.quick:
         args.repeats = min(args.repeats, 7)
     torch.set_num_threads(args.threads)

@@ -19,6 +19,7 @@ import tempfile
 import torch
 
 import torchconic as tc
+from torchconic.allocator import keep_freed_memory
 from torchconic.cli import parse_size
 from torchconic.evaluation import joint_errors
 from torchconic.poses import POSE_KEYS, read_records
@@ -36,6 +37,7 @@ def _cpu() -> str:
 
 
 def main() -> int:
+    keep_freed_memory()  # as the torchconic command does (torchconic/allocator.py)
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--frames", type=int, default=50)
     parser.add_argument("--size", type=parse_size, default=(240, 320), help="WxH (default 320x240)")

@@ -3,7 +3,7 @@
 Same as ``torchconic overlay``."""
 import sys
 
-from torchconic.cli import main
+from torchconic.cli import console
 
 if __name__ == "__main__":
-    sys.exit(main(["overlay", *sys.argv[1:]]))
+    sys.exit(console(["overlay", *sys.argv[1:]]))

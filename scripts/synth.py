@@ -4,7 +4,7 @@
 Same as ``torchconic synth``."""
 import sys
 
-from torchconic.cli import main
+from torchconic.cli import console
 
 if __name__ == "__main__":
-    sys.exit(main(["synth", *sys.argv[1:]]))
+    sys.exit(console(["synth", *sys.argv[1:]]))

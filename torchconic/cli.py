@@ -25,6 +25,7 @@ from typing import Any, Dict, List, Optional, Tuple
 import numpy as np
 import torch
 
+from .allocator import keep_freed_memory
 from .cameras import CameraFileError
 from .dataset import METHODS, DataError, Dataset, write_image
 from .gestures import gesture_names
@@ -313,6 +314,14 @@ class _Handler(logging.StreamHandler):
         if self.bar is not None:
             self.bar.clear()
         super().emit(record)
+
+
+def console(argv: Optional[List[str]] = None) -> int:
+    """The ``torchconic`` command: :func:`main` in a process whose allocator keeps freed memory
+    (:func:`~torchconic.allocator.keep_freed_memory`, measured to make a solver iteration up
+    to 20% faster); :func:`main` itself leaves the process as it finds it."""
+    keep_freed_memory()
+    return main(argv)
 
 
 def main(argv: Optional[List[str]] = None) -> int:

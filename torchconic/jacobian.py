@@ -18,7 +18,10 @@ The chain has two parts (MODEL.md section 6):
   wins it (eqs 22-24), so ``J[p] = c_p psi_p^T W_e`` with ``c_p`` the edge
   profile's slope; the normal equations then need only per-conic 5x5 moments
   of the pixels (``J^T J = sum_e W_e^T (sum_{p won by e} c_p^2 psi_p psi_p^T) W_e``),
-  never a (P, D) matrix. In soft mode ``c_p`` is the exact derivative of the
+  never a (P, D) matrix. With the fast "twist" chain each ``W_e = w_e V_e`` factors
+  through the 6 rigid-motion directions of the ellipsoid's bone (``V_e`` (6, D), shared by
+  all cameras), so the moments are first reduced to 6x6 per ellipsoid, summed over the
+  cameras, and mapped to (D, D) once (:func:`normal_equations`). In soft mode ``c_p`` is the exact derivative of the
   soft-min for every covering conic; pixels covered by several conics couple
   their conics, so the normal equations are accumulated from the rows of the
   covered pixels only.
@@ -39,7 +42,7 @@ from .raster import PixelPairs, pixel_pairs, rasterize_pairs
 
 __all__ = [
     "Linearization", "field_tangents", "pixel_features", "linearize", "dense_jacobian", "normal_equations",
-    "vjp", "jvp", "dual_quadric_tangents", "PixelPairs",
+    "vjp", "jvp", "dual_quadric_tangents", "reduced_normal_equations", "moments_from_sums", "PixelPairs",
 ]
 
 
@@ -224,7 +227,7 @@ def normal_equations(lin: Linearization, target: torch.Tensor, tau: float):
         # (losing pairs have c = 0).
         moments, g = _winner_moments(lin, r.index_select(0, pixel), K)
         if lin.directions is not None:
-            return (*_reduced_normal_equations(lin, moments, g), cost)
+            return (*reduced_normal_equations(lin.direction_tangents, lin.directions, moments, g), cost)
         W = lin.tangents
         jtj_k = W @ moments @ W.transpose(-1, -2)  # (K, D, D)
         jtr_k = (W @ g)[..., 0]
@@ -279,22 +282,40 @@ def _winner_moments(lin: Linearization, r_pair: torch.Tensor, K: int):
     rows[12:] *= c * r_pair
     counts = torch.bincount(lin.pairs.conic, minlength=K)
     sums = torch.segment_reduce(rows, "sum", lengths=counts.expand(rows.shape[0], K), axis=1)  # (17, K)
-    moments = (sums[:12].T @ torch.tensor(_MOMENT_MAP, dtype=rows.dtype, device=rows.device)).view(K, 5, 5)
-    return moments, sums[12:].T[..., None]
+    return moments_from_sums(sums.T)
 
 
-def _reduced_normal_equations(lin: Linearization, moments: torch.Tensor, g: torch.Tensor):
-    """``J^T J`` and ``J^T r`` through the T directions (the twists): per ellipsoid
-    ``m_e = sum_c w_ce M_ce w_ce^T`` (T x T, summed over cameras), then
-    ``J^T J = sum_e V_e^T m_e V_e`` with ``V_e`` (T, D) the directions, as one product."""
-    B, E, T, D = lin.directions.shape
-    w = lin.direction_tangents.view(B, -1, E, T, 5)
+def reduced_normal_equations(direction_tangents: torch.Tensor, directions: torch.Tensor, moments: torch.Tensor,
+                             g: torch.Tensor) -> Tuple[torch.Tensor, torch.Tensor]:
+    """``J^T J`` and ``J^T r`` from per-conic moments through T directions per ellipsoid (the twists).
+
+    Per ellipsoid ``m_e = sum_c w_ce M_ce w_ce^T`` (T x T, summed over the cameras), then
+    ``J^T J = sum_e V_e^T m_e V_e`` with ``V_e`` (T, D) the directions, as one product.
+
+    Args:
+        direction_tangents: (B * C * E, T, 5) ``w`` per conic.
+        directions: (B, E, T, D) ``V``.
+        moments: (B * C * E, 5, 5) ``M = sum c^2 psi psi^T`` over each conic's winning pixels.
+        g: (B * C * E, 5, 1) ``sum c r psi``.
+
+    Returns:
+        JtJ (B, D, D), Jtr (B, D).
+    """
+    B, E, T, D = directions.shape
+    w = direction_tangents.view(B, -1, E, T, 5)
     m = (w @ moments.view(B, -1, E, 5, 5) @ w.transpose(-1, -2)).sum(1)  # (B, E, T, T)
     gt = (w @ g.view(B, -1, E, 5, 1)).sum(1)  # (B, E, T, 1)
-    V = lin.directions.reshape(B, E * T, D)
-    JtJ = V.transpose(1, 2) @ (m @ lin.directions).reshape(B, E * T, D)
+    V = directions.reshape(B, E * T, D)
+    JtJ = V.transpose(1, 2) @ (m @ directions).reshape(B, E * T, D)
     Jtr = (V.transpose(1, 2) @ gt.reshape(B, E * T, 1))[..., 0]
     return JtJ, Jtr
+
+
+def moments_from_sums(sums: torch.Tensor) -> Tuple[torch.Tensor, torch.Tensor]:
+    """(K, 17) sums (12 weighted monomials, 5 weighted features) -> M (K, 5, 5) and g (K, 5, 1)."""
+    K = sums.shape[0]
+    moments = (sums[:, :12] @ torch.tensor(_MOMENT_MAP, dtype=sums.dtype, device=sums.device)).view(K, 5, 5)
+    return moments, sums[:, 12:, None]
 
 
 def dual_quadric_tangents(dual_quadric: torch.Tensor):

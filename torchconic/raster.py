@@ -36,6 +36,7 @@ from typing import NamedTuple, Tuple
 
 import torch
 
+from . import cpu_kernel
 from .check import check_shape
 
 __all__ = [
@@ -337,8 +338,11 @@ def rasterize_culled(
     check_render_options(tau, edge_width, saturation)
     H, W = image_size
     B, C, _ = valid.shape
+    plain = not (wants_derivative(center) or wants_derivative(precision))
+    if plain and tau == 0 and cpu_kernel.applies(center):  # the C loops, same pixels and winners
+        return cpu_kernel.hard_raster(center, precision, valid, image_size, edge_width, saturation)
     pairs = pixel_pairs(center.detach(), precision.detach(), valid, image_size, edge_width)
-    if not (wants_derivative(center) or wants_derivative(precision)):
+    if plain:
         image = rasterize_pairs(center.reshape(-1, 2), precision.reshape(-1, 2, 2), pairs, B * C * H * W, tau,
                                 edge_width, saturation, need_coeff=False)[0]
         return image.view(B, C, H, W)

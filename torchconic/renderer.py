@@ -13,10 +13,12 @@ from typing import Callable, Literal, Tuple
 import torch
 from torch import nn
 
+from . import cpu_kernel
 from . import jacobian as _jac
 from .cameras import Cameras
 from .check import check_shape
 from .ellipsoids import dual_quadric_to_ellipsoid
+from .hand import HandModel
 from .projection import Conics, project_ellipsoid_twists, project_ellipsoids
 from .raster import check_render_options, rasterize_culled, rasterize_dense, wants_derivative
 
@@ -208,8 +210,20 @@ class SilhouetteRenderer(nn.Module):
         return self._render(x)
 
     def _render(self, x: torch.Tensor) -> torch.Tensor:
+        if self._kernel_serves(x) and isinstance(self.hand, HandModel):  # the same image, in loops
+            centers, shapes, _ = cpu_kernel.hand_twists(self.hand, x)
+            center, precision, valid, _ = cpu_kernel.project_twists(centers, shapes, *_camera_tensors(self.cameras, x))
+            return cpu_kernel.hard_raster(center, precision, valid, self.image_size, self.edge_width, self.saturation)
         return render_conics(self.conics(x), self.image_size, self.tau, self.edge_width, self.method,
                              self.saturation)
+
+    def _kernel_serves(self, x: torch.Tensor) -> bool:
+        """The CPU kernel (:mod:`torchconic.cpu_kernel`) can do this call: hard mode, culled, CPU, no AD."""
+        if not (self.tau == 0 and self.method == "culled" and not wants_derivative(x) and cpu_kernel.applies(x)):
+            return False
+        # Gradients to the body's or the cameras' own tensors need the torch path.
+        return not (torch.is_grad_enabled() and any(
+            t.requires_grad for t in (*self.hand.parameters(), *self.hand.buffers(), *_camera_tensors(self.cameras, x))))
 
     @torch.no_grad()
     def linearize(self, x: torch.Tensor, chain: Literal["twist", "paper"] = "twist") -> _jac.Linearization:
@@ -267,7 +281,24 @@ class SilhouetteRenderer(nn.Module):
             JtJ (B, D, D), Jtr (B, D), cost (B,) = sum r^2.
         """
         check_shape(target, [str(x.shape[0]), str(len(self.cameras)), *map(str, self.image_size)], "target")
+        if self._kernel_serves(x):
+            return self._kernel_normal_equations(x, target)
         return _jac.normal_equations(self.linearize(x), target.to(x.dtype), self.tau)
+
+    @torch.no_grad()
+    def _kernel_normal_equations(self, x: torch.Tensor, target: torch.Tensor):
+        """The CPU fast path: twist geometry in torch, pixels in :mod:`torchconic.cpu_kernel`
+        (equal to the torch path, tests/test_cpu_kernel.py)."""
+        self.hand._check_state(x)
+        if isinstance(self.hand, HandModel):
+            centers, shapes, twists = cpu_kernel.hand_twists(self.hand, x)
+        else:  # another body model with the same interface
+            centers, shapes, twists = self.hand.ellipsoid_twists(x)
+        center, precision, valid, w = cpu_kernel.project_twists(centers, shapes, *_camera_tensors(self.cameras, x))
+        _, sums, cost = cpu_kernel.hard_raster(center, precision, valid, self.image_size, self.edge_width,
+                                               self.saturation, target)
+        moments, g = _jac.moments_from_sums(sums.to(x.dtype))
+        return (*_jac.reduced_normal_equations(w.flatten(0, 2), twists, moments, g), cost.to(x.dtype))
 
     @torch.no_grad()
     def cost(self, x: torch.Tensor, target: torch.Tensor) -> torch.Tensor:

@@ -401,6 +401,29 @@ def fit(
     )
 
 
+class _RememberLast:
+    """A model that remembers its last two normal equations, returned again for the same state and target.
+
+    The LM loop evaluates the equations at every trial; the state a stage ends on is one of
+    the last two evaluated (the last trial, or the one before when that trial was rejected).
+    """
+
+    def __init__(self, model: LeastSquaresModel):
+        self.model = model
+        self.last: list = []
+
+    def normal_equations(self, x: Tensor, target):
+        for state, seen, equations in self.last:
+            if seen is target and state.shape == x.shape and torch.equal(state, x):
+                return equations
+        equations = self.model.normal_equations(x, target)
+        self.last = [(x.clone(), target, equations)] + self.last[:1]
+        return equations
+
+    def cost(self, x: Tensor, target) -> Tensor:
+        return self.model.cost(x, target)
+
+
 def fit_staged(
     model: LeastSquaresModel,
     target,
@@ -428,6 +451,7 @@ def fit_staged(
     """
     if not stages:
         raise ValueError("fit_staged: need at least one (mask, max_iters) stage")
+    model = _RememberLast(model)  # a stage starts where the last one stopped: same equations
     x, iterations, histories, result = init, None, [], None
     for mask, max_iters in stages:
         result = fit(model, target, x, method, mask, lower, upper, **{**options, "max_iters": max_iters})
