@@ -6,7 +6,10 @@
 Every figure is the median over repeats of wall time, measured in this run. The
 reference paths (dense rasteriser with a dense Jacobian from torch.func.jvp, and
 torch.func.jacfwd through the culled rasteriser) are timed in the same run, so
-each speed-up is a ratio of numbers measured together.
+each speed-up is a ratio of numbers measured together. On CPU the fast path runs
+the C kernel (torchconic/cpu_kernel.py); the same fast path in torch ops only
+(``*_torch_ms``, the path CUDA and autograd take) is timed beside it, and the
+tracker's error is compared with the torch path's in float64.
 
 One solver iteration = what one LM iteration of ``tc.fit(..., linearize_trials=True)``
 costs (the tracker's setting): render, residual and normal equations at the
@@ -28,6 +31,7 @@ import numpy as np
 import torch
 
 import torchconic as tc
+from torchconic import cpu_kernel
 from torchconic.allocator import keep_freed_memory
 from torchconic.cli import demo_cameras
 
@@ -95,9 +99,13 @@ def headline(args, dtype, device):
         rows["render_ms"] = median_ms(lambda: renderer(x), args.repeats)
         rows["render_dense_ms"] = median_ms(lambda: dense(x), max(3, args.repeats // 5))
         rows["iteration_ms"] = median_ms(lambda: iteration_fast(renderer, x, target), args.repeats)
+        with cpu_kernel.disabled():  # the same fast path in torch ops only (CUDA's and autograd's path)
+            rows["render_torch_ms"] = median_ms(lambda: renderer(x), args.repeats)
+            rows["iteration_torch_ms"] = median_ms(lambda: iteration_fast(renderer, x, target), args.repeats)
     rows["iteration_jacfwd_ms"] = median_ms(lambda: iteration_jacfwd(renderer, x, target), max(3, args.repeats // 5))
     if not args.quick:
         rows["iteration_dense_ms"] = median_ms(lambda: iteration_dense(dense, x, target), 3, warmup=0)
+    rows["speedup_vs_torch"] = rows["iteration_torch_ms"] / rows["iteration_ms"]
     rows["speedup_vs_jacfwd"] = rows["iteration_jacfwd_ms"] / rows["iteration_ms"]
     if "iteration_dense_ms" in rows:
         rows["speedup_vs_dense"] = rows["iteration_dense_ms"] / rows["iteration_ms"]
@@ -204,6 +212,22 @@ def main(argv=None):
         rows["tracking_fps"], rows["tracking_mean_joint_error_mm"] = fps, error
         print(f"  {'tracking_fps':24s} {fps:10.2f}   (target >= {TARGETS['tracking_fps']} frames/s; "
               f"50-frame binary fist, mean joint error {error:.2f} mm)")
+        # The error's reference: the same tracker through the torch path, in float64 (the exact
+        # algorithm) and in the run's dtype; the fast path in float64 should reproduce the first.
+        fps64, error64 = tracking_fps(torch.float64, device)
+        with cpu_kernel.disabled():
+            ref_fps, ref_error = tracking_fps(torch.float64, device)
+            ref_run_fps, ref_run_error = tracking_fps(dtype, device)
+        rows.update(tracking_fps_float64=fps64, tracking_float64_mean_joint_error_mm=error64,
+                    tracking_reference_fps=ref_fps, tracking_reference_mean_joint_error_mm=ref_error,
+                    tracking_reference_run_dtype_fps=ref_run_fps,
+                    tracking_reference_run_dtype_mean_joint_error_mm=ref_run_error)
+        print(f"  {'tracking_fps_float64':24s} {fps64:10.2f}   (mean joint error {error64:.4f} mm)")
+        print(f"  {'tracking_reference_fps':24s} {ref_fps:10.2f}   (torch path, float64: mean joint error "
+              f"{ref_error:.4f} mm; {args.dtype}: {ref_run_fps:.2f} frames/s, {ref_run_error:.4f} mm)")
+        print(f"  fast path vs reference, mean joint error: float64 {error64 - ref_error:+.4f} mm, "
+              f"{args.dtype} {error - ref_error:+.4f} mm (the reference's own {args.dtype} run: "
+              f"{ref_run_error - ref_error:+.4f} mm)")
     report = {"machine": machine, "headline": rows}
     if not args.quick:
         print("Sweep (time per render / per solver iteration):")

@@ -35,6 +35,14 @@ def _torch_path(monkeypatch):
     monkeypatch.setattr(cpu_kernel, "available", lambda: False)
 
 
+def test_disabled_block_restores_the_kernel():
+    with cpu_kernel.disabled():
+        with cpu_kernel.disabled():
+            assert not cpu_kernel.available()
+        assert not cpu_kernel.available()
+    assert cpu_kernel.available()
+
+
 def _tol(dtype):
     return 1e-5 if dtype == torch.float32 else 1e-11
 

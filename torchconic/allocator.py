@@ -3,8 +3,8 @@
 A solver iteration allocates and frees a few MB of temporaries (full-image buffers of
 B * C * H * W pixels). With glibc's default, dynamically adjusted thresholds, that memory
 is handed back to the OS at every free and page-faulted in again at the next allocation;
-measured on the 2-core benchmark machine, this alone moved one 3-camera 320x240 iteration
-between 8.2 and 10.0 ms from one process to the next. :func:`keep_freed_memory` fixes the
+measured on the 2-core benchmark machine, a 3-camera 320x240 iteration of the torch path
+took 12.3 ms instead of 10.0 ms for it (the CPU kernel's 1.7 ms was unaffected). :func:`keep_freed_memory` fixes the
 thresholds (``mallopt``) so that the memory stays in the process. The ``torchconic``
 command and the benchmark call it; importing the package never does (it changes the
 whole process).

@@ -318,8 +318,8 @@ class _Handler(logging.StreamHandler):
 
 def console(argv: Optional[List[str]] = None) -> int:
     """The ``torchconic`` command: :func:`main` in a process whose allocator keeps freed memory
-    (:func:`~torchconic.allocator.keep_freed_memory`, measured to make a solver iteration up
-    to 20% faster); :func:`main` itself leaves the process as it finds it."""
+    (:func:`~torchconic.allocator.keep_freed_memory`, measured to make a torch-path solver
+    iteration about 20% faster); :func:`main` itself leaves the process as it finds it."""
     keep_freed_memory()
     return main(argv)
 
