@@ -177,3 +177,29 @@ def test_build_is_cached_by_source_hash(monkeypatch, tmp_path):
     stamp = built[0].stat().st_mtime_ns
     monkeypatch.setattr(cpu_kernel, "_library", None)
     assert cpu_kernel.available() is True and built[0].stat().st_mtime_ns == stamp  # loaded, not rebuilt
+
+
+def test_another_hand_file_agrees_with_the_torch_path(monkeypatch):
+    import json
+    from importlib import resources
+
+    spec = json.loads(resources.files("torchconic").joinpath("data/default_hand.json").read_text())
+    spec.pop("dof", None)
+    spec["bones"][2]["mobility"] = [1, 1, 1]  # more and fewer mobile entries than the default
+    spec["bones"][7]["mobility"] = [0, 0, 0]
+    spec["bones"][7].pop("limits", None)
+    spec["bones"][2].pop("limits", None)
+    spec["bones"][5]["rest_rotation"] = [0.1, -0.2, 0.05]
+    spec["ellipsoids"][3]["rotation"] = [0.2, 0.1, -0.3]
+    other = tc.HandModel(spec)
+    assert other.num_dof != 26
+    cams = demo_cameras(2, (H, W), distance=420.0).to(dtype=torch.float64)
+    gen = torch.Generator().manual_seed(8)
+    x = other.rest_state(2, dtype=torch.float64)
+    x[:, 3:] += 0.3 * torch.randn(2, other.num_dof - 3, generator=gen, dtype=torch.float64)
+    renderer = tc.SilhouetteRenderer(other, cams)
+    target = (renderer(x + 0.02) > 0).to(torch.float64)
+    fast = renderer.normal_equations(x, target)
+    _torch_path(monkeypatch)
+    for got, want in zip(fast, renderer.normal_equations(x, target)):
+        assert torch.allclose(got, want, rtol=1e-9, atol=1e-9 * want.abs().max().item())

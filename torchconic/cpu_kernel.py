@@ -11,7 +11,7 @@ torch path (``tests/test_cpu_kernel.py``), which stays the reference and the pat
 CUDA, soft-min and autograd.
 
 **Build.** No build step at install: the first call compiles the C file with the
-system's C compiler (``$CC`` or ``cc``; well under a second, no torch or Python headers)
+system's C compiler (``$CC`` or ``cc``; about a second, no torch or Python headers)
 into ``$TORCHCONIC_CACHE`` (default ``~/.cache/torchconic``, else a temporary folder),
 named by a hash of the source and flags, and loads it with :mod:`ctypes`. Where there is
 no compiler, or ``TORCHCONIC_CPU_KERNEL=0`` is set, :func:`available` is False and the

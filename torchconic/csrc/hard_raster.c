@@ -184,6 +184,25 @@
 DEFINE_KERNEL(float, f32)
 DEFINE_KERNEL(double, f64)
 
+/* 3x3 products, row-major, summed left to right (the order the torch path's matmuls use). */
+#define DEFINE_LINALG(T, SUFFIX)                                                                      \
+    static void mm_##SUFFIX(const T *a, const T *b, T *out) { /* a b */                               \
+        for (int r = 0; r < 3; ++r)                                                                   \
+            for (int q = 0; q < 3; ++q)                                                               \
+                out[3 * r + q] = a[3 * r] * b[q] + a[3 * r + 1] * b[3 + q] + a[3 * r + 2] * b[6 + q]; \
+    }                                                                                                 \
+    static void mmt_##SUFFIX(const T *a, const T *b, T *out) { /* a b^T */                            \
+        for (int r = 0; r < 3; ++r)                                                                   \
+            for (int q = 0; q < 3; ++q)                                                               \
+                out[3 * r + q] = a[3 * r] * b[3 * q] + a[3 * r + 1] * b[3 * q + 1] + a[3 * r + 2] * b[3 * q + 2]; \
+    }                                                                                                 \
+    static void mv_##SUFFIX(const T *a, const T *x, T *out) { /* a x */                               \
+        for (int r = 0; r < 3; ++r) out[r] = a[3 * r] * x[0] + a[3 * r + 1] * x[1] + a[3 * r + 2] * x[2]; \
+    }
+
+DEFINE_LINALG(float, f32)
+DEFINE_LINALG(double, f64)
+
 /* Normalised conics of ellipsoids and their field tangents under the 6 world twists: the
  * loop form of torchconic.projection.project_ellipsoid_twists followed by
  * torchconic.jacobian.field_tangents (same formulas, same order of operations; see the
@@ -200,14 +219,10 @@ DEFINE_KERNEL(double, f64)
                     const int64_t i = (b * C + c) * E + e;                                            \
                     const T *ce = centers + 3 * (b * E + e), *Se = shapes + 9 * (b * E + e);          \
                     T x[3], RS[9], S[9];                                                              \
-                    for (int r = 0; r < 3; ++r)                                                       \
-                        x[r] = R[3 * r] * ce[0] + R[3 * r + 1] * ce[1] + R[3 * r + 2] * ce[2] + t[r];  \
-                    for (int r = 0; r < 3; ++r)                                                       \
-                        for (int q = 0; q < 3; ++q)                                                   \
-                            RS[3 * r + q] = R[3 * r] * Se[q] + R[3 * r + 1] * Se[3 + q] + R[3 * r + 2] * Se[6 + q]; \
-                    for (int r = 0; r < 3; ++r)                                                       \
-                        for (int q = 0; q < 3; ++q)                                                   \
-                            S[3 * r + q] = RS[3 * r] * R[3 * q] + RS[3 * r + 1] * R[3 * q + 1] + RS[3 * r + 2] * R[3 * q + 2]; \
+                    mv_##SUFFIX(R, ce, x); /* camera frame: x = R c + t, S = R S_e R^T */             \
+                    for (int r = 0; r < 3; ++r) x[r] += t[r];                                         \
+                    mm_##SUFFIX(R, Se, RS);                                                           \
+                    mmt_##SUFFIX(RS, R, S);                                                           \
                     const T z = x[2];                                                                 \
                     const int in_front = z > (T)0;                                                    \
                     const T zs = in_front ? z : (T)1;                                                 \
@@ -217,12 +232,8 @@ DEFINE_KERNEL(double, f64)
                     for (int r = 0; r < 9; ++r) Kp[r] = K[r];                                         \
                     Kp[2] -= mu[0];                                                                   \
                     Kp[5] -= mu[1];                                                                   \
-                    for (int r = 0; r < 3; ++r) /* S K'^T */                                          \
-                        for (int q = 0; q < 3; ++q)                                                   \
-                            SKt[3 * r + q] = S[3 * r] * Kp[3 * q] + S[3 * r + 1] * Kp[3 * q + 1] + S[3 * r + 2] * Kp[3 * q + 2]; \
-                    for (int r = 0; r < 3; ++r)                                                       \
-                        for (int q = 0; q < 3; ++q)                                                   \
-                            G[3 * r + q] = Kp[3 * r] * SKt[q] + Kp[3 * r + 1] * SKt[3 + q] + Kp[3 * r + 2] * SKt[6 + q]; \
+                    mmt_##SUFFIX(S, Kp, SKt); /* S K'^T */                                            \
+                    mm_##SUFFIX(Kp, SKt, G); /* G = K' S K'^T */                                      \
                     T kappa = zs * zs - G[8];                                                         \
                     int valid = in_front && kappa > (T)min_kappa * zs * zs;                           \
                     if (!valid) kappa = zs * zs;                                                      \
@@ -245,22 +256,18 @@ DEFINE_KERNEL(double, f64)
                         if (j < 3) { /* rotation about world axis j: W = [R e_j]_x, u = -W t */       \
                             const T w0 = R[j], w1 = R[3 + j], w2 = R[6 + j];                          \
                             Wg[1] = -w2; Wg[2] = w1; Wg[3] = w2; Wg[5] = -w0; Wg[6] = -w1; Wg[7] = w0; \
-                            for (int r = 0; r < 3; ++r)                                               \
-                                u[r] = -(Wg[3 * r] * t[0] + Wg[3 * r + 1] * t[1] + Wg[3 * r + 2] * t[2]); \
+                            mv_##SUFFIX(Wg, t, u);                                                    \
+                            for (int r = 0; r < 3; ++r) u[r] = -u[r];                                 \
                         } else { /* translation along world axis j - 3: u = R e_(j-3) */               \
                             for (int r = 0; r < 3; ++r) u[r] = R[3 * r + j - 3];                      \
                         }                                                                             \
                         T dx[3], KW[9], N[9], Kdx[3];                                                 \
-                        for (int r = 0; r < 3; ++r)                                                   \
-                            dx[r] = Wg[3 * r] * x[0] + Wg[3 * r + 1] * x[1] + Wg[3 * r + 2] * x[2] + u[r]; \
-                        for (int r = 0; r < 3; ++r)                                                   \
-                            for (int q = 0; q < 3; ++q)                                               \
-                                KW[3 * r + q] = Kp[3 * r] * Wg[q] + Kp[3 * r + 1] * Wg[3 + q] + Kp[3 * r + 2] * Wg[6 + q]; \
-                        for (int r = 0; r < 3; ++r)                                                   \
-                            for (int q = 0; q < 3; ++q)                                               \
-                                N[3 * r + q] = -(KW[3 * r] * SKt[q] + KW[3 * r + 1] * SKt[3 + q] + KW[3 * r + 2] * SKt[6 + q]); \
-                        for (int r = 0; r < 3; ++r)                                                   \
-                            Kdx[r] = Kp[3 * r] * dx[0] + Kp[3 * r + 1] * dx[1] + Kp[3 * r + 2] * dx[2];  \
+                        mv_##SUFFIX(Wg, x, dx); /* dx = W x + u */                                    \
+                        for (int r = 0; r < 3; ++r) dx[r] += u[r];                                    \
+                        mm_##SUFFIX(Kp, Wg, KW);                                                      \
+                        mm_##SUFFIX(KW, SKt, N); /* N = -K' W S K'^T + z (K' dx) e3^T */              \
+                        for (int r = 0; r < 9; ++r) N[r] = -N[r];                                     \
+                        mv_##SUFFIX(Kp, dx, Kdx);                                                     \
                         for (int r = 0; r < 3; ++r) N[3 * r + 2] += z * Kdx[r]; /* z (K' dx) e3^T */  \
                         const T d_kappa = 2 * N[8];                                                   \
                         const T rel = d_kappa / kappa;                                                \
@@ -329,12 +336,10 @@ DEFINE_PROJECTION(double, f64)
                 }                                                                                     \
                 const T v[3] = {sn * v0[0], sn * v0[1], sn * v0[2]};                                  \
                 const T vx[9] = {0, -v[2], v[1], v[2], 0, -v[0], -v[1], v[0], 0};                     \
-                T Rl[9];                                                                              \
-                for (int r = 0; r < 3; ++r) /* R = I + 2 (c [v]x + [v]x^2) (eq. 6, Rodrigues) */     \
-                    for (int q = 0; q < 3; ++q) {                                                     \
-                        T vv = vx[3 * r] * vx[q] + vx[3 * r + 1] * vx[3 + q] + vx[3 * r + 2] * vx[6 + q]; \
-                        Rl[3 * r + q] = (r == q ? (T)1 : (T)0) + 2 * (cs * vx[3 * r + q] + vv);       \
-                    }                                                                                 \
+                T Rl[9], vv[9];                                                                       \
+                mm_##SUFFIX(vx, vx, vv);                                                              \
+                for (int r = 0; r < 9; ++r) /* R = I + 2 (c [v]x + [v]x^2) (eq. 6, Rodrigues) */      \
+                    Rl[r] = (r % 4 == 0 ? (T)1 : (T)0) + 2 * (cs * vx[r] + vv[r]);                    \
                 T *W = rates + 9 * n; /* 2 ((c ds + s^2) x x^T + c s I + s [v]x), eqs 37-39 */       \
                 const T k1 = cs * ds + sn * sn, k2 = cs * sn;                                         \
                 for (int r = 0; r < 3; ++r)                                                           \
@@ -346,10 +351,7 @@ DEFINE_PROJECTION(double, f64)
                 if (p < 0) {                                                                          \
                     for (int r = 0; r < 9; ++r) G[r] = Rl[r];                                         \
                 } else {                                                                              \
-                    const T *Gp = rot + 9 * p; /* eq. (8): R^S_b = R^S_parent R^B_b */                \
-                    for (int r = 0; r < 3; ++r)                                                       \
-                        for (int q = 0; q < 3; ++q)                                                   \
-                            G[3 * r + q] = Gp[3 * r] * Rl[q] + Gp[3 * r + 1] * Rl[3 + q] + Gp[3 * r + 2] * Rl[6 + q]; \
+                    mm_##SUFFIX(rot + 9 * p, Rl, G); /* eq. (8): R^S_b = R^S_parent R^B_b */          \
                 }                                                                                     \
                 for (int r = 0; r < 3; ++r) tips[3 * n + r] = base[r] + lengths[n] * G[3 * r + 1]; /* eq. (9) */ \
             }                                                                                         \
@@ -376,12 +378,8 @@ DEFINE_PROJECTION(double, f64)
                 for (int r = 0; r < 3; ++r) /* bone centre = tip - s/2 R e2, plus R t^E */           \
                     ce[r] = tips[3 * n + r] - (T)0.5 * (lengths[n] * G[3 * r + 1])                    \
                             + (G[3 * r] * te[0] + G[3 * r + 1] * te[1] + G[3 * r + 2] * te[2]);       \
-                for (int r = 0; r < 3; ++r)                                                           \
-                    for (int q = 0; q < 3; ++q)                                                       \
-                        GS[3 * r + q] = G[3 * r] * Se[q] + G[3 * r + 1] * Se[3 + q] + G[3 * r + 2] * Se[6 + q]; \
-                for (int r = 0; r < 3; ++r)                                                           \
-                    for (int q = 0; q < 3; ++q)                                                       \
-                        S[3 * r + q] = GS[3 * r] * G[3 * q] + GS[3 * r + 1] * G[3 * q + 1] + GS[3 * r + 2] * G[3 * q + 2]; \
+                mm_##SUFFIX(G, Se, GS);                                                               \
+                mmt_##SUFFIX(GS, G, S);                                                               \
                 T *out = directions + (b * E + e) * 6 * D;                                            \
                 for (int r = 0; r < 6; ++r)                                                           \
                     for (int64_t s = 0; s < D; ++s) out[r * D + s] = moves[e * D + s] ? tw[r * D + s] : (T)0; \
