@@ -2,6 +2,7 @@
 
     python scripts/benchmark.py                 # headline table + sweep, JSON in benchmark_results/
     python scripts/benchmark.py --quick         # headline table only, fewer repeats
+    python scripts/benchmark.py --device cuda --batch 1024   # on a GPU: also batch 1024 (poses/s)
 
 Every figure is the median over repeats of wall time, measured in this run. The
 reference paths (dense rasteriser with a dense Jacobian from torch.func.jvp, and
@@ -38,20 +39,29 @@ from torchconic.cli import demo_cameras
 TARGETS = {"iteration_ms": 4.0, "tracking_fps": 25.0, "speedup_vs_jacfwd": 50.0}
 
 
+def _sync() -> None:
+    """Wait for queued GPU work, so that wall time covers it."""
+    if torch.cuda.is_available() and torch.cuda.is_initialized():
+        torch.cuda.synchronize()
+
+
 def median_ms(fn, repeats: int, warmup: int = 1) -> float:
     for _ in range(warmup):
         fn()
     times = []
     for _ in range(repeats):
+        _sync()
         t0 = time.perf_counter()
         fn()
+        _sync()
         times.append(time.perf_counter() - t0)
     return 1000 * statistics.median(times)
 
 
 def _solve(JtJ, Jtr):
     n = JtJ.shape[-1]
-    A = JtJ + 1e-3 * torch.diag_embed(JtJ.diagonal(dim1=-2, dim2=-1)) + 1e-9 * torch.eye(n, dtype=JtJ.dtype)
+    A = JtJ + 1e-3 * torch.diag_embed(JtJ.diagonal(dim1=-2, dim2=-1)) + 1e-9 * torch.eye(n, dtype=JtJ.dtype,
+                                                                                         device=JtJ.device)
     return torch.linalg.solve(A, Jtr[..., None])[..., 0]
 
 
@@ -139,7 +149,7 @@ def sweep(args, dtype, device):
     results = []
     configs = [(3, (120, 160), 1), (3, (240, 320), 1), (3, (480, 640), 1)]
     configs += [(c, (240, 320), 1) for c in (1, 2, 4, 6)]
-    configs += [(3, (240, 320), b) for b in (4, 16, 64)]
+    configs += [(3, (240, 320), b) for b in (4, 16, 64, *args.batch)]
     for num_cameras, size, batch in configs:
         _, _, renderer, x, target = _setup(num_cameras, size, batch, dtype, device)
         with torch.no_grad():
@@ -187,6 +197,8 @@ def main(argv=None):
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--threads", type=int, default=1, help="torch CPU threads (default 1, as torchconic fit)")
     parser.add_argument("--out", default="benchmark_results")
+    parser.add_argument("--batch", type=int, action="append", default=[],
+                        help="extra batch size for the sweep (repeatable), e.g. --device cuda --batch 1024")
     args = parser.parse_args(argv)
     keep_freed_memory()  # as the torchconic command does (torchconic/allocator.py)
     if args.quick:
