@@ -203,3 +203,11 @@ def test_another_hand_file_agrees_with_the_torch_path(monkeypatch):
     _torch_path(monkeypatch)
     for got, want in zip(fast, renderer.normal_equations(x, target)):
         assert torch.allclose(got, want, rtol=1e-9, atol=1e-9 * want.abs().max().item())
+
+
+def test_non_cpu_tensors_are_refused():
+    meta = torch.empty(1, 1, 1, 2, device="meta")
+    with pytest.raises(ValueError, match="CPU tensors"):
+        cpu_kernel.hard_raster(meta, torch.eye(2).expand(1, 1, 1, 2, 2), torch.ones(1, 1, 1, dtype=torch.bool),
+                               (4, 4))
+    assert not cpu_kernel.applies(meta)

@@ -133,6 +133,15 @@ def applies(tensor: torch.Tensor) -> bool:
     return tensor.device.type == "cpu" and tensor.dtype in (torch.float32, torch.float64) and available()
 
 
+def _check_cpu(*tensors: torch.Tensor) -> None:
+    """The loops read raw host memory: refuse anything else (a CUDA pointer would crash the process)."""
+    if not available():
+        raise RuntimeError(f"the torchconic CPU kernel is not available: {_failed}")
+    for t in tensors:
+        if t.device.type != "cpu":
+            raise ValueError(f"the torchconic CPU kernel takes CPU tensors, got one on {t.device}")
+
+
 def hard_raster(center: torch.Tensor, precision: torch.Tensor, valid: torch.Tensor, image_size: Tuple[int, int],
                 edge_width: float = 0.0, saturation: float = 1.0, target: Optional[torch.Tensor] = None):
     """Hard-min render (and, with ``target``, the winners' moments) of normalised conics.
@@ -148,8 +157,7 @@ def hard_raster(center: torch.Tensor, precision: torch.Tensor, valid: torch.Tens
         the 12 monomial sums ``c^2 du^a dv^b`` (degree 2-4, in the order of
         ``torchconic.jacobian._MOMENT_TERMS``) and the 5 sums ``c r psi``, and ``cost`` (B,).
     """
-    if not available():
-        raise RuntimeError(f"the torchconic CPU kernel is not available: {_failed}")
+    _check_cpu(center, precision, valid, *([] if target is None else [target]))
     B, C, E = valid.shape
     H, W = image_size
     dtype = center.dtype
@@ -183,8 +191,7 @@ def project_twists(centers: torch.Tensor, shapes: torch.Tensor, K: torch.Tensor,
     Returns:
         center (B, C, E, 2), precision (B, C, E, 2, 2), valid (B, C, E) bool and W (B, C, E, 6, 5).
     """
-    if not available():
-        raise RuntimeError(f"the torchconic CPU kernel is not available: {_failed}")
+    _check_cpu(centers, shapes, K, R, t)
     from .projection import _MIN_KAPPA
 
     B, E = centers.shape[:2]
@@ -213,8 +220,7 @@ def hand_twists(hand, x: torch.Tensor):
     Returns:
         centers (B, E, 3), shapes (B, E, 3, 3), directions (B, E, 6, D).
     """
-    if not available():
-        raise RuntimeError(f"the torchconic CPU kernel is not available: {_failed}")
+    _check_cpu(x, hand.lengths)
     from .rotations import _SERIES_BELOW
 
     hand._check_state(x)
