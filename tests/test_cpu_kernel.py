@@ -211,3 +211,14 @@ def test_non_cpu_tensors_are_refused():
         cpu_kernel.hard_raster(meta, torch.eye(2).expand(1, 1, 1, 2, 2), torch.ones(1, 1, 1, dtype=torch.bool),
                                (4, 4))
     assert not cpu_kernel.applies(meta)
+
+
+def test_a_cache_others_can_write_is_not_used(monkeypatch, tmp_path):
+    shared = tmp_path / "shared"
+    shared.mkdir()
+    shared.chmod(0o777)
+    monkeypatch.setattr(cpu_kernel, "_library", None)
+    monkeypatch.setattr(cpu_kernel, "_failed", None)
+    monkeypatch.setenv("TORCHCONIC_CACHE", str(shared))
+    assert cpu_kernel.available() is True  # built in the next private folder instead
+    assert not list(shared.glob("*.so"))

@@ -12,7 +12,8 @@ CUDA, soft-min and autograd.
 
 **Build.** No build step at install: the first call compiles the C file with the
 system's C compiler (``$CC`` or ``cc``; about a second, no torch or Python headers)
-into ``$TORCHCONIC_CACHE`` (default ``~/.cache/torchconic``, else a temporary folder),
+into ``$TORCHCONIC_CACHE`` (default ``~/.cache/torchconic``, else a private temporary folder;
+a folder or library that another user could write is not used),
 named by a hash of the source and flags, and loads it with :mod:`ctypes`. Where there is
 no compiler, or ``TORCHCONIC_CPU_KERNEL=0`` is set, :func:`available` is False and the
 torch path is used (the reason is logged once).
@@ -43,17 +44,24 @@ _failed: Optional[str] = None
 _disabled = 0  # depth of disabled() blocks
 
 
+def _private(path: str) -> bool:
+    """Owned by this user and writable by nobody else (a shared folder must not hand us a library)."""
+    st = os.stat(path)
+    return (not hasattr(os, "getuid") or st.st_uid == os.getuid()) and not st.st_mode & 0o022
+
+
 def _cache_dir() -> str:
+    uid = os.getuid() if hasattr(os, "getuid") else "user"
     for folder in (os.environ.get("TORCHCONIC_CACHE"), os.path.join(os.path.expanduser("~"), ".cache", "torchconic"),
-                   os.path.join(tempfile.gettempdir(), "torchconic")):
+                   os.path.join(tempfile.gettempdir(), f"torchconic-{uid}")):
         if folder:
             try:
-                os.makedirs(folder, exist_ok=True)
-                if os.access(folder, os.W_OK):
+                os.makedirs(folder, mode=0o700, exist_ok=True)
+                if os.access(folder, os.W_OK) and _private(folder):
                     return folder
             except OSError:
                 continue
-    raise OSError("no writable cache folder")
+    raise OSError("no private writable cache folder (set TORCHCONIC_CACHE)")
 
 
 def _build() -> ctypes.CDLL:
@@ -63,6 +71,8 @@ def _build() -> ctypes.CDLL:
         raise OSError("no C compiler (set CC)")
     digest = hashlib.sha256(source + " ".join([compiler, *_FLAGS]).encode()).hexdigest()[:16]
     path = os.path.join(_cache_dir(), f"hard_raster_{digest}.so")
+    if os.path.exists(path) and not _private(path):
+        os.remove(path)  # not ours alone: build it again
     if not os.path.exists(path):
         with tempfile.TemporaryDirectory() as tmp:
             src = os.path.join(tmp, "hard_raster.c")
