@@ -257,3 +257,17 @@ def test_linearize_trials_gives_the_same_iterates():
     assert torch.allclose(plain.state, fused.state, atol=1e-12)
     assert torch.allclose(plain.history, fused.history, atol=1e-12)
     assert model.calls["cost"] == calls_before["cost"]  # one normal_equations call per iteration, no cost
+
+
+def test_fit_staged_reuses_the_equations_where_the_last_stage_stopped():
+    from torchconic.solvers import fit_staged
+
+    model, target, _, init = curve_problem()
+    mask = torch.tensor([True, True, False])
+    staged = fit_staged(model, target, init, [(mask, 4), (None, 6)], linearize_trials=True)
+    staged_calls = model.calls["normal_equations"]
+    first = fit(model, target, init, mask=mask, max_iters=4, linearize_trials=True)
+    second = fit(model, target, first.state, max_iters=6, linearize_trials=True)
+    separate_calls = model.calls["normal_equations"] - staged_calls
+    assert torch.equal(staged.state, second.state) and torch.equal(staged.cost, second.cost)
+    assert staged_calls == separate_calls - 1  # the second stage's first evaluation is the last one of the first

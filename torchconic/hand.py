@@ -206,8 +206,6 @@ class HandModel(nn.Module):
         onehot = torch.zeros(self.mobility.shape[0], 3 + mobile.numel(), 3, dtype=f64)
         onehot[mobile // 3, 3 + torch.arange(mobile.numel()), mobile % 3] = 1.0
         self.register_buffer("_dof_onehot", onehot)
-        self.register_buffer("_dof_bone", mobile // 3, persistent=False)  # bone of each rotation parameter
-        self.register_buffer("_dof_axis", mobile % 3, persistent=False)
         # _moves[b, s]: parameter s moves bone b (a position, or a rotation of b or an ancestor).
         moves = torch.zeros(self.mobility.shape[0], 3 + mobile.numel(), dtype=torch.bool)
         moves[:, :3] = True

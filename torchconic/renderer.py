@@ -287,8 +287,8 @@ class SilhouetteRenderer(nn.Module):
 
     @torch.no_grad()
     def _kernel_normal_equations(self, x: torch.Tensor, target: torch.Tensor):
-        """The CPU fast path: twist geometry in torch, pixels in :mod:`torchconic.cpu_kernel`
-        (equal to the torch path, tests/test_cpu_kernel.py)."""
+        """The CPU fast path: geometry and pixels in :mod:`torchconic.cpu_kernel` (a body other than
+        a :class:`HandModel` gives its twists from torch); equal to the torch path (tests/test_cpu_kernel.py)."""
         self.hand._check_state(x)
         if isinstance(self.hand, HandModel):
             centers, shapes, twists = cpu_kernel.hand_twists(self.hand, x)

@@ -404,8 +404,9 @@ def fit(
 class _RememberLast:
     """A model that remembers its last two normal equations, returned again for the same state and target.
 
-    The LM loop evaluates the equations at every trial; the state a stage ends on is one of
-    the last two evaluated (the last trial, or the one before when that trial was rejected).
+    The LM loop evaluates the equations at every trial; the state a stage ends on is usually
+    one of the last two evaluated (the last trial, or the one before when that trial was
+    rejected), so the next stage starts without a model call; otherwise it makes one.
     """
 
     def __init__(self, model: LeastSquaresModel):
