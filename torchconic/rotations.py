@@ -43,28 +43,6 @@ __all__ = [
 _SERIES_BELOW = 1e-2
 
 
-def _sinc_and_dsinc(theta_sq: torch.Tensor):
-    """``sinc(t)`` and ``(cos t - sinc t) / t^2`` as functions of ``t^2``.
-
-    Args:
-        theta_sq: (...) squared norms ``t^2``.
-
-    Returns:
-        two tensors (...): ``sin t / t`` and ``(cos t - sin t / t) / t^2``,
-        the coefficient in eq. (38).
-    """
-    small = theta_sq < _SERIES_BELOW
-    theta = torch.sqrt(torch.where(small, torch.ones_like(theta_sq), theta_sq))
-    sinc_closed = torch.sin(theta) / theta
-    dsinc_closed = (torch.cos(theta) - sinc_closed) / torch.where(small, torch.ones_like(theta_sq), theta_sq)
-    s = torch.where(small, theta_sq, torch.zeros_like(theta_sq))
-    # sin t / t = sum (-1)^k t^2k / (2k+1)!
-    sinc_series = 1 - s / 6 * (1 - s / 20 * (1 - s / 42 * (1 - s / 72)))
-    # (cos t - sinc t) / t^2 = sum_{k>=1} (-1)^k 2k / (2k+1)! t^(2k-2)
-    dsinc_series = -1.0 / 3 + s / 30 - s * s / 840 + s * s * s / 45360
-    return torch.where(small, sinc_series, sinc_closed), torch.where(small, dsinc_series, dsinc_closed)
-
-
 # Taylor coefficients in s = t^2 of cos t, sin t / t and (cos t - sin t / t) / t^2 (degree 4),
 # one column each, so that the three series cost one matrix product.
 _SERIES = (
@@ -77,10 +55,10 @@ _SERIES = (
 
 
 def _half_angle_terms(theta_sq: torch.Tensor) -> torch.Tensor:
-    """``[cos t, sin t / t, (cos t - sin t / t) / t^2]`` from ``t^2`` in few ops (the fast paths).
+    """``[cos t, sin t / t, (cos t - sin t / t) / t^2]`` from ``t^2``: the last is eq. (38)'s coefficient.
 
-    Same values as :func:`_cos_from_sq` and :func:`_sinc_and_dsinc` (series below
-    the same threshold, finite on both branches).
+    Below the threshold the Taylor series are used (one matrix product for all three);
+    both branches of the ``where`` stay finite, so no NaN reaches a gradient.
 
     Args:
         theta_sq: (..., 1) squared norms.
@@ -108,15 +86,6 @@ def _skew(v: torch.Tensor) -> torch.Tensor:
     return torch.stack([z, -v2, v1, v2, z, -v0, -v1, v0, z], -1).unflatten(-1, (3, 3))
 
 
-def _cos_from_sq(theta_sq: torch.Tensor) -> torch.Tensor:
-    """``cos t`` as a function of ``t^2``, smooth (and NaN-free) at 0."""
-    small = theta_sq < _SERIES_BELOW
-    theta = torch.sqrt(torch.where(small, torch.ones_like(theta_sq), theta_sq))
-    s = torch.where(small, theta_sq, torch.zeros_like(theta_sq))
-    series = 1 - s / 2 * (1 - s / 12 * (1 - s / 30 * (1 - s / 56)))
-    return torch.where(small, series, torch.cos(theta))
-
-
 def rotvec_to_quat(x: torch.Tensor) -> torch.Tensor:
     """Half-angle rotation vector to unit quaternion, eq. (5).
 
@@ -131,9 +100,8 @@ def rotvec_to_quat(x: torch.Tensor) -> torch.Tensor:
         tensor([1., 0., 0., 0.])
     """
     check_shape(x, ["*", "3"], "rotation vector")
-    theta_sq = (x * x).sum(-1)
-    sinc, _ = _sinc_and_dsinc(theta_sq)
-    return torch.cat([_cos_from_sq(theta_sq)[..., None], sinc[..., None] * x], dim=-1)
+    cos, sinc, _ = _half_angle_terms((x * x).sum(-1, keepdim=True)).unbind(-1)
+    return torch.cat([cos[..., None], sinc[..., None] * x], dim=-1)
 
 
 def dx_rotvec_to_quat(x: torch.Tensor) -> torch.Tensor:
@@ -146,8 +114,7 @@ def dx_rotvec_to_quat(x: torch.Tensor) -> torch.Tensor:
         (..., 4, 3) ``J[..., l, s] = d q_l / d x_s``.
     """
     check_shape(x, ["*", "3"], "rotation vector")
-    theta_sq = (x * x).sum(-1)
-    sinc, dsinc = _sinc_and_dsinc(theta_sq)
+    _, sinc, dsinc = _half_angle_terms((x * x).sum(-1, keepdim=True)).unbind(-1)
     # eq. (37): d q0 / d x_s = -sin|x| x_s / |x|
     dq0 = -sinc[..., None] * x
     # eqs (38)-(39): d q_l / d x_s = (cos|x| - sinc|x|) x_l x_s / |x|^2 + sinc|x| delta_ls
