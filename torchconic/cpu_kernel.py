@@ -238,7 +238,7 @@ def hand_twists(hand, x: torch.Tensor):
     NB, E = hand.num_bones, hand.num_ellipsoids
     dtype = x.dtype
     floats = [hand._cast(name, x).contiguous() for name in
-              ("_fixed_rotations", "lengths", "ellipsoid_translation", "ellipsoid_local_shape")]
+              ("rest_rotations", "lengths", "ellipsoid_translation", "ellipsoid_local_shape")]
     ints = [hand._mobile, hand.parents, hand.ellipsoid_bone]
     moves = hand._cast("_ellipsoid_moves", x).to(torch.uint8).contiguous()
     xc = x.detach().contiguous()

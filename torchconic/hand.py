@@ -217,9 +217,6 @@ class HandModel(nn.Module):
                 moves[b, 3 + s] = a == j
         self.register_buffer("_moves", moves, persistent=False)
         self.register_buffer("_ellipsoid_moves", moves[self.ellipsoid_bone], persistent=False)  # (E, D)
-        # Rest values of the fixed rotation entries (the mobile ones come from the state).
-        self.register_buffer("_fixed_rotations", self.rest_rotations.reshape(-1) * (1 - select.sum(0)),
-                             persistent=False)
         # Tree levels as buffers so that .to(device) moves them with the rest.
         self._num_levels = 0
         for level in bone_levels(p["parents"]):
@@ -365,8 +362,8 @@ class HandModel(nn.Module):
             (B, num_bones, 3) half-angle rotation vectors of every bone.
         """
         self._check_state(x)
-        select = self._select.to(x.dtype)
-        fixed = self.rest_rotations.to(x.dtype).reshape(-1) * (1 - select.sum(0))
+        select = self._cast("_select", x)
+        fixed = self._cast("rest_rotations", x).reshape(-1) * (1 - select.sum(0))
         return (fixed + x[:, 3:] @ select).unflatten(-1, (self.num_bones, 3))
 
     def bone_poses(self, x: torch.Tensor, tangents: bool = False):
@@ -411,11 +408,8 @@ class HandModel(nn.Module):
             centers (B, E, 3), shapes (B, E, 3, 3), and twists (B, E, 6, D): column s holds
             ``(omega, v)`` of parameter s if it moves the ellipsoid's bone, else zeros.
         """
-        self._check_state(x)
         B = x.shape[0]
-        select = self._cast("_select", x)
-        rotvecs = (self._cast("_fixed_rotations", x) + x[:, 3:] @ select).unflatten(-1, (self.num_bones, 3))
-        local, rates = rotvec_to_rotmat_with_rates(rotvecs)  # eqs (5)-(6), (36)-(39)
+        local, rates = rotvec_to_rotmat_with_rates(self.full_rotations(x))  # eqs (5)-(6), (36)-(39)
         lengths = self._cast("lengths", x)
         poses = chain_kinematics(x[:, :3], local, self._chains, lengths)
         # dR^B R^B^T = [w]_x for each rotation parameter (w: column `axis` of its bone's rates);

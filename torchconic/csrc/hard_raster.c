@@ -306,7 +306,7 @@ DEFINE_PROJECTION(double, f64)
         {1.0, 1.0, -1.0 / 3}, {-1.0 / 2, -1.0 / 6, 1.0 / 30}, {1.0 / 24, 1.0 / 120, -1.0 / 840},      \
         {-1.0 / 720, -1.0 / 5040, 1.0 / 45360}, {1.0 / 40320, 1.0 / 362880, -1.0 / 3991680}};         \
                                                                                                       \
-    void hand_twists_##SUFFIX(int64_t B, int64_t NB, int64_t D, int64_t E, const T *x, const T *fixed, \
+    void hand_twists_##SUFFIX(int64_t B, int64_t NB, int64_t D, int64_t E, const T *x, const T *rest, \
                               const int64_t *mobile, const int64_t *parents, const T *lengths,       \
                               const int64_t *ebone, const T *etrans, const T *eshape,                \
                               const uint8_t *moves, double series_below, T *centers, T *shapes,     \
@@ -316,8 +316,8 @@ DEFINE_PROJECTION(double, f64)
         T *tw = work + 24 * NB; /* (6, D) */                                                          \
         for (int64_t b = 0; b < B; ++b) {                                                             \
             const T *xb = x + b * D;                                                                  \
-            for (int64_t i = 0; i < 3 * NB; ++i) rv[i] = fixed[i];                                    \
-            for (int64_t s = 0; s < Dr; ++s) rv[mobile[s]] += xb[3 + s];                              \
+            for (int64_t i = 0; i < 3 * NB; ++i) rv[i] = rest[i]; /* rest, mobile entries from x */   \
+            for (int64_t s = 0; s < Dr; ++s) rv[mobile[s]] = xb[3 + s];                               \
             for (int64_t n = 0; n < NB; ++n) {                                                        \
                 const T *v0 = rv + 3 * n;                                                             \
                 const T t2 = v0[0] * v0[0] + v0[1] * v0[1] + v0[2] * v0[2];                           \
