@@ -240,7 +240,7 @@ def hand_twists(hand, x: torch.Tensor):
     floats = [hand._cast(name, x).contiguous() for name in
               ("rest_rotations", "lengths", "ellipsoid_translation", "ellipsoid_local_shape")]
     ints = [hand._mobile, hand.parents, hand.ellipsoid_bone]
-    moves = hand._cast("_ellipsoid_moves", x).to(torch.uint8).contiguous()
+    moves = hand._ellipsoid_moves.to(torch.uint8)
     xc = x.detach().contiguous()
     centers = torch.empty(B, E, 3, dtype=dtype)
     shapes = torch.empty(B, E, 3, 3, dtype=dtype)

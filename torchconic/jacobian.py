@@ -101,9 +101,9 @@ def pixel_features(d: torch.Tensor) -> torch.Tensor:
         (..., 5).
     """
     du, dv = d.unbind(-1)
-    if d.dim() == 2:  # pairs: contiguous (5, N) rows, returned as an (N, 5) view (faster eager ops)
-        return torch.stack([du * du, 2 * du * dv, dv * dv, du, dv]).T
-    return torch.stack([du * du, 2 * du * dv, dv * dv, du, dv], dim=-1)
+    # Built as contiguous rows and returned as a view with the features last: eager ops over
+    # a last dimension of 5 are several times slower (the moments read the rows).
+    return torch.stack([du * du, 2 * du * dv, dv * dv, du, dv]).movedim(0, -1)
 
 
 def linearize(conics: Conics, d_center: torch.Tensor, d_precision: torch.Tensor, image_size: Tuple[int, int],

@@ -222,8 +222,9 @@ class SilhouetteRenderer(nn.Module):
         if not (self.tau == 0 and self.method == "culled" and not wants_derivative(x) and cpu_kernel.applies(x)):
             return False
         # Gradients to the body's or the cameras' own tensors need the torch path.
+        cams = self.cameras
         return not (torch.is_grad_enabled() and any(
-            t.requires_grad for t in (*self.hand.parameters(), *self.hand.buffers(), *_camera_tensors(self.cameras, x))))
+            t.requires_grad for t in (*self.hand.parameters(), *self.hand.buffers(), cams.K, cams.R, cams.t)))
 
     @torch.no_grad()
     def linearize(self, x: torch.Tensor, chain: Literal["twist", "paper"] = "twist") -> _jac.Linearization:
@@ -289,8 +290,7 @@ class SilhouetteRenderer(nn.Module):
     def _kernel_normal_equations(self, x: torch.Tensor, target: torch.Tensor):
         """The CPU fast path: geometry and pixels in :mod:`torchconic.cpu_kernel` (a body other than
         a :class:`HandModel` gives its twists from torch); equal to the torch path (tests/test_cpu_kernel.py)."""
-        self.hand._check_state(x)
-        if isinstance(self.hand, HandModel):
+        if isinstance(self.hand, HandModel):  # both check the state
             centers, shapes, twists = cpu_kernel.hand_twists(self.hand, x)
         else:  # another body model with the same interface
             centers, shapes, twists = self.hand.ellipsoid_twists(x)
