@@ -503,20 +503,15 @@ def test_not_utf8(tmp_path):
     _check_message(err, path, "cannot read")
 
 
-@pytest.mark.parametrize("text", ['{"bones": [', "not json at all", '{"bones": [1,]}', ""])
-def test_invalid_json(tmp_path, text):
+@pytest.mark.parametrize("text,problem", [
+    *[(t, "JSON") for t in ['{"bones": [', "not json at all", '{"bones": [1,]}', ""]],  # invalid JSON
+    *[(t, "object") for t in ["[1, 2, 3]", '"a string"', "42", "null"]],  # top level not an object
+])
+def test_invalid_json_or_top_level_not_object(tmp_path, text, problem):
     path = write(tmp_path, text)
     with pytest.raises(HandFileError) as err:
         HandModel.from_file(path)
-    _check_message(err, path, "JSON")
-
-
-@pytest.mark.parametrize("text", ["[1, 2, 3]", '"a string"', "42", "null"])
-def test_top_level_not_object(tmp_path, text):
-    path = write(tmp_path, text)
-    with pytest.raises(HandFileError) as err:
-        HandModel.from_file(path)
-    _check_message(err, path, "object")
+    _check_message(err, path, problem)
 
 
 def test_messages_with_newlines_in_values_stay_one_line(spec, tmp_path):

@@ -227,6 +227,15 @@ def _threshold(text: str) -> Optional[float]:
     return value
 
 
+def _add_sequence_arguments(parser: argparse.ArgumentParser, size: Tuple[int, int]) -> None:
+    """--gesture, --cameras, --frames and --size of a synthetic sequence (synth and demo)."""
+    parser.add_argument("--gesture", choices=gesture_names(), default="fist", help="gesture (default fist)")
+    parser.add_argument("--cameras", type=_positive_int, default=3, help="number of cameras (default 3)")
+    parser.add_argument("--frames", type=_positive_int, default=25, help="number of frames (default 25)")
+    parser.add_argument("--size", type=parse_size, default=size,
+                        help=f"image size WxH (default {size[1]}x{size[0]})")
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="torchconic", description=__doc__.split("\n")[0])
     sub = parser.add_subparsers(dest="command", required=True)
@@ -241,10 +250,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     synth = sub.add_parser("synth", help="render a gesture sequence as a data folder with ground truth")
     synth.add_argument("out", help="data folder to write")
-    synth.add_argument("--gesture", choices=gesture_names(), default="fist", help="gesture (default fist)")
-    synth.add_argument("--cameras", type=_positive_int, default=3, help="number of cameras (default 3)")
-    synth.add_argument("--frames", type=_positive_int, default=25, help="number of frames (default 25)")
-    synth.add_argument("--size", type=parse_size, default=(240, 320), help="image size WxH (default 320x240)")
+    _add_sequence_arguments(synth, size=(240, 320))
     synth.add_argument("--binary", action="store_true",
                        help="write binary masks (default: the model's field as grey levels)")
     synth.add_argument("--noise", type=float, default=0.0, metavar="SIGMA",
@@ -290,10 +296,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     demo = sub.add_parser("demo", help="synth, fit, evaluate and overlay a short sequence")
     demo.add_argument("out", help="output folder (data/ and fit/ inside; a previous demo there is replaced)")
-    demo.add_argument("--gesture", choices=gesture_names(), default="fist", help="gesture (default fist)")
-    demo.add_argument("--cameras", type=_positive_int, default=3, help="number of cameras (default 3)")
-    demo.add_argument("--frames", type=_positive_int, default=25, help="number of frames (default 25)")
-    demo.add_argument("--size", type=parse_size, default=(120, 160), help="image size WxH (default 160x120)")
+    _add_sequence_arguments(demo, size=(120, 160))
     demo.add_argument("--device", choices=["cpu", "cuda"], default="cpu", help="where to fit (default cpu)")
     demo.add_argument("--threads", type=_positive_int, default=1,
                       help="torch CPU threads (default 1: fastest for small images, and on a busy machine)")
