@@ -33,7 +33,7 @@ import torch
 from kornia.geometry.transform import pyrdown
 
 import torchconic as tc
-from torchconic.synth import demo_cameras, recovery_trials
+from torchconic.app.synth import demo_cameras, recovery_trials
 
 DTYPE = torch.float64
 

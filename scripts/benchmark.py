@@ -33,8 +33,8 @@ import torch
 
 import torchconic as tc
 from torchconic import cpu_kernel
-from torchconic.allocator import keep_freed_memory
-from torchconic.cli import demo_cameras
+from torchconic.app.allocator import keep_freed_memory
+from torchconic.cameras import demo_cameras
 
 TARGETS = {"iteration_ms": 4.0, "tracking_fps": 25.0, "speedup_vs_jacfwd": 50.0}
 
@@ -124,8 +124,8 @@ def headline(args, dtype, device):
 
 def tracking_fps(dtype, device, frames: int = 50, num_cameras: int = 3, size=(240, 320)):
     """Frames/s of the tracker (default options) on a binary fist-closing sequence, in memory."""
-    from torchconic.gestures import gesture_states
-    from torchconic.tracking import TrackOptions, Tracker
+    from torchconic.app.gestures import gesture_states
+    from torchconic.app.tracking import TrackOptions, Tracker
 
     hand = tc.HandModel.default()
     cams = demo_cameras(num_cameras, size)

@@ -19,12 +19,12 @@ import tempfile
 import torch
 
 import torchconic as tc
-from torchconic.allocator import keep_freed_memory
-from torchconic.cli import parse_size
-from torchconic.evaluation import joint_errors
-from torchconic.poses import POSE_KEYS, read_records
-from torchconic.synth import synthesize
-from torchconic.tracking import TrackOptions, track_folder
+from torchconic.app.allocator import keep_freed_memory
+from torchconic.app.cli import parse_size
+from torchconic.app.evaluation import joint_errors
+from torchconic.app.poses import POSE_KEYS, read_records
+from torchconic.app.synth import synthesize
+from torchconic.app.tracking import TrackOptions, track_folder
 
 
 def _cpu() -> str:

@@ -3,7 +3,7 @@
 Same as ``torchconic overlay``."""
 import sys
 
-from torchconic.cli import console
+from torchconic.app.cli import console
 
 if __name__ == "__main__":
     sys.exit(console(["overlay", *sys.argv[1:]]))

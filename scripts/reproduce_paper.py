@@ -30,9 +30,9 @@ import numpy as np
 import torch
 
 import torchconic as tc
-from torchconic.gestures import gesture_states
-from torchconic.synth import demo_cameras
-from torchconic.tracking import TrackOptions, Tracker
+from torchconic.app.gestures import gesture_states
+from torchconic.app.synth import demo_cameras
+from torchconic.app.tracking import TrackOptions, Tracker
 
 DOCS = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "docs")
 

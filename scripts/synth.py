@@ -4,7 +4,7 @@
 Same as ``torchconic synth``."""
 import sys
 
-from torchconic.cli import console
+from torchconic.app.cli import console
 
 if __name__ == "__main__":
     sys.exit(console(["synth", *sys.argv[1:]]))

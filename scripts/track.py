@@ -3,7 +3,7 @@
 Same as ``torchconic fit``."""
 import sys
 
-from torchconic.cli import console
+from torchconic.app.cli import console
 
 if __name__ == "__main__":
     sys.exit(console(["fit", *sys.argv[1:]]))

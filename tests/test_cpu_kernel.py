@@ -5,7 +5,7 @@ import torch
 import torchconic as tc
 from torchconic import cpu_kernel
 from torchconic import jacobian as _jac
-from torchconic.cli import demo_cameras
+from torchconic.cameras import demo_cameras
 from torchconic.projection import project_ellipsoid_twists
 from torchconic.raster import pixel_pairs, rasterize_pairs
 from torchconic.renderer import _camera_tensors

@@ -613,7 +613,7 @@ def test_joint_limits_round_trip_and_errors(tmp_path):
 
 def test_fit_with_joint_limits_never_leaves_them():
     import torchconic as tc
-    from torchconic.cli import demo_cameras
+    from torchconic.cameras import demo_cameras
 
     hand = HandModel.default()
     cams = demo_cameras(2, (60, 80)).to(dtype=torch.float64)

@@ -3,7 +3,7 @@ import pytest
 import torch
 
 import torchconic as tc
-from torchconic.cli import demo_cameras
+from torchconic.cameras import demo_cameras
 
 H, W = 36, 48
 DTYPE = torch.float64

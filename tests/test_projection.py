@@ -6,6 +6,7 @@ import torch
 from torch.func import jacfwd
 
 import torchconic as tc
+from torchconic.ellipsoids import ellipsoid_shape, ellipsoid_to_dual_quadric
 from torchconic.projection import conic_matrix, dual_quadric_to_conic, project_ellipsoids
 
 
@@ -20,7 +21,7 @@ def _scene(B=2, E=5, seed=0, dtype=torch.float64):
     radii = 5 + 25 * torch.rand(B, E, 3, generator=gen, dtype=dtype)
     rot = _random_rotation(B * E, gen, dtype).view(B, E, 3, 3)
     cams = tc.Cameras.around(distance=500, num_cameras=3, image_size=(120, 160)).to(dtype=dtype)
-    return centers, tc.ellipsoid_shape(radii, rot), cams
+    return centers, ellipsoid_shape(radii, rot), cams
 
 
 def _project(centers, shapes, cams, tangents=None):
@@ -31,7 +32,7 @@ def test_conic_matches_reference_eqs_15_17():
     centers, shapes, cams = _scene()
     conics = _project(centers, shapes, cams)
     assert conics.valid.all()
-    Q = tc.ellipsoid_to_dual_quadric(centers, shapes)[:, None]
+    Q = ellipsoid_to_dual_quadric(centers, shapes)[:, None]
     ref = dual_quadric_to_conic(Q, cams.projection_matrices()[None, :, None])
     ours = conic_matrix(conics.center, conics.precision)
     assert torch.allclose(ours, ref, rtol=1e-9, atol=1e-9 * ref.abs().max().item())
@@ -93,7 +94,7 @@ def test_invalid_ellipsoids_are_detected(where):
               "straddles_principal_plane": [60.0, 0.0, -500.0]}[where]
     centers = torch.tensor([[center, [0.0, 0.0, 0.0]]], dtype=torch.float64)
     radii = torch.tensor([[[80.0, 30.0, 30.0], [20.0, 20.0, 20.0]]], dtype=torch.float64)
-    shapes = tc.ellipsoid_shape(radii, torch.eye(3, dtype=torch.float64).expand(1, 2, 3, 3))
+    shapes = ellipsoid_shape(radii, torch.eye(3, dtype=torch.float64).expand(1, 2, 3, 3))
     conics = _project(centers, shapes, cams)
     assert conics.valid.tolist() == [[[False, True]]]
     for field in (conics.center, conics.covariance, conics.precision):

@@ -7,6 +7,7 @@ import pytest
 import torch
 
 import torchconic as tc
+from torchconic.ellipsoids import dual_quadric_to_ellipsoid
 
 F64 = torch.float64
 METHODS = ["culled", "dense"]
@@ -200,7 +201,7 @@ def test_gradcheck_dual_quadrics(method):
 
     img = f(M)
     assert (img > 0).float().mean() > 0.3
-    assert ((conic_values(tc.project_ellipsoids(*tc.dual_quadric_to_ellipsoid(Q), cams.K, cams.R, cams.t),
+    assert ((conic_values(tc.project_ellipsoids(*dual_quadric_to_ellipsoid(Q), cams.K, cams.R, cams.t),
                           (12, 16)) < 1).sum(2) >= 2).any()  # the two overlap
     assert torch.autograd.gradcheck(f, (M,), eps=1e-6, atol=1e-6, rtol=1e-4, check_forward_ad=True)
 

@@ -12,22 +12,24 @@ import json
 import math
 import operator
 import os
-import sys
-from typing import Any, Sequence
+from typing import TYPE_CHECKING, Any, Sequence
 
 import numpy as np
 import torch
-from kornia.geometry.camera import PinholeCamera
-from kornia.geometry.conversions import axis_angle_to_rotation_matrix
 
-from torchconic.check import check_shape
+from .check import check_shape
+from .errors import InputFileError, TorchconicError
+from .jsonfile import numbers, read_json
 
-__all__ = ["CameraFileError", "Cameras"]
+if TYPE_CHECKING:  # kornia is imported where a conversion needs it, not with the library
+    from kornia.geometry.camera import PinholeCamera
+
+__all__ = ["CameraFileError", "Cameras", "demo_cameras"]
 
 _DIST_LENGTHS = (4, 5, 8, 12, 14)  # the OpenCV distortion models
 
 
-class CameraFileError(ValueError):
+class CameraFileError(InputFileError):
     """A camera file cannot be read; the one-line message names the file and the field."""
 
 
@@ -67,9 +69,9 @@ def _image_size(size: Any) -> tuple[int, int]:
             raise TypeError
         height, width = operator.index(height), operator.index(width)
     except (TypeError, ValueError):
-        raise ValueError(f"image_size: expected (H, W) integers, got {size!r}") from None
+        raise TorchconicError(f"image_size: expected (H, W) integers, got {size!r}") from None
     if height <= 0 or width <= 0:
-        raise ValueError(f"image_size: expected positive (H, W), got {(height, width)}")
+        raise TorchconicError(f"image_size: expected positive (H, W), got {(height, width)}")
     return height, width
 
 
@@ -123,7 +125,7 @@ class Cameras:
     float64. ``K``, ``R`` and ``t`` may require grad: :meth:`project_points` is differentiable in them.
 
     Raises:
-        ValueError: on bad shapes (:class:`~torchconic.check.ShapeError`), non-finite values, a bad
+        TorchconicError: on bad shapes (:class:`~torchconic.check.ShapeError`), non-finite values, a bad
             last row of ``K``, a non-rotation ``R``, a bad image size, or bad names.
     """
 
@@ -133,25 +135,25 @@ class Cameras:
         check_shape(R, [str(num), "3", "3"], "R")
         check_shape(t, [str(num), "3"], "t")
         if num == 0:
-            raise ValueError("Cameras: expected at least one camera")
+            raise TorchconicError("Cameras: expected at least one camera")
         if not all(bool(torch.isfinite(x).all()) for x in (K, R, t)):
-            raise ValueError("Cameras: K, R and t must be finite")
+            raise TorchconicError("Cameras: K, R and t must be finite")
         bottom = torch.tensor([0.0, 0.0, 1.0], dtype=K.dtype, device=K.device)
         if (i := _first((K[:, 2, :] != bottom).any(dim=-1))) is not None:
-            raise ValueError(f"K[{i}]: last row must be [0, 0, 1], got {K[i, 2].tolist()}")
+            raise TorchconicError(f"K[{i}]: last row must be [0, 0, 1], got {K[i, 2].tolist()}")
         error, tol = _rotation_error(R), _rotation_tolerance(R.dtype)
         if (i := _first(error > tol)) is not None:
-            raise ValueError(f"R[{i}]: not a rotation (error {error[i].item():.2e} > {tol:.0e})")
+            raise TorchconicError(f"R[{i}]: not a rotation (error {error[i].item():.2e} > {tol:.0e})")
         if dist is not None:
             k = check_shape(dist, [str(num), "k"], "dist")["k"]
             if k not in _DIST_LENGTHS:
-                raise ValueError(f"dist: expected (C, k) with k in {_DIST_LENGTHS}, got {list(dist.shape)}")
+                raise TorchconicError(f"dist: expected (C, k) with k in {_DIST_LENGTHS}, got {list(dist.shape)}")
         names = [f"cam{i}" for i in range(num)] if names is None else names
         names = [names] if isinstance(names, str) else list(names)
         if not all(isinstance(n, str) for n in names):
-            raise ValueError(f"names: expected a list of {num} strings, got {names!r}")
+            raise TorchconicError(f"names: expected a list of {num} strings, got {names!r}")
         if len(names) != num or len(set(names)) != num:
-            raise ValueError(f"names: expected {num} unique names, got {names}")
+            raise TorchconicError(f"names: expected {num} unique names, got {names}")
         self.K, self.R, self.t, self.dist = K, R, t, dist
         self.names: list[str] = names
         self._image_size = _image_size(image_size)
@@ -188,7 +190,7 @@ class Cameras:
     def to(self, device: torch.device | str | None = None, dtype: torch.dtype | None = None) -> Cameras:
         """Return a new ``Cameras`` with all tensors on ``device`` and cast to the floating ``dtype``."""
         if dtype is not None and not dtype.is_floating_point:
-            raise ValueError(f"to: expected a floating dtype, got {dtype}")
+            raise TorchconicError(f"to: expected a floating dtype, got {dtype}")
         K, R, t, dist = (None if x is None else x.to(device=device, dtype=dtype)
                          for x in (self.K, self.R, self.t, self.dist))
         return Cameras(K, R, t, self._image_size, self.names, dist)
@@ -207,17 +209,17 @@ class Cameras:
         pixel centres at integers ``u' = (u + 0.5) / factor - 0.5``.
 
         Raises:
-            ValueError: if the image size is not divisible by ``factor``.
+            TorchconicError: if the image size is not divisible by ``factor``.
         """
         H, W = self._image_size
         if factor < 1 or H % factor or W % factor:
-            raise ValueError(f"downsampled: image size {W}x{H} is not divisible by {factor}")
+            raise TorchconicError(f"downsampled: image size {W}x{H} is not divisible by {factor}")
         return self._rescaled(1.0 / factor, (H // factor, W // factor))
 
     def upsampled(self, factor: int) -> Cameras:
         """The same cameras with images ``factor`` times larger: ``u' = (u + 0.5) * factor - 0.5``."""
         if factor < 1:
-            raise ValueError(f"upsampled: factor must be >= 1, got {factor}")
+            raise TorchconicError(f"upsampled: factor must be >= 1, got {factor}")
         H, W = self._image_size
         return self._rescaled(float(factor), (H * factor, W * factor))
 
@@ -287,23 +289,17 @@ class Cameras:
             CameraFileError: one line ``"<path>: <field>: <problem>"``.
         """
         name = os.fspath(path)
-        try:
-            with open(path, encoding="utf-8") as f:
-                data = json.load(f)
-        except FileNotFoundError:
-            raise CameraFileError(f"{name}: no such file") from None
-        except json.JSONDecodeError as e:
-            raise CameraFileError(f"{name}: invalid JSON: {e}") from None
-        except (OSError, UnicodeDecodeError) as e:
-            raise CameraFileError(f"{name}: cannot read: {e}") from None
+        data = read_json(name, CameraFileError)
         try:
             return _parse_cameras(data)
-        except ValueError as e:  # the constructor's messages are one line too
+        except TorchconicError as e:  # the constructor's messages are one line too
             raise CameraFileError(f"{name}: {e}") from None
 
     # ------------------------------------------------------------------ conversions
-    def to_kornia(self) -> PinholeCamera:
+    def to_kornia(self) -> "PinholeCamera":
         """Return a kornia ``PinholeCamera`` with intrinsics/extrinsics ``(C, 4, 4)`` and height/width ``(C,)``."""
+        from kornia.geometry.camera import PinholeCamera
+
         eye4 = torch.eye(4, dtype=self.dtype, device=self.device).repeat(self.num_cameras, 1, 1)
         intrinsics, extrinsics = eye4.clone(), eye4.clone()
         intrinsics[:, :3, :3] = self.K
@@ -313,11 +309,11 @@ class Cameras:
         return PinholeCamera(intrinsics, extrinsics, size * self.height, size * self.width)
 
     @classmethod
-    def from_kornia(cls, cam: PinholeCamera, names: Sequence[str] | None = None) -> Cameras:
+    def from_kornia(cls, cam: "PinholeCamera", names: Sequence[str] | None = None) -> Cameras:
         """Build cameras from a kornia ``PinholeCamera`` whose cameras all have the same integer size."""
         sizes = torch.stack([cam.height, cam.width], dim=-1).reshape(-1, 2)
         if not (sizes == sizes[0]).all() or not (sizes == sizes.round()).all():
-            raise ValueError(f"from_kornia: expected one integer image size, got {sizes.tolist()}")
+            raise TorchconicError(f"from_kornia: expected one integer image size, got {sizes.tolist()}")
         intrinsics, extrinsics = cam.intrinsics, cam.extrinsics
         return cls(intrinsics[:, :3, :3], extrinsics[:, :3, :3], extrinsics[:, :3, 3],
                    tuple(int(s) for s in sizes[0].tolist()), names)
@@ -335,6 +331,8 @@ class Cameras:
             dist: ``(C, k)``, or ``(k,)`` / ``(1, k)`` shared by all cameras.
             names: as in :class:`Cameras`.
         """
+        from kornia.geometry.conversions import axis_angle_to_rotation_matrix
+
         camera_matrix, rvec, tvec, dist = _as_float_tensors(camera_matrix, rvec, tvec, dist)
         rvec, tvec = _opencv_vectors(rvec, "rvec"), _opencv_vectors(tvec, "tvec")
         num = rvec.shape[0]
@@ -358,22 +356,22 @@ class Cameras:
             up: ``(3,)`` or ``(C, 3)``.
 
         Raises:
-            ValueError: when ``eye == target`` or ``up`` is parallel to the viewing direction.
+            TorchconicError: when ``eye == target`` or ``up`` is parallel to the viewing direction.
         """
         eye, target, up = _as_float_tensors(eye, target, up)
         num = check_shape(eye, ["C", "3"], "eye")["C"]
         target, up = _rows_or_one(target, num, "target"), _rows_or_one(up, num, "up")
         if not 0.0 < fov_deg < 180.0:
-            raise ValueError(f"look_at: fov_deg must be in (0, 180), got {fov_deg}")
+            raise TorchconicError(f"look_at: fov_deg must be in (0, 180), got {fov_deg}")
         view = target - eye
         scale = torch.maximum(eye.norm(dim=-1), target.norm(dim=-1)).clamp_min(1.0)
         if (i := _first(view.norm(dim=-1) <= 10 * torch.finfo(eye.dtype).eps * scale)) is not None:
-            raise ValueError(f"look_at: eye[{i}] equals its target")
+            raise TorchconicError(f"look_at: eye[{i}] equals its target")
         z = _unit(view)
         # x = z cross up points right of the view when -v is up; it vanishes when up is parallel to z.
         right = torch.linalg.cross(z, _unit(up))
         if (i := _first(right.norm(dim=-1) < 1e-6)) is not None:
-            raise ValueError(f"look_at: up[{i}] is parallel to the viewing direction")
+            raise TorchconicError(f"look_at: up[{i}] is parallel to the viewing direction")
         x = _unit(right)
         R = torch.stack([x, torch.linalg.cross(z, x), z], dim=-2)
         height, width = _image_size(image_size)
@@ -396,7 +394,7 @@ class Cameras:
         check_shape(target, ["3"], "target")
         check_shape(up, ["3"], "up")
         if num_cameras < 1 or distance <= 0:
-            raise ValueError(f"around: need num_cameras >= 1 and distance > 0, got {num_cameras}, {distance}")
+            raise TorchconicError(f"around: need num_cameras >= 1 and distance > 0, got {num_cameras}, {distance}")
         up = _unit(up)
         axes = torch.eye(3, dtype=up.dtype, device=up.device)
         ref = axes[0] if abs(float(up[0])) < 0.9 else axes[1]
@@ -411,44 +409,44 @@ class Cameras:
 
 
 def _parse_cameras(data: Any) -> Cameras:
-    """Check the JSON structure field by field, so that errors name the field; raises ValueError."""
+    """Check the JSON structure field by field, so that errors name the field; raises TorchconicError."""
     cameras = data.get("cameras") if isinstance(data, dict) else None
     if not isinstance(cameras, list) or not cameras:
-        raise ValueError('cameras: expected a non-empty "cameras" list')
+        raise TorchconicError('cameras: expected a non-empty "cameras" list')
     fields: dict[str, list] = {"name": [], "K": [], "R": [], "t": [], "dist": []}
     size = None
     for i, cam in enumerate(cameras):
         where = f"cameras[{i}]"
         if not isinstance(cam, dict):
-            raise ValueError(f"{where}: expected an object")
+            raise TorchconicError(f"{where}: expected an object")
         for key in ("name", "K", "R", "t", "width", "height"):
             if key not in cam:
-                raise ValueError(f"{where}.{key}: missing")
+                raise TorchconicError(f"{where}.{key}: missing")
         if not isinstance(cam["name"], str):
-            raise ValueError(f"{where}.name: expected a string")
+            raise TorchconicError(f"{where}.name: expected a string")
         if cam["name"] in fields["name"]:
-            raise ValueError(f"{where}.name: duplicate name {cam['name']!r}")
+            raise TorchconicError(f"{where}.name: duplicate name {cam['name']!r}")
         for j, key in enumerate(("height", "width")):
             if type(cam[key]) is not int or cam[key] <= 0:
-                raise ValueError(f"{where}.{key}: expected a positive integer, got {cam[key]!r}")
+                raise TorchconicError(f"{where}.{key}: expected a positive integer, got {cam[key]!r}")
             if size is not None and cam[key] != size[j]:
-                raise ValueError(f"{where}.{key}: {cam[key]} differs from cameras[0].{key} {size[j]} "
+                raise TorchconicError(f"{where}.{key}: {cam[key]} differs from cameras[0].{key} {size[j]} "
                                  "(one image size per camera file)")
         size = (cam["height"], cam["width"])
-        K, R, t = (_numbers(cam[key], shape, f"{where}.{key}")
+        K, R, t = (numbers(cam[key], shape, f"{where}.{key}", TorchconicError)
                    for key, shape in (("K", (3, 3)), ("R", (3, 3)), ("t", (3,))))
         if K[2].tolist() != [0.0, 0.0, 1.0]:
-            raise ValueError(f"{where}.K: last row must be [0, 0, 1], got {K[2].tolist()}")
+            raise TorchconicError(f"{where}.K: last row must be [0, 0, 1], got {K[2].tolist()}")
         error = _rotation_error(R).item()
         if not error <= _rotation_tolerance(R.dtype):
-            raise ValueError(f"{where}.R: not a rotation (error {error:.2e})")
+            raise TorchconicError(f"{where}.R: not a rotation (error {error:.2e})")
         if ("dist" in cam) != ("dist" in cameras[0]):
-            raise ValueError(f"{where}.dist: give dist for all cameras or none")
+            raise TorchconicError(f"{where}.dist: give dist for all cameras or none")
         if "dist" in cam:
             dist = cam["dist"]
             if not isinstance(dist, list) or len(dist) not in _DIST_LENGTHS:
-                raise ValueError(f"{where}.dist: expected a list of 4, 5, 8, 12 or 14 numbers")
-            fields["dist"].append(_numbers(dist, (len(dist),), f"{where}.dist"))
+                raise TorchconicError(f"{where}.dist: expected a list of 4, 5, 8, 12 or 14 numbers")
+            fields["dist"].append(numbers(dist, (len(dist),), f"{where}.dist", TorchconicError))
         for key, value in (("name", cam["name"]), ("K", K), ("R", R), ("t", t)):
             fields[key].append(value)
     dist = None
@@ -459,14 +457,12 @@ def _parse_cameras(data: Any) -> Cameras:
                    size, fields["name"], dist)
 
 
-def _numbers(value: Any, shape: tuple[int, ...], where: str) -> torch.Tensor:
-    """A nested list of finite JSON numbers of the given shape, as a float64 tensor."""
-    def ok(v: Any, dims: tuple[int, ...]) -> bool:
-        if not dims:
-            # Compares exactly, so NaN, infinities and ints too big for a double all fail.
-            return type(v) in (int, float) and abs(v) <= sys.float_info.max
-        return isinstance(v, list) and len(v) == dims[0] and all(ok(e, dims[1:]) for e in v)
+def demo_cameras(num_cameras: int, image_size: tuple[int, int], distance: float = 450.0,
+                 target=(0.0, 0.0, 0.0)) -> Cameras:
+    """Cameras evenly around the default hand's long axis (y), slightly raised, palm view first.
 
-    if not ok(value, shape):
-        raise ValueError(f"{where}: expected {'x'.join(map(str, shape))} numbers")
-    return torch.tensor(value, dtype=torch.float64)
+    The rig of the synthetic sequences, the benchmark and the tests (:meth:`Cameras.around` with
+    ``up = +y``, azimuth 90 degrees first and 10 degrees of elevation).
+    """
+    return Cameras.around(target=target, distance=distance, num_cameras=num_cameras, image_size=image_size,
+                          up=(0.0, 1.0, 0.0), start_deg=90.0, elevation_deg=10.0)

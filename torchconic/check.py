@@ -14,11 +14,9 @@ from typing import Sequence
 
 import torch
 
+from .errors import ShapeError
+
 __all__ = ["ShapeError", "check_shape"]
-
-
-class ShapeError(ValueError):
-    """Raised when a tensor does not have the documented shape."""
 
 
 def check_shape(x: torch.Tensor, shape: Sequence[str], name: str = "tensor") -> dict:

@@ -25,143 +25,13 @@ import torch
 from torch import nn
 
 from .check import check_shape
+from .hand_file import HandFileError, dof_names, hand_to_spec, parse_hand_spec, read_hand_file
+from .jsonfile import parse_json
 from .ellipsoids import ellipsoid_shape, ellipsoid_to_dual_quadric
 from .rotations import dx_rotvec_to_rotmat, rotvec_to_rotmat, rotvec_to_rotmat_with_rates
 from .skeleton import bone_chains, bone_levels, chain_kinematics, forward_kinematics
 
 __all__ = ["HandFileError", "HandModel"]
-
-FORMAT = "torchconic-hand"
-
-
-class HandFileError(ValueError):
-    """A hand data file is missing or malformed; the message is one line naming the field."""
-
-
-def _is_number(v: Any) -> bool:
-    if isinstance(v, bool) or not isinstance(v, (int, float)):
-        return False
-    try:
-        return math.isfinite(float(v))
-    except OverflowError:  # a JSON integer too large for a float
-        return False
-
-
-def _shown(value: Any) -> str:
-    return " ".join(json.dumps(value, default=str).split())[:60]
-
-
-def _vector(value: Any, where: str, size: int, positive: bool = False) -> List[float]:
-    if not (isinstance(value, list) and len(value) == size and all(_is_number(v) for v in value)):
-        raise HandFileError(f"{where}: expected a list of {size} finite numbers, got {_shown(value)}")
-    if positive and min(value) <= 0:
-        raise HandFileError(f"{where}: every entry must be positive, got {_shown(value)}")
-    return [float(v) for v in value]
-
-
-def _positive(value: Any, where: str) -> float:
-    if not _is_number(value) or value <= 0:
-        raise HandFileError(f"{where}: expected a positive finite number, got {_shown(value)}")
-    return float(value)
-
-
-def _dof_names(bones: List[str], mobility: List[List[int]]) -> List[str]:
-    """Names of the reduced state's entries: the root position, then each bone's mobile axes."""
-    return ["position_x", "position_y", "position_z"] + [
-        f"{name}.r{axis}" for name, mob in zip(bones, mobility) for axis, m in zip("xyz", mob) if m
-    ]
-
-
-def _limits(value: Any, count: int, where: str) -> List[List[float]]:
-    """``count`` [lower, upper] pairs (one per mobile entry); unlimited when absent."""
-    if value is None:
-        return [[-math.inf, math.inf]] * count
-    if not isinstance(value, list) or len(value) != count:
-        raise HandFileError(f"{where}: expected {count} [lower, upper] pairs (one per mobile entry), got {_shown(value)}")
-    # null on either side means unbounded on that side
-    pairs = [_vector([(-1) ** (k + 1) * 1e308 if b is None else b for k, b in enumerate(v)] if isinstance(v, list) else v,
-                     f"{where}[{i}]", 2) for i, v in enumerate(value)]
-    pairs = [[-math.inf if lo <= -1e308 else lo, math.inf if hi >= 1e308 else hi] for lo, hi in pairs]
-    for i, (lo, hi) in enumerate(pairs):
-        if not lo < hi:
-            raise HandFileError(f"{where}[{i}]: need lower < upper, got {_shown([lo, hi])}")
-    return pairs
-
-
-def _get(entry: Dict[str, Any], key: str, where: str, default: Any = KeyError) -> Any:
-    """``entry[key]``; ``where`` ends with ':' at the top level ("file:") and names an entry below it."""
-    if key not in entry:
-        if default is KeyError:
-            raise HandFileError(f"{where}{' ' if where.endswith(':') else '.'}{key}: missing")
-        return default
-    return entry[key]
-
-
-def _parse(spec: Any, source: str) -> Dict[str, Any]:
-    """Validate a hand description and return its fields as plain Python lists."""
-    if not isinstance(spec, dict):
-        raise HandFileError(f"{source}: expected a JSON object at the top level")
-    if spec.get("format", FORMAT) != FORMAT:
-        raise HandFileError(f"{source}: format: expected '{FORMAT}', got {spec.get('format')!r}")
-    bones = _get(spec, "bones", f"{source}:")
-    if not isinstance(bones, list) or not bones:
-        raise HandFileError(f"{source}: bones: expected a non-empty list")
-    names: List[str] = []
-    parents, lengths, mobility, rest, limits = [], [], [], [], []
-    for b, bone in enumerate(bones):
-        where = f"{source}: bones[{b}]"
-        if not isinstance(bone, dict):
-            raise HandFileError(f"{where}: expected an object")
-        name = _get(bone, "name", where)
-        if not isinstance(name, str) or not name or name in names:
-            raise HandFileError(f"{where}.name: expected a new non-empty string, got {_shown(name)}")
-        parent = _get(bone, "parent", where)
-        if parent is None:
-            if b != 0:
-                raise HandFileError(f"{where}.parent: only the first bone may be the root (null)")
-            parents.append(-1)
-        elif parent in names:
-            parents.append(names.index(parent))
-        else:
-            raise HandFileError(f"{where}.parent: {_shown(parent)} is not a bone listed before it")
-        if b == 0 and parent is not None:
-            raise HandFileError(f"{where}.parent: the first bone must be the root (null)")
-        lengths.append(_positive(_get(bone, "length", where), f"{where}.length"))
-        mob = _get(bone, "mobility", where)
-        if not (isinstance(mob, list) and len(mob) == 3 and all(type(m) is int and m in (0, 1) for m in mob)):
-            raise HandFileError(f"{where}.mobility: expected three entries, each 0 or 1, got {_shown(mob)}")
-        mobility.append([int(m) for m in mob])
-        rest.append(_vector(_get(bone, "rest_rotation", where, [0.0, 0.0, 0.0]), f"{where}.rest_rotation", 3))
-        limits.extend(_limits(_get(bone, "limits", where, None), sum(mobility[-1]), f"{where}.limits"))
-        names.append(name)
-    ellipsoids = _get(spec, "ellipsoids", f"{source}:")
-    if not isinstance(ellipsoids, list) or not ellipsoids:
-        raise HandFileError(f"{source}: ellipsoids: expected a non-empty list")
-    e_bone, e_radii, e_trans, e_rot = [], [], [], []
-    for e, ell in enumerate(ellipsoids):
-        where = f"{source}: ellipsoids[{e}]"
-        if not isinstance(ell, dict):
-            raise HandFileError(f"{where}: expected an object")
-        bone = _get(ell, "bone", where)
-        if bone not in names:
-            raise HandFileError(f"{where}.bone: {_shown(bone)} is not a bone of this hand")
-        e_bone.append(names.index(bone))
-        e_radii.append(_vector(_get(ell, "radii", where), f"{where}.radii", 3, positive=True))
-        e_trans.append(_vector(_get(ell, "translation", where, [0.0, 0.0, 0.0]), f"{where}.translation", 3))
-        e_rot.append(_vector(_get(ell, "rotation", where, [0.0, 0.0, 0.0]), f"{where}.rotation", 3))
-    position = _vector(_get(spec, "rest_position", f"{source}:", [0.0, 0.0, 0.0]), f"{source}: rest_position", 3)
-    dof = spec.get("dof")
-    if dof is not None:
-        expected = _dof_names(names, mobility)
-        if dof != expected:
-            raise HandFileError(f"{source}: dof: does not match the bones' mobility; expected {_shown(expected)}...")
-    return dict(
-        names=names, parents=parents, lengths=lengths, mobility=mobility, rest=rest, position=position, limits=limits,
-        e_bone=e_bone, e_radii=e_radii, e_trans=e_trans, e_rot=e_rot, extra={
-            k: v for k, v in spec.items() if k not in ("bones", "ellipsoids", "rest_position", "dof")
-        },
-    )
-
 
 class HandModel(nn.Module):
     """An articulated body of ellipsoids on a bone tree (the paper's hand by default).
@@ -179,7 +49,7 @@ class HandModel(nn.Module):
 
     def __init__(self, spec: Dict[str, Any], source: str = "hand"):
         super().__init__()
-        p = _parse(spec, source)
+        p = parse_hand_spec(spec, source)
         self.bone_names: List[str] = p["names"]
         self._extra = p["extra"]
         f64 = torch.float64
@@ -226,7 +96,7 @@ class HandModel(nn.Module):
         self.register_buffer("_mobile", mobile, persistent=False)  # flat (bone, axis) index of each rotation DOF
         self.register_buffer("_dof_parent", self.parents[mobile // 3], persistent=False)
         self._casts: Dict[Any, torch.Tensor] = {}
-        self.dof_names: List[str] = _dof_names(p["names"], p["mobility"])
+        self.dof_names: List[str] = dof_names(p["names"], p["mobility"])
 
     def _cast(self, name: str, like: torch.Tensor) -> torch.Tensor:
         """Buffer ``name`` in ``like``'s dtype and device, converted once (the fast paths' constants).
@@ -252,7 +122,7 @@ class HandModel(nn.Module):
     def default(cls) -> "HandModel":
         """The paper's hand: 25 bones, 26 DOF, 46 ellipsoids (``data/default_hand.json``)."""
         text = resources.files("torchconic").joinpath("data/default_hand.json").read_text()
-        return cls(json.loads(text), source="default_hand.json")
+        return cls(parse_json(text, "default_hand.json", HandFileError), source="default_hand.json")
 
     @classmethod
     def from_file(cls, path: "str | os.PathLike") -> "HandModel":
@@ -261,39 +131,11 @@ class HandModel(nn.Module):
         Raises:
             HandFileError: a one-line message naming the file and the bad field.
         """
-        name = os.fspath(path)
-        try:
-            with open(name, encoding="utf-8") as f:
-                spec = json.load(f)
-        except FileNotFoundError:
-            raise HandFileError(f"{name}: no such file") from None
-        except (OSError, UnicodeDecodeError) as err:
-            raise HandFileError(f"{name}: cannot read: {err}") from None
-        except json.JSONDecodeError as err:
-            raise HandFileError(f"{name}: invalid JSON at line {err.lineno} column {err.colno}: {err.msg}") from None
-        return cls(spec, source=name)
+        return cls(read_hand_file(path), source=os.fspath(path))
 
     def to_dict(self) -> Dict[str, Any]:
         """The hand as a JSON-ready description, the inverse of the constructor."""
-        names = self.bone_names
-        limits = iter(self.rotation_limits.tolist())
-        bones = []
-        for n, p, s, m, r in zip(names, self.parents.tolist(), self.lengths.tolist(), self.mobility.int().tolist(),
-                                 self.rest_rotations.tolist()):
-            bone = {"name": n, "parent": None if p < 0 else names[p], "length": s, "mobility": m, "rest_rotation": r}
-            own = [[v if math.isfinite(v) else None for v in next(limits)] for _ in range(sum(m))]
-            if any(v is not None for pair in own for v in pair):
-                bone["limits"] = own
-            bones.append(bone)
-        ellipsoids = [
-            {"bone": names[b], "radii": r, "translation": t, "rotation": q}
-            for b, r, t, q in zip(
-                self.ellipsoid_bone.tolist(), self.ellipsoid_radii.tolist(),
-                self.ellipsoid_translation.tolist(), self.ellipsoid_rotation.tolist(),
-            )
-        ]
-        return {**self._extra, "format": FORMAT, "rest_position": self.rest_position.tolist(),
-                "dof": self.dof_names, "bones": bones, "ellipsoids": ellipsoids}
+        return hand_to_spec(self)
 
     def save(self, path: "str | os.PathLike") -> None:
         """Write the hand as a data file that :meth:`from_file` reads back exactly."""

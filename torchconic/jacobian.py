@@ -37,6 +37,7 @@ from typing import NamedTuple, Optional, Tuple
 import torch
 
 from .ellipsoids import dual_quadric_to_ellipsoid
+from .errors import TorchconicError
 from .projection import Conics
 from .raster import PixelPairs, pixel_pairs, rasterize_pairs
 
@@ -195,7 +196,7 @@ def dense_jacobian(lin: Linearization) -> torch.Tensor:
         (B, C*H*W, D) for a shared-parameter linearisation (``num_dof_groups == 1``).
     """
     if lin.num_dof_groups != 1:
-        raise ValueError("dense_jacobian needs parameters shared by all conics (num_dof_groups == 1)")
+        raise TorchconicError("dense_jacobian needs parameters shared by all conics (num_dof_groups == 1)")
     B = lin.image.shape[0]
     D = lin.tangents.shape[1]
     rows = _pixel_rows(lin)

@@ -34,12 +34,14 @@ loops in C (:mod:`torchconic.cpu_kernel`: the same pixels, winners and values).
 """
 from __future__ import annotations
 
-from typing import NamedTuple, Tuple
+from dataclasses import dataclass
+from typing import Literal, NamedTuple, Tuple
 
 import torch
 
 from . import cpu_kernel
 from .check import check_shape
+from .errors import TorchconicError
 
 __all__ = [
     "PixelPairs", "rasterize_dense", "rasterize_culled", "rasterize_pairs", "pixel_pairs", "check_render_options",
@@ -47,14 +49,57 @@ __all__ = [
 ]
 
 
+Method = Literal["culled", "dense"]
+METHODS = ("culled", "dense")
+
+
+@dataclass(frozen=True)
+class RenderSettings:
+    """How conic fields become pixels: one validated, immutable value passed down the whole chain.
+
+    Attributes:
+        tau: soft-min temperature over conics; 0 is the paper's exact min (eq. 19).
+        edge_width: C1 edge softness ``w`` in [0, 1) (0: the paper's hard-edged field).
+        saturation: flat-top profile ``min(alpha / saturation, 1)`` in (0, 1] (1: the paper's paraboloid).
+        method: ``"culled"`` (exact row-span culling, analytic derivatives, the CPU kernel where it
+            applies) or ``"dense"`` (every conic at every pixel, plain autograd: the reference).
+
+    Raises:
+        TorchconicError: a value out of its range, naming it.
+
+    Example:
+        >>> RenderSettings(tau=0.05).hard
+        False
+    """
+
+    tau: float = 0.0
+    edge_width: float = 0.0
+    saturation: float = 1.0
+    method: Method = "culled"
+
+    def __post_init__(self) -> None:
+        for name in ("tau", "edge_width", "saturation"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, (int, float)):
+                raise TorchconicError(f"{name} must be a number, got {value!r}")
+            object.__setattr__(self, name, float(value))
+        if not self.tau >= 0:
+            raise TorchconicError(f"tau must be >= 0 (0 = the paper's hard min), got {self.tau}")
+        if not 0 <= self.edge_width < 1:
+            raise TorchconicError(f"edge_width must be in [0, 1), got {self.edge_width}")
+        if not 0 < self.saturation <= 1:
+            raise TorchconicError(f"saturation must be in (0, 1] (1 = the paper's profile), got {self.saturation}")
+        if self.method not in METHODS:
+            raise TorchconicError(f"method must be one of {list(METHODS)}, got {self.method!r}")
+
+    @property
+    def hard(self) -> bool:
+        """The paper's exact min (``tau == 0``): one winning conic per pixel."""
+        return self.tau == 0
+
+
 def check_render_options(tau: float, edge_width: float, saturation: float = 1.0) -> None:
-    """Validate the soft-min temperature, edge width and saturation (ValueError otherwise)."""
-    if not tau >= 0:
-        raise ValueError(f"tau must be >= 0 (0 = the paper's hard min), got {tau}")
-    if not 0 <= edge_width < 1:
-        raise ValueError(f"edge_width must be in [0, 1), got {edge_width}")
-    if not 0 < saturation <= 1:
-        raise ValueError(f"saturation must be in (0, 1] (1 = the paper's profile), got {saturation}")
+    RenderSettings(tau, edge_width, saturation)
 
 
 def _profile(s: torch.Tensor, edge_width: float, saturation: float = 1.0) -> Tuple[torch.Tensor, torch.Tensor]:

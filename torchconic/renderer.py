@@ -17,10 +17,11 @@ from . import cpu_kernel
 from . import jacobian as _jac
 from .cameras import Cameras
 from .check import check_shape
+from .errors import TorchconicError
 from .ellipsoids import dual_quadric_to_ellipsoid
 from .hand import HandModel
 from .projection import Conics, project_ellipsoid_twists, project_ellipsoids
-from .raster import check_render_options, rasterize_culled, rasterize_dense, wants_derivative
+from .raster import RenderSettings, check_render_options, rasterize_culled, rasterize_dense, wants_derivative
 
 __all__ = ["render_conics", "render_ellipsoids", "render_dual_quadrics", "SilhouetteRenderer"]
 
@@ -71,7 +72,7 @@ class _AnalyticRender(torch.autograd.Function):
 
 def _rasterizer(method: str):
     if method not in _RASTERIZERS:
-        raise ValueError(f"method must be one of {sorted(_RASTERIZERS)}, got {method!r}")
+        raise TorchconicError(f"method must be one of {sorted(_RASTERIZERS)}, got {method!r}")
     return _RASTERIZERS[method]
 
 
@@ -177,7 +178,7 @@ class SilhouetteRenderer(nn.Module):
         check_render_options(tau, edge_width, saturation)
         _rasterizer(method)
         if derivative not in ("analytic", "autograd"):
-            raise ValueError(f"derivative must be 'analytic' or 'autograd', got {derivative!r}")
+            raise TorchconicError(f"derivative must be 'analytic' or 'autograd', got {derivative!r}")
         self.hand = hand
         self.cameras = cameras
         self.tau = float(tau)
@@ -244,7 +245,7 @@ class SilhouetteRenderer(nn.Module):
             return _jac.linearize(conics, d_m, d_a, self.image_size, self.tau, self.edge_width,
                                   saturation=self.saturation, directions=twists)
         if chain != "paper":
-            raise ValueError(f"chain must be 'twist' or 'paper', got {chain!r}")
+            raise TorchconicError(f"chain must be 'twist' or 'paper', got {chain!r}")
         centers, shapes, d_centers, d_shapes = self.hand.ellipsoids(x, tangents=True)
         conics, (d_m, d_a) = project_ellipsoids(centers, shapes, *cams, (d_centers, d_shapes))
         return _jac.linearize(conics, d_m, d_a, self.image_size, self.tau, self.edge_width,
@@ -264,7 +265,7 @@ class SilhouetteRenderer(nn.Module):
         if method == "analytic":
             return _jac.dense_jacobian(self.linearize(x))
         if method != "jacfwd":
-            raise ValueError(f"method must be 'analytic' or 'jacfwd', got {method!r}")
+            raise TorchconicError(f"method must be 'analytic' or 'jacfwd', got {method!r}")
         def single(xi):
             return self._render(xi[None]).reshape(-1)
         return torch.stack([torch.func.jacfwd(single)(xi) for xi in x])

@@ -22,6 +22,7 @@ from typing import List, NamedTuple, Optional, Sequence, Tuple
 import torch
 
 from .check import check_shape
+from .errors import TorchconicError
 
 __all__ = ["BonePoses", "bone_levels", "bone_chains", "forward_kinematics", "chain_kinematics"]
 
@@ -54,11 +55,11 @@ def bone_levels(parents: Sequence[int]) -> List[List[int]]:
     """
     roots = [b for b, p in enumerate(parents) if p < 0]
     if len(roots) != 1:
-        raise ValueError(f"a skeleton needs exactly one root bone, got {len(roots)}")
+        raise TorchconicError(f"a skeleton needs exactly one root bone, got {len(roots)}")
     depth: List[int] = []
     for b, p in enumerate(parents):
         if p >= b:
-            raise ValueError(f"bone {b}: its parent {p} must be listed before it")
+            raise TorchconicError(f"bone {b}: its parent {p} must be listed before it")
         depth.append(0 if p < 0 else depth[p] + 1)
     return [[b for b in range(len(parents)) if depth[b] == d] for d in range(max(depth) + 1)]
 

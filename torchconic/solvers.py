@@ -34,6 +34,7 @@ import torch
 from torch import Tensor
 
 from .check import check_shape
+from .errors import TorchconicError
 
 __all__ = ["FitOptions", "FitResult", "FitStatus", "LeastSquaresModel", "fit", "fit_staged"]
 
@@ -122,7 +123,7 @@ class FitOptions:
         ]
         for ok, message in rules:
             if not ok:
-                raise ValueError(f"FitOptions: {message}")
+                raise TorchconicError(f"FitOptions: {message}")
 
     @classmethod
     def from_kwargs(cls, base: Optional["FitOptions"] = None, **kwargs) -> "FitOptions":
@@ -249,25 +250,25 @@ def _per_problem(value, shape: Tuple[int, int], name: str, like: Tensor, fill, d
         return torch.full(shape, fill, dtype=dtype, device=like.device)
     value = torch.as_tensor(value, device=like.device)
     if (dtype == torch.bool) != (value.dtype == torch.bool):
-        raise ValueError(f"{name}: expected a {'bool' if dtype == torch.bool else 'floating'} tensor, got {value.dtype}")
+        raise TorchconicError(f"{name}: expected a {'bool' if dtype == torch.bool else 'floating'} tensor, got {value.dtype}")
     if tuple(value.shape) not in (shape[1:], shape):
-        raise ValueError(f"{name}: expected shape [{shape[1]}] or [{shape[0]}, {shape[1]}], got {list(value.shape)}")
+        raise TorchconicError(f"{name}: expected shape [{shape[1]}] or [{shape[0]}, {shape[1]}], got {list(value.shape)}")
     return value.to(dtype).expand(shape)
 
 
 def _prepare(init: Tensor, mask, lower, upper) -> Tuple[Tensor, Tensor, Tensor, Tensor]:
     """Validate inputs; return init clamped into the bounds, mask, lower, upper, all (B,n)."""
     if not isinstance(init, Tensor) or not init.is_floating_point():
-        raise ValueError(f"init: expected a floating point tensor of shape [B, n], got {getattr(init, 'dtype', type(init).__name__)}")
+        raise TorchconicError(f"init: expected a floating point tensor of shape [B, n], got {getattr(init, 'dtype', type(init).__name__)}")
     check_shape(init, ["B", "n"], "init")
     if not bool(torch.isfinite(init).all()):
-        raise ValueError("init: must be finite")
+        raise TorchconicError("init: must be finite")
     shape = tuple(init.shape)
     mask = _per_problem(mask, shape, "mask", init, True, torch.bool)
     lower = _per_problem(lower, shape, "lower", init, float("-inf"), init.dtype)
     upper = _per_problem(upper, shape, "upper", init, float("inf"), init.dtype)
     if bool((torch.isnan(lower) | torch.isnan(upper) | (lower > upper)).any()):
-        raise ValueError("lower/upper: need lower <= upper everywhere (no NaN; use -inf/inf for no bound)")
+        raise TorchconicError("lower/upper: need lower <= upper everywhere (no NaN; use -inf/inf for no bound)")
     return torch.clamp(init, lower, upper), mask, lower, upper
 
 
@@ -312,7 +313,7 @@ def fit(
     """
     opts = FitOptions.from_kwargs(options, **kwargs)
     if method not in _METHODS:
-        raise ValueError(f"method: expected one of {sorted(_METHODS)}, got {method!r}")
+        raise TorchconicError(f"method: expected one of {sorted(_METHODS)}, got {method!r}")
     step_rule = _METHODS[method]
     bounded = lower is not None or upper is not None
     x, mask, lower, upper = _prepare(init, mask, lower, upper)
@@ -451,7 +452,7 @@ def fit_staged(
         stages and ``history`` concatenated (T_total + 1, B).
     """
     if not stages:
-        raise ValueError("fit_staged: need at least one (mask, max_iters) stage")
+        raise TorchconicError("fit_staged: need at least one (mask, max_iters) stage")
     model = _RememberLast(model)  # a stage starts where the last one stopped: same equations
     x, iterations, histories, result = init, None, [], None
     for mask, max_iters in stages:

@@ -8,8 +8,8 @@ import pytest
 import torch
 
 import torchconic as tc
-from torchconic.dataset import DataError, Dataset, read_image, silhouette_from_image
-from torchconic.synth import demo_cameras
+from torchconic.app.dataset import DataError, Dataset, read_image, silhouette_from_image
+from torchconic.app.synth import demo_cameras
 
 H, W = 30, 40
 

@@ -6,10 +6,10 @@ import pytest
 import torch
 
 import torchconic as tc
-from torchconic.dataset import Dataset
-from torchconic.overlay import ellipsoid_colours, raycast, write_overlays
-from torchconic.poses import read_records
-from torchconic.synth import demo_cameras, synthesize
+from torchconic.app.dataset import Dataset
+from torchconic.app.overlay import ellipsoid_colours, raycast, write_overlays
+from torchconic.app.poses import read_records
+from torchconic.app.synth import demo_cameras, synthesize
 
 
 @pytest.fixture(scope="module")

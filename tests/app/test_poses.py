@@ -3,7 +3,7 @@ import json
 
 import pytest
 
-from torchconic.poses import POSE_KEYS, PoseFileError, append_record, read_records
+from torchconic.app.poses import POSE_KEYS, PoseFileError, append_record, read_records
 
 RECORD = {"frame": "000000", "state": [0.1] * 26, "joints": [[1.0, 2.0, 3.0]] * 26, "cost": 1.5,
           "iterations": 7, "converged": True, "tracked": True}

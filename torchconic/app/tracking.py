@@ -39,11 +39,11 @@ from typing import Any, Callable, Dict, List, Optional, Tuple
 import numpy as np
 import torch
 
-from .cameras import Cameras
+from ..cameras import Cameras
 from .dataset import DataError, Dataset
 from .poses import POSE_KEYS, append_record, read_records
-from .renderer import SilhouetteRenderer
-from .solvers import fit_staged
+from ..renderer import SilhouetteRenderer
+from ..solvers import fit_staged
 
 __all__ = ["RunError", "TrackOptions", "Tracker", "prepare_run", "read_run", "run_description", "track_folder",
            "visual_hull_centre"]
@@ -308,7 +308,7 @@ def track_folder(data: str, out: str, hand, options: TrackOptions = TrackOptions
     """Track every frame of the data folder ``data`` into ``out/poses.jsonl``.
 
     Args:
-        data: the data folder (:class:`~torchconic.dataset.Dataset` layout).
+        data: the data folder (:class:`~torchconic.app.dataset.Dataset` layout).
         out: the output folder (created).
         hand: :class:`~torchconic.hand.HandModel`; ``hand_file`` is recorded in ``run.json``.
         options: :class:`TrackOptions`.

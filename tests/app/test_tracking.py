@@ -8,9 +8,9 @@ import pytest
 import torch
 
 import torchconic as tc
-from torchconic.poses import POSE_KEYS, read_records
-from torchconic.synth import demo_cameras, synthesize
-from torchconic.tracking import RunError, TrackOptions, Tracker, prepare_run, run_description, track_folder, \
+from torchconic.app.poses import POSE_KEYS, read_records
+from torchconic.app.synth import demo_cameras, synthesize
+from torchconic.app.tracking import RunError, TrackOptions, Tracker, prepare_run, run_description, track_folder, \
     visual_hull_centre
 
 FRAMES = 6

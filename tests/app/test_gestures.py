@@ -4,7 +4,7 @@ import pytest
 import torch
 
 import torchconic as tc
-from torchconic.gestures import GESTURES, gesture_names, gesture_states
+from torchconic.app.gestures import GESTURES, gesture_names, gesture_states
 
 
 @pytest.fixture(scope="module")

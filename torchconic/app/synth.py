@@ -1,8 +1,8 @@
 """Synthetic tracking sequences (the paper's simulated experiments, section 5) written as a data folder.
 
-:func:`synthesize` renders a gesture (:mod:`torchconic.gestures`) of the hand from N cameras
+:func:`synthesize` renders a gesture (:mod:`torchconic.app.gestures`) of the hand from N cameras
 placed around it (:func:`demo_cameras`, palm view first) and writes the data
-layout of :mod:`torchconic.dataset`, plus ``ground_truth.jsonl`` and ``synth.json``:
+layout of :mod:`torchconic.app.dataset`, plus ``ground_truth.jsonl`` and ``synth.json``:
 
 * without ``binary``: the model's alpha field, ``round(255 * alpha)`` (the paper's "purely
   simulated" data, which the model can explain exactly);
@@ -27,23 +27,16 @@ from typing import Any, Dict, Optional, Tuple
 import numpy as np
 import torch
 
-from .cameras import Cameras
+from ..cameras import demo_cameras
 from .dataset import DataError, write_image
 from .gestures import gesture_states
 from .poses import append_record
-from .renderer import SilhouetteRenderer
+from ..renderer import SilhouetteRenderer
 
 __all__ = ["demo_cameras", "recovery_trials", "synthesize"]
 
 MAX_OFFSET_MM = 15.0
 MAX_TURN = 0.04
-
-
-def demo_cameras(num_cameras: int, image_size: Tuple[int, int], distance: float = 450.0,
-                 target=(0.0, 0.0, 0.0)) -> Cameras:
-    """Cameras evenly around the default hand's long axis (y), slightly raised, palm view first."""
-    return Cameras.around(target=target, distance=distance, num_cameras=num_cameras, image_size=image_size,
-                          up=(0.0, 1.0, 0.0), start_deg=90.0, elevation_deg=10.0)
 
 
 def _prepare_folder(out: str, overwrite: bool) -> None:
@@ -91,7 +84,7 @@ def synthesize(out: str, hand, gesture: str, num_cameras: int, num_frames: int, 
         out: the data folder to write (created; an existing one is refused unless ``overwrite``
             and it was written by this function).
         hand: the :class:`~torchconic.hand.HandModel`.
-        gesture: a name of :func:`~torchconic.gestures.gesture_names`.
+        gesture: a name of :func:`~torchconic.app.gestures.gesture_names`.
         num_cameras, num_frames: >= 1.
         image_size: (H, W).
         binary, noise, seed: see the module docstring.

@@ -1,8 +1,8 @@
 import numpy as np
 import pytest
 
-from torchconic.evaluation import format_report, joint_errors, plot_errors
-from torchconic.poses import PoseFileError
+from torchconic.app.evaluation import format_report, joint_errors, plot_errors
+from torchconic.app.poses import PoseFileError
 
 
 def _records(offsets, tracked=None):

@@ -5,7 +5,7 @@ import math
 import torch
 
 import torchconic as tc
-from torchconic.synth import demo_cameras, recovery_trials, synthesize
+from torchconic.app.synth import demo_cameras, recovery_trials, synthesize
 
 
 def test_recovery_trials_ranges_and_seeding():

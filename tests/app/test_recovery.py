@@ -11,7 +11,7 @@ import pytest
 import torch
 
 import torchconic as tc
-from torchconic.synth import demo_cameras, recovery_trials
+from torchconic.app.synth import demo_cameras, recovery_trials
 
 DTYPE = torch.float64
 

@@ -10,9 +10,9 @@ import numpy as np
 import pytest
 import torch
 
-from torchconic import cli
-from torchconic.poses import POSE_KEYS, read_records
-from torchconic.progress import ProgressBar
+from torchconic.app import cli
+from torchconic.app.poses import POSE_KEYS, read_records
+from torchconic.app.progress import ProgressBar
 
 FRAMES = 8
 
@@ -266,7 +266,7 @@ def test_render_still_works(tmp_path, capsys):
 def test_module_entry_point_prints_no_traceback(tmp_path):
     root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
     env = {**os.environ, "PYTHONPATH": root + os.pathsep + os.environ.get("PYTHONPATH", "")}
-    proc = subprocess.run([sys.executable, "-m", "torchconic.cli", "fit", str(tmp_path / "missing"), "--out",
+    proc = subprocess.run([sys.executable, "-m", "torchconic.app.cli", "fit", str(tmp_path / "missing"), "--out",
                            str(tmp_path / "out")], capture_output=True, text=True, env=env, timeout=120)
     assert proc.returncode == 2
     assert proc.stderr == f"torchconic: error: {tmp_path / 'missing'}: no such data folder\n"

@@ -3,8 +3,8 @@ import sys
 
 import pytest
 
-from torchconic import cli
-from torchconic.allocator import keep_freed_memory
+from torchconic.app import cli
+from torchconic.app.allocator import keep_freed_memory
 
 
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="glibc setting")

@@ -2,12 +2,12 @@
 
 * ``torchconic render OUT``: the hand at rest from N cameras, ``OUT/<camera>.png`` and ``OUT/cameras.json``.
 * ``torchconic synth OUT --gesture G --cameras N --frames F --size WxH [--binary] [--noise S] [--seed S]``:
-  a synthetic sequence written as a data folder plus ``ground_truth.jsonl`` (:mod:`torchconic.synth`).
+  a synthetic sequence written as a data folder plus ``ground_truth.jsonl`` (:mod:`torchconic.app.synth`).
 * ``torchconic fit DATA --out OUT [--iterations N] [--device cpu|cuda] [--resume | --overwrite]``:
-  frame-by-frame tracking into ``OUT/poses.jsonl`` (:mod:`torchconic.tracking`).
+  frame-by-frame tracking into ``OUT/poses.jsonl`` (:mod:`torchconic.app.tracking`).
 * ``torchconic overlay DATA OUT``: contours and shaded views, PNGs and an MP4 per camera
-  (:mod:`torchconic.overlay`).
-* ``torchconic evaluate OUT [--truth FILE]``: 3D joint errors, text and a plot (:mod:`torchconic.evaluation`).
+  (:mod:`torchconic.app.overlay`).
+* ``torchconic evaluate OUT [--truth FILE]``: 3D joint errors, text and a plot (:mod:`torchconic.app.evaluation`).
 * ``torchconic demo OUT``: synth, fit, evaluate and overlay a short 3-camera sequence.
 
 Bad input gives a one-line ``torchconic: error: ...`` message and exit status 2, never a
@@ -26,13 +26,13 @@ import numpy as np
 import torch
 
 from .allocator import keep_freed_memory
-from .cameras import CameraFileError
+from ..cameras import CameraFileError
 from .dataset import METHODS, DataError, Dataset, write_image
 from .gestures import gesture_names
-from .hand import HandFileError, HandModel
+from ..hand import HandFileError, HandModel
 from .poses import POSE_KEYS, TRUTH_KEYS, PoseFileError, read_records
 from .progress import ProgressBar
-from .renderer import SilhouetteRenderer
+from ..renderer import SilhouetteRenderer
 from .synth import demo_cameras, synthesize
 from .tracking import RunError, TrackOptions, read_run, track_folder
 
@@ -321,7 +321,7 @@ class _Handler(logging.StreamHandler):
 
 def console(argv: Optional[List[str]] = None) -> int:
     """The ``torchconic`` command: :func:`main` in a process whose allocator keeps freed memory
-    (:func:`~torchconic.allocator.keep_freed_memory`, measured to make a torch-path solver
+    (:func:`~torchconic.app.allocator.keep_freed_memory`, measured to make a torch-path solver
     iteration about 20% faster); :func:`main` itself leaves the process as it finds it."""
     keep_freed_memory()
     return main(argv)
@@ -355,4 +355,4 @@ def main(argv: Optional[List[str]] = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(console())

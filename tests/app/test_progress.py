@@ -1,7 +1,7 @@
 """The progress bar: frames/s on a stream, in place on a terminal, sparse in a log."""
 import io
 
-from torchconic.progress import ProgressBar
+from torchconic.app.progress import ProgressBar
 
 
 class _Tty(io.StringIO):

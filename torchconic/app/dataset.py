@@ -42,7 +42,7 @@ import cv2
 import numpy as np
 import torch
 
-from .cameras import Cameras
+from ..cameras import Cameras
 
 __all__ = ["DataError", "Dataset", "IMAGE_EXTENSIONS", "METHODS", "read_image", "silhouette_from_image",
            "write_image"]
