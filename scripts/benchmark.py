@@ -32,7 +32,7 @@ import numpy as np
 import torch
 
 import torchconic as tc
-from torchconic import cpu_kernel
+from torchconic import backend, cpu_kernel
 from torchconic.app.allocator import keep_freed_memory
 from torchconic.cameras import demo_cameras
 
@@ -109,7 +109,7 @@ def headline(args, dtype, device):
         rows["render_ms"] = median_ms(lambda: renderer(x), args.repeats)
         rows["render_dense_ms"] = median_ms(lambda: dense(x), max(3, args.repeats // 5))
         rows["iteration_ms"] = median_ms(lambda: iteration_fast(renderer, x, target), args.repeats)
-        with cpu_kernel.disabled():  # the same fast path in torch ops only (CUDA's and autograd's path)
+        with backend.torch_only():  # the same fast path in torch ops only (CUDA's and autograd's path)
             rows["render_torch_ms"] = median_ms(lambda: renderer(x), args.repeats)
             rows["iteration_torch_ms"] = median_ms(lambda: iteration_fast(renderer, x, target), args.repeats)
     rows["iteration_jacfwd_ms"] = median_ms(lambda: iteration_jacfwd(renderer, x, target), max(3, args.repeats // 5))
@@ -227,7 +227,7 @@ def main(argv=None):
         # The error's reference: the same tracker through the torch path, in float64 (the exact
         # algorithm) and in the run's dtype; the fast path in float64 should reproduce the first.
         fps64, error64 = tracking_fps(torch.float64, device)
-        with cpu_kernel.disabled():
+        with backend.torch_only():
             ref_fps, ref_error = tracking_fps(torch.float64, device)
             ref_run_fps, ref_run_error = tracking_fps(dtype, device)
         rows.update(tracking_fps_float64=fps64, tracking_float64_mean_joint_error_mm=error64,

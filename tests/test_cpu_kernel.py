@@ -3,7 +3,7 @@ import pytest
 import torch
 
 import torchconic as tc
-from torchconic import cpu_kernel
+from torchconic import backend, cpu_kernel
 from torchconic import jacobian as _jac
 from torchconic.cameras import demo_cameras
 from torchconic.projection import project_ellipsoid_twists
@@ -36,8 +36,8 @@ def _torch_path(monkeypatch):
 
 
 def test_disabled_block_restores_the_kernel():
-    with cpu_kernel.disabled():
-        with cpu_kernel.disabled():
+    with backend.torch_only():
+        with backend.torch_only():
             assert not cpu_kernel.available()
         assert not cpu_kernel.available()
     assert cpu_kernel.available()

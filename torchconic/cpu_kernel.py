@@ -27,13 +27,12 @@ import os
 import shutil
 import subprocess
 import tempfile
-from contextlib import contextmanager
 from importlib import resources
 from typing import Optional, Tuple
 
 import torch
 
-__all__ = ["available", "applies", "disabled", "hand_twists", "hard_raster", "project_twists"]
+__all__ = ["available", "hand_twists", "hard_raster", "project_twists"]
 
 log = logging.getLogger(__name__)
 
@@ -41,7 +40,6 @@ _FLAGS = ["-O3", "-fPIC", "-shared", "-ffp-contract=off", "-fno-fast-math", "-st
 _NUM_SUMS = 17
 _library: Optional[ctypes.CDLL] = None
 _failed: Optional[str] = None
-_disabled = 0  # depth of disabled() blocks
 
 
 def _private(path: str) -> bool:
@@ -101,8 +99,6 @@ def _build() -> ctypes.CDLL:
 def available() -> bool:
     """Whether the kernel is built and loaded (builds it on the first call)."""
     global _library, _failed
-    if _disabled:
-        return False
     if _library is not None:
         return True
     if _failed is not None:
@@ -117,30 +113,6 @@ def available() -> bool:
             _failed = str(err)
     log.info("torchconic CPU kernel not used (%s): the torch path renders instead", _failed)
     return False
-
-
-@contextmanager
-def disabled():
-    """Within this block the torch path serves every call (for comparisons and benchmarks).
-
-    Example:
-        >>> with disabled():
-        ...     assert not available()
-    """
-    global _disabled
-    _disabled += 1
-    try:
-        yield
-    finally:
-        _disabled -= 1
-
-
-def applies(tensor: torch.Tensor) -> bool:
-    """The kernel can serve this (plain, derivative-free) tensor's computation: CPU, float32/float64.
-
-    The callers check that no derivative is wanted (:func:`~torchconic.raster.wants_derivative`).
-    """
-    return tensor.device.type == "cpu" and tensor.dtype in (torch.float32, torch.float64) and available()
 
 
 def _check_cpu(*tensors: torch.Tensor) -> None:

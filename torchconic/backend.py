@@ -1,0 +1,64 @@
+"""The one switch between the two implementations: the compiled CPU kernel or torch.
+
+The torch path (:mod:`~torchconic.raster`, :mod:`~torchconic.jacobian`, the hand's torch
+kinematics) is the reference and the path for CUDA, soft-min and every derivative. The C
+kernel (:mod:`~torchconic.cpu_kernel`) computes the same hard-mode values as loops on the
+CPU. Every caller asks :func:`kernel_applies` and nothing else, so the rule lives here:
+
+* the kernel is built and loaded (``TORCHCONIC_CPU_KERNEL=0`` turns it off for the process),
+  and no :func:`torch_only` block is active;
+* the input is a CPU tensor of float32 or float64;
+* no derivative is wanted of any tensor involved (:func:`wants_derivative`): autograd,
+  forward-mode AD and ``torch.func`` transforms all take the torch path.
+
+Example:
+    >>> with torch_only():   # compare the two paths, or time the torch one
+    ...     image = renderer(x)
+"""
+from __future__ import annotations
+
+from contextlib import contextmanager
+from typing import Iterator
+
+import torch
+
+from . import cpu_kernel
+
+__all__ = ["kernel_applies", "torch_only", "wants_derivative"]
+
+_torch_only = 0  # depth of torch_only() blocks
+
+
+def wants_derivative(x: torch.Tensor) -> bool:
+    """True under autograd recording, forward-mode AD, or a ``torch.func`` transform of ``x``."""
+    if torch.is_grad_enabled() and x.requires_grad:
+        return True
+    if torch._C._functorch.is_functorch_wrapped_tensor(x):
+        return True
+    return torch.autograd.forward_ad.unpack_dual(x).tangent is not None
+
+
+def kernel_applies(x: torch.Tensor, *others: torch.Tensor) -> bool:
+    """Whether the C kernel may compute with ``x`` (and ``others``) instead of torch.
+
+    Args:
+        x: the computation's main input (a state, or conic centres): its device and dtype decide.
+        others: further tensors the computation reads (the body's and cameras' own tensors);
+            none of them may want a derivative either.
+    """
+    if _torch_only or x.device.type != "cpu" or x.dtype not in (torch.float32, torch.float64):
+        return False
+    if wants_derivative(x) or any(t.is_floating_point() and wants_derivative(t) for t in others):
+        return False
+    return cpu_kernel.available()
+
+
+@contextmanager
+def torch_only() -> Iterator[None]:
+    """Within this block every computation takes the torch path (for comparisons and benchmarks)."""
+    global _torch_only
+    _torch_only += 1
+    try:
+        yield
+    finally:
+        _torch_only -= 1
