@@ -7,11 +7,16 @@ from torchconic.ellipsoids import (
     dual_quadric_to_ellipsoid,
     ellipsoid_dual_quadric,
     ellipsoid_shape,
-    ellipsoid_to_dual_quadric,
 )
+from torchconic.errors import TorchconicError
 from torchconic.rotations import rotvec_to_rotmat
 
 F64 = torch.float64
+
+
+def from_shape(center, shape):
+    """The dual quadric from centre and shape matrix (the shape= form)."""
+    return ellipsoid_dual_quadric(center, shape=shape)
 
 
 def tol(dtype):
@@ -95,7 +100,7 @@ def test_dual_quadric_to_ellipsoid_inverts(scale, device, dtype):
 def test_to_dual_quadric_and_back_from_center_and_shape():
     c, r, R = random_ellipsoids(6, seed=6, spread=100.0)
     S = ellipsoid_shape(r, R)
-    center, shape = dual_quadric_to_ellipsoid(ellipsoid_to_dual_quadric(c, S))
+    center, shape = dual_quadric_to_ellipsoid(ellipsoid_dual_quadric(c, shape=S))
     torch.testing.assert_close(center, c, atol=0, rtol=0)
     torch.testing.assert_close(shape, S, atol=1e-10, rtol=0)
 
@@ -130,8 +135,8 @@ def test_ellipsoid_shape_axes_are_rotation_columns():
     [
         (ellipsoid_shape, ((2,), (3, 3)), "radii"),
         (ellipsoid_shape, ((3,), (3, 4)), "rotation"),
-        (ellipsoid_to_dual_quadric, ((4,), (3, 3)), "center"),
-        (ellipsoid_to_dual_quadric, ((3,), (3,)), "shape"),
+        (from_shape, ((4,), (3, 3)), "center"),
+        (from_shape, ((3,), (3,)), "shape"),
         (ellipsoid_dual_quadric, ((3,), (5, 3), (2, 3)), "rotation"),
         (ellipsoid_dual_quadric, ((3,), (3, 1), (3, 3)), "radii"),
         (dual_quadric_to_ellipsoid, ((4, 3),), "dual_quadric"),
@@ -149,10 +154,19 @@ def test_gradcheck_ellipsoid_dual_quadric():
     assert gradcheck(ellipsoid_dual_quadric, inputs)
 
 
-def test_gradcheck_ellipsoid_to_dual_quadric():
+@pytest.mark.parametrize("radii, rotation, shape", [(False, False, False), (True, False, False), (False, True, False),
+                                                    (True, True, True), (False, True, True)])
+def test_dual_quadric_needs_axes_or_shape_not_both(radii, rotation, shape):
+    c, r, R = random_ellipsoids(2, seed=3)
+    args = dict(radii=r if radii else None, rotation=R if rotation else None, shape=ellipsoid_shape(r, R) if shape else None)
+    with pytest.raises(TorchconicError, match="radii and rotation, or shape"):
+        ellipsoid_dual_quadric(c, **args)
+
+
+def test_gradcheck_from_shape():
     c, r, R = random_ellipsoids(3, seed=10)
     inputs = (c.clone().requires_grad_(True), ellipsoid_shape(r, R).clone().requires_grad_(True))
-    assert gradcheck(ellipsoid_to_dual_quadric, inputs)
+    assert gradcheck(from_shape, inputs)
 
 
 def test_gradcheck_dual_quadric_to_ellipsoid():

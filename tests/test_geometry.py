@@ -25,6 +25,8 @@ import torch
 
 import torchconic as tc
 
+pytestmark = pytest.mark.usefixtures("backend")  # every test on the torch path and on the C kernel
+
 METHODS = ["culled", "dense"]
 SIZES = [(120, 160), (150, 200), (180, 240), (240, 320)]
 NUM_RANDOM_SCENES = 10

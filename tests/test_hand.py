@@ -9,7 +9,7 @@ from kornia.geometry.conversions import axis_angle_to_rotation_matrix
 from torch.func import jacfwd, vmap
 
 from torchconic.check import ShapeError
-from torchconic.ellipsoids import ellipsoid_to_dual_quadric
+from torchconic.ellipsoids import ellipsoid_dual_quadric
 from torchconic.hand import HandFileError, HandModel
 
 F64 = torch.float64
@@ -213,7 +213,8 @@ def test_dual_quadrics_equal_composition(hand, device, dtype):
     x = random_state(hand, batch=2, seed=5, dtype=dtype, device=device)
     Q = hand.dual_quadrics(x)
     assert Q.shape == (2, hand.num_ellipsoids, 4, 4) and Q.dtype == dtype
-    torch.testing.assert_close(Q, ellipsoid_to_dual_quadric(*hand.ellipsoids(x)), atol=0, rtol=0)
+    centers, shapes = hand.ellipsoids(x)
+    torch.testing.assert_close(Q, ellipsoid_dual_quadric(centers, shape=shapes), atol=0, rtol=0)
     assert (Q[..., 3, 3] == -1).all()
 
 
@@ -238,7 +239,7 @@ def _single(fn):
 @pytest.mark.parametrize("pose", ["rest", "random"])
 def test_bone_poses_tangents_equal_jacfwd(hand, pose):
     x = hand.rest_state(2, dtype=F64) if pose == "rest" else random_state(hand, batch=2, seed=6)
-    poses, d = hand.bone_poses(x, tangents=True)
+    poses, d = hand.bone_pose_tangents(x)
     plain = hand.bone_poses(x)
     for a, b in zip(poses, plain):  # level-wise (with tangents) and whole-chain kinematics
         torch.testing.assert_close(a, b, atol=1e-12, rtol=0)
@@ -253,7 +254,7 @@ def test_bone_poses_tangents_equal_jacfwd(hand, pose):
 @pytest.mark.parametrize("pose", ["rest", "random"])
 def test_ellipsoids_tangents_equal_jacfwd(hand, pose):
     x = hand.rest_state(2, dtype=F64) if pose == "rest" else random_state(hand, batch=2, seed=7)
-    c, S, dc, dS = hand.ellipsoids(x, tangents=True)
+    c, S, dc, dS = hand.ellipsoid_tangents(x)
     c0, S0 = hand.ellipsoids(x)
     torch.testing.assert_close(c, c0, atol=1e-12, rtol=0)  # whole-chain vs level-wise kinematics
     torch.testing.assert_close(S, S0, atol=1e-10, rtol=0)
@@ -266,7 +267,7 @@ def test_ellipsoids_tangents_equal_jacfwd(hand, pose):
 
 def test_position_tangents_are_unit(hand):
     x = random_state(hand, batch=1, seed=8)
-    _, d = hand.bone_poses(x, tangents=True)
+    _, d = hand.bone_pose_tangents(x)
     eye = torch.eye(3, dtype=F64)
     torch.testing.assert_close(d.centers[0, :, :3], eye.expand(25, 3, 3), atol=0, rtol=0)
     assert (d.rotations[0, :, :3] == 0).all()
@@ -274,8 +275,8 @@ def test_position_tangents_are_unit(hand):
 
 def test_tangents_float32(hand):
     x = random_state(hand, batch=1, seed=9)
-    _, _, dc64, dS64 = hand.ellipsoids(x, tangents=True)
-    _, _, dc32, dS32 = hand.ellipsoids(x.float(), tangents=True)
+    _, _, dc64, dS64 = hand.ellipsoid_tangents(x)
+    _, _, dc32, dS32 = hand.ellipsoid_tangents(x.float())
     assert dc32.dtype == torch.float32
     torch.testing.assert_close(dc32.double(), dc64, atol=1e-3, rtol=1e-4)
     torch.testing.assert_close(dS32.double(), dS64, atol=1e-2, rtol=1e-4)
@@ -312,7 +313,7 @@ def test_autograd_equals_tangents_at_rest(hand):
     x = hand.rest_state(1, dtype=F64).requires_grad_(True)
     w = torch.randn(1, hand.num_ellipsoids, 3, dtype=F64, generator=torch.Generator().manual_seed(0))
     (g,) = torch.autograd.grad((hand.ellipsoids(x)[0] * w).sum(), x)
-    _, _, dc, _ = hand.ellipsoids(x.detach(), tangents=True)
+    _, _, dc, _ = hand.ellipsoid_tangents(x.detach())
     torch.testing.assert_close(g, torch.einsum("bedk,bek->bd", dc, w), atol=1e-10, rtol=0)
 
 
@@ -561,7 +562,7 @@ def test_ellipsoid_twists_reproduce_the_paper_tangents():
     hand = HandModel.default()
     x = hand.rest_state(2, dtype=torch.float64)
     x[:, 3:] += 0.3 * torch.randn(2, 23, generator=torch.Generator().manual_seed(9), dtype=torch.float64)
-    centers, shapes, d_centers, d_shapes = hand.ellipsoids(x, tangents=True)
+    centers, shapes, d_centers, d_shapes = hand.ellipsoid_tangents(x)
     c2, s2, twists = hand.ellipsoid_twists(x)
     g_c, g_s = rigid_motion_tangents(c2, s2)
     assert torch.allclose(centers, c2, atol=1e-12) and torch.allclose(shapes, s2, atol=1e-10)

@@ -5,6 +5,8 @@ import torch
 import torchconic as tc
 from torchconic.cameras import demo_cameras
 
+pytestmark = pytest.mark.usefixtures("backend")  # every test on the torch path and on the C kernel
+
 H, W = 36, 48
 DTYPE = torch.float64
 
@@ -117,7 +119,7 @@ def test_twist_reduced_normal_equations_equal_per_conic_ones(hand, cams, tau):
     assert twist.directions is not None and twist.direction_tangents.shape[1:] == (6, 5)
     paper = renderer.linearize(x, chain="paper")
     assert paper.directions is None
-    for fast, ref in zip(_jac.normal_equations(twist, target, tau), _jac.normal_equations(paper, target, tau)):
+    for fast, ref in zip(_jac.normal_equations(twist, target, renderer.settings), _jac.normal_equations(paper, target, renderer.settings)):
         assert torch.allclose(fast, ref, rtol=1e-10, atol=1e-10 * ref.abs().max().item())
 
 

@@ -6,8 +6,8 @@ import torch
 from torch.func import jacfwd
 
 import torchconic as tc
-from torchconic.ellipsoids import ellipsoid_shape, ellipsoid_to_dual_quadric
-from torchconic.projection import conic_matrix, dual_quadric_to_conic, project_ellipsoids
+from torchconic.ellipsoids import ellipsoid_dual_quadric, ellipsoid_shape
+from torchconic.projection import conic_matrix, dual_quadric_to_conic, project_ellipsoid_tangents, project_ellipsoids
 
 
 def _random_rotation(n, gen, dtype=torch.float64):
@@ -25,14 +25,17 @@ def _scene(B=2, E=5, seed=0, dtype=torch.float64):
 
 
 def _project(centers, shapes, cams, tangents=None):
-    return project_ellipsoids(centers, shapes, cams.K, cams.R, cams.t, tangents)
+    """Conics, or with ``(d_centers, d_shapes)`` the conics and their tangents."""
+    if tangents is None:
+        return project_ellipsoids(centers, shapes, cams.K, cams.R, cams.t)
+    return project_ellipsoid_tangents(centers, shapes, cams.K, cams.R, cams.t, *tangents)
 
 
 def test_conic_matches_reference_eqs_15_17():
     centers, shapes, cams = _scene()
     conics = _project(centers, shapes, cams)
     assert conics.valid.all()
-    Q = ellipsoid_to_dual_quadric(centers, shapes)[:, None]
+    Q = ellipsoid_dual_quadric(centers, shape=shapes)[:, None]
     ref = dual_quadric_to_conic(Q, cams.projection_matrices()[None, :, None])
     ours = conic_matrix(conics.center, conics.precision)
     assert torch.allclose(ours, ref, rtol=1e-9, atol=1e-9 * ref.abs().max().item())
@@ -111,7 +114,7 @@ def test_tangents_equal_jacfwd():
     gen = torch.Generator().manual_seed(1)
     x = hand.rest_state(2, dtype=torch.float64) + 0.1 * torch.randn(2, 26, generator=gen, dtype=torch.float64)
     cams = tc.Cameras.around(distance=450, num_cameras=2, image_size=(120, 160), up=(0, 1, 0)).to(dtype=torch.float64)
-    conics, (d_m, d_a) = _project(*hand.ellipsoids(x, tangents=True)[:2], cams, hand.ellipsoids(x, tangents=True)[2:])
+    conics, d_m, d_a = _project(*hand.ellipsoid_tangents(x)[:2], cams, hand.ellipsoid_tangents(x)[2:])
     J = jacfwd(lambda xx: _project(*hand.ellipsoids(xx), cams)[:3])(x)
     Jm = J[0].diagonal(dim1=0, dim2=4).permute(4, 0, 1, 2, 3)  # (B, C, E, 2, D)
     JA = J[2].diagonal(dim1=0, dim2=5).permute(5, 0, 1, 2, 3, 4)  # (B, C, E, 2, 2, D)
@@ -163,8 +166,8 @@ def test_twist_projection_equals_projection_with_rigid_motion_tangents():
     from torchconic.projection import project_ellipsoid_twists
 
     centers, shapes, cams = _twist_scene()
-    ref, (ref_m, ref_a) = _project(centers, shapes, cams, rigid_motion_tangents(centers, shapes))
-    fast, (d_m, d_a) = project_ellipsoid_twists(centers, shapes, cams.K, cams.R, cams.t)
+    ref, ref_m, ref_a = _project(centers, shapes, cams, rigid_motion_tangents(centers, shapes))
+    fast, d_m, d_a = project_ellipsoid_twists(centers, shapes, cams.K, cams.R, cams.t)
     assert not ref.valid.all() and torch.equal(fast.valid, ref.valid)
     for got, want in zip(fast, ref):
         if got.dtype != torch.bool:
@@ -180,8 +183,8 @@ def test_twist_projection_float32_matches_float64():
 
     centers, shapes, cams = _twist_scene()
     c32 = cams.to(dtype=torch.float32)
-    f64, (m64, a64) = project_ellipsoid_twists(centers, shapes, cams.K, cams.R, cams.t)
-    f32, (m32, a32) = project_ellipsoid_twists(centers.float(), shapes.float(), c32.K, c32.R, c32.t)
+    f64, m64, a64 = project_ellipsoid_twists(centers, shapes, cams.K, cams.R, cams.t)
+    f32, m32, a32 = project_ellipsoid_twists(centers.float(), shapes.float(), c32.K, c32.R, c32.t)
     ok = f64.valid
     assert (f32.center.double() - f64.center)[ok].abs().max() < 1e-3
     assert ((m32.double() - m64)[ok].abs().max() / m64.abs().max()) < 1e-5

@@ -3,7 +3,10 @@ import pytest
 import torch
 from torch.func import jacfwd
 
-from torchconic.raster import pixel_pairs, rasterize_culled, rasterize_dense
+from torchconic.errors import TorchconicError
+from torchconic.raster import RenderSettings, pixel_pairs, rasterize_culled, rasterize_dense
+
+pytestmark = pytest.mark.usefixtures("backend")  # every test on the torch path and on the C kernel
 
 H, W = 24, 32
 
@@ -25,8 +28,8 @@ def _conics(B=2, C=2, E=6, seed=0, dtype=torch.float64):
                                           (0.0, 0.0, 0.4), (0.05, 0.2, 0.5)])
 def test_culled_equals_dense(tau, edge, sat, dtype):
     center, precision, valid = _conics(dtype=dtype)
-    dense = rasterize_dense(center, precision, valid, (H, W), tau, edge, sat)
-    culled = rasterize_culled(center, precision, valid, (H, W), tau, edge, sat)
+    dense = rasterize_dense(center, precision, valid, (H, W), RenderSettings(tau, edge, sat))
+    culled = rasterize_culled(center, precision, valid, (H, W), RenderSettings(tau, edge, sat))
     assert culled.dtype == dtype and culled.shape == (2, 2, H, W)
     assert (culled - dense).abs().max() < (1e-12 if dtype == torch.float64 else 1e-5)
     assert culled.min() >= 0 and culled.max() <= 1
@@ -39,11 +42,11 @@ def test_culled_derivatives_equal_dense(tau, edge, sat):
     grads = []
     for fn in (rasterize_dense, rasterize_culled):
         c, p = center.clone().requires_grad_(), precision.clone().requires_grad_()
-        (fn(c, p, valid, (H, W), tau, edge, sat) * g).sum().backward()
+        (fn(c, p, valid, (H, W), RenderSettings(tau, edge, sat)) * g).sum().backward()
         grads.append((c.grad, p.grad))
     for a, b in zip(*grads):
         assert torch.allclose(a, b, atol=1e-10 * b.abs().max().item())
-    jac = [jacfwd(lambda c, p: fn(c, p, valid, (H, W), tau, edge, sat), argnums=(0, 1))(center, precision)
+    jac = [jacfwd(lambda c, p: fn(c, p, valid, (H, W), RenderSettings(tau, edge, sat)), argnums=(0, 1))(center, precision)
            for fn in (rasterize_dense, rasterize_culled)]
     for a, b in zip(*jac):
         assert torch.allclose(a, b, atol=1e-10 * b.abs().max().item())
@@ -53,7 +56,7 @@ def test_gradcheck_soft_culled():
     center, precision, valid = _conics(B=1, C=1, E=3, seed=3)
 
     def f(c, p):
-        return rasterize_culled(c, 0.5 * (p + p.transpose(-1, -2)), valid, (H, W), 0.1, 0.0)
+        return rasterize_culled(c, 0.5 * (p + p.transpose(-1, -2)), valid, (H, W), RenderSettings(tau=0.1))
 
     assert torch.autograd.gradcheck(f, (center.requires_grad_(), precision.requires_grad_()))
     assert torch.autograd.gradcheck(f, (center, precision), check_forward_ad=True, check_backward_ad=False,
@@ -66,7 +69,7 @@ def test_pairs_cover_every_nonzero_pixel():
         pairs = pixel_pairs(center, precision, valid, (H, W), edge)
         covered = torch.zeros(2 * 2 * H * W, dtype=torch.bool)
         covered[pairs.pixel] = True
-        dense = rasterize_dense(center, precision, valid, (H, W), 0.0, edge)
+        dense = rasterize_dense(center, precision, valid, (H, W), RenderSettings(edge_width=edge))
         assert not (dense.reshape(-1) > 0)[~covered].any()
         assert (pairs.u >= 0).all() and (pairs.u < W).all() and (pairs.v >= 0).all() and (pairs.v < H).all()
         # Culling really culls: far fewer pairs than pixels x conics.
@@ -92,7 +95,7 @@ def test_soft_equals_hard_where_one_conic_covers_and_converges():
     single = sum((a > 0).long() for a in per_conic) == 1
     errors = []
     for tau in (0.1, 0.05, 0.025, 0.0125):
-        soft = rasterize_culled(center, precision, valid, (H, W), tau)
+        soft = rasterize_culled(center, precision, valid, (H, W), RenderSettings(tau))
         assert torch.allclose(soft[single], hard[single], atol=1e-14)
         assert soft.min() >= 0 and soft.max() <= 1
         errors.append((soft - hard).abs().max().item())
@@ -104,7 +107,7 @@ def test_soft_equals_hard_where_one_conic_covers_and_converges():
 
 def test_no_valid_conics_gives_zero_image():
     center, precision, valid = _conics()
-    img = rasterize_culled(center, precision, torch.zeros_like(valid), (H, W), 0.1)
+    img = rasterize_culled(center, precision, torch.zeros_like(valid), (H, W), RenderSettings(tau=0.1))
     assert (img == 0).all()
 
 
@@ -113,7 +116,7 @@ def test_saturation_flattens_the_top():
     precision = torch.eye(2, dtype=torch.float64).expand(1, 1, 1, 2, 2) / 64
     valid = torch.ones(1, 1, 1, dtype=torch.bool)
     paper = rasterize_culled(center, precision, valid, (H, W))
-    flat = rasterize_culled(center, precision, valid, (H, W), saturation=0.5)
+    flat = rasterize_culled(center, precision, valid, (H, W), RenderSettings(saturation=0.5))
     assert torch.equal(flat > 0, paper > 0)  # same support
     assert torch.allclose(flat, (paper / 0.5).clamp(max=1))
     assert (flat == 1).sum() > 40  # a flat top, not a single peak
@@ -121,6 +124,30 @@ def test_saturation_flattens_the_top():
 
 @pytest.mark.parametrize("bad", [dict(tau=-1.0), dict(edge_width=1.0), dict(saturation=0.0), dict(saturation=1.5)])
 def test_bad_options_raise(bad):
+    with pytest.raises(TorchconicError, match=next(iter(bad))):
+        RenderSettings(**bad)
+
+
+@pytest.mark.parametrize("bad", [dict(tau="0.1"), dict(edge_width=True), dict(method="fast")])
+def test_settings_refuse_non_numbers_and_unknown_methods(bad):
+    with pytest.raises(TorchconicError, match=next(iter(bad))):
+        RenderSettings(**bad)
+
+
+def test_settings_are_frozen_and_hashable():
+    settings = RenderSettings(tau=1)
+    assert settings.tau == 1.0 and isinstance(settings.tau, float) and not settings.hard
+    assert {settings: 1}[RenderSettings(tau=1.0)] == 1
+    with pytest.raises(AttributeError):
+        settings.tau = 0.0
+
+
+@pytest.mark.parametrize("fn", [rasterize_dense, rasterize_culled])
+def test_rasterizers_check_their_arguments(fn):
     center, precision, valid = _conics()
-    with pytest.raises(ValueError):
-        rasterize_culled(center, precision, valid, (H, W), **bad)
+    with pytest.raises(TorchconicError, match="precision"):
+        fn(center, precision[:1], valid, (H, W))
+    with pytest.raises(TorchconicError, match="valid"):
+        fn(center, precision, valid[..., :2], (H, W))
+    with pytest.raises(TorchconicError, match="settings"):
+        fn(center, precision, valid, (H, W), 0.1)

@@ -9,6 +9,8 @@ import torch
 import torchconic as tc
 from torchconic.ellipsoids import dual_quadric_to_ellipsoid
 
+pytestmark = pytest.mark.usefixtures("backend")  # every test on the torch path and on the C kernel
+
 F64 = torch.float64
 METHODS = ["culled", "dense"]
 # (tau, edge_width): hard, soft, soft edges, both

@@ -4,7 +4,7 @@ from torch.func import jacfwd, vmap
 
 from torchconic.check import ShapeError
 from torchconic.rotations import rotvec_to_rotmat
-from torchconic.skeleton import BonePoses, bone_chains, bone_levels, chain_kinematics, forward_kinematics
+from torchconic.skeleton import BonePoses, bone_chains, bone_levels, chain_kinematics, forward_kinematics, forward_kinematics_tangents
 
 F64 = torch.float64
 
@@ -189,7 +189,7 @@ def test_tangents_equal_jacfwd(seed, scale):
     d_local = d_local.permute(0, 1, 4, 2, 3)
     root = p[:, :3]
     local = rotvec_to_rotmat(p[:, 3:].reshape(batch, nb, 3))
-    poses, d_poses = forward_kinematics(root, local, torch.tensor(parents), lengths, levels, (d_root, d_local))
+    poses, d_poses = forward_kinematics_tangents(root, local, torch.tensor(parents), lengths, levels, d_root, d_local)
     plain = forward_kinematics(root, local, torch.tensor(parents), lengths, levels)
     for a, b in zip(poses, plain):
         torch.testing.assert_close(a, b, atol=0, rtol=0)
@@ -210,7 +210,7 @@ def test_tangents_with_arbitrary_directions_equal_jvp():
     D = 4
     d_root = torch.randn(2, D, 3, generator=g, dtype=F64)
     d_local = torch.randn(2, 7, D, 3, 3, generator=g, dtype=F64)
-    _, d_poses = forward_kinematics(root, local, torch.tensor(parents), lengths, levels, (d_root, d_local))
+    _, d_poses = forward_kinematics_tangents(root, local, torch.tensor(parents), lengths, levels, d_root, d_local)
 
     def f(r, loc):
         return tuple(forward_kinematics(r, loc, torch.tensor(parents), lengths, levels))

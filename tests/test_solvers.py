@@ -94,6 +94,27 @@ def rank_deficient(x, y):
     return y - ((x[0] + x[1]) * t + x[2] * t**2 + 0 * x[3])
 
 
+def null_direction_drift(result, init, method, opts=FitOptions()):
+    """How far rounding may move the state along a direction ``JtJ`` cannot see, (B,).
+
+    Nothing restrains a step along a null direction but the regularising shift, so the
+    rounding of the solve is all that moves the state there: a backward-stable Cholesky solve
+    of ``(A + shift) delta = g`` errs by up to about ``n eps |A| |delta| / shift``, and the LAPACK
+    kernel a CPU dispatches to decides where in that range it lands. With ``|A| <= n max diag``:
+    GN's ridge is ``rel * mean(diag A)`` with ``rel = max(gn_ridge, 100 eps)`` (``|A| / shift <=
+    n / rel``); LM's shift is ``lambda * diag A`` with ``lambda >= lambda_init * lambda_down^k``
+    after k iterations. Summed over the iterations, each step at most ``|x - x0|`` long here
+    (the problem is linear: the first step lands).
+    """
+    n, eps = init.shape[-1], torch.finfo(init.dtype).eps
+    k = result.iterations.to(init.dtype)
+    if method == "gn":
+        rel = torch.full_like(k, max(opts.gn_ridge, 100 * eps))
+    else:
+        rel = opts.lambda_init * opts.lambda_down ** k
+    return k * n * n * eps / rel * (result.state - init).norm(dim=-1)
+
+
 @pytest.mark.parametrize("method", ["lm", "gn"])
 def test_rank_deficient_model_stays_finite(method):
     t = torch.linspace(-1, 1, 20, dtype=torch.float64)
@@ -106,8 +127,10 @@ def test_rank_deficient_model_stays_finite(method):
     torch.testing.assert_close(result.state[:, 2], torch.tensor([0.5, 3.0], dtype=torch.float64))
     # The invisible parameter has zero rows/columns in JtJ, so it is decoupled and never moves.
     torch.testing.assert_close(result.state[:, 3], init[:, 3], atol=1e-12, rtol=0)
-    # Regularised steps split a duplicated direction evenly (minimum-norm-like): x0 - x1 is kept.
-    torch.testing.assert_close(result.state[:, 0] - result.state[:, 1], init[:, 0] - init[:, 1])
+    # Regularised steps split a duplicated direction evenly (minimum-norm-like): x0 - x1 is kept,
+    # up to the rounding the regularisation lets through (the bound follows from the shift, not a machine).
+    drift = (result.state[:, 0] - result.state[:, 1]) - (init[:, 0] - init[:, 1])
+    assert (drift.abs() <= null_direction_drift(result, init, method)).all(), drift
 
     masked = fit(ResidualModel(rank_deficient), target, init, method=method, mask=torch.tensor([True, True, True, False]))
     assert torch.equal(masked.state[:, 3], init[:, 3])

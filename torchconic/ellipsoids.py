@@ -6,7 +6,7 @@ equivalent forms:
 * ``(center, shape)`` with ``shape = R diag(r^2) R^T``: what the renderer
   uses, because it keeps millimetre-scale centres apart from the much smaller
   shape and so loses no digits in float32;
-* the dual quadric (eq. 16, computed directly as MODEL.md section 5 advises)
+* the dual quadric (eq. 16, computed directly as docs/model.md section 5 explains)
 
 .. math::
     Q^* = T \\,\\mathrm{diag}(r_1^2, r_2^2, r_3^2, -1)\\, T^T
@@ -17,19 +17,14 @@ whose points ``X`` on the surface satisfy ``X^T (Q^*)^{-1} X = 0``.
 """
 from __future__ import annotations
 
-from typing import Tuple
+from typing import Optional, Tuple
 
 import torch
 
 from .check import check_shape
+from .errors import TorchconicError
 
-__all__ = [
-    "ellipsoid_shape",
-    "ellipsoid_dual_quadric",
-    "ellipsoid_to_dual_quadric",
-    "dual_quadric_to_ellipsoid",
-    "rigid_motion_tangents",
-]
+__all__ = ["dual_quadric_to_ellipsoid", "ellipsoid_dual_quadric", "ellipsoid_shape", "rigid_motion_tangents"]
 
 
 def ellipsoid_shape(radii: torch.Tensor, rotation: torch.Tensor) -> torch.Tensor:
@@ -47,30 +42,19 @@ def ellipsoid_shape(radii: torch.Tensor, rotation: torch.Tensor) -> torch.Tensor
     return (rotation * (radii * radii)[..., None, :]) @ rotation.transpose(-1, -2)
 
 
-def ellipsoid_to_dual_quadric(center: torch.Tensor, shape: torch.Tensor) -> torch.Tensor:
-    """Dual quadric of an ellipsoid given by centre and shape matrix.
-
-    Args:
-        center: (..., 3) centres.
-        shape: (..., 3, 3) shape matrices ``R diag(r^2) R^T``.
-
-    Returns:
-        (..., 4, 4) dual quadrics scaled so that ``Q*[3, 3] = -1``.
-    """
-    check_shape(center, ["*", "3"], "center")
-    check_shape(shape, ["*", "3", "3"], "shape")
-    top = torch.cat([shape - center[..., :, None] * center[..., None, :], -center[..., :, None]], dim=-1)
-    bottom = torch.cat([-center, -torch.ones_like(center[..., :1])], dim=-1)[..., None, :]
-    return torch.cat([top, bottom], dim=-2)
-
-
-def ellipsoid_dual_quadric(center: torch.Tensor, radii: torch.Tensor, rotation: torch.Tensor) -> torch.Tensor:
+def ellipsoid_dual_quadric(center: torch.Tensor, radii: Optional[torch.Tensor] = None,
+                           rotation: Optional[torch.Tensor] = None, *,
+                           shape: Optional[torch.Tensor] = None) -> torch.Tensor:
     """Dual quadric ``Q* = T diag(r^2, -1) T^T`` of an ellipsoid, eqs (10)-(12), (16).
+
+    The ellipsoid is given either by ``radii`` and ``rotation`` or by its ``shape`` matrix
+    ``R diag(r^2) R^T`` (keyword only), never both.
 
     Args:
         center: (..., 3) ellipsoid centres (mm).
         radii: (..., 3) radii along the ellipsoid's axes.
-        rotation: (..., 3, 3) ellipsoid orientations.
+        rotation: (..., 3, 3) ellipsoid orientations (columns: the axes in the world).
+        shape: (..., 3, 3) shape matrices, instead of ``radii`` and ``rotation``.
 
     Returns:
         (..., 4, 4) dual quadrics with ``Q*[3, 3] = -1``.
@@ -79,8 +63,20 @@ def ellipsoid_dual_quadric(center: torch.Tensor, radii: torch.Tensor, rotation: 
         >>> Q = ellipsoid_dual_quadric(torch.zeros(3), torch.ones(3), torch.eye(3))
         >>> torch.allclose(Q, torch.diag(torch.tensor([1., 1., 1., -1.])))
         True
+        >>> torch.equal(ellipsoid_dual_quadric(torch.zeros(3), shape=torch.eye(3)), Q)
+        True
     """
-    return ellipsoid_to_dual_quadric(center, ellipsoid_shape(radii, rotation))
+    by_axes = radii is not None and rotation is not None
+    if by_axes == (shape is not None) or (not by_axes and (radii is not None or rotation is not None)):
+        raise TorchconicError("ellipsoid_dual_quadric: give radii and rotation, or shape (keyword), not both")
+    if shape is None:
+        shape = ellipsoid_shape(radii, rotation)
+    check_shape(center, ["*", "3"], "center")
+    check_shape(shape, ["*", "3", "3"], "shape")
+    # [[S - c c^T, -c], [-c^T, -1]] = T diag(r^2, -1) T^T written out (no 4x4 product).
+    top = torch.cat([shape - center[..., :, None] * center[..., None, :], -center[..., :, None]], dim=-1)
+    bottom = torch.cat([-center, -torch.ones_like(center[..., :1])], dim=-1)[..., None, :]
+    return torch.cat([top, bottom], dim=-2)
 
 
 def dual_quadric_to_ellipsoid(dual_quadric: torch.Tensor) -> Tuple[torch.Tensor, torch.Tensor]:

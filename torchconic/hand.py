@@ -19,19 +19,48 @@ import json
 import math
 import os
 from importlib import resources
-from typing import Any, Dict, List, Optional, Tuple
+from typing import Any, Dict, List, NamedTuple, Optional, Tuple
 
 import torch
 from torch import nn
 
+from . import cpu_kernel
+from .backend import kernel_applies
 from .check import check_shape
 from .hand_file import HandFileError, dof_names, hand_to_spec, parse_hand_spec, read_hand_file
 from .jsonfile import parse_json
-from .ellipsoids import ellipsoid_shape, ellipsoid_to_dual_quadric
+from .ellipsoids import ellipsoid_dual_quadric, ellipsoid_shape
 from .rotations import dx_rotvec_to_rotmat, rotvec_to_rotmat, rotvec_to_rotmat_with_rates
-from .skeleton import bone_chains, bone_levels, chain_kinematics, forward_kinematics
+from .skeleton import BonePoses, BonePoseTangents, bone_chains, bone_levels, chain_kinematics, forward_kinematics_tangents
 
-__all__ = ["HandFileError", "HandModel"]
+__all__ = ["EllipsoidTangents", "EllipsoidTwists", "HandFileError", "HandModel"]
+
+class EllipsoidTangents(NamedTuple):
+    """The hand's ellipsoids and their derivatives w.r.t. the D state parameters.
+
+    Attributes:
+        centers: (B, E, 3); shapes: (B, E, 3, 3);
+        d_centers: (B, E, D, 3); d_shapes: (B, E, D, 3, 3).
+    """
+
+    centers: torch.Tensor
+    shapes: torch.Tensor
+    d_centers: torch.Tensor
+    d_shapes: torch.Tensor
+
+
+class EllipsoidTwists(NamedTuple):
+    """The hand's ellipsoids and the world twist of every state parameter acting on each.
+
+    Attributes:
+        centers: (B, E, 3); shapes: (B, E, 3, 3);
+        twists: (B, E, 6, D): ``(omega, v)`` per parameter, zero where it does not move the ellipsoid.
+    """
+
+    centers: torch.Tensor
+    shapes: torch.Tensor
+    twists: torch.Tensor
+
 
 class HandModel(nn.Module):
     """An articulated body of ellipsoids on a bone tree (the paper's hand by default).
@@ -208,35 +237,42 @@ class HandModel(nn.Module):
         fixed = self._cast("rest_rotations", x).reshape(-1) * (1 - select.sum(0))
         return (fixed + x[:, 3:] @ select).unflatten(-1, (self.num_bones, 3))
 
-    def bone_poses(self, x: torch.Tensor, tangents: bool = False):
+    def bone_poses(self, x: torch.Tensor) -> BonePoses:
         """Global bone rotations, centres and tips, eqs (7)-(9).
 
         Args:
             x: (B, num_dof) reduced states.
-            tangents: also return the derivatives with respect to every state
-                parameter (D = num_dof directions), eqs (31)-(39).
 
         Returns:
-            :class:`~torchconic.skeleton.BonePoses` ((B, NB, 3, 3), (B, NB, 3), (B, NB, 3));
-            with ``tangents`` a pair of them, the second shaped
-            ((B, NB, D, 3, 3), (B, NB, D, 3), (B, NB, D, 3)).
+            :class:`~torchconic.skeleton.BonePoses` ((B, NB, 3, 3), (B, NB, 3), (B, NB, 3)).
+        """
+        local = rotvec_to_rotmat(self.full_rotations(x))
+        return chain_kinematics(x[:, :3], local, self._chains, self._cast("lengths", x))
+
+    def bone_pose_tangents(self, x: torch.Tensor) -> BonePoseTangents:
+        """:meth:`bone_poses` and their derivatives w.r.t. every state parameter, eqs (31)-(39).
+
+        Args:
+            x: (B, num_dof) reduced states.
+
+        Returns:
+            :class:`~torchconic.skeleton.BonePoseTangents`, tangents shaped
+            ((B, NB, D, 3, 3), (B, NB, D, 3), (B, NB, D, 3)) with D = num_dof.
         """
         rotvecs = self.full_rotations(x)
         local = rotvec_to_rotmat(rotvecs)
-        lengths = self.lengths.to(x.dtype)
-        if not tangents:
-            return chain_kinematics(x[:, :3], local, self._chains, lengths)
         B, D = x.shape[0], self.num_dof
         d_root = torch.eye(3, D, dtype=x.dtype, device=x.device).T.expand(B, -1, -1)  # eq. (32)
         # d R^B_b / d x_s is non-zero only for the parameters of bone b (eqs 36-39).
         d_rot_all = dx_rotvec_to_rotmat(rotvecs)  # (B, NB, 3, 3, 3)
-        d_local = torch.einsum("bnija,nda->bndij", d_rot_all, self._dof_onehot.to(x.dtype))
-        return forward_kinematics(x[:, :3], local, self.parents, lengths, self._levels(), (d_root, d_local))
+        d_local = torch.einsum("bnija,nda->bndij", d_rot_all, self._cast("_dof_onehot", x))
+        return forward_kinematics_tangents(x[:, :3], local, self.parents, self._cast("lengths", x), self._levels(),
+                                           d_root, d_local)
 
-    def ellipsoid_twists(self, x: torch.Tensor):
+    def ellipsoid_twists(self, x: torch.Tensor) -> "EllipsoidTwists":
         """Ellipsoids and the world-frame twist of every state parameter acting on each.
 
-        The fast alternative to ``ellipsoids(x, tangents=True)`` (tested against it): a
+        The fast alternative to :meth:`ellipsoid_tangents` (tested against it): a
         rotation parameter of bone j spins j and its descendants about j's base point
         ``p_j`` with angular velocity ``omega = vee(R^S_{j_p} dR^B_j R^S_j^T)`` (eq. 34),
         i.e. the twist ``(omega, p_j x omega)``; a position parameter is a pure
@@ -246,10 +282,16 @@ class HandModel(nn.Module):
         Args:
             x: (B, num_dof) reduced states.
 
+        Where no derivative of ``x`` or of the hand's own tensors is wanted, on the CPU, the
+        C kernel computes the same values (:func:`torchconic.backend.kernel_applies` decides;
+        ``tests/test_cpu_kernel.py`` compares the two).
+
         Returns:
-            centers (B, E, 3), shapes (B, E, 3, 3), and twists (B, E, 6, D): column s holds
-            ``(omega, v)`` of parameter s if it moves the ellipsoid's bone, else zeros.
+            :class:`EllipsoidTwists`: centers (B, E, 3), shapes (B, E, 3, 3), and twists (B, E, 6, D):
+            column s holds ``(omega, v)`` of parameter s if it moves the ellipsoid's bone, else zeros.
         """
+        if kernel_applies(x, *self.buffers()):  # the same values, as loops in C
+            return EllipsoidTwists(*cpu_kernel.hand_twists(self, x))
         B = x.shape[0]
         local, rates = rotvec_to_rotmat_with_rates(self.full_rotations(x))  # eqs (5)-(6), (36)-(39)
         lengths = self._cast("lengths", x)
@@ -264,11 +306,8 @@ class HandModel(nn.Module):
         rot_twists = torch.cat([omega, torch.linalg.cross(pivot, omega)], -1)  # (B, Dr, 6)
         pos_twists = torch.cat([torch.zeros(3, 3, dtype=x.dtype, device=x.device), eye], -1).expand(B, 3, 6)
         twists = torch.cat([pos_twists, rot_twists], 1).transpose(1, 2)  # (B, 6, D)
-        b = self.ellipsoid_bone
-        rot = poses.rotations[:, b]
-        centers = poses.centers[:, b] + (rot @ self._cast("ellipsoid_translation", x)[..., None])[..., 0]
-        shapes = rot @ self._cast("ellipsoid_local_shape", x) @ rot.transpose(-1, -2)
-        return centers, shapes, twists[:, None] * self._cast("_ellipsoid_moves", x)[None, :, None, :]
+        centers, shapes = self._place_ellipsoids(poses, x)
+        return EllipsoidTwists(centers, shapes, twists[:, None] * self._cast("_ellipsoid_moves", x)[None, :, None, :])
 
     def joints(self, x: torch.Tensor) -> torch.Tensor:
         """3D joint positions in mm.
@@ -283,31 +322,43 @@ class HandModel(nn.Module):
         poses = self.bone_poses(x)
         return torch.cat([x[:, None, :3], poses.tips], dim=1)
 
-    def ellipsoids(self, x: torch.Tensor, tangents: bool = False):
+    def ellipsoids(self, x: torch.Tensor) -> Tuple[torch.Tensor, torch.Tensor]:
         """World centres and shape matrices of all ellipsoids, eq. (11).
 
         Args:
             x: (B, num_dof) reduced states.
-            tangents: also return their derivatives w.r.t. the state.
 
         Returns:
-            centers (B, E, 3) and shapes (B, E, 3, 3) (``R diag(r^2) R^T``); with
-            ``tangents`` also d_centers (B, E, D, 3) and d_shapes (B, E, D, 3, 3).
+            centers (B, E, 3) and shapes (B, E, 3, 3) (``R diag(r^2) R^T``).
         """
-        out = self.bone_poses(x, tangents=tangents)
-        poses = out[0] if tangents else out
+        return self._place_ellipsoids(self.bone_poses(x), x)
+
+    def ellipsoid_tangents(self, x: torch.Tensor) -> EllipsoidTangents:
+        """:meth:`ellipsoids` and their derivatives w.r.t. the state, eq. (30) (the paper's chain).
+
+        Args:
+            x: (B, num_dof) reduced states.
+
+        Returns:
+            :class:`EllipsoidTangents`: centers (B, E, 3), shapes (B, E, 3, 3),
+            d_centers (B, E, D, 3) and d_shapes (B, E, D, 3, 3).
+        """
+        poses, d_poses = self.bone_pose_tangents(x)
+        centers, shapes = self._place_ellipsoids(poses, x)
         b = self.ellipsoid_bone
         rot = poses.rotations[:, b]  # (B, E, 3, 3)
-        t_e = self.ellipsoid_translation.to(x.dtype)
-        s_e = self.ellipsoid_local_shape.to(x.dtype)
-        centers = poses.centers[:, b] + (rot @ t_e[..., None])[..., 0]
-        shapes = rot @ s_e @ rot.transpose(-1, -2)
-        if not tangents:
-            return centers, shapes
-        d_rot = out[1].rotations[:, b]  # (B, E, D, 3, 3)
-        d_centers = out[1].centers[:, b] + (d_rot @ t_e[:, None, :, None])[..., 0]  # eq. (30)
-        half = d_rot @ (s_e @ rot.transpose(-1, -2))[:, :, None]
-        return centers, shapes, d_centers, half + half.transpose(-1, -2)
+        d_rot = d_poses.rotations[:, b]  # (B, E, D, 3, 3)
+        t_e = self._cast("ellipsoid_translation", x)
+        d_centers = d_poses.centers[:, b] + (d_rot @ t_e[:, None, :, None])[..., 0]  # eq. (30)
+        half = d_rot @ (self._cast("ellipsoid_local_shape", x) @ rot.transpose(-1, -2))[:, :, None]
+        return EllipsoidTangents(centers, shapes, d_centers, half + half.transpose(-1, -2))
+
+    def _place_ellipsoids(self, poses: BonePoses, x: torch.Tensor) -> Tuple[torch.Tensor, torch.Tensor]:
+        """Each ellipsoid's world centre and shape from its bone's pose (eq. 11)."""
+        b = self.ellipsoid_bone
+        rot = poses.rotations[:, b]  # (B, E, 3, 3)
+        centers = poses.centers[:, b] + (rot @ self._cast("ellipsoid_translation", x)[..., None])[..., 0]
+        return centers, rot @ self._cast("ellipsoid_local_shape", x) @ rot.transpose(-1, -2)
 
     def dual_quadrics(self, x: torch.Tensor) -> torch.Tensor:
         """Dual quadrics ``Q*' = T Q* T^T`` of all ellipsoids, eqs (10)-(12), (16).
@@ -318,7 +369,8 @@ class HandModel(nn.Module):
         Returns:
             (B, num_ellipsoids, 4, 4) with ``Q*[3, 3] = -1``.
         """
-        return ellipsoid_to_dual_quadric(*self.ellipsoids(x))
+        centers, shapes = self.ellipsoids(x)
+        return ellipsoid_dual_quadric(centers, shape=shapes)
 
     def extra_repr(self) -> str:
         return f"bones={self.num_bones}, dof={self.num_dof}, ellipsoids={self.num_ellipsoids}"

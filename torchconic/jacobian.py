@@ -1,10 +1,10 @@
 """The analytic Jacobian of rendered silhouettes, eqs (21)-(39), and the normal equations.
 
-The chain has two parts (MODEL.md section 6):
+The chain has two parts (docs/model.md section 6):
 
 * **geometric**: state -> bone transforms -> ellipsoids -> normalised conics,
   carried in forward mode for every state parameter by
-  ``HandModel.ellipsoids(x, tangents=True)`` (eqs 30-39) and
+  ``HandModel.ellipsoid_tangents(x)`` (eqs 30-39) and
   ``project_ellipsoids(..., tangents=...)`` (eqs 25-26 through the
   normalisation). Per conic this gives ``W_e`` (D, 5): the derivative of the
   conic's field ``s = 1 - d^T A d`` is **linear** in the pixel features
@@ -39,7 +39,7 @@ import torch
 from .ellipsoids import dual_quadric_to_ellipsoid
 from .errors import TorchconicError
 from .projection import Conics
-from .raster import PixelPairs, pixel_pairs, rasterize_pairs
+from .raster import PixelPairs, RenderSettings, pixel_pairs, rasterize_pairs
 
 __all__ = [
     "Linearization", "field_tangents", "pixel_features", "linearize", "dense_jacobian", "normal_equations",
@@ -93,7 +93,7 @@ def field_tangents(precision: torch.Tensor, d_center: torch.Tensor, d_precision:
 
 
 def pixel_features(d: torch.Tensor) -> torch.Tensor:
-    """``psi(d) = [d_u^2, 2 d_u d_v, d_v^2, d_u, d_v]``: the field is linear in these (MODEL.md section 6).
+    """``psi(d) = [d_u^2, 2 d_u d_v, d_v^2, d_u, d_v]``: the field is linear in these (docs/model.md section 6).
 
     Args:
         d: (..., 2) pixel offsets from the conic centre.
@@ -108,7 +108,7 @@ def pixel_features(d: torch.Tensor) -> torch.Tensor:
 
 
 def linearize(conics: Conics, d_center: torch.Tensor, d_precision: torch.Tensor, image_size: Tuple[int, int],
-              tau: float, edge_width: float, num_dof_groups: int = 1, saturation: float = 1.0,
+              settings: RenderSettings, num_dof_groups: int = 1,
               directions: Optional[torch.Tensor] = None) -> Linearization:
     """Render conics and keep what the analytic derivatives need.
 
@@ -116,7 +116,7 @@ def linearize(conics: Conics, d_center: torch.Tensor, d_precision: torch.Tensor,
         conics: (B, C, E, ...) normalised conics.
         d_center: (B, C, E, T, 2), d_precision: (B, C, E, T, 2, 2): their tangents in T directions.
         image_size: (H, W).
-        tau, edge_width, saturation: as for the renderer.
+        settings: the :class:`~torchconic.raster.RenderSettings` of the render.
         num_dof_groups: see :class:`Linearization`.
         directions: optional (B, E, T, D): the parameters' derivatives as combinations of the
             T tangent directions (e.g. the 6 rigid-motion twists of each ellipsoid's bone);
@@ -127,10 +127,10 @@ def linearize(conics: Conics, d_center: torch.Tensor, d_precision: torch.Tensor,
     """
     B, C, E = conics.valid.shape
     H, W = image_size
-    pairs = pixel_pairs(conics.center, conics.precision, conics.valid, image_size, edge_width)
+    pairs = pixel_pairs(conics.center, conics.precision, conics.valid, image_size, settings.edge_width)
     center = conics.center.reshape(-1, 2)
     precision = conics.precision.reshape(-1, 2, 2)
-    image, coeff, d = rasterize_pairs(center, precision, pairs, B * C * H * W, tau, edge_width, saturation)
+    image, coeff, d = rasterize_pairs(center, precision, pairs, B * C * H * W, settings)
     local = field_tangents(conics.precision, d_center, d_precision)  # (B, C, E, T, 5)
     if directions is None:
         return Linearization(image.view(B, C, H, W), pairs, coeff, pixel_features(d), local.flatten(0, 2),
@@ -204,13 +204,13 @@ def dense_jacobian(lin: Linearization) -> torch.Tensor:
     return J.view(B, -1, D)
 
 
-def normal_equations(lin: Linearization, target: torch.Tensor, tau: float):
+def normal_equations(lin: Linearization, target: torch.Tensor, settings: RenderSettings):
     """``J^T J``, ``J^T r`` and ``sum r^2`` for ``r = target - alpha``, without a dense Jacobian.
 
     Args:
         lin: a shared-parameter linearisation (a hand state).
         target: (B, C, H, W).
-        tau: the soft-min temperature used for ``lin`` (0: per-conic moments suffice).
+        settings: the settings ``lin`` was rendered with (hard mode: per-conic moments suffice).
 
     Returns:
         JtJ (B, D, D), Jtr (B, D), cost (B,).
@@ -222,7 +222,7 @@ def normal_equations(lin: Linearization, target: torch.Tensor, tau: float):
     r = r.reshape(-1)
     pixel = lin.pairs.pixel
     batch_of_conic = _group_of_conic(lin)
-    if tau == 0:
+    if settings.hard:
         # One winning conic per pixel: J^T J = sum_e W_e^T M_e W_e with 5x5 pixel moments
         # M_e = sum c^2 psi psi^T over the pixels e wins, accumulated with sum c psi r
         # (losing pairs have c = 0).

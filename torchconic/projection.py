@@ -35,13 +35,14 @@ kept for the tests.
 """
 from __future__ import annotations
 
-from typing import NamedTuple, Optional, Tuple
+from typing import NamedTuple, Tuple
 
 import torch
 
 from .check import check_shape
 
-__all__ = ["Conics", "project_ellipsoids", "project_ellipsoid_twists", "conic_matrix", "dual_quadric_to_conic"]
+__all__ = ["ConicTangents", "Conics", "conic_matrix", "dual_quadric_to_conic", "project_ellipsoid_tangents",
+           "project_ellipsoid_twists", "project_ellipsoids"]
 
 # Relative margin on kappa / z^2 below which an ellipsoid counts as touching the principal plane.
 _MIN_KAPPA = 1e-6
@@ -65,6 +66,34 @@ class Conics(NamedTuple):
     depth: torch.Tensor
 
 
+class ConicTangents(NamedTuple):
+    """Conics and their derivatives in T directions per ellipsoid (state parameters, or twists).
+
+    Attributes:
+        conics: :class:`Conics` (B, C, E, ...).
+        d_center: (B, C, E, T, 2) derivatives of the centres ``m0`` (0 for invalid conics).
+        d_precision: (B, C, E, T, 2, 2) derivatives of ``A`` (0 for invalid conics).
+    """
+
+    conics: Conics
+    d_center: torch.Tensor
+    d_precision: torch.Tensor
+
+
+class _Projection(NamedTuple):
+    """The intermediate terms of :func:`project_ellipsoids` that its derivative reuses."""
+
+    conics: Conics
+    Rc: torch.Tensor  # (1, C, 1, 3, 3)
+    Kc: torch.Tensor  # (1, C, 1, 3, 3)
+    s_cam: torch.Tensor  # (B, C, E, 3, 3)
+    mu: torch.Tensor  # (B, C, E, 2)
+    k2: torch.Tensor  # (B, C, E, 2, 3): K' = K - [0 | mu]
+    z_safe: torch.Tensor  # (B, C, E)
+    kappa: torch.Tensor  # (B, C, E)
+    delta: torch.Tensor  # (B, C, E, 2)
+
+
 def _inverse_2x2(m: torch.Tensor, ok: torch.Tensor) -> Tuple[torch.Tensor, torch.Tensor]:
     """Closed-form inverse of symmetric 2x2 matrices; ``ok`` and-ed with ``det > 0``."""
     a, b, c = m[..., 0, 0], m[..., 0, 1], m[..., 1, 1]
@@ -76,34 +105,17 @@ def _inverse_2x2(m: torch.Tensor, ok: torch.Tensor) -> Tuple[torch.Tensor, torch
     return torch.where(ok[..., None, None], inv, eye), ok
 
 
-def project_ellipsoids(
-    centers: torch.Tensor,
-    shapes: torch.Tensor,
-    K: torch.Tensor,
-    R: torch.Tensor,
-    t: torch.Tensor,
-    tangents: Optional[Tuple[torch.Tensor, torch.Tensor]] = None,
-):
-    """Project ellipsoids into pinhole cameras as normalised conics, eqs (15)-(17).
+def _check_ellipsoids_and_cameras(centers, shapes, K, R, t) -> None:
+    bound = check_shape(centers, ["B", "E", "3"], "centers")
+    check_shape(shapes, [str(bound["B"]), str(bound["E"]), "3", "3"], "shapes")
+    num = check_shape(K, ["C", "3", "3"], "K")["C"]
+    check_shape(R, [str(num), "3", "3"], "R")
+    check_shape(t, [str(num), "3"], "t")
 
-    Args:
-        centers: (B, E, 3) ellipsoid centres, world frame.
-        shapes: (B, E, 3, 3) shape matrices ``R_e diag(r^2) R_e^T``.
-        K: (C, 3, 3) intrinsics (last row ``[0, 0, 1]``).
-        R: (C, 3, 3) world-to-camera rotations (OpenCV: ``x_cam = R X + t``).
-        t: (C, 3) translations.
-        tangents: optional ``(d_centers (B, E, D, 3), d_shapes (B, E, D, 3, 3))``.
 
-    Returns:
-        :class:`Conics`; with ``tangents`` also ``(d_center (B, C, E, D, 2),
-        d_precision (B, C, E, D, 2, 2))``, the derivatives of eqs (25)-(26)
-        carried through the normalisation.
-    """
-    check_shape(centers, ["B", "E", "3"], "centers")
-    check_shape(shapes, ["B", "E", "3", "3"], "shapes")
-    check_shape(K, ["C", "3", "3"], "K")
-    check_shape(R, ["C", "3", "3"], "R")
-    check_shape(t, ["C", "3"], "t")
+def _project(centers: torch.Tensor, shapes: torch.Tensor, K: torch.Tensor, R: torch.Tensor,
+             t: torch.Tensor) -> _Projection:
+    _check_ellipsoids_and_cameras(centers, shapes, K, R, t)
     Rc = R[None, :, None]  # (1, C, 1, 3, 3)
     x_cam = (Rc @ centers[:, None, :, :, None])[..., 0] + t[None, :, None]  # (B, C, E, 3)
     s_cam = Rc @ shapes[:, None] @ Rc.transpose(-1, -2)  # (B, C, E, 3, 3)
@@ -124,11 +136,41 @@ def project_ellipsoids(
     delta = -g / kappa[..., None]
     cov = H / kappa[..., None, None] + delta[..., :, None] * delta[..., None, :]
     precision, valid = _inverse_2x2(cov, valid)
-    center = mu + delta
-    conics = Conics(center, cov, precision, valid, z)
-    if tangents is None:
-        return conics
-    d_centers, d_shapes = tangents
+    conics = Conics(mu + delta, cov, precision, valid, z)
+    return _Projection(conics, Rc, Kc, s_cam, mu, k2, z_safe, kappa, delta)
+
+
+def project_ellipsoids(centers: torch.Tensor, shapes: torch.Tensor, K: torch.Tensor, R: torch.Tensor,
+                       t: torch.Tensor) -> Conics:
+    """Project ellipsoids into pinhole cameras as normalised conics, eqs (15)-(17).
+
+    Args:
+        centers: (B, E, 3) ellipsoid centres, world frame.
+        shapes: (B, E, 3, 3) shape matrices ``R_e diag(r^2) R_e^T``.
+        K: (C, 3, 3) intrinsics (last row ``[0, 0, 1]``).
+        R: (C, 3, 3) world-to-camera rotations (OpenCV: ``x_cam = R X + t``).
+        t: (C, 3) translations.
+
+    Returns:
+        :class:`Conics` (B, C, E, ...).
+    """
+    return _project(centers, shapes, K, R, t).conics
+
+
+def project_ellipsoid_tangents(centers: torch.Tensor, shapes: torch.Tensor, K: torch.Tensor, R: torch.Tensor,
+                               t: torch.Tensor, d_centers: torch.Tensor, d_shapes: torch.Tensor) -> ConicTangents:
+    """:func:`project_ellipsoids` and its derivatives in D given directions, eqs (25)-(26).
+
+    Args:
+        centers, shapes, K, R, t: as for :func:`project_ellipsoids`.
+        d_centers: (B, E, D, 3) derivatives of the centres; d_shapes: (B, E, D, 3, 3) of the shapes.
+
+    Returns:
+        :class:`ConicTangents` with (B, C, E, D, ...) tangents, carried through the normalisation.
+    """
+    p = _project(centers, shapes, K, R, t)
+    conics, Rc, Kc, s_cam, mu, k2, z_safe, kappa, delta = p
+    cov, precision, valid = conics.covariance, conics.precision, conics.valid
     # Differentiate the same chain, one direction per D (eqs 25-26 carried through the normalisation).
     d_x = (Rc[:, :, :, None] @ d_centers[:, None, ..., None])[..., 0]  # (B, C, E, D, 3)
     d_s = Rc[:, :, :, None] @ d_shapes[:, None] @ Rc[:, :, :, None].transpose(-1, -2)
@@ -150,7 +192,7 @@ def project_ellipsoids(
     A = mat(precision)
     d_precision = -A @ d_cov @ A  # d(Sigma^-1) = -A dSigma A
     keep = valid[..., None, None].to(centers.dtype)
-    return conics, ((d_mu + d_delta) * keep, d_precision * keep[..., None])
+    return ConicTangents(conics, (d_mu + d_delta) * keep, d_precision * keep[..., None])
 
 
 def _twist_generators(R: torch.Tensor, t: torch.Tensor) -> Tuple[torch.Tensor, torch.Tensor]:
@@ -173,10 +215,10 @@ def _twist_generators(R: torch.Tensor, t: torch.Tensor) -> Tuple[torch.Tensor, t
 
 
 def project_ellipsoid_twists(centers: torch.Tensor, shapes: torch.Tensor, K: torch.Tensor, R: torch.Tensor,
-                             t: torch.Tensor):
+                             t: torch.Tensor) -> ConicTangents:
     """Conics and their derivatives under the 6 world twists of each ellipsoid (the fast path).
 
-    Equal to ``project_ellipsoids(centers, shapes, K, R, t, rigid_motion_tangents(centers, shapes))``
+    Equal to ``project_ellipsoid_tangents(centers, shapes, K, R, t, *rigid_motion_tangents(centers, shapes))``
     in far fewer ops. The pixel frame centred on ``mu`` is held fixed (it is only a choice of
     coordinates), so with ``K' = K - [0 | mu]`` the dual conic ``C* = K' (x x^T - S) K'^T =
     z^2 e3 e3^T - K' S K'^T`` (eq. 15; ``K' x = z e3``) moves, for ``dx = W x + u`` and
@@ -189,10 +231,9 @@ def project_ellipsoid_twists(centers: torch.Tensor, shapes: torch.Tensor, K: tor
         centers: (B, E, 3); shapes: (B, E, 3, 3); K, R: (C, 3, 3); t: (C, 3).
 
     Returns:
-        :class:`Conics` (B, C, E, ...) and ``(d_center (B, C, E, 6, 2), d_precision (B, C, E, 6, 2, 2))``.
+        :class:`ConicTangents` with (B, C, E, 6, ...) tangents.
     """
-    check_shape(centers, ["B", "E", "3"], "centers")
-    check_shape(shapes, ["B", "E", "3", "3"], "shapes")
+    _check_ellipsoids_and_cameras(centers, shapes, K, R, t)
     x = centers[:, None] @ R.transpose(-1, -2)[None] + t[None, :, None]  # (B, C, E, 3)
     Rc = R[None, :, None]
     S = Rc @ shapes[:, None] @ Rc.transpose(-1, -2)  # (B, C, E, 3, 3)
@@ -226,7 +267,7 @@ def project_ellipsoid_twists(centers: torch.Tensor, shapes: torch.Tensor, K: tor
         + outer.transpose(-1, -2)
     A = precision[..., None, :, :]
     keep = valid[..., None, None].to(x.dtype)
-    return conics, (d_delta * keep, -(A @ d_cov @ A) * keep[..., None])
+    return ConicTangents(conics, d_delta * keep, -(A @ d_cov @ A) * keep[..., None])
 
 
 def conic_matrix(center: torch.Tensor, precision: torch.Tensor) -> torch.Tensor:

@@ -40,13 +40,11 @@ from typing import Literal, NamedTuple, Tuple
 import torch
 
 from . import cpu_kernel
+from .backend import kernel_applies, wants_derivative
 from .check import check_shape
 from .errors import TorchconicError
 
-__all__ = [
-    "PixelPairs", "rasterize_dense", "rasterize_culled", "rasterize_pairs", "pixel_pairs", "check_render_options",
-    "wants_derivative",
-]
+__all__ = ["PixelPairs", "RenderSettings", "pixel_pairs", "rasterize_culled", "rasterize_dense", "rasterize_pairs"]
 
 
 Method = Literal["culled", "dense"]
@@ -98,12 +96,18 @@ class RenderSettings:
         return self.tau == 0
 
 
-def check_render_options(tau: float, edge_width: float, saturation: float = 1.0) -> None:
-    RenderSettings(tau, edge_width, saturation)
+def _check_conics(center: torch.Tensor, precision: torch.Tensor, valid: torch.Tensor, settings: RenderSettings) -> None:
+    """The shared argument checks of the rasterisers (both take the same arguments)."""
+    bound = check_shape(center, ["B", "C", "E", "2"], "center")
+    check_shape(precision, [str(bound[k]) for k in "BCE"] + ["2", "2"], "precision")
+    check_shape(valid, [str(bound[k]) for k in "BCE"], "valid")
+    if not isinstance(settings, RenderSettings):
+        raise TorchconicError(f"settings: expected a RenderSettings, got {type(settings).__name__}")
 
 
-def _profile(s: torch.Tensor, edge_width: float, saturation: float = 1.0) -> Tuple[torch.Tensor, torch.Tensor]:
+def _profile(s: torch.Tensor, settings: RenderSettings) -> Tuple[torch.Tensor, torch.Tensor]:
     """Per-conic alpha from ``s = 1 - d^T A d`` and its slope d alpha / d s."""
+    edge_width, saturation = settings.edge_width, settings.saturation
     if edge_width == 0:
         inside = s > 0
         alpha, slope = torch.where(inside, s, torch.zeros_like(s)), inside.to(s.dtype)
@@ -131,9 +135,7 @@ def rasterize_dense(
     precision: torch.Tensor,
     valid: torch.Tensor,
     image_size: Tuple[int, int],
-    tau: float = 0.0,
-    edge_width: float = 0.0,
-    saturation: float = 1.0,
+    settings: RenderSettings = RenderSettings(),
 ) -> torch.Tensor:
     """Reference rasteriser: every conic at every pixel, differentiable by plain autograd.
 
@@ -142,16 +144,13 @@ def rasterize_dense(
         precision: (B, C, E, 2, 2) ``A``; the conic's field is ``d^T A d - 1``.
         valid: (B, C, E) bool; invalid conics are left out.
         image_size: (H, W).
-        tau: soft-min temperature, 0 for the hard min.
-        edge_width: edge softness (0: the paper's hard-edged field).
-        saturation: flat-top profile below 1 (1: the paper's paraboloid).
+        settings: tau, edge width and saturation (:class:`RenderSettings`; its ``method`` is not read).
 
     Returns:
         (B, C, H, W) alpha images in [0, 1].
     """
-    check_shape(center, ["B", "C", "E", "2"], "center")
-    check_shape(precision, ["B", "C", "E", "2", "2"], "precision")
-    check_render_options(tau, edge_width, saturation)
+    _check_conics(center, precision, valid, settings)
+    tau = settings.tau
     H, W = image_size
     u = torch.arange(W, dtype=center.dtype, device=center.device)
     v = torch.arange(H, dtype=center.dtype, device=center.device)
@@ -159,7 +158,7 @@ def rasterize_dense(
     dv = v[:, None] - center[..., 1, None, None]  # (B, C, E, H, 1)
     A = precision[..., None, None, :, :]
     s = 1 - (A[..., 0, 0] * du * du + (A[..., 0, 1] + A[..., 1, 0]) * du * dv + A[..., 1, 1] * dv * dv)
-    a = _profile(s, edge_width, saturation)[0] * valid[..., None, None].to(s.dtype)  # (B, C, E, H, W)
+    a = _profile(s, settings)[0] * valid[..., None, None].to(s.dtype)  # (B, C, E, H, W)
     if tau == 0:
         return a.amax(dim=2)
     w = _soft_weights(a, a.detach().amax(dim=2, keepdim=True), tau)[0]
@@ -180,15 +179,6 @@ class PixelPairs(NamedTuple):
     pixel: torch.Tensor
     u: torch.Tensor
     v: torch.Tensor
-
-
-def wants_derivative(x: torch.Tensor) -> bool:
-    """True under autograd recording, forward-mode AD, or a torch.func transform."""
-    if torch.is_grad_enabled() and x.requires_grad:
-        return True
-    if torch._C._functorch.is_functorch_wrapped_tensor(x):
-        return True
-    return torch.autograd.forward_ad.unpack_dual(x).tangent is not None
 
 
 def _expand(counts: torch.Tensor):
@@ -300,7 +290,7 @@ def _blend_pairs(a: torch.Tensor, pixel: torch.Tensor, num_pixels: int, tau: flo
 
 
 def rasterize_pairs(center: torch.Tensor, precision: torch.Tensor, pairs: PixelPairs, num_pixels: int,
-                    tau: float, edge_width: float, saturation: float = 1.0, need_coeff: bool = True):
+                    settings: RenderSettings, need_coeff: bool = True):
     """Blend the pixel-conic pairs of a culled render into flat images.
 
     Args:
@@ -314,8 +304,8 @@ def rasterize_pairs(center: torch.Tensor, precision: torch.Tensor, pairs: PixelP
         centred offsets d (N, 2).
     """
     d, _, s = _pair_field(center, precision, pairs, need_ad=False)
-    a, slope = _profile(s, edge_width, saturation)
-    image, d_image_d_a = _blend_pairs(a, pairs.pixel, num_pixels, tau, need_coeff)
+    a, slope = _profile(s, settings)
+    image, d_image_d_a = _blend_pairs(a, pairs.pixel, num_pixels, settings.tau, need_coeff)
     if not need_coeff:
         return image, None, d
     return image, d_image_d_a * slope, d
@@ -327,9 +317,8 @@ class _CulledRaster(torch.autograd.Function):
     generate_vmap_rule = True
 
     @staticmethod
-    def forward(center, precision, conic, pixel, u, v, num_pixels, tau, edge_width, saturation):
-        image, coeff, _ = rasterize_pairs(center, precision, PixelPairs(conic, pixel, u, v), num_pixels, tau,
-                                          edge_width, saturation)
+    def forward(center, precision, conic, pixel, u, v, num_pixels, settings):
+        image, coeff, _ = rasterize_pairs(center, precision, PixelPairs(conic, pixel, u, v), num_pixels, settings)
         return image, coeff
 
     @staticmethod
@@ -351,7 +340,7 @@ class _CulledRaster(torch.autograd.Function):
         grad_center = torch.zeros(K, 2, dtype=g.dtype, device=g.device).index_add(0, conic, 2 * g[:, None] * Ad)
         outer = -g[:, None, None] * d[:, :, None] * d[:, None, :]
         grad_precision = torch.zeros(K, 2, 2, dtype=g.dtype, device=g.device).index_add(0, conic, outer)
-        return grad_center, grad_precision, None, None, None, None, None, None, None, None
+        return grad_center, grad_precision, None, None, None, None, None, None
 
     @staticmethod
     def jvp(ctx, d_center, d_precision, *_):
@@ -367,9 +356,7 @@ def rasterize_culled(
     precision: torch.Tensor,
     valid: torch.Tensor,
     image_size: Tuple[int, int],
-    tau: float = 0.0,
-    edge_width: float = 0.0,
-    saturation: float = 1.0,
+    settings: RenderSettings = RenderSettings(),
 ) -> torch.Tensor:
     """Fast rasteriser: only pixels inside each conic's support are evaluated (exact row spans).
 
@@ -380,20 +367,13 @@ def rasterize_culled(
     Returns:
         (B, C, H, W) alpha images in [0, 1].
     """
-    check_shape(center, ["B", "C", "E", "2"], "center")
-    check_shape(precision, ["B", "C", "E", "2", "2"], "precision")
-    check_render_options(tau, edge_width, saturation)
+    _check_conics(center, precision, valid, settings)
     H, W = image_size
     B, C, _ = valid.shape
-    plain = not (wants_derivative(center) or wants_derivative(precision))
-    if plain and tau == 0 and cpu_kernel.applies(center):  # the C loops, same pixels and winners
-        return cpu_kernel.hard_raster(center, precision, valid, image_size, edge_width, saturation)
-    pairs = pixel_pairs(center.detach(), precision.detach(), valid, image_size, edge_width)
-    if plain:
-        image = rasterize_pairs(center.reshape(-1, 2), precision.reshape(-1, 2, 2), pairs, B * C * H * W, tau,
-                                edge_width, saturation, need_coeff=False)[0]
-        return image.view(B, C, H, W)
-    image, _ = _CulledRaster.apply(
-        center.reshape(-1, 2), precision.reshape(-1, 2, 2), *pairs, B * C * H * W, tau, edge_width, saturation
-    )
-    return image.view(B, C, H, W)
+    if settings.hard and kernel_applies(center, precision):  # the C loops: the same pixels and winners
+        return cpu_kernel.hard_raster(center, precision, valid, image_size, settings)
+    pairs = pixel_pairs(center.detach(), precision.detach(), valid, image_size, settings.edge_width)
+    flat = (center.reshape(-1, 2), precision.reshape(-1, 2, 2))
+    if not (wants_derivative(center) or wants_derivative(precision)):
+        return rasterize_pairs(*flat, pairs, B * C * H * W, settings, need_coeff=False)[0].view(B, C, H, W)
+    return _CulledRaster.apply(*flat, *pairs, B * C * H * W, settings)[0].view(B, C, H, W)

@@ -8,30 +8,43 @@ so that ``renderer(x)`` maps states ``(B, 26)`` to images ``(B, C, H, W)``.
 """
 from __future__ import annotations
 
-from typing import Callable, Literal, Tuple
+from typing import Callable, Literal, Optional, Tuple
 
 import torch
 from torch import nn
 
 from . import cpu_kernel
 from . import jacobian as _jac
+from .backend import kernel_applies, wants_derivative
 from .cameras import Cameras
 from .check import check_shape
-from .errors import TorchconicError
 from .ellipsoids import dual_quadric_to_ellipsoid
-from .hand import HandModel
-from .projection import Conics, project_ellipsoid_twists, project_ellipsoids
-from .raster import RenderSettings, check_render_options, rasterize_culled, rasterize_dense, wants_derivative
+from .errors import TorchconicError
+from .projection import Conics, project_ellipsoid_tangents, project_ellipsoid_twists, project_ellipsoids
+from .raster import Method, RenderSettings, rasterize_culled, rasterize_dense
 
-__all__ = ["render_conics", "render_ellipsoids", "render_dual_quadrics", "SilhouetteRenderer"]
+__all__ = ["RenderSettings", "SilhouetteRenderer", "render_conics", "render_dual_quadrics", "render_ellipsoids"]
 
-Method = Literal["culled", "dense"]
 Derivative = Literal["analytic", "autograd"]
 _RASTERIZERS = {"culled": rasterize_culled, "dense": rasterize_dense}
+_DEFAULT = RenderSettings()
+
+
+def _settings(settings: Optional[RenderSettings], tau: float, edge_width: float, method: Method,
+              saturation: float) -> RenderSettings:
+    """One validated :class:`RenderSettings` from either ``settings`` or the loose keyword arguments."""
+    if settings is None:
+        return RenderSettings(tau, edge_width, saturation, method)
+    if not isinstance(settings, RenderSettings):
+        raise TorchconicError(f"settings: expected a RenderSettings, got {type(settings).__name__}")
+    if (tau, edge_width, saturation, method) != (_DEFAULT.tau, _DEFAULT.edge_width, _DEFAULT.saturation,
+                                                 _DEFAULT.method):
+        raise TorchconicError("give either settings or tau/edge_width/saturation/method, not both")
+    return settings
 
 
 class _AnalyticRender(torch.autograd.Function):
-    """Render with the fully analytic derivative of MODEL.md section 6 (backward and forward mode).
+    """Render with the fully analytic derivative of docs/model.md section 6 (backward and forward mode).
 
     ``linearize(params) -> Linearization``; ``params`` is (B, D) for shared parameters (a
     hand state) or (B, E, ...) with ``groups = E`` per-ellipsoid parameter blocks.
@@ -70,53 +83,51 @@ class _AnalyticRender(torch.autograd.Function):
         return _jac.jvp(lin, x_dot), None, None, None, None, None
 
 
-def _rasterizer(method: str):
-    if method not in _RASTERIZERS:
-        raise TorchconicError(f"method must be one of {sorted(_RASTERIZERS)}, got {method!r}")
-    return _RASTERIZERS[method]
-
-
 def _camera_tensors(cameras: Cameras, like: torch.Tensor):
+    """The cameras' K, R, t in ``like``'s dtype and device."""
     return cameras.K.to(like), cameras.R.to(like), cameras.t.to(like)
 
 
-def render_conics(conics: Conics, image_size, tau: float = 0.0, edge_width: float = 0.0,
-                  method: Method = "culled", saturation: float = 1.0) -> torch.Tensor:
+def render_conics(conics: Conics, image_size, tau: float = 0.0, edge_width: float = 0.0, method: Method = "culled",
+                  saturation: float = 1.0, *, settings: Optional[RenderSettings] = None) -> torch.Tensor:
     """Rasterise normalised conics.
 
     Args:
         conics: :class:`~torchconic.projection.Conics` with (B, C, E, ...) fields.
         image_size: (H, W).
-        tau: soft-min temperature (0: the paper's exact min, eq. 19).
-        edge_width: edge softness, 0 (off) by default; see :mod:`torchconic.raster`.
-        method: ``"culled"`` (fast, analytic derivatives) or ``"dense"`` (reference).
-        saturation: flat-top profile ``min(alpha / saturation, 1)`` (1: the paper's paraboloid).
+        tau, edge_width, method, saturation: the fields of :class:`~torchconic.raster.RenderSettings`
+            (soft-min temperature, edge softness, rasteriser, flat-top profile), or
+        settings: all of them as one :class:`~torchconic.raster.RenderSettings`.
 
     Returns:
         (B, C, H, W) alpha images in [0, 1].
     """
-    return _rasterizer(method)(conics.center, conics.precision, conics.valid, image_size, tau, edge_width,
-                               saturation)
+    settings = _settings(settings, tau, edge_width, method, saturation)
+    return _RASTERIZERS[settings.method](conics.center, conics.precision, conics.valid, image_size, settings)
 
 
 def render_ellipsoids(centers: torch.Tensor, shapes: torch.Tensor, cameras: Cameras, tau: float = 0.0,
-                      edge_width: float = 0.0, method: Method = "culled", saturation: float = 1.0) -> torch.Tensor:
+                      edge_width: float = 0.0, method: Method = "culled", saturation: float = 1.0, *,
+                      settings: Optional[RenderSettings] = None) -> torch.Tensor:
     """Render ellipsoids given by centre and shape matrix ``R diag(r^2) R^T``.
 
     Args:
         centers: (B, E, 3) in the world frame (mm).
         shapes: (B, E, 3, 3).
         cameras: C cameras sharing one image size.
+        tau, edge_width, method, saturation, settings: as for :func:`render_conics`.
 
     Returns:
         (B, C, H, W) alpha images: 1 at each conic's centre, 0 outside every conic.
     """
+    settings = _settings(settings, tau, edge_width, method, saturation)
     conics = project_ellipsoids(centers, shapes, *_camera_tensors(cameras, centers))
-    return render_conics(conics, cameras.image_size, tau, edge_width, method, saturation)
+    return render_conics(conics, cameras.image_size, settings=settings)
 
 
-def render_dual_quadrics(dual_quadrics: torch.Tensor, cameras: Cameras, tau: float = 0.0,
-                         edge_width: float = 0.0, method: Method = "culled", saturation: float = 1.0) -> torch.Tensor:
+def render_dual_quadrics(dual_quadrics: torch.Tensor, cameras: Cameras, tau: float = 0.0, edge_width: float = 0.0,
+                         method: Method = "culled", saturation: float = 1.0, *,
+                         settings: Optional[RenderSettings] = None) -> torch.Tensor:
     """Render any ellipsoids given as dual quadrics ``Q*`` (eq. 16).
 
     Ellipsoids that contain a camera centre or cross its principal plane do
@@ -125,7 +136,7 @@ def render_dual_quadrics(dual_quadrics: torch.Tensor, cameras: Cameras, tau: flo
     Args:
         dual_quadrics: (B, E, 4, 4) symmetric, any scale.
         cameras: C cameras sharing one image size.
-        tau, edge_width, method, saturation: as for :func:`render_conics`.
+        tau, edge_width, method, saturation, settings: as for :func:`render_conics`.
 
     Returns:
         (B, C, H, W) alpha images in [0, 1].
@@ -135,35 +146,40 @@ def render_dual_quadrics(dual_quadrics: torch.Tensor, cameras: Cameras, tau: flo
         >>> render_dual_quadrics(Q, Cameras.around(num_cameras=2)).shape
         torch.Size([1, 2, 240, 320])
     """
+    settings = _settings(settings, tau, edge_width, method, saturation)
     check_shape(dual_quadrics, ["B", "E", "4", "4"], "dual_quadrics")
-    if method == "culled" and wants_derivative(dual_quadrics):
+    if settings.method == "culled" and wants_derivative(dual_quadrics):
         # Analytic derivative w.r.t. each ellipsoid's own 16 entries (eqs 25-26 and the pixel moments).
         def linearize(q):
             centers, shapes, d_centers, d_shapes = _jac.dual_quadric_tangents(q)
-            conics, (d_m, d_a) = project_ellipsoids(centers, shapes, *_camera_tensors(cameras, q),
-                                                    (d_centers, d_shapes))
-            return _jac.linearize(conics, d_m, d_a, cameras.image_size, tau, edge_width, q.shape[1], saturation)
+            conics, d_m, d_a = project_ellipsoid_tangents(centers, shapes, *_camera_tensors(cameras, q),
+                                                          d_centers, d_shapes)
+            return _jac.linearize(conics, d_m, d_a, cameras.image_size, settings, q.shape[1])
 
-        check_render_options(tau, edge_width, saturation)
         return _AnalyticRender.apply(dual_quadrics, linearize, dual_quadrics.shape[1])[0]
-    return render_ellipsoids(*dual_quadric_to_ellipsoid(dual_quadrics), cameras, tau, edge_width, method,
-                             saturation)
+    return render_ellipsoids(*dual_quadric_to_ellipsoid(dual_quadrics), cameras, settings=settings)
 
 
 class SilhouetteRenderer(nn.Module):
     """Differentiable silhouette renderer of an articulated body: ``(B, D) -> (B, C, H, W)``.
 
     Args:
-        hand: the body model (:class:`~torchconic.hand.HandModel`).
+        hand: the body model (:class:`~torchconic.hand.HandModel`, or any module with its
+            ``ellipsoids``, ``ellipsoid_twists`` and ``ellipsoid_tangents`` methods).
         cameras: C calibrated cameras sharing one image size.
         tau: soft-min temperature over conics; 0 is the paper's exact min (eq. 19).
         edge_width: edge softness (0 = off).
-        saturation: flat-top profile below 1, closer to binary silhouettes (1 = the paper's field).
         method: ``"culled"`` (default) or ``"dense"`` (the reference path, plain autograd).
         derivative: for ``"culled"``: ``"analytic"`` (default) differentiates the whole chain
             state -> conics -> pixels analytically (eqs 21-39) in both autograd modes;
             ``"autograd"`` keeps the analytic pixel part but lets autograd differentiate the
             geometry, so gradients also reach the hand's and cameras' tensors.
+        saturation: flat-top profile below 1, closer to binary silhouettes (1 = the paper's field).
+        settings: tau, edge_width, saturation and method as one :class:`~torchconic.raster.RenderSettings`
+            (instead of the loose arguments).
+
+    On the CPU, without derivatives and in hard mode, the compiled kernel computes the same
+    images and normal equations (:func:`torchconic.backend.kernel_applies` decides).
 
     Example:
         >>> hand = HandModel.default()
@@ -173,28 +189,33 @@ class SilhouetteRenderer(nn.Module):
     """
 
     def __init__(self, hand: nn.Module, cameras: Cameras, tau: float = 0.0, edge_width: float = 0.0,
-                 method: Method = "culled", derivative: Derivative = "analytic", saturation: float = 1.0):
+                 method: Method = "culled", derivative: Derivative = "analytic", saturation: float = 1.0, *,
+                 settings: Optional[RenderSettings] = None):
         super().__init__()
-        check_render_options(tau, edge_width, saturation)
-        _rasterizer(method)
         if derivative not in ("analytic", "autograd"):
             raise TorchconicError(f"derivative must be 'analytic' or 'autograd', got {derivative!r}")
+        self.settings = _settings(settings, tau, edge_width, method, saturation)
         self.hand = hand
         self.cameras = cameras
-        self.tau = float(tau)
-        self.edge_width = float(edge_width)
-        self.saturation = float(saturation)
-        self.method = method
         self.derivative = derivative
+
+    # The settings' fields, read-only (a renderer with other settings is a new renderer).
+    tau = property(lambda self: self.settings.tau)
+    edge_width = property(lambda self: self.settings.edge_width)
+    saturation = property(lambda self: self.settings.saturation)
+    method = property(lambda self: self.settings.method)
 
     @property
     def image_size(self) -> Tuple[int, int]:
         return self.cameras.image_size
 
+    def _cameras_like(self, x: torch.Tensor):
+        return _camera_tensors(self.cameras, x)
+
     def conics(self, x: torch.Tensor) -> Conics:
         """Normalised conics of every ellipsoid in every camera, (B, C, E, ...)."""
         centers, shapes = self.hand.ellipsoids(x)
-        return project_ellipsoids(centers, shapes, *_camera_tensors(self.cameras, x))
+        return project_ellipsoids(centers, shapes, *self._cameras_like(x))
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         """Render states.
@@ -211,21 +232,27 @@ class SilhouetteRenderer(nn.Module):
         return self._render(x)
 
     def _render(self, x: torch.Tensor) -> torch.Tensor:
-        if self._kernel_serves(x) and isinstance(self.hand, HandModel):  # the same image, in loops
-            centers, shapes, _ = cpu_kernel.hand_twists(self.hand, x)
-            center, precision, valid, _ = cpu_kernel.project_twists(centers, shapes, *_camera_tensors(self.cameras, x))
-            return cpu_kernel.hard_raster(center, precision, valid, self.image_size, self.edge_width, self.saturation)
-        return render_conics(self.conics(x), self.image_size, self.tau, self.edge_width, self.method,
-                             self.saturation)
+        if self._kernel_serves(x):  # the same image, in loops
+            centers, shapes, _ = self.hand.ellipsoid_twists(x)
+            projected = cpu_kernel.project_twists(centers, shapes, *self._cameras_like(x))
+            return cpu_kernel.hard_raster(projected.center, projected.precision, projected.valid, self.image_size,
+                                          self.settings)
+        return render_conics(self.conics(x), self.image_size, settings=self.settings)
 
     def _kernel_serves(self, x: torch.Tensor) -> bool:
-        """The CPU kernel (:mod:`torchconic.cpu_kernel`) can do this call: hard mode, culled, CPU, no AD."""
-        if not (self.tau == 0 and self.method == "culled" and not wants_derivative(x) and cpu_kernel.applies(x)):
-            return False
-        # Gradients to the body's or the cameras' own tensors need the torch path.
+        """The CPU kernel can do this call: hard mode, culled, and no derivative of anything involved."""
         cams = self.cameras
-        return not (torch.is_grad_enabled() and any(
-            t.requires_grad for t in (*self.hand.parameters(), *self.hand.buffers(), cams.K, cams.R, cams.t)))
+        return self.settings.hard and self.method == "culled" and kernel_applies(
+            x, *self.hand.parameters(), *self.hand.buffers(), cams.K, cams.R, cams.t)
+
+    def _check_target(self, x: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+        """``target`` as (B, C, H, W) in ``x``'s dtype; a ShapeError (a ValueError) naming ``target`` otherwise."""
+        check_shape(target, [str(x.shape[0]), str(len(self.cameras)), *map(str, self.image_size)], "target")
+        if target.device != x.device:
+            raise TorchconicError(f"target: expected a tensor on {x.device} (the state's device), got {target.device}")
+        if target.is_complex():
+            raise TorchconicError(f"target: expected real silhouettes in [0, 1], got {target.dtype}")
+        return target.to(x.dtype)
 
     @torch.no_grad()
     def linearize(self, x: torch.Tensor, chain: Literal["twist", "paper"] = "twist") -> _jac.Linearization:
@@ -238,18 +265,16 @@ class SilhouetteRenderer(nn.Module):
                 bones' twists; ``"paper"`` carries all 26 tangents through eqs (30)-(39) (the
                 reference; both agree to rounding).
         """
-        cams = _camera_tensors(self.cameras, x)
+        cams = self._cameras_like(x)
         if chain == "twist":
             centers, shapes, twists = self.hand.ellipsoid_twists(x)
-            conics, (d_m, d_a) = project_ellipsoid_twists(centers, shapes, *cams)
-            return _jac.linearize(conics, d_m, d_a, self.image_size, self.tau, self.edge_width,
-                                  saturation=self.saturation, directions=twists)
+            conics, d_m, d_a = project_ellipsoid_twists(centers, shapes, *cams)
+            return _jac.linearize(conics, d_m, d_a, self.image_size, self.settings, directions=twists)
         if chain != "paper":
             raise TorchconicError(f"chain must be 'twist' or 'paper', got {chain!r}")
-        centers, shapes, d_centers, d_shapes = self.hand.ellipsoids(x, tangents=True)
-        conics, (d_m, d_a) = project_ellipsoids(centers, shapes, *cams, (d_centers, d_shapes))
-        return _jac.linearize(conics, d_m, d_a, self.image_size, self.tau, self.edge_width,
-                              saturation=self.saturation)
+        centers, shapes, d_centers, d_shapes = self.hand.ellipsoid_tangents(x)
+        conics, d_m, d_a = project_ellipsoid_tangents(centers, shapes, *cams, d_centers, d_shapes)
+        return _jac.linearize(conics, d_m, d_a, self.image_size, self.settings)
 
     def jacobian(self, x: torch.Tensor, method: Literal["analytic", "jacfwd"] = "analytic") -> torch.Tensor:
         """Dense Jacobian of the images w.r.t. the state (eq. 21); for small images and tests.
@@ -282,32 +307,27 @@ class SilhouetteRenderer(nn.Module):
         Returns:
             JtJ (B, D, D), Jtr (B, D), cost (B,) = sum r^2.
         """
-        check_shape(target, [str(x.shape[0]), str(len(self.cameras)), *map(str, self.image_size)], "target")
+        target = self._check_target(x, target)
         if self._kernel_serves(x):
             return self._kernel_normal_equations(x, target)
-        return _jac.normal_equations(self.linearize(x), target.to(x.dtype), self.tau)
+        return _jac.normal_equations(self.linearize(x), target, self.settings)
 
     @torch.no_grad()
     def _kernel_normal_equations(self, x: torch.Tensor, target: torch.Tensor):
-        """The CPU fast path: geometry and pixels in :mod:`torchconic.cpu_kernel` (a body other than
-        a :class:`HandModel` gives its twists from torch); equal to the torch path (tests/test_cpu_kernel.py)."""
-        if isinstance(self.hand, HandModel):  # both check the state
-            centers, shapes, twists = cpu_kernel.hand_twists(self.hand, x)
-        else:  # another body model with the same interface
-            centers, shapes, twists = self.hand.ellipsoid_twists(x)
-        center, precision, valid, w = cpu_kernel.project_twists(centers, shapes, *_camera_tensors(self.cameras, x))
-        _, sums, cost = cpu_kernel.hard_raster(center, precision, valid, self.image_size, self.edge_width,
-                                               self.saturation, target)
+        """The CPU fast path: projection and pixels in :mod:`torchconic.cpu_kernel` (the body computes
+        its twists where it decides to); equal to the torch path (tests/test_cpu_kernel.py)."""
+        centers, shapes, twists = self.hand.ellipsoid_twists(x)
+        center, precision, valid, w = cpu_kernel.project_twists(centers, shapes, *self._cameras_like(x))
+        _, sums, cost = cpu_kernel.hard_moments(center, precision, valid, self.image_size, self.settings, target)
         moments, g = _jac.moments_from_sums(sums.to(x.dtype))
         return (*_jac.reduced_normal_equations(w.flatten(0, 2), twists, moments, g), cost.to(x.dtype))
 
     @torch.no_grad()
     def cost(self, x: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
-        """``sum (target - renderer(x))^2`` per batch item, (B,)."""
-        r = target.to(x.dtype) - self._render(x)
+        """``sum (target - renderer(x))^2`` per batch item, (B,); ``target`` as for :meth:`normal_equations`."""
+        r = self._check_target(x, target) - self._render(x)
         return (r * r).flatten(1).sum(-1)
 
     def extra_repr(self) -> str:
-        return f"cameras={len(self.cameras)}, image_size={self.image_size}, tau={self.tau}, " \
-               f"edge_width={self.edge_width}, saturation={self.saturation}, method={self.method!r}, " \
+        return f"cameras={len(self.cameras)}, image_size={self.image_size}, {self.settings}, " \
                f"derivative={self.derivative!r}"

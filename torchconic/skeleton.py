@@ -24,7 +24,8 @@ import torch
 from .check import check_shape
 from .errors import TorchconicError
 
-__all__ = ["BonePoses", "bone_levels", "bone_chains", "forward_kinematics", "chain_kinematics"]
+__all__ = ["BonePoseTangents", "BonePoses", "bone_chains", "bone_levels", "chain_kinematics", "forward_kinematics",
+           "forward_kinematics_tangents"]
 
 
 class BonePoses(NamedTuple):
@@ -39,6 +40,18 @@ class BonePoses(NamedTuple):
     rotations: torch.Tensor
     centers: torch.Tensor
     tips: torch.Tensor
+
+
+class BonePoseTangents(NamedTuple):
+    """Bone poses and their derivatives in D directions.
+
+    Attributes:
+        poses: :class:`BonePoses` (B, NB, ...).
+        tangents: :class:`BonePoses` of derivatives shaped (B, NB, D, 3, 3) / (B, NB, D, 3) / (B, NB, D, 3).
+    """
+
+    poses: BonePoses
+    tangents: BonePoses
 
 
 def bone_levels(parents: Sequence[int]) -> List[List[int]]:
@@ -113,15 +126,9 @@ def chain_kinematics(
     return BonePoses(rotations, tips - 0.5 * steps, tips)
 
 
-def forward_kinematics(
-    root_position: torch.Tensor,
-    local_rotations: torch.Tensor,
-    parents: torch.Tensor,
-    lengths: torch.Tensor,
-    levels: Sequence[torch.Tensor],
-    tangents: Optional[Tuple[torch.Tensor, torch.Tensor]] = None,
-):
-    """Global bone poses from local rotations, eqs (8)-(9).
+def forward_kinematics(root_position: torch.Tensor, local_rotations: torch.Tensor, parents: torch.Tensor,
+                       lengths: torch.Tensor, levels: Sequence[torch.Tensor]) -> BonePoses:
+    """Global bone poses from local rotations, eqs (8)-(9), level by level (the reference).
 
     Args:
         root_position: (B, 3) ``x_sp``, where the root bone starts.
@@ -129,14 +136,30 @@ def forward_kinematics(
         parents: (NB,) long, ``-1`` for the root.
         lengths: (NB,) bone lengths ``s_b``.
         levels: bone indices per tree level, as long tensors (see :func:`bone_levels`).
-        tangents: optional ``(d_root (B, D, 3), d_local (B, NB, D, 3, 3))``,
-            D directional derivatives of the inputs (e.g. one per state parameter).
 
     Returns:
-        :class:`BonePoses`; with ``tangents`` also a second :class:`BonePoses`
-        of derivatives shaped (B, NB, D, 3, 3) / (B, NB, D, 3) / (B, NB, D, 3):
-        the product rule on eq. (8) gives eqs (33)-(35), and eq. (31) the centres.
+        :class:`BonePoses`.
     """
+    return _forward_kinematics(root_position, local_rotations, parents, lengths, levels, None)
+
+
+def forward_kinematics_tangents(root_position: torch.Tensor, local_rotations: torch.Tensor, parents: torch.Tensor,
+                                lengths: torch.Tensor, levels: Sequence[torch.Tensor], d_root: torch.Tensor,
+                                d_local: torch.Tensor) -> BonePoseTangents:
+    """:func:`forward_kinematics` and its derivatives in D directions.
+
+    Args:
+        root_position, local_rotations, parents, lengths, levels: as for :func:`forward_kinematics`.
+        d_root: (B, D, 3) and d_local: (B, NB, D, 3, 3), D directional derivatives of the inputs
+            (e.g. one per state parameter).
+
+    Returns:
+        :class:`BonePoseTangents`: the product rule on eq. (8) gives eqs (33)-(35), and eq. (31) the centres.
+    """
+    return _forward_kinematics(root_position, local_rotations, parents, lengths, levels, (d_root, d_local))
+
+
+def _forward_kinematics(root_position, local_rotations, parents, lengths, levels, tangents):
     B = check_shape(root_position, ["B", "3"], "root_position")["B"]
     check_shape(local_rotations, [str(B), "NB", "3", "3"], "local_rotations")
     order = torch.cat(list(levels))
@@ -179,4 +202,4 @@ def forward_kinematics(
     d_rotations = torch.cat(drots, 1)[:, rank]
     d_tips = torch.cat(dtips, 1)[:, rank]
     d_centers = d_tips - 0.5 * lengths[:, None, None] * d_rotations[..., :, e2]  # eq. (31)
-    return poses, BonePoses(d_rotations, d_centers, d_tips)
+    return BonePoseTangents(poses, BonePoses(d_rotations, d_centers, d_tips))
