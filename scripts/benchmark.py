@@ -28,7 +28,6 @@ import statistics
 import sys
 import time
 
-import numpy as np
 import torch
 
 import torchconic as tc
@@ -125,7 +124,7 @@ def headline(args, dtype, device):
 def tracking_fps(dtype, device, frames: int = 50, num_cameras: int = 3, size=(240, 320)):
     """Frames/s of the tracker (default options) on a binary fist-closing sequence, in memory."""
     from torchconic.app.gestures import gesture_states
-    from torchconic.app.tracking import TrackOptions, Tracker
+    from torchconic.app.tracking import TrackOptions, Tracker, track_sequence
 
     hand = tc.HandModel.default()
     cams = demo_cameras(num_cameras, size)
@@ -133,13 +132,8 @@ def tracking_fps(dtype, device, frames: int = 50, num_cameras: int = 3, size=(24
     with torch.no_grad():
         targets = (tc.SilhouetteRenderer(hand, cams)(truth) > 0).double()
     tracker = Tracker(hand, cams, TrackOptions(dtype=str(dtype).split(".")[-1]), binary=True, device=device)
-    x, states = None, []
     t0 = time.perf_counter()
-    for f in range(frames):
-        target = tracker.target(targets[f].numpy())
-        fit = tracker.fit(target, tracker.place(target) if x is None else x, first=x is None)
-        x = fit.state
-        states.append(x.double().cpu())
+    states = [fit.state.double().cpu() for fit in track_sequence(tracker, targets.numpy())]
     seconds = time.perf_counter() - t0
     error = (hand.joints(torch.cat(states)) - hand.joints(truth)).norm(dim=-1).mean().item()
     return frames / seconds, error
@@ -164,29 +158,29 @@ def sweep(args, dtype, device):
 
 
 def plot(results, path):
-    """Time per iteration against work (pixels x cameras x batch), log-log, drawn with OpenCV."""
-    import cv2
+    """Time per iteration against work (pixels x cameras x batch), log-log, drawn with matplotlib (Agg)."""
+    from torchconic.app.evaluation import new_figure
 
-    img = np.full((360, 520, 3), 255, np.uint8)
-    work = np.array([r["cameras"] * r["height"] * r["width"] * r["batch"] for r in results], float)
-    ms = np.array([r["iteration_ms"] for r in results], float)
-    lx, ly = np.log10(work), np.log10(ms)
-    x0, x1, y0, y1 = lx.min() - 0.1, lx.max() + 0.1, ly.min() - 0.1, ly.max() + 0.1
-    to_px = lambda a, b: (int(60 + (a - x0) / (x1 - x0) * 440), int(320 - (b - y0) / (y1 - y0) * 290))  # noqa: E731
-    cv2.rectangle(img, (60, 30), (500, 320), (0, 0, 0), 1)
-    colours = {"size": (200, 0, 0), "cameras": (0, 150, 0), "batch": (0, 0, 200)}
-    for r, a, b in zip(results, lx, ly):
-        kind = "batch" if r["batch"] > 1 else ("cameras" if r["cameras"] != 3 else "size")
-        cv2.circle(img, to_px(a, b), 4, colours[kind], -1)
-    for i, (kind, c) in enumerate(colours.items()):
-        cv2.putText(img, f"vary {kind}", (70, 50 + 16 * i), cv2.FONT_HERSHEY_SIMPLEX, 0.4, c, 1)
-    cv2.putText(img, "log10 pixels x cameras x batch", (180, 350), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 0), 1)
-    cv2.putText(img, "log10 ms / iteration", (5, 20), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 0), 1)
-    for v in np.arange(np.ceil(x0), x1, 1.0):
-        cv2.putText(img, f"{v:.0f}", (to_px(v, y0)[0] - 5, 335), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (0, 0, 0), 1)
-    for v in np.arange(np.ceil(y0 * 2) / 2, y1, 0.5):
-        cv2.putText(img, f"{v:.1f}", (25, to_px(x0, v)[1] + 4), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (0, 0, 0), 1)
-    cv2.imwrite(path, img)
+    def varied(r):  # which sweep of sweep() the row belongs to
+        return "batch" if r["batch"] > 1 else ("cameras" if r["cameras"] != 3 else "size")
+
+    figure = new_figure((360, 520))
+    axes = figure.add_subplot()
+    for kind, colour in {"size": "tab:blue", "cameras": "tab:green", "batch": "tab:red"}.items():
+        rows = [r for r in results if varied(r) == kind]
+        axes.scatter([r["cameras"] * r["height"] * r["width"] * r["batch"] for r in rows],
+                     [r["iteration_ms"] for r in rows], s=22, color=colour, label=f"vary {kind}")
+    axes.set_xscale("log")
+    axes.set_yscale("log")
+    axes.grid(which="both", color="0.92")
+    axes.set_axisbelow(True)
+    axes.tick_params(labelsize=7)
+    axes.set_xlabel("pixels x cameras x batch", fontsize=8)
+    axes.set_ylabel("ms per solver iteration", fontsize=8)
+    axes.set_title("solver iteration time against work", fontsize=9)
+    axes.legend(fontsize=7, loc="upper left")
+    figure.tight_layout()
+    figure.savefig(path)
 
 
 def main(argv=None):

@@ -2,6 +2,7 @@
 
     python scripts/reproduce_paper.py               # writes docs/results.md, docs/*.png, docs/results.json
     python scripts/reproduce_paper.py --frames 20   # quicker
+    python scripts/reproduce_paper.py --replot      # only redraws docs/*.png from docs/results.json
 
 Kaimakis & Lasenby (2007) section 5, with the hand closing into a fist:
 
@@ -14,7 +15,8 @@ Kaimakis & Lasenby (2007) section 5, with the hand closing into a fist:
 Every experiment is tracked frame by frame (each frame from the previous estimate, the
 first from the rest pose placed at the silhouettes' visual-hull centre) with and without
 the hand file's joint limits. For each run: per-frame mean 3D joint error (mm) plotted
-over the gesture, and mean, 95th percentile and max error, frames/s and iterations per frame.
+over the gesture (matplotlib), and mean, 95th percentile and max error, frames/s and iterations
+per frame.
 """
 from __future__ import annotations
 
@@ -25,14 +27,14 @@ import platform
 import sys
 import time
 
-import cv2
 import numpy as np
 import torch
 
 import torchconic as tc
+from torchconic.app.evaluation import new_figure
 from torchconic.app.gestures import gesture_states
 from torchconic.app.synth import demo_cameras
-from torchconic.app.tracking import TrackOptions, Tracker
+from torchconic.app.tracking import TrackOptions, Tracker, track_sequence
 
 DOCS = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "docs")
 
@@ -62,43 +64,39 @@ def render_sequence(hand, cameras, states, binary: bool, noise: float, seed: int
     return images
 
 
-def track(hand, cameras, targets, binary: bool, limits: bool):
+def track(hand, cameras, targets: torch.Tensor, binary: bool, limits: bool):
+    """Track the (F, C, H, W) ``targets`` with the application's policy; (F, D) states, seconds, iterations."""
     tracker = Tracker(hand, cameras, TrackOptions(limits=limits), binary=binary)
-    x, errors_state, iterations = None, [], []
     t0 = time.perf_counter()
-    for f in range(targets.shape[0]):
-        target = tracker.target(targets[f].numpy())
-        first = x is None
-        init = tracker.place(target) if first else x
-        fit = tracker.fit(target, init, first=first)
-        x = fit.state
-        errors_state.append(x.detach().double().cpu())
-        iterations.append(fit.iterations)
+    fits = list(track_sequence(tracker, targets))
     seconds = time.perf_counter() - t0
-    return torch.cat(errors_state), seconds, iterations
+    return torch.cat([fit.state.detach().double().cpu() for fit in fits]), seconds, [fit.iterations for fit in fits]
 
 
-def plot(curves, title: str, path: str, size=(300, 560)):
-    """Per-frame mean joint error curves, drawn with OpenCV (no matplotlib dependency)."""
-    H, W = size
-    img = np.full((H, W, 3), 255, np.uint8)
-    top = max(max(c) for _, c, _ in curves) * 1.1 + 1e-9
-    frames = max(len(c) for _, c, _ in curves)
-    left, right, up, down = 50, W - 10, 30, H - 35
-    cv2.rectangle(img, (left, up), (right, down), (0, 0, 0), 1)
-    for k in range(5):
-        v = top * k / 4
-        y = int(down - (down - up) * k / 4)
-        cv2.putText(img, f"{v:.0f}" if top > 8 else f"{v:.1f}", (5, y + 4), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (0, 0, 0), 1)
-    for i, (name, c, colour) in enumerate(curves):
-        pts = np.stack([left + (right - left) * np.arange(len(c)) / max(frames - 1, 1),
-                        down - (down - up) * np.asarray(c) / top], 1).astype(np.int32)
-        cv2.polylines(img, [pts], False, colour, 2)
-        cv2.putText(img, name, (left + 8, up + 16 + 16 * i), cv2.FONT_HERSHEY_SIMPLEX, 0.45, colour, 1)
-    cv2.putText(img, title, (left, 20), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (0, 0, 0), 1)
-    cv2.putText(img, "frame (hand closing into a fist) ->", (left, H - 12), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 0), 1)
-    cv2.putText(img, "mm", (5, 20), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 0), 1)
-    cv2.imwrite(path, img)
+def plot_figures(rows, out: str) -> list:
+    """One figure per experiment and joint-limit setting: its per-frame mean joint error, a curve per
+    camera count, as ``out/experiment<N>[_limits].png``; returns the paths."""
+    groups = {}
+    for r in rows:
+        groups.setdefault((r["experiment"], r["limits"]), []).append(r)
+    paths = []
+    for (name, limits), group in sorted(groups.items()):
+        figure = new_figure((300, 560))
+        axes = figure.add_subplot()
+        for r in group:
+            axes.plot(r["per_frame_mean_mm"], lw=1.8, label=f"{r['cameras']} cameras")
+        axes.set_ylim(bottom=0)
+        axes.set_xlim(0, max(len(r["per_frame_mean_mm"]) for r in group) - 1)
+        axes.grid(color="0.92")
+        axes.tick_params(labelsize=7)
+        axes.set_xlabel("frame (hand closing into a fist)", fontsize=8)
+        axes.set_ylabel("mean joint error (mm)", fontsize=8)
+        axes.set_title(f"experiment {name}, joint limits {'on' if limits else 'off'}", fontsize=9)
+        axes.legend(fontsize=7, loc="best")
+        figure.tight_layout()
+        paths.append(os.path.join(out, f"experiment{name.split()[0]}{'_limits' if limits else ''}.png"))
+        figure.savefig(paths[-1])
+    return paths
 
 
 def main(argv=None):
@@ -106,9 +104,14 @@ def main(argv=None):
     parser.add_argument("--frames", type=int, default=40)
     parser.add_argument("--size", default="320x240", help="image size WxH")
     parser.add_argument("--out", default=DOCS)
+    parser.add_argument("--replot", action="store_true", help="only redraw the figures from OUT/results.json")
     args = parser.parse_args(argv)
     W, H = (int(v) for v in args.size.split("x"))
     os.makedirs(args.out, exist_ok=True)
+    if args.replot:
+        with open(os.path.join(args.out, "results.json")) as f:
+            print("\n".join(plot_figures(json.load(f)["rows"], args.out)))
+        return 0
     hand = tc.HandModel.default()
     truth = gesture_states(hand, "fist", args.frames)
     truth_joints = hand.joints(truth)
@@ -121,8 +124,7 @@ def main(argv=None):
         ("3 mismatch+noise", data_hand, 3, True, 0.005),
         ("3 mismatch+noise", data_hand, 6, True, 0.005),
     ]
-    colours = [(200, 0, 0), (0, 140, 0), (0, 0, 200), (160, 0, 160), (0, 130, 160), (90, 90, 90)]
-    rows, curves = [], {}
+    rows = []
     for name, data, num_cameras, binary, noise in experiments:
         cameras = demo_cameras(num_cameras, (H, W))
         targets = render_sequence(data, cameras, truth, binary, noise, seed=num_cameras)
@@ -138,12 +140,7 @@ def main(argv=None):
             print(f"{name:18s} C={num_cameras} limits={'on ' if limits else 'off'}  mean {row['mean_mm']:6.2f} mm  "
                   f"p95 {row['p95_mm']:6.2f}  max {row['max_mm']:6.2f}  {row['fps']:5.2f} frames/s  "
                   f"{row['iterations_per_frame']:5.1f} it/frame", flush=True)
-            curves.setdefault((name, limits), []).append((f"{num_cameras} cameras", per_frame, None))
-    for i, ((name, limits), cs) in enumerate(sorted(curves.items())):
-        cs = [(label, c, colours[k % len(colours)]) for k, (label, c, _) in enumerate(cs)]
-        tag = name.split()[0] + ("_limits" if limits else "")
-        plot(cs, f"experiment {name}, joint limits {'on' if limits else 'off'}: mean joint error",
-             os.path.join(args.out, f"experiment{tag}.png"))
+    plot_figures(rows, args.out)
     machine = f"{platform.machine()}, {os.cpu_count()} CPU cores, torch {torch.__version__}, {torch.get_num_threads()} threads"
     lines = [f"Measured with `python scripts/reproduce_paper.py --frames {args.frames} --size {args.size}` on {machine}; "
              f"fist-closing gesture, {args.frames} frames, {W}x{H}, float32 tracker.", "",

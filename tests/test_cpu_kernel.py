@@ -1,4 +1,11 @@
-"""The C kernel of the CPU fast path against the torch path it mirrors."""
+"""The C kernel of the CPU fast path against the torch path it mirrors, and its checked boundary.
+
+The two paths are compared by tolerances derived from rounding, not bitwise, so that either
+may be refactored: see :func:`_pair_bounds` for the derivation.
+"""
+import logging
+import warnings
+
 import pytest
 import torch
 
@@ -6,9 +13,9 @@ import torchconic as tc
 from torchconic import backend, cpu_kernel
 from torchconic import jacobian as _jac
 from torchconic.cameras import demo_cameras
+from torchconic.errors import ShapeError, TorchconicError
 from torchconic.projection import project_ellipsoid_twists
-from torchconic.raster import pixel_pairs, rasterize_pairs
-from torchconic.renderer import _camera_tensors
+from torchconic.raster import RenderSettings, pixel_pairs, rasterize_pairs
 
 pytestmark = pytest.mark.skipif(not cpu_kernel.available(), reason="no C compiler: the torch path is used")
 
@@ -18,6 +25,10 @@ H, W = 60, 80
 @pytest.fixture(scope="module")
 def hand():
     return tc.HandModel.default()
+
+
+def _cameras_like(cams, x):
+    return cams.K.to(x), cams.R.to(x), cams.t.to(x)
 
 
 def _scene(hand, dtype, batch=2, seed=0, cameras=3):
@@ -31,16 +42,89 @@ def _scene(hand, dtype, batch=2, seed=0, cameras=3):
     return cams, x, target
 
 
-def _torch_path(monkeypatch):
-    monkeypatch.setattr(cpu_kernel, "available", lambda: False)
+def _conics(hand, cams, x):
+    with backend.torch_only():
+        return tc.SilhouetteRenderer(hand, cams).conics(x)
 
 
-def test_disabled_block_restores_the_kernel():
+def test_torch_only_blocks_restore_the_kernel(hand):
+    x = hand.rest_state(1, dtype=torch.float64)
     with backend.torch_only():
         with backend.torch_only():
-            assert not cpu_kernel.available()
-        assert not cpu_kernel.available()
-    assert cpu_kernel.available()
+            assert not backend.kernel_applies(x)
+        assert not backend.kernel_applies(x)
+        assert cpu_kernel.available()  # the library itself is not affected
+    assert backend.kernel_applies(x)
+    assert not backend.kernel_applies(x.to("meta"))  # a non-CPU tensor: the torch path
+
+
+# ---------------------------------------------------------------- rounding-derived tolerances
+
+def _profile64(s, w, sat):
+    """The documented per-conic profile (torchconic.raster), in float64."""
+    a = s.clamp(min=0) if w == 0 else torch.where(s >= w, s, (s + w).clamp(min=0) ** 2 / (4 * w))
+    return a if sat == 1 else (a / sat).clamp(max=1)
+
+
+def _pair_bounds(center, precision, pairs, settings):
+    """Per (conic, pixel) pair, bounds [lo, hi] on the alpha any float implementation computes.
+
+    Both paths compute ``s = 1 - d^T A d`` with ``d = (u, v) - m0`` in the inputs' dtype. Each of
+    the ~6 roundings (d, A d, d^T A d, 1 - q) has relative error eps on a value of magnitude at
+    most ``m = |d|^T |A| |d|`` (or 1), so ``|s - s_exact| <= 8 eps (1 + m)`` (8: the op count with
+    headroom; ``m / q`` is the conditioning). The profile is monotone in ``s`` with slope <= 1 /
+    saturation (evaluated at the shifted ``s``, so the slope is accounted for exactly) and adds a
+    few roundings of a value <= 1 (``4 eps``), except where it is exactly 1 (the saturated
+    plateau, ``s >= max(sat, w)``) or exactly 0 (``s <= -w``) for every ``s`` in the interval.
+    """
+    eps = torch.finfo(center.dtype).eps
+    w, sat = settings.edge_width, settings.saturation
+    c = center.reshape(-1, 2).double()[pairs.conic]
+    A = precision.reshape(-1, 2, 2).double()[pairs.conic]
+    du, dv = pairs.u.double() - c[:, 0], pairs.v.double() - c[:, 1]
+    a, b, cc = A[:, 0, 0], A[:, 0, 1], A[:, 1, 1]
+    s = 1 - (du * (a * du + b * dv) + dv * (b * du + cc * dv))
+    m = du.abs() * (a.abs() * du.abs() + b.abs() * dv.abs()) + dv.abs() * (b.abs() * du.abs() + cc.abs() * dv.abs())
+    ts = 8 * eps * (1 + m)
+    lo, hi = _profile64(s - ts, w, sat) - 4 * eps, _profile64(s + ts, w, sat) + 4 * eps
+    one = (s - ts >= max(sat, w)) if sat < 1 else torch.zeros_like(s, dtype=torch.bool)
+    zero = s + ts <= -w
+    lo = torch.where(one, 1.0, torch.where(zero, 0.0, lo.clamp(min=0)))
+    hi = torch.where(one, 1.0, torch.where(zero, 0.0, hi))
+    return lo, hi
+
+
+def _decided_winners(pairs, lo, hi, num_pixels):
+    """Per pixel the winner every implementation within the bounds must find, and where that is decided.
+
+    The rule of both paths: a pixel's winner is the first conic (lowest index) reaching its max,
+    none (-1) where no conic has alpha > 0. Conic ``w`` surely wins when ``lo_w`` is the largest
+    lower bound (lowest index among equal ones) and no other conic can take the pixel: every
+    earlier conic has ``hi < lo_w``, every later one ``hi <= lo_w`` (and ``lo_w > 0``).
+    Elsewhere (near-ties within rounding) the pixel is undecided.
+
+    Returns:
+        winner (num_pixels,) long, decided (num_pixels,) bool, and per pixel [max lo, max hi].
+    """
+    zeros = torch.zeros(num_pixels, dtype=torch.float64)
+    lo_max = zeros.scatter_reduce(0, pairs.pixel, lo, "amax")
+    hi_max = zeros.scatter_reduce(0, pairs.pixel, hi, "amax")
+    none = torch.iinfo(torch.int64).max
+    best = torch.where((lo == lo_max[pairs.pixel]) & (lo > 0), pairs.conic, none)
+    winner = torch.full((num_pixels,), none).scatter_reduce(0, pairs.pixel, best, "amin")
+    winner = torch.where(winner == none, -1, winner)
+    w_pair, lo_w = winner[pairs.pixel], lo_max[pairs.pixel]
+    beats = torch.where(pairs.conic < w_pair, hi >= lo_w, hi > lo_w) & (pairs.conic != w_pair)
+    undecided = torch.zeros(num_pixels, dtype=torch.bool).index_put((pairs.pixel,), beats, accumulate=True)
+    return winner, ~undecided, lo_max, hi_max
+
+
+def _torch_render(center, precision, valid, settings, need_coeff=True):
+    with backend.torch_only():
+        pairs = pixel_pairs(center, precision, valid, (H, W), settings.edge_width)
+        image, coeff, d = rasterize_pairs(center.reshape(-1, 2), precision.reshape(-1, 2, 2), pairs,
+                                          valid.numel() // valid.shape[-1] * H * W, settings, need_coeff=need_coeff)
+    return pairs, image, coeff, d
 
 
 def _tol(dtype):
@@ -49,17 +133,35 @@ def _tol(dtype):
 
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
 @pytest.mark.parametrize("edge,sat", [(0.0, 1.0), (0.3, 1.0), (0.0, 0.5), (0.2, 0.6)])
-def test_raster_and_moments_equal_the_torch_path(hand, dtype, edge, sat):
+def test_raster_and_moments_agree_with_the_torch_path(hand, dtype, edge, sat):
     cams, x, target = _scene(hand, dtype)
-    conics = tc.SilhouetteRenderer(hand, cams).conics(x)
-    image, sums, cost = cpu_kernel.hard_raster(conics.center, conics.precision, conics.valid, (H, W), edge, sat,
-                                               target)
-    assert torch.equal(image, cpu_kernel.hard_raster(conics.center, conics.precision, conics.valid, (H, W), edge,
-                                                     sat))
-    pairs = pixel_pairs(conics.center, conics.precision, conics.valid, (H, W), edge)
-    ref, coeff, d = rasterize_pairs(conics.center.reshape(-1, 2), conics.precision.reshape(-1, 2, 2), pairs,
-                                    image.numel(), 0.0, edge, sat)
-    assert torch.equal(image.reshape(-1), ref)  # same pixels, same winners, same arithmetic
+    conics = _conics(hand, cams, x)
+    settings = RenderSettings(edge_width=edge, saturation=sat)
+    image, sums, cost = cpu_kernel.hard_moments(conics.center, conics.precision, conics.valid, (H, W), settings,
+                                                target)
+    _, c_winner, _, _ = cpu_kernel._raster(conics.center, conics.precision, conics.valid, (H, W), settings, None)
+    assert torch.equal(image, cpu_kernel.hard_raster(conics.center, conics.precision, conics.valid, (H, W),
+                                                     settings))  # one kernel: the same image either way
+    pairs, ref, coeff, d = _torch_render(conics.center, conics.precision, conics.valid, settings)
+
+    # Images: both within the rounding band of every pixel's max, so within its width of each other.
+    lo, hi = _pair_bounds(conics.center, conics.precision, pairs, settings)
+    winner, decided, lo_max, hi_max = _decided_winners(pairs, lo, hi, image.numel())
+    band = hi_max - lo_max
+    assert band.max() < 1e3 * torch.finfo(dtype).eps  # the bounds are tight: the check is not vacuous
+    for got in (image.reshape(-1).double(), ref.double()):
+        assert ((got >= lo_max) & (got <= hi_max)).all()
+    assert ((image.reshape(-1).double() - ref.double()).abs() <= band).all()
+
+    # Winners: equal on every pixel away from near-ties; near-ties are rare.
+    covered = torch.zeros(image.numel(), dtype=torch.bool)
+    covered[pairs.pixel] = True
+    assert (~decided).sum() <= 0.005 * covered.sum()  # near-ties: under 0.5% of the covered pixels
+    assert torch.equal(c_winner.long()[decided], winner[decided])
+    won = coeff != 0  # the torch path's winning pairs (those whose slope is not 0)
+    assert torch.equal(pairs.conic[won & decided[pairs.pixel]], winner[pairs.pixel[won & decided[pairs.pixel]]])
+
+    # Moments and cost: the same sums as the torch path's, to rounding.
     lin = _jac.Linearization(image, pairs, coeff, _jac.pixel_features(d), torch.zeros(sums.shape[0], 1, 5), 1)
     r = (target - image).reshape(-1)
     moments, g = _jac._winner_moments(lin, r[pairs.pixel], sums.shape[0])
@@ -69,40 +171,60 @@ def test_raster_and_moments_equal_the_torch_path(hand, dtype, edge, sat):
     assert torch.allclose(cost.to(dtype), (r * r).view(2, -1).sum(-1), rtol=_tol(dtype))
 
 
+def test_sum_layout_is_the_one_moments_from_sums_reads():
+    layout = cpu_kernel.sum_layout()
+    gen = torch.Generator().manual_seed(3)
+    d, c, r = torch.randn(7, 2, generator=gen, dtype=torch.float64), torch.rand(7, dtype=torch.float64), \
+        torch.randn(7, dtype=torch.float64)
+    weight = torch.stack([c * c, c * r])[layout[:, 0]]  # (S, 7)
+    sums = (layout[:, 3:4] * weight * d[:, 0] ** layout[:, 1:2] * d[:, 1] ** layout[:, 2:3]).sum(1)
+    moments, g = _jac.moments_from_sums(sums[None])
+    psi = _jac.pixel_features(d)  # (7, 5)
+    assert torch.allclose(moments[0], (c[:, None, None] ** 2 * psi[:, :, None] * psi[:, None, :]).sum(0))
+    assert torch.allclose(g[0, :, 0], ((c * r)[:, None] * psi).sum(0))
+
+
 def test_invalid_and_invisible_conics(hand):
     cams = tc.Cameras.look_at(torch.tensor([[0.0, 0.0, 500.0], [0.0, 0.0, -500.0]]), torch.zeros(3), up=(0, 1, 0),
                               image_size=(H, W)).to(dtype=torch.float64)
     x = hand.rest_state(1, dtype=torch.float64)
     x[0, :3] = torch.tensor([0.0, 0.0, 480.0])  # in front of camera 1, around camera 0
-    conics = tc.SilhouetteRenderer(hand, cams).conics(x)
+    conics = _conics(hand, cams, x)
     assert not conics.valid.all()
-    image, sums, cost = cpu_kernel.hard_raster(conics.center, conics.precision, conics.valid, (H, W),
-                                               target=torch.zeros(1, 2, H, W, dtype=torch.float64))
-    pairs = pixel_pairs(conics.center, conics.precision, conics.valid, (H, W))
-    ref = rasterize_pairs(conics.center.reshape(-1, 2), conics.precision.reshape(-1, 2, 2), pairs, image.numel(),
-                          0.0, 0.0, need_coeff=False)[0]
-    assert torch.equal(image.reshape(-1), ref) and torch.isfinite(sums).all() and torch.isfinite(cost).all()
+    settings = RenderSettings()
+    image, sums, cost = cpu_kernel.hard_moments(conics.center, conics.precision, conics.valid, (H, W), settings,
+                                                torch.zeros(1, 2, H, W, dtype=torch.float64))
+    pairs, ref, _, _ = _torch_render(conics.center, conics.precision, conics.valid, settings, need_coeff=False)
+    lo, hi = _pair_bounds(conics.center, conics.precision, pairs, settings)
+    _, _, lo_max, hi_max = _decided_winners(pairs, lo, hi, image.numel())
+    assert ((image.reshape(-1) >= lo_max) & (image.reshape(-1) <= hi_max)).all()
+    assert (image.reshape(-1) - ref).abs().max() <= (hi_max - lo_max).max()
+    assert torch.isfinite(sums).all() and torch.isfinite(cost).all()
     away = tc.Cameras.look_at(torch.tensor([[0.0, 0.0, 500.0]]), torch.tensor([0.0, 0.0, 1000.0]), up=(0, 1, 0),
                               image_size=(H, W)).to(dtype=torch.float64)
-    conics = tc.SilhouetteRenderer(hand, away).conics(hand.rest_state(1, dtype=torch.float64))
-    image, sums, cost = cpu_kernel.hard_raster(conics.center, conics.precision, conics.valid, (H, W),
-                                               target=torch.ones(1, 1, H, W, dtype=torch.float64))
+    conics = _conics(hand, away, hand.rest_state(1, dtype=torch.float64))
+    image, sums, cost = cpu_kernel.hard_moments(conics.center, conics.precision, conics.valid, (H, W), settings,
+                                                torch.ones(1, 1, H, W, dtype=torch.float64))
     assert (image == 0).all() and (sums == 0).all() and cost.item() == H * W
 
 
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
-def test_geometry_equals_the_torch_path(hand, dtype):
+def test_geometry_agrees_with_the_torch_path(hand, dtype):
     cams, x, _ = _scene(hand, dtype, batch=3, seed=4)
     x[0, 3:] = hand.rest_state(1, dtype=dtype)[0, 3:]  # rest rotations: the series branch
-    centers, shapes, twists = hand.ellipsoid_twists(x)
-    c2, s2, t2 = cpu_kernel.hand_twists(hand, x)
+    with backend.torch_only():
+        centers, shapes, twists = hand.ellipsoid_twists(x)
+    got = cpu_kernel.hand_twists(hand, x)
+    assert isinstance(got, cpu_kernel.HandTwists)
     tol = _tol(dtype)
-    assert (c2 - centers).abs().max() / centers.abs().max() < tol
-    assert (s2 - shapes).abs().max() / shapes.abs().max() < tol
-    assert (t2 - twists).abs().max() / twists.abs().max() < 10 * tol
-    conics, (d_m, d_a) = project_ellipsoid_twists(centers, shapes, *_camera_tensors(cams, x))
-    w = _jac.field_tangents(conics.precision, d_m, d_a)
-    center, precision, valid, w2 = cpu_kernel.project_twists(centers, shapes, *_camera_tensors(cams, x))
+    assert (got.centers - centers).abs().max() / centers.abs().max() < tol
+    assert (got.shapes - shapes).abs().max() / shapes.abs().max() < tol
+    assert (got.twists - twists).abs().max() / twists.abs().max() < 10 * tol
+    tangents = project_ellipsoid_twists(centers, shapes, *_cameras_like(cams, x))
+    conics = tangents.conics
+    w = _jac.field_tangents(conics.precision, tangents.d_center, tangents.d_precision)
+    center, precision, valid, w2 = projected = cpu_kernel.project_twists(centers, shapes, *_cameras_like(cams, x))
+    assert isinstance(projected, cpu_kernel.ProjectedTwists) and projected.tangents is w2
     assert torch.equal(valid, conics.valid)
     assert (center - conics.center).abs().max() < 1e3 * tol
     assert (precision - conics.precision).abs().max() / conics.precision.abs().max() < tol
@@ -114,15 +236,17 @@ def test_renderer_uses_the_kernel_and_agrees_with_the_torch_path(hand, monkeypat
     cams, x, target = _scene(hand, torch.float64, seed=2)
     renderer = tc.SilhouetteRenderer(hand, cams, edge_width=edge, saturation=sat)
     calls = []
-    real = cpu_kernel.hard_raster
-    monkeypatch.setattr(cpu_kernel, "hard_raster", lambda *a, **k: calls.append(1) or real(*a, **k))
+    for name in ("hard_raster", "hard_moments"):
+        real = getattr(cpu_kernel, name)
+        monkeypatch.setattr(cpu_kernel, name, lambda *a, _real=real, _name=name, **k: calls.append(_name)
+                            or _real(*a, **k))
     fast_image = renderer(x)
     fast = renderer.normal_equations(x, target)
-    assert len(calls) == 2
-    _torch_path(monkeypatch)
-    assert (renderer(x) - fast_image).abs().max() < 1e-12
-    for got, want in zip(fast, renderer.normal_equations(x, target)):
-        assert torch.allclose(got, want, rtol=1e-9, atol=1e-9 * want.abs().max().item())
+    assert calls == ["hard_raster", "hard_moments"]
+    with backend.torch_only():
+        assert (renderer(x) - fast_image).abs().max() < 1e-12
+        for got, want in zip(fast, renderer.normal_equations(x, target)):
+            assert torch.allclose(got, want, rtol=1e-9, atol=1e-9 * want.abs().max().item())
     assert len(calls) == 2
 
 
@@ -140,46 +264,17 @@ def test_derivatives_still_take_the_torch_path(hand):
     assert xg.grad.abs().sum() > 0
 
 
-def test_fit_with_the_kernel_matches_the_torch_path(hand, monkeypatch):
+def test_fit_with_the_kernel_matches_the_torch_path(hand):
     cams, x, target = _scene(hand, torch.float64, batch=1, seed=5)
     renderer = tc.SilhouetteRenderer(hand, cams)
     fast = tc.fit(renderer, target, x, max_iters=8, linearize_trials=True)
-    _torch_path(monkeypatch)
-    ref = tc.fit(renderer, target, x, max_iters=8, linearize_trials=True)
+    with backend.torch_only():
+        ref = tc.fit(renderer, target, x, max_iters=8, linearize_trials=True)
     assert torch.allclose(fast.state, ref.state, atol=1e-8) and torch.allclose(fast.cost, ref.cost)
     assert fast.iterations.item() == ref.iterations.item() and fast.cost < 0.7 * fast.history[0]
 
 
-def test_disabled_or_missing_compiler_falls_back(monkeypatch, tmp_path, hand):
-    monkeypatch.setattr(cpu_kernel, "_library", None)
-    monkeypatch.setattr(cpu_kernel, "_failed", None)
-    monkeypatch.setenv("TORCHCONIC_CPU_KERNEL", "0")
-    assert cpu_kernel.available() is False
-    monkeypatch.setattr(cpu_kernel, "_failed", None)
-    monkeypatch.delenv("TORCHCONIC_CPU_KERNEL")
-    monkeypatch.setenv("TORCHCONIC_CACHE", str(tmp_path))
-    monkeypatch.setenv("CC", str(tmp_path / "no-such-compiler"))
-    assert cpu_kernel.available() is False and "no-such-compiler" in cpu_kernel._failed
-    with pytest.raises(RuntimeError, match="not available"):
-        cpu_kernel.hard_raster(torch.zeros(1, 1, 1, 2), torch.eye(2).expand(1, 1, 1, 2, 2), torch.ones(1, 1, 1,
-                               dtype=torch.bool), (4, 4))
-    cams, x, target = _scene(hand, torch.float64, batch=1)
-    assert tc.SilhouetteRenderer(hand, cams).normal_equations(x, target)[0].shape == (1, 26, 26)  # torch path
-
-
-def test_build_is_cached_by_source_hash(monkeypatch, tmp_path):
-    monkeypatch.setattr(cpu_kernel, "_library", None)
-    monkeypatch.setattr(cpu_kernel, "_failed", None)
-    monkeypatch.setenv("TORCHCONIC_CACHE", str(tmp_path))
-    assert cpu_kernel.available() is True
-    built = list(tmp_path.glob("hard_raster_*.so"))
-    assert len(built) == 1
-    stamp = built[0].stat().st_mtime_ns
-    monkeypatch.setattr(cpu_kernel, "_library", None)
-    assert cpu_kernel.available() is True and built[0].stat().st_mtime_ns == stamp  # loaded, not rebuilt
-
-
-def test_another_hand_file_agrees_with_the_torch_path(monkeypatch):
+def test_another_hand_file_agrees_with_the_torch_path():
     import json
     from importlib import resources
 
@@ -200,25 +295,233 @@ def test_another_hand_file_agrees_with_the_torch_path(monkeypatch):
     renderer = tc.SilhouetteRenderer(other, cams)
     target = (renderer(x + 0.02) > 0).to(torch.float64)
     fast = renderer.normal_equations(x, target)
-    _torch_path(monkeypatch)
-    for got, want in zip(fast, renderer.normal_equations(x, target)):
-        assert torch.allclose(got, want, rtol=1e-9, atol=1e-9 * want.abs().max().item())
+    with backend.torch_only():
+        for got, want in zip(fast, renderer.normal_equations(x, target)):
+            assert torch.allclose(got, want, rtol=1e-9, atol=1e-9 * want.abs().max().item())
 
 
-def test_non_cpu_tensors_are_refused():
-    meta = torch.empty(1, 1, 1, 2, device="meta")
-    with pytest.raises(ValueError, match="CPU tensors"):
-        cpu_kernel.hard_raster(meta, torch.eye(2).expand(1, 1, 1, 2, 2), torch.ones(1, 1, 1, dtype=torch.bool),
-                               (4, 4))
-    assert not cpu_kernel.applies(meta)
+# --------------------------------------------------------------------------- checked boundary
+
+def _problem(hand, dtype=torch.float64):
+    """Valid arguments of every entry point for a (1, 3, H, W) problem, by entry point and name."""
+    cams, x, target = _scene(hand, dtype, batch=1)
+    centers, shapes, _ = cpu_kernel.hand_twists(hand, x)
+    K, R, t = _cameras_like(cams, x)
+    conics = cpu_kernel.project_twists(centers, shapes, K, R, t)
+    raster = dict(center=conics.center, precision=conics.precision, valid=conics.valid)
+    return {
+        "hard_raster": raster,
+        "hard_moments": dict(raster, target=target),
+        "project_twists": dict(centers=centers, shapes=shapes, K=K, R=R, t=t),
+        "hand_twists": dict(x=x),
+    }
+
+
+def _call(hand, entry, args):
+    fn = getattr(cpu_kernel, entry)
+    if entry == "hand_twists":
+        return fn(hand, **args)
+    if entry.startswith("hard_"):
+        return fn(args["center"], args["precision"], args["valid"], (H, W), RenderSettings(),
+                  *([args["target"]] if "target" in args else []))
+    return fn(**args)
+
+
+_ARGUMENTS = [(entry, name) for entry, names in [
+    ("hard_raster", ["center", "precision", "valid"]),
+    ("hard_moments", ["center", "precision", "valid", "target"]),
+    ("project_twists", ["centers", "shapes", "K", "R", "t"]),
+    ("hand_twists", ["x"])] for name in names]
+_SHOWN = {"x": "state"}  # how an argument is called in the messages
+
+
+@pytest.mark.parametrize("entry,name", _ARGUMENTS)
+def test_a_wrongly_shaped_tensor_is_refused_naming_it(hand, entry, name):
+    args = _problem(hand)[entry]
+    bad = dict(args, **{name: args[name][..., :1]})  # the last dimension cut to 1
+    with pytest.raises(ShapeError, match=_SHOWN.get(name, name)):
+        _call(hand, entry, bad)
+    bad = dict(args, **{name: args[name][None]})  # one dimension too many
+    with pytest.raises(ShapeError, match=_SHOWN.get(name, name)):
+        _call(hand, entry, bad)
+
+
+def test_a_target_of_another_size_is_refused(hand):
+    """The reported defect: a (1, 2, 5, 5) target for a (1, 3, 60, 80) problem was read out of bounds."""
+    args = _problem(hand)["hard_moments"]
+    with pytest.raises(ShapeError, match="target"):
+        cpu_kernel.hard_moments(args["center"], args["precision"], args["valid"], (H, W), RenderSettings(),
+                                torch.zeros(1, 2, 5, 5, dtype=torch.float64))
+    with pytest.raises(ShapeError, match="target"):  # sizes agree across arguments: B from center
+        cpu_kernel.hard_moments(args["center"], args["precision"], args["valid"], (H, W), RenderSettings(),
+                                torch.zeros(2, 3, H, W, dtype=torch.float64))
+
+
+@pytest.mark.parametrize("entry,name", _ARGUMENTS)
+def test_a_tensor_of_another_dtype_is_refused_naming_it(hand, entry, name):
+    args = _problem(hand)[entry]
+    other = torch.float32 if args[name].dtype != torch.float32 else torch.float64
+    if entry == "hand_twists":
+        other = torch.int64  # the state decides the dtype; it must be a float one
+    with pytest.raises(TorchconicError, match=_SHOWN.get(name, name)):
+        _call(hand, entry, dict(args, **{name: args[name].to(other)}))
+
+
+@pytest.mark.parametrize("entry,name", _ARGUMENTS)
+def test_a_tensor_not_on_the_cpu_is_refused_naming_it(hand, entry, name):
+    args = _problem(hand)[entry]
+    with pytest.raises(TorchconicError, match=f"{_SHOWN.get(name, name)}: .*CPU"):
+        _call(hand, entry, dict(args, **{name: args[name].to("meta")}))
+
+
+@pytest.mark.parametrize("entry,name", _ARGUMENTS)
+def test_non_contiguous_tensors_are_copied(hand, entry, name):
+    args = _problem(hand)[entry]
+    strided = torch.stack([args[name], args[name]], -1)[..., 0]  # the same values, every other element
+    assert not strided.is_contiguous()
+    want, got = _call(hand, entry, args), _call(hand, entry, dict(args, **{name: strided}))
+    for a, b in zip(want if isinstance(want, tuple) else (want,), got if isinstance(got, tuple) else (got,)):
+        assert torch.equal(a, b)
+
+
+def test_the_hand_buffers_are_checked(hand):
+    x = hand.rest_state(1, dtype=torch.float64)
+    other = tc.HandModel.default()
+    other.lengths = other.lengths[:-1]
+    with pytest.raises(ShapeError, match="hand.lengths"):
+        cpu_kernel.hand_twists(other, x)
+    other = tc.HandModel.default()
+    other.ellipsoid_bone = other.ellipsoid_bone.to(torch.int32)
+    with pytest.raises(TorchconicError, match="hand.ellipsoid_bone"):
+        cpu_kernel.hand_twists(other, x)
+    other = tc.HandModel.default()
+    other.ellipsoid_bone = other.ellipsoid_bone + other.num_bones  # would index past the bones
+    with pytest.raises(TorchconicError, match="hand.ellipsoid_bone"):
+        cpu_kernel.hand_twists(other, x)
+    other = tc.HandModel.default()
+    cpu_kernel.hand_twists(other, x)  # checked and remembered ...
+    other.parents[3] = 7  # ... until a buffer is written: a parent after its child
+    with pytest.raises(TorchconicError, match="hand.parents"):
+        cpu_kernel.hand_twists(other, x)
+
+
+def test_bad_settings_and_image_sizes_are_refused(hand):
+    args = _problem(hand)["hard_raster"]
+    with pytest.raises(TorchconicError, match="tau"):
+        cpu_kernel.hard_raster(*args.values(), (H, W), RenderSettings(tau=0.1))
+    with pytest.raises(TorchconicError, match="settings"):
+        cpu_kernel.hard_raster(*args.values(), (H, W), None)
+    for size in [(H, 0), (H,), (H, 2.5), "ab"]:
+        with pytest.raises(TorchconicError, match="image_size"):
+            cpu_kernel.hard_raster(*args.values(), size, RenderSettings())
+
+
+# --------------------------------------------------------------------------- build and cache
+
+def _fresh(monkeypatch, tmp_path):
+    monkeypatch.setattr(cpu_kernel, "_library", None)
+    monkeypatch.setattr(cpu_kernel, "_failed", None)
+    monkeypatch.setattr(cpu_kernel, "_LAYOUT", None)
+    monkeypatch.setenv("TORCHCONIC_CACHE", str(tmp_path))
+
+
+def test_disabling_the_kernel_is_logged_without_a_warning(monkeypatch, tmp_path, caplog):
+    _fresh(monkeypatch, tmp_path)
+    monkeypatch.setenv("TORCHCONIC_CPU_KERNEL", "0")
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        with caplog.at_level(logging.INFO, logger="torchconic.cpu_kernel"):
+            assert cpu_kernel.available() is False
+    assert "TORCHCONIC_CPU_KERNEL=0" in caplog.text
+
+
+def test_a_missing_compiler_warns_once_and_falls_back(monkeypatch, tmp_path, hand):
+    _fresh(monkeypatch, tmp_path)
+    monkeypatch.setenv("CC", str(tmp_path / "no-such-compiler"))
+    with pytest.warns(RuntimeWarning, match="torch path.*6x slower.*install a C compiler such as gcc.*CC"):
+        assert cpu_kernel.available() is False
+    assert "no-such-compiler" in cpu_kernel._failed
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # once per process: the failure is remembered
+        assert cpu_kernel.available() is False
+        x = hand.rest_state(1, dtype=torch.float64)
+        assert not backend.kernel_applies(x)
+        with pytest.raises(RuntimeError, match="not available"):
+            cpu_kernel.hard_raster(torch.zeros(1, 1, 1, 2), torch.eye(2).expand(1, 1, 1, 2, 2),
+                                   torch.ones(1, 1, 1, dtype=torch.bool), (4, 4), RenderSettings())
+        cams, x, target = _scene(hand, torch.float64, batch=1)
+        assert tc.SilhouetteRenderer(hand, cams).normal_equations(x, target)[0].shape == (1, 26, 26)  # torch path
+
+
+def test_a_failing_build_warns(monkeypatch, tmp_path):
+    _fresh(monkeypatch, tmp_path)
+    fake = tmp_path / "fakecc"
+    fake.write_text("#!/bin/sh\nif [ \"$1\" = --version ]; then echo 'fakecc 1.0'; exit 0; fi\n"
+                    "echo 'error: broken' >&2\nexit 1\n")
+    fake.chmod(0o700)
+    monkeypatch.setenv("CC", str(fake))
+    with pytest.warns(RuntimeWarning, match="broken"):
+        assert cpu_kernel.available() is False
+
+
+def test_the_cache_key_names_source_flags_platform_and_compiler(monkeypatch):
+    compiler = cpu_kernel._compiler()
+    sources = {"hard_raster.c": b"int f;"}
+    base = cpu_kernel._library_name(sources, compiler)
+    assert cpu_kernel._library_name(sources, compiler) == base
+    assert cpu_kernel._library_name({"hard_raster.c": b"int g;"}, compiler) != base
+    monkeypatch.setitem(cpu_kernel._versions, compiler, "cc (Other) 99.1")
+    assert cpu_kernel._library_name(sources, compiler) != base
+    monkeypatch.undo()
+    monkeypatch.setattr(cpu_kernel.platform, "machine", lambda: "other-arch")
+    assert cpu_kernel._library_name(sources, compiler) != base
+    monkeypatch.undo()
+    monkeypatch.setattr(cpu_kernel.sys, "platform", "other-os")
+    assert cpu_kernel._library_name(sources, compiler) != base
+    monkeypatch.undo()
+    monkeypatch.setattr(cpu_kernel, "_FLAGS", cpu_kernel._FLAGS + ["-g"])
+    assert cpu_kernel._library_name(sources, compiler) != base
+
+
+def test_the_compiler_version_is_asked_once_per_process(monkeypatch):
+    compiler = cpu_kernel._compiler()
+    monkeypatch.setattr(cpu_kernel, "_versions", {})
+    runs = []
+    real = cpu_kernel.subprocess.run
+    monkeypatch.setattr(cpu_kernel.subprocess, "run", lambda *a, **k: runs.append(a) or real(*a, **k))
+    first = cpu_kernel._compiler_version(compiler)
+    assert first and cpu_kernel._compiler_version(compiler) == first and len(runs) == 1
+
+
+def test_build_is_cached_by_its_key(monkeypatch, tmp_path):
+    _fresh(monkeypatch, tmp_path)
+    assert cpu_kernel.available() is True
+    built = list(tmp_path.glob("hard_raster_*.so"))
+    assert len(built) == 1
+    stamp = built[0].stat().st_mtime_ns
+    monkeypatch.setattr(cpu_kernel, "_library", None)
+    assert cpu_kernel.available() is True and built[0].stat().st_mtime_ns == stamp  # loaded, not rebuilt
 
 
 def test_a_cache_others_can_write_is_not_used(monkeypatch, tmp_path):
     shared = tmp_path / "shared"
     shared.mkdir()
     shared.chmod(0o777)
-    monkeypatch.setattr(cpu_kernel, "_library", None)
-    monkeypatch.setattr(cpu_kernel, "_failed", None)
-    monkeypatch.setenv("TORCHCONIC_CACHE", str(shared))
+    _fresh(monkeypatch, shared)
     assert cpu_kernel.available() is True  # built in the next private folder instead
     assert not list(shared.glob("*.so"))
+
+
+def test_the_work_buffer_size_comes_from_the_c(hand):
+    lib = cpu_kernel._lib()
+    assert lib.hand_twists_work_size(hand.num_bones, hand.num_dof) > 0
+    x = hand.rest_state(1, dtype=torch.float64)
+    out = cpu_kernel.HandTwists(*(torch.empty(1, *s, dtype=torch.float64) for s in
+                                  [(hand.num_ellipsoids, 3), (hand.num_ellipsoids, 3, 3),
+                                   (hand.num_ellipsoids, 6, hand.num_dof)]))
+    work = torch.empty(lib.hand_twists_work_size(hand.num_bones, hand.num_dof) - 1, dtype=torch.float64)
+    series = torch.ones(1, 3, dtype=torch.float64)
+    fn = lib.hand_twists_f64
+    z = x.data_ptr()  # any readable pointer: a too-small buffer is refused before anything is read
+    assert fn(1, hand.num_bones, hand.num_dof, hand.num_ellipsoids, *([z] * 9), 0.0, series.data_ptr(), 1,
+              *(t.data_ptr() for t in out), work.data_ptr(), work.numel()) == 1

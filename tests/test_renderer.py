@@ -360,6 +360,45 @@ def test_bad_arguments_raise_value_error(hand):
     tc.SilhouetteRenderer(hand, cams, tau=0.0, edge_width=0.999)(x)  # the limits themselves are fine
 
 
+@pytest.mark.parametrize("bad", ["batch", "cameras", "size", "flat"])
+def test_wrongly_shaped_target_names_target(hand, bad):
+    """cost, normal_equations and tc.fit refuse a target of the wrong shape with a ValueError naming it
+    (cost used to broadcast or fail inside torch, and the kernel read out of bounds)."""
+    cams = cameras_around(hand, num=2, size=(24, 32))
+    r = tc.SilhouetteRenderer(hand, cams)
+    x = hand.rest_state(2, dtype=F64)
+    target = {"batch": torch.zeros(1, 2, 24, 32), "cameras": torch.zeros(2, 3, 24, 32),
+              "size": torch.zeros(2, 2, 32, 24), "flat": torch.zeros(2, 2 * 24 * 32)}[bad].to(F64)
+    for call in (lambda: r.cost(x, target), lambda: r.normal_equations(x, target),
+                 lambda: tc.fit(r, target, x, max_iters=2)):
+        with pytest.raises(ValueError, match="target"):
+            call()
+
+
+def test_target_of_any_real_dtype_is_accepted(hand):
+    cams = cameras_around(hand, num=1, size=(24, 32))
+    r = tc.SilhouetteRenderer(hand, cams)
+    x = hand.rest_state(1, dtype=F64)
+    mask = r(x) > 0
+    assert r.cost(x, mask).shape == (1,)
+    torch.testing.assert_close(r.cost(x, mask.to(torch.uint8)), r.cost(x, mask.to(F64)))
+
+
+def test_settings_object_or_loose_arguments(hand):
+    cams = cameras_around(hand, num=1, size=(24, 32))
+    settings = tc.RenderSettings(tau=0.05, saturation=0.5)
+    r = tc.SilhouetteRenderer(hand, cams, settings=settings)
+    assert r.settings is settings and (r.tau, r.saturation, r.method) == (0.05, 0.5, "culled")
+    assert r.settings == tc.SilhouetteRenderer(hand, cams, tau=0.05, saturation=0.5).settings
+    x = hand.rest_state(1, dtype=F64)
+    torch.testing.assert_close(r(x), tc.render_ellipsoids(*hand.ellipsoids(x), cams, settings=settings))
+    for make in (lambda: tc.SilhouetteRenderer(hand, cams, tau=0.1, settings=settings),
+                 lambda: tc.render_dual_quadrics(hand.dual_quadrics(x), cams, method="dense", settings=settings),
+                 lambda: tc.SilhouetteRenderer(hand, cams, settings=dict(tau=0.1))):
+        with pytest.raises(tc.TorchconicError, match="settings"):
+            make()
+
+
 # ---------------------------------------------------------------------------- behind the camera
 @pytest.mark.parametrize("method", METHODS)
 @pytest.mark.parametrize("tau,edge_width", MODES, ids=MODE_IDS)

@@ -5,18 +5,38 @@ the moments of :func:`~torchconic.jacobian.normal_equations`) spends most of a 3
 320x240 solver iteration in the fixed cost of a few hundred tensor ops over the
 (conic, pixel) pairs. The C kernel does the same work as two plain loops over each
 conic's exact row spans: one renders (per-pixel max and winner), one accumulates the
-winners' 5x5 moments and the cost. It mirrors the torch arithmetic operation by
-operation, so it finds the same pixels and the same winners; it is tested against the
-torch path (``tests/test_cpu_kernel.py``), which stays the reference and the path for
-CUDA, soft-min and autograd.
+winners' 5x5 moments and the cost. It follows the torch arithmetic, so it finds the same
+pixels and winners up to rounding; it is tested against the torch path
+(``tests/test_cpu_kernel.py``, by tolerances), which stays the reference and the path for
+CUDA, soft-min and autograd. Which path runs is decided in :mod:`torchconic.backend` only.
 
-**Build.** No build step at install: the first call compiles the C file with the
-system's C compiler (``$CC`` or ``cc``; about a second, no torch or Python headers)
-into ``$TORCHCONIC_CACHE`` (default ``~/.cache/torchconic``, else a private temporary folder;
-a folder or library that another user could write is not used),
-named by a hash of the source and flags, and loads it with :mod:`ctypes`. Where there is
-no compiler, or ``TORCHCONIC_CPU_KERNEL=0`` is set, :func:`available` is False and the
-torch path is used (the reason is logged once).
+**Entry points.** :func:`hard_raster`, :func:`hard_moments`, :func:`project_twists` and
+:func:`hand_twists`. Each checks every tensor before it reaches C: the documented shape
+(:class:`~torchconic.errors.ShapeError`, naming the argument), a CPU device and one floating
+dtype (float32 or float64, the main input's) for all real tensors
+(:class:`~torchconic.errors.TorchconicError`, naming the argument). Non-contiguous tensors
+are accepted and copied to contiguous memory (the C reads dense row-major arrays).
+Gradients are not tracked (the inputs are detached): derivatives take the torch path.
+
+**Constants.** Everything the C shares with the torch code comes from Python at each call:
+the rotation series and its threshold (:mod:`torchconic.rotations`), ``_MIN_KAPPA``
+(:mod:`torchconic.projection`), the layout of the moment sums (:func:`sum_layout`, derived
+from :data:`torchconic.jacobian._MOMENT_TERMS`). Work buffer sizes are asked from the C.
+
+**Build.** No build step at install: the first call of :func:`available` compiles the C
+sources with the system's C compiler (``$CC``, else ``cc``, ``gcc`` or ``clang``; about a
+second, no torch or Python headers) into ``$TORCHCONIC_CACHE`` (default
+``~/.cache/torchconic``, else a private temporary folder; a folder or library that another
+user could write is not used) and loads it with :mod:`ctypes`. Building on first use keeps
+``pip install`` a pure-Python install (editable installs and wheels alike, no compiler
+needed to install, nothing platform-specific in the wheel) while any machine with a C
+compiler gets the fast path. The library's name is a hash of the sources, the flags, the
+platform (``sys.platform``, ``platform.machine()``) and the compiler's path and version
+(first line of ``<cc> --version``), so a home folder shared between machines never loads a
+foreign build. When no compiler is found or the build fails, one :class:`RuntimeWarning`
+per process says that the torch path (about 6x slower) is used and how to get the fast
+path (install a C compiler such as gcc, or set ``CC``). ``TORCHCONIC_CPU_KERNEL=0``
+disables the kernel on purpose: that is logged at info level, without a warning.
 """
 from __future__ import annotations
 
@@ -24,23 +44,82 @@ import ctypes
 import hashlib
 import logging
 import os
+import platform
 import shutil
 import subprocess
+import sys
 import tempfile
+import warnings
+import weakref
 from importlib import resources
-from typing import Optional, Tuple
+from typing import TYPE_CHECKING, Dict, List, NamedTuple, Optional, Sequence, Tuple
 
 import torch
 
-__all__ = ["available", "hand_twists", "hard_raster", "project_twists"]
+from .check import check_shape
+from .errors import TorchconicError
+
+if TYPE_CHECKING:  # raster imports this module: no import cycle at run time
+    from .hand import HandModel
+    from .raster import RenderSettings
+
+__all__ = ["HandTwists", "HardMoments", "ProjectedTwists", "available", "hand_twists", "hard_moments",
+           "hard_raster", "project_twists", "sum_layout"]
 
 log = logging.getLogger(__name__)
 
+_SOURCES = ("hard_raster.c", "hard_raster_impl.h")  # hard_raster.c includes the other; all are hashed
 _FLAGS = ["-O3", "-fPIC", "-shared", "-ffp-contract=off", "-fno-fast-math", "-std=c99"]
-_NUM_SUMS = 17
 _library: Optional[ctypes.CDLL] = None
 _failed: Optional[str] = None
+_versions: Dict[str, str] = {}  # compiler path -> first line of its --version, per process
 
+
+class HardMoments(NamedTuple):
+    """:func:`hard_moments`' result.
+
+    Attributes:
+        image: (B, C, H, W) the hard-min render, in the inputs' dtype.
+        sums: (B * C * E, S) float64 per conic: the moment sums in the :func:`sum_layout` order
+            (S = 17: 12 monomials ``c^2 du^a dv^b``, then 5 features ``c r psi``); turn them into
+            moments with :func:`~torchconic.jacobian.moments_from_sums`.
+        cost: (B,) float64 ``sum (target - image)^2`` over cameras and pixels.
+    """
+
+    image: torch.Tensor
+    sums: torch.Tensor
+    cost: torch.Tensor
+
+
+class ProjectedTwists(NamedTuple):
+    """:func:`project_twists`' result: normalised conics and their field tangents.
+
+    Attributes:
+        center: (B, C, E, 2); precision: (B, C, E, 2, 2); valid: (B, C, E) bool;
+        tangents: (B, C, E, 6, 5) field tangents under the 6 world twists
+            (:func:`~torchconic.jacobian.field_tangents`).
+    """
+
+    center: torch.Tensor
+    precision: torch.Tensor
+    valid: torch.Tensor
+    tangents: torch.Tensor
+
+
+class HandTwists(NamedTuple):
+    """:func:`hand_twists`' result, as :meth:`~torchconic.hand.HandModel.ellipsoid_twists`.
+
+    Attributes:
+        centers: (B, E, 3); shapes: (B, E, 3, 3); twists: (B, E, 6, D) the world twist of each
+            state parameter acting on each ellipsoid.
+    """
+
+    centers: torch.Tensor
+    shapes: torch.Tensor
+    twists: torch.Tensor
+
+
+# ---------------------------------------------------------------------------------- build
 
 def _private(path: str) -> bool:
     """Owned by this user and writable by nobody else (a shared folder must not hand us a library)."""
@@ -62,42 +141,84 @@ def _cache_dir() -> str:
     raise OSError("no private writable cache folder (set TORCHCONIC_CACHE)")
 
 
-def _build() -> ctypes.CDLL:
-    source = resources.files("torchconic").joinpath("csrc/hard_raster.c").read_bytes()
+def _compiler() -> str:
+    """Path of the C compiler: ``$CC``, else ``cc``, ``gcc`` or ``clang`` on the PATH."""
     compiler = os.environ.get("CC") or shutil.which("cc") or shutil.which("gcc") or shutil.which("clang")
     if not compiler:
-        raise OSError("no C compiler (set CC)")
-    digest = hashlib.sha256(source + " ".join([compiler, *_FLAGS]).encode()).hexdigest()[:16]
-    path = os.path.join(_cache_dir(), f"hard_raster_{digest}.so")
+        raise OSError("no C compiler found")
+    return compiler
+
+
+def _compiler_version(compiler: str) -> str:
+    """First line of ``<compiler> --version`` (cached per process): part of the library's name."""
+    if compiler not in _versions:
+        try:
+            run = subprocess.run([compiler, "--version"], capture_output=True, text=True, timeout=60)
+        except (OSError, subprocess.SubprocessError) as err:
+            raise OSError(f"cannot run the C compiler {compiler!r}: {err}") from None
+        lines = (run.stdout or run.stderr).strip().splitlines()
+        if run.returncode != 0 or not lines:
+            raise OSError(f"{compiler} --version failed")
+        _versions[compiler] = lines[0]
+    return _versions[compiler]
+
+
+def _library_name(sources: Dict[str, bytes], compiler: str) -> str:
+    """File name of the built library: a hash of everything that makes the binary what it is."""
+    h = hashlib.sha256()
+    for name in sorted(sources):
+        h.update(name.encode() + b"\0" + sources[name] + b"\0")
+    for part in (sys.platform, platform.machine(), compiler, _compiler_version(compiler), *_FLAGS):
+        h.update(part.encode() + b"\0")
+    return f"hard_raster_{h.hexdigest()[:16]}.so"
+
+
+def _build() -> ctypes.CDLL:
+    folder = resources.files("torchconic").joinpath("csrc")
+    sources = {name: folder.joinpath(name).read_bytes() for name in _SOURCES}
+    compiler = _compiler()
+    path = os.path.join(_cache_dir(), _library_name(sources, compiler))
     if os.path.exists(path) and not _private(path):
         os.remove(path)  # not ours alone: build it again
     if not os.path.exists(path):
         with tempfile.TemporaryDirectory() as tmp:
-            src = os.path.join(tmp, "hard_raster.c")
-            with open(src, "wb") as f:
-                f.write(source)
+            for name, text in sources.items():
+                with open(os.path.join(tmp, name), "wb") as f:
+                    f.write(text)
             built = os.path.join(tmp, "hard_raster.so")
-            run = subprocess.run([compiler, *_FLAGS, "-o", built, src, "-lm"], capture_output=True, text=True)
+            run = subprocess.run([compiler, *_FLAGS, "-o", built, os.path.join(tmp, _SOURCES[0]), "-lm"],
+                                 capture_output=True, text=True)
             if run.returncode != 0:
                 raise OSError(f"{compiler} failed: {run.stderr.strip().splitlines()[-1:] or run.returncode}")
             staged = f"{path}.{os.getpid()}"
             shutil.copyfile(built, staged)
             os.replace(staged, path)  # atomic: concurrent builders agree on the result
-    lib = ctypes.CDLL(path)
-    args = [ctypes.c_int64] * 4 + [ctypes.c_void_p] * 3 + [ctypes.c_double] * 3 + [ctypes.c_void_p] * 5
-    for name in ("hard_raster_f32", "hard_raster_f64"):
-        getattr(lib, name).argtypes, getattr(lib, name).restype = args, None
-    args = [ctypes.c_int64] * 3 + [ctypes.c_void_p] * 5 + [ctypes.c_double] + [ctypes.c_void_p] * 4
-    for name in ("project_twists_f32", "project_twists_f64"):
-        getattr(lib, name).argtypes, getattr(lib, name).restype = args, None
-    args = [ctypes.c_int64] * 4 + [ctypes.c_void_p] * 9 + [ctypes.c_double] + [ctypes.c_void_p] * 4
-    for name in ("hand_twists_f32", "hand_twists_f64"):
-        getattr(lib, name).argtypes, getattr(lib, name).restype = args, None
+    return _declare(ctypes.CDLL(path))
+
+
+def _declare(lib: ctypes.CDLL) -> ctypes.CDLL:
+    """ctypes signatures of the C entry points (see hard_raster_impl.h for their documentation)."""
+    i64, ptr, f64, i32 = ctypes.c_int64, ctypes.c_void_p, ctypes.c_double, ctypes.c_int
+    signatures = {
+        "hard_raster": [i64] * 4 + [ptr] * 3 + [f64] * 3 + [ptr] * 3 + [i64] + [ptr] * 3,
+        "project_twists": [i64] * 3 + [ptr] * 5 + [f64] + [ptr] * 4,
+        "hand_twists": [i64] * 4 + [ptr] * 9 + [f64, ptr, i64] + [ptr] * 4 + [i64],
+    }
+    for name, args in signatures.items():
+        for suffix in ("_f32", "_f64"):
+            fn = getattr(lib, name + suffix)
+            fn.argtypes, fn.restype = args, i32
+    lib.hand_twists_work_size.argtypes, lib.hand_twists_work_size.restype = [i64, i64], i64
+    lib.sum_layout_max_power.argtypes, lib.sum_layout_max_power.restype = [], i64
     return lib
 
 
 def available() -> bool:
-    """Whether the kernel is built and loaded (builds it on the first call)."""
+    """Whether the kernel is built and loaded (builds it on the first call).
+
+    ``TORCHCONIC_CPU_KERNEL=0`` disables it (logged at info level). A missing compiler or a
+    failed build gives one :class:`RuntimeWarning` per process; either way the torch path runs.
+    """
     global _library, _failed
     if _library is not None:
         return True
@@ -105,121 +226,326 @@ def available() -> bool:
         return False
     if os.environ.get("TORCHCONIC_CPU_KERNEL", "1") == "0":
         _failed = "disabled by TORCHCONIC_CPU_KERNEL=0"
-    else:
-        try:
-            _library = _build()
-            return True
-        except OSError as err:
-            _failed = str(err)
-    log.info("torchconic CPU kernel not used (%s): the torch path renders instead", _failed)
+        log.info("torchconic CPU kernel %s: the torch path renders instead", _failed)
+        return False
+    try:
+        _library = _build()
+        return True
+    except OSError as err:
+        _failed = str(err)
+    warnings.warn(f"torchconic: the C kernel of the CPU fast path could not be built ({_failed}); the torch path "
+                  "(about 6x slower on CPU) is used instead. For the fast path install a C compiler such as gcc, "
+                  "or set CC to one; TORCHCONIC_CPU_KERNEL=0 silences this.", RuntimeWarning, stacklevel=2)
     return False
 
 
-def _check_cpu(*tensors: torch.Tensor) -> None:
-    """The loops read raw host memory: refuse anything else (a CUDA pointer would crash the process)."""
+def _lib() -> ctypes.CDLL:
     if not available():
         raise RuntimeError(f"the torchconic CPU kernel is not available: {_failed}")
-    for t in tensors:
+    return _library
+
+
+def _call(fn_name: str, dtype: torch.dtype, *args) -> None:
+    """Call ``fn_name`` for ``dtype``; a nonzero status from C is an internal error (the checks missed it)."""
+    suffix = "_f32" if dtype == torch.float32 else "_f64"
+    status = getattr(_lib(), fn_name + suffix)(*args)
+    if status != 0:
+        raise RuntimeError(f"torchconic CPU kernel {fn_name}{suffix} refused its arguments (status {status})")
+
+
+# ------------------------------------------------------------------------ checked boundary
+
+class _Operands:
+    """Checks the tensors of one call into C against one set of named dimensions.
+
+    Every tensor must have its documented shape (names bound by an earlier tensor of the
+    same call must agree), live on the CPU, and have its dtype: the call's real dtype
+    (float32 or float64, taken from the first real tensor) unless one is given. The
+    tensor handed on is detached and contiguous (a copy where it was not).
+    """
+
+    def __init__(self, **dims: int):
+        self.dims: Dict[str, int] = dict(dims)
+        self.real: Optional[torch.dtype] = None
+        self.real_from = ""  # the argument the real dtype was taken from
+
+    def take(self, t: torch.Tensor, shape: Sequence[str], name: str, dtype: Optional[torch.dtype] = None) \
+            -> torch.Tensor:
+        pattern = [str(self.dims[d]) if d in self.dims else d for d in shape]
+        self.dims.update(check_shape(t, pattern, name))
         if t.device.type != "cpu":
-            raise ValueError(f"the torchconic CPU kernel takes CPU tensors, got one on {t.device}")
+            raise TorchconicError(f"{name}: the torchconic CPU kernel takes CPU tensors, got one on {t.device}")
+        if dtype is None:
+            if self.real is None:
+                if t.dtype not in (torch.float32, torch.float64):
+                    raise TorchconicError(f"{name}: the torchconic CPU kernel takes float32 or float64, got {t.dtype}")
+                self.real, self.real_from = t.dtype, name
+            elif t.dtype != self.real:
+                raise TorchconicError(f"{name}: expected dtype {self.real} (the dtype of {self.real_from}), "
+                                      f"got {t.dtype}")
+            dtype = self.real
+        if t.dtype != dtype:
+            raise TorchconicError(f"{name}: expected dtype {dtype}, got {t.dtype}")
+        return t.detach().contiguous()
+
+
+def _image_size(image_size: Tuple[int, int]) -> Tuple[int, int]:
+    try:
+        H, W = (int(s) for s in image_size)
+        ok = (H, W) == tuple(image_size) and H > 0 and W > 0
+    except (TypeError, ValueError):
+        ok = False
+    if not ok:
+        raise TorchconicError(f"image_size: expected two positive integers (H, W), got {image_size!r}")
+    return H, W
+
+
+def _hard_settings(settings: "RenderSettings") -> "RenderSettings":
+    from .raster import RenderSettings
+
+    if not isinstance(settings, RenderSettings):
+        raise TorchconicError(f"settings: expected a RenderSettings, got {type(settings).__name__}")
+    if not settings.hard:
+        raise TorchconicError(f"settings: the CPU kernel renders the hard min only (tau = 0), got tau = {settings.tau}")
+    return settings
+
+
+# ------------------------------------------------------------------------- moment layout
+
+# pixel_features' psi = [du^2, 2 du dv, dv^2, du, dv] (torchconic.jacobian): per feature the
+# powers of du and dv and the integer factor.
+_FEATURE_TERMS = ((2, 0, 1), (1, 1, 2), (0, 2, 1), (1, 0, 1), (0, 1, 1))
+_C2, _CR = 0, 1  # weights of a sum: c^2 (monomials of the moments M) or c r (the gradient g)
+
+
+def sum_layout() -> torch.Tensor:
+    """What each per-conic sum accumulates over a conic's winning pixels: (S, 4) int64 rows.
+
+    Row ``k`` is ``[weight, a, b, factor]``: sum k is ``factor * sum w du^a dv^b`` with
+    ``w = c^2`` (weight 0) or ``w = c r`` (weight 1), ``c`` the pixel's profile slope and
+    ``r = target - image``. First the monomials, indexed as in
+    :data:`torchconic.jacobian._MOMENT_TERMS` (the monomial of a feature pair is the product
+    of the two features' monomials), then the 5 features of
+    :func:`~torchconic.jacobian.pixel_features`: the layout
+    :func:`~torchconic.jacobian.moments_from_sums` reads.
+    """
+    from .jacobian import _MOMENT_TERMS
+
+    monomials: Dict[int, Tuple[int, int]] = {}
+    for (i, j), (m, _) in _MOMENT_TERMS.items():
+        (ai, bi, _), (aj, bj, _) = _FEATURE_TERMS[i], _FEATURE_TERMS[j]
+        monomials[m] = (ai + aj, bi + bj)
+    assert sorted(monomials) == list(range(len(monomials))), "monomial indices must be 0..n-1"
+    rows: List[List[int]] = [[_C2, *monomials[m], 1] for m in range(len(monomials))]
+    rows += [[_CR, a, b, f] for a, b, f in _FEATURE_TERMS]
+    return torch.tensor(rows, dtype=torch.int64)
+
+
+_LAYOUT: Optional[torch.Tensor] = None
+
+
+def _layout() -> torch.Tensor:
+    global _LAYOUT
+    if _LAYOUT is None:
+        layout = sum_layout()
+        if int(layout[:, 1:3].max()) > _lib().sum_layout_max_power():
+            raise RuntimeError("the moment layout needs higher powers than the C kernel accumulates")
+        _LAYOUT = layout
+    return _LAYOUT
+
+
+# ------------------------------------------------------------------------------ rendering
+
+def _raster(center, precision, valid, image_size, settings, target) -> Tuple[Optional[torch.Tensor], ...]:
+    """The shared body of :func:`hard_raster` and :func:`hard_moments` (``target`` None: render only).
+
+    Returns:
+        image (B, C, H, W); winner (B * C * H * W) int32, the index of each pixel's winning conic
+        in the flattened (B * C * E) conics, -1 where none covers it (first reaching the max, as
+        the torch path); sums (B * C * E, 17) and cost (B * C,) float64, None without ``target``.
+    """
+    _lib()
+    settings = _hard_settings(settings)
+    H, W = _image_size(image_size)
+    ops = _Operands(H=H, W=W)
+    c = ops.take(center, ["B", "C", "E", "2"], "center")
+    A = ops.take(precision, ["B", "C", "E", "2", "2"], "precision")
+    ok = ops.take(valid, ["B", "C", "E"], "valid", torch.bool)
+    t = None if target is None else ops.take(target, ["B", "C", "H", "W"], "target")
+    B, C, E = (ops.dims[d] for d in "BCE")
+    if B * C * E >= 2 ** 31:
+        raise TorchconicError(f"center: too many conics for the CPU kernel ({B * C * E})")
+    image = torch.empty(B, C, H, W, dtype=c.dtype)
+    winner = torch.empty(B * C * H * W, dtype=torch.int32)
+    layout = _layout()
+    sums = torch.empty(B * C * E, layout.shape[0], dtype=torch.float64) if t is not None else None
+    cost = torch.empty(B * C, dtype=torch.float64) if t is not None else None
+    ptr = (lambda x: None if x is None else x.data_ptr())
+    _call("hard_raster", c.dtype, B * C, E, H, W, c.data_ptr(), A.data_ptr(), ok.data_ptr(),
+          1.0 + settings.edge_width, settings.edge_width, settings.saturation, ptr(t), image.data_ptr(),
+          winner.data_ptr(), layout.shape[0], layout.data_ptr(), ptr(sums), ptr(cost))
+    return image, winner, sums, cost
 
 
 def hard_raster(center: torch.Tensor, precision: torch.Tensor, valid: torch.Tensor, image_size: Tuple[int, int],
-                edge_width: float = 0.0, saturation: float = 1.0, target: Optional[torch.Tensor] = None):
-    """Hard-min render (and, with ``target``, the winners' moments) of normalised conics.
+                settings: "RenderSettings") -> torch.Tensor:
+    """Hard-min render of normalised conics (the loop form of ``rasterize_culled`` with tau = 0).
 
     Args:
-        center: (B, C, E, 2); precision: (B, C, E, 2, 2); valid: (B, C, E) bool.
+        center: (B, C, E, 2) float32 or float64; precision: (B, C, E, 2, 2), same dtype;
+            valid: (B, C, E) bool.
         image_size: (H, W).
-        edge_width, saturation: the profile options of :mod:`torchconic.raster`.
-        target: optional (B, C, H, W).
+        settings: a hard :class:`~torchconic.raster.RenderSettings` (its ``edge_width`` and
+            ``saturation``; ``tau`` must be 0).
 
     Returns:
-        image (B, C, H, W); with ``target`` also ``sums`` (B * C * E, 17) in float64: per conic
-        the 12 monomial sums ``c^2 du^a dv^b`` (degree 2-4, in the order of
-        ``torchconic.jacobian._MOMENT_TERMS``) and the 5 sums ``c r psi``, and ``cost`` (B,).
+        image (B, C, H, W) in the inputs' dtype.
+
+    Raises:
+        ShapeError: a tensor of the wrong shape (naming it). TorchconicError: a tensor not on
+        the CPU or of another dtype, bad ``image_size`` or soft ``settings``.
     """
-    _check_cpu(center, precision, valid, *([] if target is None else [target]))
-    B, C, E = valid.shape
-    H, W = image_size
-    dtype = center.dtype
-    c = center.detach().contiguous()
-    A = precision.detach().to(dtype).contiguous()
-    ok = valid.to(torch.uint8).contiguous()
-    image = torch.empty(B, C, H, W, dtype=dtype)
-    winner = torch.empty(B * C * H * W, dtype=torch.int32)
-    fn = _library.hard_raster_f32 if dtype == torch.float32 else _library.hard_raster_f64
+    return _raster(center, precision, valid, image_size, settings, None)[0]
+
+
+def hard_moments(center: torch.Tensor, precision: torch.Tensor, valid: torch.Tensor, image_size: Tuple[int, int],
+                 settings: "RenderSettings", target: torch.Tensor) -> HardMoments:
+    """Hard-min render, the winners' moment sums and the cost against ``target``.
+
+    Args:
+        center, precision, valid, image_size, settings: as :func:`hard_raster`.
+        target: (B, C, H, W) in the inputs' dtype.
+
+    Returns:
+        :class:`HardMoments` ``(image (B, C, H, W), sums (B * C * E, 17) float64, cost (B,) float64)``.
+
+    Raises:
+        as :func:`hard_raster`, for ``target`` too.
+    """
     if target is None:
-        fn(B * C * E, E, H, W, c.data_ptr(), A.data_ptr(), ok.data_ptr(), 1.0 + edge_width, edge_width, saturation,
-           None, image.data_ptr(), winner.data_ptr(), None, None)
-        return image
-    t = target.detach().to(dtype).contiguous()
-    sums = torch.empty(B * C * E, _NUM_SUMS, dtype=torch.float64)
-    cost = torch.empty(B * C, dtype=torch.float64)
-    fn(B * C * E, E, H, W, c.data_ptr(), A.data_ptr(), ok.data_ptr(), 1.0 + edge_width, edge_width, saturation,
-       t.data_ptr(), image.data_ptr(), winner.data_ptr(), sums.data_ptr(), cost.data_ptr())
-    return image, sums, cost.view(B, C).sum(1)
+        raise TorchconicError("target: expected a tensor, got None (hard_raster renders without one)")
+    image, _, sums, cost = _raster(center, precision, valid, image_size, settings, target)
+    return HardMoments(image, sums, cost.view(image.shape[0], -1).sum(1))
 
 
-def project_twists(centers: torch.Tensor, shapes: torch.Tensor, K: torch.Tensor, R: torch.Tensor, t: torch.Tensor):
+# ----------------------------------------------------------------------------- geometry
+
+def project_twists(centers: torch.Tensor, shapes: torch.Tensor, K: torch.Tensor, R: torch.Tensor,
+                   t: torch.Tensor) -> ProjectedTwists:
     """Conics and their field tangents under the 6 world twists, as loops.
 
     Equal (to rounding) to :func:`~torchconic.projection.project_ellipsoid_twists` followed by
     :func:`~torchconic.jacobian.field_tangents`.
 
     Args:
-        centers: (B, E, 3); shapes: (B, E, 3, 3); K, R: (C, 3, 3); t: (C, 3).
+        centers: (B, E, 3) float32 or float64; shapes: (B, E, 3, 3); K, R: (C, 3, 3); t: (C, 3);
+            all in one dtype.
 
     Returns:
-        center (B, C, E, 2), precision (B, C, E, 2, 2), valid (B, C, E) bool and W (B, C, E, 6, 5).
+        :class:`ProjectedTwists` ``(center (B, C, E, 2), precision (B, C, E, 2, 2), valid (B, C, E)
+        bool, tangents (B, C, E, 6, 5))``.
+
+    Raises:
+        ShapeError, TorchconicError: as :func:`hard_raster`.
     """
-    _check_cpu(centers, shapes, K, R, t)
     from .projection import _MIN_KAPPA
 
-    B, E = centers.shape[:2]
-    C = K.shape[0]
-    dtype = centers.dtype
-    inputs = [v.detach().to(dtype).contiguous() for v in (centers, shapes, K, R, t)]
-    center = torch.empty(B, C, E, 2, dtype=dtype)
-    precision = torch.empty(B, C, E, 2, 2, dtype=dtype)
-    valid = torch.empty(B, C, E, dtype=torch.uint8)
-    W = torch.empty(B, C, E, 6, 5, dtype=dtype)
-    fn = _library.project_twists_f32 if dtype == torch.float32 else _library.project_twists_f64
-    fn(B, C, E, *(v.data_ptr() for v in inputs), _MIN_KAPPA, center.data_ptr(), precision.data_ptr(),
-       valid.data_ptr(), W.data_ptr())
-    return center, precision, valid.bool(), W
+    _lib()
+    ops = _Operands()
+    inputs = [ops.take(centers, ["B", "E", "3"], "centers"), ops.take(shapes, ["B", "E", "3", "3"], "shapes"),
+              ops.take(K, ["C", "3", "3"], "K"), ops.take(R, ["C", "3", "3"], "R"), ops.take(t, ["C", "3"], "t")]
+    B, C, E = (ops.dims[d] for d in "BCE")
+    dtype = ops.real
+    out = ProjectedTwists(torch.empty(B, C, E, 2, dtype=dtype), torch.empty(B, C, E, 2, 2, dtype=dtype),
+                          torch.empty(B, C, E, dtype=torch.bool), torch.empty(B, C, E, 6, 5, dtype=dtype))
+    _call("project_twists", dtype, B, C, E, *(v.data_ptr() for v in inputs), _MIN_KAPPA,
+          *(v.data_ptr() for v in out))
+    return out
 
 
-def hand_twists(hand, x: torch.Tensor):
+def _index(t: torch.Tensor, name: str, low: int, high: int) -> None:
+    """Integer buffer entries must lie in [low, high): C indexes memory with them."""
+    if t.numel() and not (int(t.min()) >= low and int(t.max()) < high):
+        raise TorchconicError(f"{name}: entries must lie in [{low}, {high}), got [{int(t.min())}, {int(t.max())}]")
+
+
+# The hand buffers the kernel reads: (name, shape, dtype or None for the state's real dtype).
+_HAND_BUFFERS = (
+    ("rest_rotations", ["NB", "3"], None), ("lengths", ["NB"], None),
+    ("ellipsoid_translation", ["E", "3"], None), ("ellipsoid_local_shape", ["E", "3", "3"], None),
+    ("_mobile", ["Dr"], torch.int64), ("parents", ["NB"], torch.int64), ("ellipsoid_bone", ["E"], torch.int64),
+    ("_ellipsoid_moves", ["E", "D"], torch.bool),
+)
+_checked_hands: "weakref.WeakKeyDictionary" = weakref.WeakKeyDictionary()  # hand -> (key, checked buffers)
+
+
+def _hand_operands(hand: "HandModel", x: torch.Tensor) -> List[torch.Tensor]:
+    """The hand's buffers in :data:`_HAND_BUFFERS` order, checked (shapes, dtypes, device, index ranges).
+
+    The real ones are taken in ``x``'s dtype. The result is remembered per hand until a buffer is
+    replaced or written in place (the key holds each buffer's storage and version) or the dtype
+    changes: a solver calls this every iteration with the same hand.
+    """
+    raw = [getattr(hand, name) for name, _, _ in _HAND_BUFFERS]
+    key = (x.dtype, *((b.data_ptr(), b._version, b.shape, b.dtype, b.device) for b in raw))
+    cached = _checked_hands.get(hand)
+    if cached is not None and cached[0] == key:
+        return cached[1]
+    NB, E, D = hand.num_bones, hand.num_ellipsoids, hand.num_dof
+    ops = _Operands(NB=NB, E=E, D=D, Dr=D - 3)
+    ops.real, ops.real_from = x.dtype, "state"
+    checked = [ops.take(hand._cast(name, x) if dtype is None else buf, shape, f"hand.{name}", dtype)
+               for (name, shape, dtype), buf in zip(_HAND_BUFFERS, raw)]
+    mobile, parents, ebone = checked[4:7]
+    _index(mobile, "hand._mobile", 0, 3 * NB)
+    _index(ebone, "hand.ellipsoid_bone", 0, NB)
+    if NB and not bool(((parents < torch.arange(NB)) & (parents >= -1)).all()):
+        raise TorchconicError("hand.parents: every bone's parent must be -1 or an earlier bone")
+    _checked_hands[hand] = (key, checked)
+    return checked
+
+
+def hand_twists(hand: "HandModel", x: torch.Tensor) -> HandTwists:
     """The hand's ellipsoids and per-parameter twists, as loops.
 
     Equal (to rounding) to :meth:`~torchconic.hand.HandModel.ellipsoid_twists`.
 
     Args:
-        hand: a :class:`~torchconic.hand.HandModel`.
-        x: (B, D) states.
+        hand: a :class:`~torchconic.hand.HandModel` (its buffers are checked like the state).
+        x: (B, D) float32 or float64 states.
 
     Returns:
-        centers (B, E, 3), shapes (B, E, 3, 3), directions (B, E, 6, D).
+        :class:`HandTwists` ``(centers (B, E, 3), shapes (B, E, 3, 3), twists (B, E, 6, D))``.
+
+    Raises:
+        ShapeError, TorchconicError: as :func:`hard_raster`, for ``x`` and the hand's buffers.
     """
-    _check_cpu(x, hand.lengths)
     from .rotations import _SERIES_BELOW
 
-    hand._check_state(x)
-    B, D = x.shape
-    NB, E = hand.num_bones, hand.num_ellipsoids
-    dtype = x.dtype
-    floats = [hand._cast(name, x).contiguous() for name in
-              ("rest_rotations", "lengths", "ellipsoid_translation", "ellipsoid_local_shape")]
-    ints = [hand._mobile, hand.parents, hand.ellipsoid_bone]
-    moves = hand._ellipsoid_moves.to(torch.uint8)
-    xc = x.detach().contiguous()
-    centers = torch.empty(B, E, 3, dtype=dtype)
-    shapes = torch.empty(B, E, 3, 3, dtype=dtype)
-    directions = torch.empty(B, E, 6, D, dtype=dtype)
-    work = torch.empty(27 * NB + 6 * D, dtype=dtype)
-    fn = _library.hand_twists_f32 if dtype == torch.float32 else _library.hand_twists_f64
-    fn(B, NB, D, E, xc.data_ptr(), floats[0].data_ptr(), ints[0].data_ptr(), ints[1].data_ptr(), floats[1].data_ptr(),
-       ints[2].data_ptr(), floats[2].data_ptr(), floats[3].data_ptr(), moves.data_ptr(), _SERIES_BELOW,
-       centers.data_ptr(), shapes.data_ptr(), directions.data_ptr(), work.data_ptr())
-    return centers, shapes, directions
+    lib = _lib()
+    NB, E, D = hand.num_bones, hand.num_ellipsoids, hand.num_dof
+    xc = _Operands(D=D).take(x, ["B", "D"], "state")
+    rest, lengths, etrans, eshape, mobile, parents, ebone, moves = _hand_operands(hand, xc)
+    series = _series()
+    B, dtype = xc.shape[0], xc.dtype
+    out = HandTwists(torch.empty(B, E, 3, dtype=dtype), torch.empty(B, E, 3, 3, dtype=dtype),
+                     torch.empty(B, E, 6, D, dtype=dtype))
+    work = torch.empty(lib.hand_twists_work_size(NB, D), dtype=dtype)
+    _call("hand_twists", dtype, B, NB, D, E, xc.data_ptr(), rest.data_ptr(), mobile.data_ptr(), parents.data_ptr(),
+          lengths.data_ptr(), ebone.data_ptr(), etrans.data_ptr(), eshape.data_ptr(), moves.data_ptr(),
+          _SERIES_BELOW, series.data_ptr(), series.shape[0], *(v.data_ptr() for v in out), work.data_ptr(),
+          work.numel())
+    return out
+
+
+_SERIES_TENSOR: Optional[torch.Tensor] = None
+
+
+def _series() -> torch.Tensor:
+    """:data:`torchconic.rotations._SERIES` as a (terms, 3) float64 tensor (made once)."""
+    global _SERIES_TENSOR
+    if _SERIES_TENSOR is None:
+        from .rotations import _SERIES
+
+        _SERIES_TENSOR = torch.tensor(_SERIES, dtype=torch.float64)
+    return _SERIES_TENSOR

@@ -21,25 +21,33 @@ import torch
 
 from .errors import InputFileError
 
-__all__ = ["is_number", "numbers", "parse_json", "read_json", "shown"]
+__all__ = ["is_number", "numbers", "parse_json", "read_json", "read_text", "shown"]
+
+
+def read_text(path: "str | os.PathLike", error: Type[Exception] = InputFileError) -> str:
+    """The UTF-8 text of ``path``.
+
+    Raises:
+        error: ``"<path>: no such file"`` or ``"<path>: cannot read: ..."``.
+    """
+    name = os.fspath(path)
+    try:
+        with open(name, encoding="utf-8") as f:
+            return f.read()
+    except FileNotFoundError:
+        raise error(f"{name}: no such file") from None
+    except (OSError, UnicodeDecodeError) as err:
+        raise error(f"{name}: cannot read: {getattr(err, 'strerror', None) or err}") from None
 
 
 def read_json(path: "str | os.PathLike", error: Type[Exception] = InputFileError) -> Any:
-    """The JSON value in ``path``.
+    """The JSON value in ``path`` (:func:`read_text`, then :func:`parse_json`).
 
     Raises:
         error: ``"<path>: no such file"``, ``"<path>: cannot read: ..."`` or
             ``"<path>: invalid JSON at line L column C: ..."``.
     """
-    name = os.fspath(path)
-    try:
-        with open(name, encoding="utf-8") as f:
-            text = f.read()
-    except FileNotFoundError:
-        raise error(f"{name}: no such file") from None
-    except (OSError, UnicodeDecodeError) as err:
-        raise error(f"{name}: cannot read: {getattr(err, 'strerror', None) or err}") from None
-    return parse_json(text, name, error)
+    return parse_json(read_text(path, error), os.fspath(path), error)
 
 
 def parse_json(text: str, where: str, error: Type[Exception] = InputFileError) -> Any:

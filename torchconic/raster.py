@@ -28,7 +28,7 @@ Two implementations: :func:`rasterize_dense` (every pixel x every conic, plain
 autograd; the reference) and :func:`rasterize_culled`, which evaluates only the
 pixel-conic pairs inside each conic's support (exact row spans) and carries its own analytic
 backward and forward-mode derivative: the field is linear in the conic's
-coefficients (MODEL.md section 6), ``ds/dm0 = 2 A d``, ``ds/dA = -d d^T``.
+coefficients (docs/model.md section 6), ``ds/dm0 = 2 A d``, ``ds/dA = -d d^T``.
 On CPU a hard-mode render that needs no derivative runs the same computation as
 loops in C (:mod:`torchconic.cpu_kernel`: the same pixels, winners and values).
 """

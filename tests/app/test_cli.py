@@ -2,8 +2,6 @@
 import json
 import os
 import shutil
-import subprocess
-import sys
 
 import cv2
 import numpy as np
@@ -231,6 +229,10 @@ def test_other_bad_options(sequence, tmp_path, capsys):
         (["fit", data, "--out", tmp_path / "o", "--saturation", "2"], "saturation must be in (0, 1]"),
         (["evaluate", out, "--truth", tmp_path / "none.jsonl"], "none.jsonl: no such file"),
         (["overlay", data, tmp_path / "empty"], "poses.jsonl: no such file"),
+        (["overlay", data, out, "--fps", "0"], "--fps must be positive"),
+        (["fit", data, "--out", tmp_path / "o", "--iterations", "-1"], "iterations must be >= 0"),
+        (["synth", tmp_path / "s", "--noise", "-1"], "noise must be >= 0"),
+        (["render", tmp_path / "r", "--tau", "-1"], "tau must be >= 0"),
     ] + ([] if torch.cuda.is_available() else [
         (["fit", data, "--out", tmp_path / "o", "--device", "cuda"], "--device cuda: CUDA is not available")]):
         status, _, err = run(capsys, *argv)
@@ -248,7 +250,8 @@ def test_overlay_writes_pngs_and_mp4s(sequence, capsys):
     video.release()
 
 
-def test_demo_runs_the_whole_job(tmp_path, capsys):
+def test_demo_runs_the_whole_job(tmp_path, capsys, monkeypatch):
+    monkeypatch.setattr(cli, "cmd_synth", None)  # the demo calls synthesize itself, not the synth command
     argv = ["demo", tmp_path / "demo", "--frames", "3", "--size", "80x60"]
     status, text, _ = run(capsys, *argv)
     assert status == 0 and "demo done: mean 3D joint error" in text
@@ -263,11 +266,100 @@ def test_render_still_works(tmp_path, capsys):
     assert status == 0 and sorted(os.listdir(tmp_path / "r")) == ["cam0.png", "cam1.png", "cameras.json"]
 
 
-def test_module_entry_point_prints_no_traceback(tmp_path):
-    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-    env = {**os.environ, "PYTHONPATH": root + os.pathsep + os.environ.get("PYTHONPATH", "")}
-    proc = subprocess.run([sys.executable, "-m", "torchconic.app.cli", "fit", str(tmp_path / "missing"), "--out",
-                           str(tmp_path / "out")], capture_output=True, text=True, env=env, timeout=120)
-    assert proc.returncode == 2
-    assert proc.stderr == f"torchconic: error: {tmp_path / 'missing'}: no such data folder\n"
-    assert proc.stdout == ""
+
+HUGE = 10 ** 400  # a JSON integer too big for a double (math.isfinite overflows on it)
+NOT_FINITE = pytest.mark.parametrize("number", [HUGE, float("nan"), float("inf")],
+                                    ids=["400 digits", "NaN", "Infinity"])
+
+
+def _change_line(path, index, change):
+    lines = path.read_text().splitlines()
+    record = json.loads(lines[index])
+    change(record)
+    lines[index] = json.dumps(record)  # NaN and Infinity as Python writes them
+    path.write_text("\n".join(lines) + "\n")
+
+
+@NOT_FINITE
+@pytest.mark.parametrize("which", ["poses", "truth"])
+def test_evaluate_refuses_numbers_that_are_not_finite_doubles(sequence, tmp_path, capsys, which, number):
+    data, fit = sequence
+    out, truth = tmp_path / "fit", tmp_path / "truth.jsonl"
+    shutil.copytree(fit, out)
+    shutil.copy(data / "ground_truth.jsonl", truth)
+    path = out / "poses.jsonl" if which == "poses" else truth
+    _change_line(path, 2, lambda record: record["joints"][4].__setitem__(1, number))
+    status, _, err = run(capsys, "evaluate", out, "--truth", truth)
+    assert status == 2 and error_line(err).startswith(f"torchconic: error: {path}: line 3: joints: expected ")
+
+
+@NOT_FINITE
+def test_fit_refuses_an_init_json_with_numbers_that_are_not_finite_doubles(data_copy, tmp_path, capsys, number):
+    (data_copy / "init.json").write_text(json.dumps({"root_position": [0, number, 0]}))
+    status, _, err = run(capsys, "fit", data_copy, "--out", tmp_path / "out")
+    assert status == 2
+    assert error_line(err).startswith(f"torchconic: error: {data_copy / 'init.json'}: root_position: expected ")
+
+
+@pytest.mark.parametrize("bug", [ValueError, RuntimeError, KeyError])
+def test_an_internal_bug_keeps_its_traceback(sequence, tmp_path, capsys, monkeypatch, bug):
+    def broken(*args, **kwargs):
+        raise bug("an internal bug")
+
+    threads = torch.get_num_threads()
+    for name, argv in [("SilhouetteRenderer", ["render", tmp_path / "r"]),
+                       ("track_folder", ["fit", sequence[0], tmp_path / "fit", "--threads", "2"])]:
+        monkeypatch.setattr(cli, name, broken)
+        with pytest.raises(bug, match="an internal bug"):
+            cli.main([str(a) for a in argv])
+        assert "torchconic: error" not in capsys.readouterr().err
+        assert not cli.log.handlers and torch.get_num_threads() == threads  # main still restores the process
+
+
+def test_ctrl_c_prints_one_line(sequence, tmp_path, capsys, monkeypatch):
+    def interrupted(*args, **kwargs):
+        raise KeyboardInterrupt  # what Ctrl-C (SIGINT) does
+
+    monkeypatch.setattr(cli, "track_folder", interrupted)
+    status, out, err = run(capsys, "fit", sequence[0], "--out", tmp_path / "fit")
+    poses = tmp_path / "fit" / "poses.jsonl"
+    assert status == 130 and out == ""
+    assert err == f"torchconic: interrupted; the frames done are in {poses}, rerun with --resume to continue\n"
+    status, out, err = run(capsys, "demo", tmp_path / "demo", "--frames", "1", "--cameras", "1", "--size", "40x30")
+    assert status == 130 and "2/4 tracking it" in out and err == "torchconic: interrupted\n"  # a demo has no --resume
+    monkeypatch.setattr(cli, "synthesize", interrupted)
+    status, out, err = run(capsys, "synth", tmp_path / "synth")
+    assert status == 130 and out == "" and err == "torchconic: interrupted\n"
+
+
+OUTPUT_COMMANDS = [["render"], ["synth"], ["fit", "DATA"], ["overlay", "DATA"], ["evaluate"], ["demo"]]
+
+
+@pytest.mark.parametrize("command", OUTPUT_COMMANDS, ids=lambda argv: argv[0])
+def test_every_command_takes_its_output_folder_as_out_or_as_option(command, capsys):
+    parser = cli.build_parser()
+    for given in (["OUT"], ["--out", "OUT"], ["OUT", "--out", "OUT"], ["--out", "OUT", "OUT/"]):
+        args = parser.parse_args(command + given)
+        assert args.out in ("OUT", "OUT/") and getattr(args, "data", "DATA") == "DATA", given
+    for given, message in [([], "the following arguments are required: OUT (or --out OUT)"),
+                           (["A", "--out", "B"], "give the output folder once: OUT A and --out B differ")]:
+        with pytest.raises(SystemExit) as exit:
+            parser.parse_args(command + given)
+        err = capsys.readouterr().err
+        assert exit.value.code == 2 and f"torchconic {command[0]}: error: {message}" in err, err
+
+
+def test_options_may_come_between_data_and_out():
+    args = cli.build_parser().parse_args(["fit", "DATA", "--iterations", "3", "OUT", "--resume"])
+    assert (args.data, args.out, args.iterations, args.resume) == ("DATA", "OUT", 3, True)
+
+
+def test_fit_data_out_is_fit_data_dash_dash_out(sequence, tmp_path, capsys):
+    data, fit = sequence
+    status, text, _ = run(capsys, "fit", data, tmp_path / "fit")
+    assert status == 0 and f"poses: {tmp_path / 'fit' / 'poses.jsonl'}" in text
+    assert (tmp_path / "fit" / "poses.jsonl").read_text() == (fit / "poses.jsonl").read_text()
+    status, text, _ = run(capsys, "evaluate", "--out", tmp_path / "fit")
+    assert status == 0 and (tmp_path / "fit" / "evaluation.json").exists()
+    status, _, _ = run(capsys, "render", "--out", tmp_path / "r", "--cameras", "1", "--size", "40x30")
+    assert status == 0 and sorted(os.listdir(tmp_path / "r")) == ["cam0.png", "cameras.json"]

@@ -9,7 +9,8 @@ import torch
 
 import torchconic as tc
 from torchconic.app.dataset import DataError, Dataset, read_image, silhouette_from_image
-from torchconic.app.synth import demo_cameras
+from torchconic.cameras import demo_cameras
+from torchconic.errors import InputFileError, TorchconicError
 
 H, W = 30, 40
 
@@ -193,8 +194,8 @@ def test_init_json(data):
     x = ds.init_state(hand, torch.float32)
     assert x.dtype == torch.float32 and x[0, :6].tolist() == pytest.approx([1, 2, 3, 0.1, 0.2, 0.3])
     assert torch.equal(x[0, 6:], hand.rest_state(1, dtype=torch.float32)[0, 6:])
-    for bad, message in [({"state": [1, 2]}, "init.json: state: expected a list of 26 finite numbers"),
-                         ({"root_position": [0, "a", 0]}, "root_position: expected a list of 3"),
+    for bad, message in [({"state": [1, 2]}, r"init.json: state: expected 26 numbers, all finite, got \[1, 2\]"),
+                         ({"root_position": [0, "a", 0]}, "root_position: expected 3 numbers, all finite"),
                          ({"position": [0, 0, 0]}, 'expected a "state" or a "root_position" entry')]:
         with open(path, "w") as f:
             json.dump(bad, f)
@@ -204,3 +205,39 @@ def test_init_json(data):
         f.write("{")
     with pytest.raises(DataError, match="init.json: invalid JSON at line 1"):
         ds.init_state(hand)
+
+
+@pytest.mark.parametrize("number", [10 ** 400, float("nan"), float("inf"), float("-inf")],
+                         ids=["400 digits", "NaN", "Infinity", "-Infinity"])
+@pytest.mark.parametrize("field", ["state", "root_position", "root_rotation"])
+def test_init_json_numbers_must_be_finite_doubles(data, field, number):
+    hand = tc.HandModel.default()
+    values = ({"state": hand.rest_state(1, dtype=torch.float64)[0].tolist()} if field == "state" else
+              {"root_position": [0.0, -90.0, 0.0], "root_rotation": [0.0, 0.0, 0.0]})
+    values[field][1] = number
+    path = os.path.join(data, "init.json")
+    with open(path, "w") as f:
+        json.dump(values, f)  # NaN and Infinity as Python writes them
+    with pytest.raises(DataError) as err:
+        Dataset.open(data).init_state(hand)
+    message = str(err.value)
+    assert message.startswith(f"{path}: {field}: expected ") and "finite" in message and "\n" not in message
+
+
+def test_data_errors_are_file_errors_and_bad_arguments_are_torchconic_errors(data):
+    assert issubclass(DataError, InputFileError)
+    with open(os.path.join(data, "synth.json"), "w") as f:
+        f.write('{"images": ')
+    with pytest.raises(DataError, match=r"synth\.json: invalid JSON at line 1"):
+        Dataset.open(data)
+    with open(os.path.join(data, "synth.json"), "w") as f:
+        json.dump(["field"], f)
+    with pytest.raises(DataError, match=r"synth\.json: expected a JSON object"):
+        Dataset.open(data)
+    os.remove(os.path.join(data, "synth.json"))
+    ds = Dataset.open(data)
+    for method, threshold in [("edges", None), ("threshold", 300)]:
+        with pytest.raises(TorchconicError):
+            ds.choose_methods(method, threshold)
+    with pytest.raises(TorchconicError, match="unknown silhouette method"):
+        silhouette_from_image(np.zeros((H, W), np.float32), "edges")

@@ -1,3 +1,6 @@
+import sys
+
+import matplotlib
 import numpy as np
 import pytest
 
@@ -52,3 +55,15 @@ def test_plot(frames):
     assert image.shape == (300, 500, 3) and image.dtype == np.uint8
     red, blue = (image[..., 2] > 150) & (image[..., 0] < 100), (image[..., 0] > 150) & (image[..., 2] < 100)
     assert red.sum() > 10 and blue.sum() > 10  # both curves are drawn
+    shaded = (np.abs(image.astype(int) - 224) <= 2).all(-1)
+    assert (shaded.sum() > 500) == (frames > 3)  # untracked frames (3, 10, ...) are shaded grey
+
+
+def test_plot_has_the_default_size_and_leaves_matplotlib_state_alone():
+    backend = matplotlib.get_backend()
+    result = joint_errors(_records([[1, 0, 0], [0, 2, 0]]), _records([[0, 0, 0]] * 2))
+    image = plot_errors(result)
+    assert image.shape == (360, 640, 3) and image.dtype == np.uint8 and image.flags.c_contiguous
+    assert matplotlib.get_backend() == backend  # no backend switch, no pyplot figure left open
+    pyplot = sys.modules.get("matplotlib.pyplot")
+    assert pyplot is None or pyplot.get_fignums() == []

@@ -59,9 +59,9 @@ def test_single_frame_is_the_rest_pose(hand):
 
 
 def test_bad_input(hand):
-    with pytest.raises(ValueError, match="unknown gesture 'clap'"):
+    with pytest.raises(tc.TorchconicError, match="unknown gesture 'clap'"):
         gesture_states(hand, "clap", 5)
-    with pytest.raises(ValueError, match="at least one frame"):
+    with pytest.raises(tc.TorchconicError, match="at least one frame"):
         gesture_states(hand, "fist", 0)
     spec = copy.deepcopy(hand.to_dict())
     for bone in spec["bones"]:
@@ -70,7 +70,7 @@ def test_bad_input(hand):
     for ellipsoid in spec["ellipsoids"]:
         ellipsoid["bone"] = "b_" + ellipsoid["bone"]
     del spec["dof"]
-    with pytest.raises(ValueError, match="none of its state entries"):
+    with pytest.raises(tc.TorchconicError, match="none of its state entries"):
         gesture_states(tc.HandModel(spec), "fist", 5)
 
 

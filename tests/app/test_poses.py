@@ -1,8 +1,10 @@
 """Pose files: poses.jsonl / ground_truth.jsonl writing and reading."""
 import json
+import re
 
 import pytest
 
+from torchconic.errors import InputFileError, TorchconicError
 from torchconic.app.poses import POSE_KEYS, PoseFileError, append_record, read_records
 
 RECORD = {"frame": "000000", "state": [0.1] * 26, "joints": [[1.0, 2.0, 3.0]] * 26, "cost": 1.5,
@@ -46,3 +48,41 @@ def test_missing_key_and_missing_file(tmp_path):
         read_records(str(path), POSE_KEYS)
     with pytest.raises(PoseFileError, match="no such file"):
         read_records(str(tmp_path / "nope.jsonl"))
+
+
+
+HUGE = 10 ** 400  # a JSON integer too big for a double: math.isfinite overflows on it
+
+
+@pytest.mark.parametrize("number", [HUGE, -HUGE, float("nan"), float("inf"), float("-inf")],
+                         ids=["400 digits", "-400 digits", "NaN", "Infinity", "-Infinity"])
+@pytest.mark.parametrize("field", ["state", "joints"])
+def test_numbers_that_are_not_finite_doubles_are_refused(tmp_path, field, number):
+    path = tmp_path / "poses.jsonl"
+    bad = dict(RECORD, **{field: [number] * 26 if field == "state" else [[number, 0, 0]] * 26})
+    path.write_text(json.dumps(RECORD) + "\n" + json.dumps(bad) + "\n")  # NaN, Infinity: Python's literals
+    with pytest.raises(PoseFileError) as err:
+        read_records(str(path), POSE_KEYS)
+    message = str(err.value)
+    assert message.startswith(f"{path}: line 2: {field}: expected ") and "finite" in message
+    assert "\n" not in message and len(message) < 200 + len(str(path))
+
+
+@pytest.mark.parametrize("field,value", [("cost", "cheap"), ("cost", HUGE), ("iterations", -1), ("iterations", 2.5),
+                                         ("converged", 1), ("tracked", "yes")],
+                         ids=["cost-text", "cost-400 digits", "iterations-negative", "iterations-2.5", "converged-1",
+                              "tracked-text"])
+def test_the_fit_fields_of_poses_are_checked(tmp_path, field, value):
+    path = tmp_path / "poses.jsonl"
+    path.write_text(json.dumps(dict(RECORD, **{field: value})) + "\n")
+    with pytest.raises(PoseFileError, match=f"^{re.escape(str(path))}: line 1: {field}: expected "):
+        read_records(str(path), POSE_KEYS)
+    read_records(str(path))  # ground truth has no such field
+
+
+def test_pose_file_errors_are_torchconic_file_errors(tmp_path):
+    assert issubclass(PoseFileError, InputFileError) and issubclass(PoseFileError, TorchconicError)
+    path = tmp_path / "poses.jsonl"
+    path.write_text('{"frame": "0",\n')
+    with pytest.raises(PoseFileError, match=f"^{re.escape(str(path))}: line 1: invalid JSON at line 1 column"):
+        read_records(str(path))

@@ -1,11 +1,16 @@
 """Synthetic data: recovery trials and written sequences."""
 import json
 import math
+import os
 
+import pytest
 import torch
 
 import torchconic as tc
-from torchconic.app.synth import demo_cameras, recovery_trials, synthesize
+from torchconic.app.dataset import DataError
+from torchconic.app.synth import recovery_trials, synthesize
+from torchconic.cameras import demo_cameras
+from torchconic.errors import TorchconicError
 
 
 def test_recovery_trials_ranges_and_seeding():
@@ -37,3 +42,30 @@ def test_synthesize_writes_the_layout_and_ground_truth(tmp_path):
     truth = [json.loads(line) for line in (tmp_path / "d" / "ground_truth.jsonl").read_text().splitlines()]
     assert [t["frame"] for t in truth] == ["000000", "000001", "000002"]
     assert len(truth[0]["state"]) == 26 and len(truth[0]["joints"]) == 26
+
+
+@pytest.mark.parametrize("content,message", [
+    ('{"cameras": ["cam0"', r"synth\.json: invalid JSON at line 1"),
+    ("[]", r"synth\.json: expected a JSON object"),
+    ('{"cameras": ["cam0", ".."]}', r"synth\.json: cameras: expected a list of camera folder names"),
+    ('{"cameras": "cam0"}', r"synth\.json: cameras: expected a list of camera folder names"),
+], ids=["invalid JSON", "not an object", "a parent folder", "not a list"])
+def test_overwrite_refuses_a_broken_synth_json_and_deletes_nothing(tmp_path, content, message):
+    hand = tc.HandModel.default()
+    out = tmp_path / "d"
+    synthesize(str(out), hand, "fist", num_cameras=1, num_frames=2, image_size=(30, 40), binary=True)
+    (out / "synth.json").write_text(content)
+    before = sorted(os.listdir(out)) + sorted(os.listdir(out / "cam0")) + sorted(os.listdir(tmp_path))
+    with pytest.raises(DataError, match=message):
+        synthesize(str(out), hand, "fist", num_cameras=1, num_frames=1, image_size=(30, 40), overwrite=True)
+    assert sorted(os.listdir(out)) + sorted(os.listdir(out / "cam0")) + sorted(os.listdir(tmp_path)) == before
+
+
+@pytest.mark.parametrize("change", [dict(num_cameras=0), dict(num_frames=0), dict(noise=-0.1),
+                                    dict(noise=float("nan")), dict(gesture="juggle")],
+                         ids=["no camera", "no frame", "negative noise", "NaN noise", "unknown gesture"])
+def test_bad_arguments_are_torchconic_errors(tmp_path, change):
+    args = {**dict(gesture="fist", num_cameras=1, num_frames=1, image_size=(30, 40)), **change}
+    with pytest.raises(TorchconicError):
+        synthesize(str(tmp_path / "d"), tc.HandModel.default(), **args)
+    assert not (tmp_path / "d").exists()

@@ -8,10 +8,13 @@ import pytest
 import torch
 
 import torchconic as tc
+from torchconic.app.dataset import Dataset
+from torchconic.app.gestures import gesture_states
 from torchconic.app.poses import POSE_KEYS, read_records
 from torchconic.app.synth import demo_cameras, synthesize
-from torchconic.app.tracking import RunError, TrackOptions, Tracker, prepare_run, run_description, track_folder, \
-    visual_hull_centre
+from torchconic.app.tracking import RunError, TrackOptions, Tracker, prepare_run, read_run, run_description, \
+    track_folder, track_sequence, visual_hull_centre
+from torchconic.errors import TorchconicError
 
 FRAMES = 6
 
@@ -166,9 +169,107 @@ def test_output_folder_checks(full_run, sequence, hand, tmp_path):
 
 
 def test_options_are_checked():
-    with pytest.raises(ValueError, match="saturation"):
+    with pytest.raises(TorchconicError, match="saturation"):
         TrackOptions(saturation=0.0)
-    with pytest.raises(ValueError, match="dtype"):
+    with pytest.raises(TorchconicError, match="dtype"):
         TrackOptions(dtype="float16")
-    with pytest.raises(ValueError, match="iterations"):
+    with pytest.raises(TorchconicError, match="iterations"):
         TrackOptions(iterations=-1)
+
+
+def test_read_run_gives_one_line_errors(tmp_path):
+    assert issubclass(RunError, TorchconicError)
+    assert read_run(str(tmp_path)) == {}
+    path = tmp_path / "run.json"
+    path.write_text('{"format": ')
+    with pytest.raises(RunError, match=r"run.json: invalid JSON at line 1 column 12: .*; use --overwrite to "
+                                       r"replace the run$"):
+        read_run(str(tmp_path))
+    path.write_text("[1]")
+    with pytest.raises(RunError, match=r"run.json: expected a JSON object; use --overwrite to replace the run$"):
+        read_run(str(tmp_path))
+
+
+# --------------------------------------------------------------------------- the policy without a folder
+
+@pytest.fixture(scope="module")
+def in_memory(hand):
+    """3 cameras and 4 binary (C, H, W) numpy targets of a closing fist, rendered in memory."""
+    cams = demo_cameras(3, (90, 120))
+    states = gesture_states(hand, "fist", 4)
+    with torch.no_grad():
+        targets = (tc.SilhouetteRenderer(hand, cams)(states) > 0).float().numpy()
+    return cams, list(targets)
+
+
+def _states(fits):
+    return [fit.state[0].tolist() for fit in fits]
+
+
+def test_track_sequence_gives_track_folders_poses(full_run, sequence, hand):
+    _, _, records = full_run
+    dataset = Dataset.open(sequence)
+    targets = [dataset.silhouettes(k)[0] for k in range(FRAMES)]  # in memory: the policy sees no folder
+    tracker = Tracker(hand, dataset.cameras, TrackOptions(), binary=True)
+    fits = list(track_sequence(tracker, targets))
+    assert _states(fits) == [r["state"] for r in records]
+    assert [tracker.record(r["frame"], fit) for r, fit in zip(records, fits)] == records
+
+
+def test_track_sequence_carries_empty_frames_and_restarts_until_tracked(in_memory, hand):
+    cams, targets = in_memory
+    tracker = Tracker(hand, cams, TrackOptions(iterations=3))
+    blank, one_blind = np.zeros_like(targets[0]), targets[2] * np.array([1, 0, 1])[:, None, None]
+    fits = list(track_sequence(tracker, [blank, targets[1], targets[2], one_blind, targets[3]]))
+    assert [f.tracked for f in fits] == [False, True, True, False, True]
+    assert [f.empty for f in fits] == [(0, 1, 2), (), (), (1,), ()]
+    rest = hand.rest_state(1, dtype=torch.float32)
+    assert torch.equal(fits[0].state, rest) and fits[0].iterations == 0 and not fits[0].converged
+    # the first tracked frame starts as the first one: placed, with first_root_iterations
+    assert _states(fits[1:2]) == _states(track_sequence(tracker, targets[1:2]))
+    assert torch.equal(fits[3].state, fits[2].state) and fits[3].cost > 0
+    after = track_sequence(tracker, targets[3:4], state=fits[2].state, any_tracked=True)
+    assert _states(fits[4:]) == _states(after)  # from the carried pose, as a continuation
+    # a given start is used for the first tracked frame, and carried before it
+    start = rest.clone()
+    start[0, :3] += 60.0
+    frozen = Tracker(hand, cams, TrackOptions(iterations=0, first_root_iterations=0))
+    fits = list(track_sequence(frozen, [blank, targets[1]], init=start))
+    assert torch.equal(fits[0].state, start) and torch.equal(fits[1].state, start)
+
+
+def test_track_sequence_is_lazy_and_resumable(in_memory, hand):
+    cams, targets = in_memory
+    tracker = Tracker(hand, cams, TrackOptions(iterations=5))
+    taken = []
+
+    def stream():  # a live source: each frame is produced only when the tracker asks for it
+        for target in targets:
+            taken.append(len(taken))
+            yield torch.as_tensor(target)
+
+    fits = track_sequence(tracker, stream())
+    first = next(fits)
+    assert len(taken) == 1 and first.tracked and first.state.shape == (1, hand.num_dof)
+    rest = list(fits)
+    assert len(taken) == len(targets)
+    whole = _states([first] + rest)
+    part = list(track_sequence(tracker, targets[:2]))
+    part += track_sequence(tracker, targets[2:], state=part[-1].state, any_tracked=True)
+    assert _states(part) == whole
+
+
+def test_tracker_leaves_the_callers_hand_where_it_is(hand):
+    buffers = dict(hand.named_buffers())
+    tracker = Tracker(hand, demo_cameras(2, (30, 40)), TrackOptions(), device="cpu")
+    assert tracker.hand is not hand
+    assert all(b is buffers[name] and b.device.type == "cpu" for name, b in hand.named_buffers())
+    assert all(torch.equal(b, buffers[name]) for name, b in tracker.hand.named_buffers())
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
+def test_tracker_on_cuda_keeps_the_callers_hand_on_the_cpu(hand):
+    buffers = dict(hand.named_buffers())
+    tracker = Tracker(hand, demo_cameras(2, (30, 40)), TrackOptions(), device="cuda")
+    assert all(b.device.type == "cuda" for b in tracker.hand.buffers())
+    assert all(b is buffers[name] and b.device.type == "cpu" for name, b in hand.named_buffers())

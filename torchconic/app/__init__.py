@@ -10,6 +10,7 @@ user looks at), :mod:`~torchconic.app.progress`, and :mod:`~torchconic.app.cli` 
 from .dataset import DataError, Dataset
 from .gestures import gesture_states
 from .synth import synthesize
-from .tracking import TrackOptions, Tracker, track_folder
+from .tracking import FrameFit, TrackOptions, Tracker, track_folder, track_sequence
 
-__all__ = ["DataError", "Dataset", "TrackOptions", "Tracker", "gesture_states", "synthesize", "track_folder"]
+__all__ = ["DataError", "Dataset", "FrameFit", "TrackOptions", "Tracker", "gesture_states", "synthesize", "track_folder",
+           "track_sequence"]

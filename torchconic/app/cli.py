@@ -1,18 +1,20 @@
-"""The ``torchconic`` command line.
+"""The ``torchconic`` command line (also ``python -m torchconic``).
 
 * ``torchconic render OUT``: the hand at rest from N cameras, ``OUT/<camera>.png`` and ``OUT/cameras.json``.
 * ``torchconic synth OUT --gesture G --cameras N --frames F --size WxH [--binary] [--noise S] [--seed S]``:
   a synthetic sequence written as a data folder plus ``ground_truth.jsonl`` (:mod:`torchconic.app.synth`).
-* ``torchconic fit DATA --out OUT [--iterations N] [--device cpu|cuda] [--resume | --overwrite]``:
+* ``torchconic fit DATA OUT [--iterations N] [--device cpu|cuda] [--resume | --overwrite]``:
   frame-by-frame tracking into ``OUT/poses.jsonl`` (:mod:`torchconic.app.tracking`).
 * ``torchconic overlay DATA OUT``: contours and shaded views, PNGs and an MP4 per camera
   (:mod:`torchconic.app.overlay`).
 * ``torchconic evaluate OUT [--truth FILE]``: 3D joint errors, text and a plot (:mod:`torchconic.app.evaluation`).
 * ``torchconic demo OUT``: synth, fit, evaluate and overlay a short 3-camera sequence.
 
-Bad input gives a one-line ``torchconic: error: ...`` message and exit status 2, never a
-traceback; what a command already wrote stays. Progress and the silhouette method go to
-stderr, results to stdout.
+Every command takes its output folder either as the positional ``OUT`` or as ``--out OUT``.
+Bad input (a :class:`~torchconic.errors.TorchconicError`, or an ``OSError``) gives a one-line
+``torchconic: error: ...`` message and exit status 2; what a command already wrote stays. Any
+other exception is a bug and keeps its traceback. Ctrl-C gives one line and status 130.
+Progress and the silhouette method go to stderr, results to stdout.
 """
 from __future__ import annotations
 
@@ -25,24 +27,25 @@ from typing import Any, Dict, List, Optional, Tuple
 import numpy as np
 import torch
 
-from .allocator import keep_freed_memory
-from ..cameras import CameraFileError
-from .dataset import METHODS, DataError, Dataset, write_image
-from .gestures import gesture_names
-from ..hand import HandFileError, HandModel
-from .poses import POSE_KEYS, TRUTH_KEYS, PoseFileError, read_records
-from .progress import ProgressBar
+from ..cameras import demo_cameras
+from ..errors import TorchconicError
+from ..hand import HandModel
 from ..renderer import SilhouetteRenderer
-from .synth import demo_cameras, synthesize
-from .tracking import RunError, TrackOptions, read_run, track_folder
+from .allocator import keep_freed_memory
+from .dataset import METHODS, Dataset, write_image
+from .gestures import gesture_names
+from .poses import POSE_KEYS, TRUTH_KEYS, read_records
+from .progress import ProgressBar
+from .synth import synthesize
+from .tracking import TrackOptions, read_run, track_folder
 
-__all__ = ["main", "demo_cameras", "parse_size"]
+__all__ = ["CommandError", "build_parser", "console", "main", "parse_size"]
 
 log = logging.getLogger("torchconic")
 
 
-class CommandError(Exception):
-    """A user-facing error: printed as one line, exit status 2."""
+class CommandError(TorchconicError):
+    """A user-facing error of a command's options: printed as one line, exit status 2."""
 
 
 def parse_size(text: str) -> Tuple[int, int]:
@@ -96,28 +99,29 @@ def cmd_render(args: argparse.Namespace) -> None:
     print(f"wrote {len(cameras)} images and cameras.json of the rest pose to {args.out}")
 
 
-def cmd_synth(args: argparse.Namespace) -> None:
-    info = synthesize(args.out, _load_hand(args.hand), args.gesture, args.cameras, args.frames, args.size,
-                      binary=args.binary, noise=args.noise, seed=args.seed, hand_file=args.hand,
-                      overwrite=args.overwrite)
+def _report_synth(out: str, info: Dict[str, Any]) -> None:
+    """Print what :func:`~torchconic.app.synth.synthesize` wrote into ``out`` (its ``synth.json`` entries)."""
+    images = "binary masks" if info["images"] == "mask" else "field images"
     print(f"wrote {info['frames']} frames of {info['gesture']!r} from {len(info['cameras'])} cameras "
-          f"({info['width']}x{info['height']}, {'binary masks' if args.binary else 'field images'}) to {args.out}, "
-          f"ground truth in {os.path.join(args.out, 'ground_truth.jsonl')}")
+          f"({info['width']}x{info['height']}, {images}) to {out}, "
+          f"ground truth in {os.path.join(out, 'ground_truth.jsonl')}")
+
+
+def cmd_synth(args: argparse.Namespace) -> None:
+    _report_synth(args.out, synthesize(args.out, _load_hand(args.hand), args.gesture, args.cameras, args.frames,
+                                       args.size, binary=args.binary, noise=args.noise, seed=args.seed,
+                                       hand_file=args.hand, overwrite=args.overwrite))
 
 
 def _fit(data: str, out: str, hand_file: Optional[str], options: TrackOptions, device: str, resume: bool,
          overwrite: bool) -> Dict[str, Any]:
+    """Track ``data`` into ``out`` with a progress bar and print the summary; returns it."""
     hand = _load_hand(hand_file)
     bar = ProgressBar("fit")
     _Handler.bar = bar
     try:
         summary = track_folder(data, out, hand, options, hand_file=hand_file, device=device, resume=resume,
                                overwrite=overwrite, progress=bar)
-    except KeyboardInterrupt:
-        bar.close()
-        print(f"torchconic: interrupted; the frames done are in {os.path.join(out, 'poses.jsonl')}, "
-              "rerun with --resume to continue", file=sys.stderr)
-        raise
     finally:
         bar.close()
         _Handler.bar = None
@@ -138,7 +142,12 @@ def cmd_fit(args: argparse.Namespace) -> None:
     options = TrackOptions(iterations=args.iterations, saturation=args.saturation, dtype=args.dtype,
                            silhouette=args.silhouette, threshold=args.threshold, limits=not args.no_limits)
     _threads(args.threads)
-    _fit(args.data, args.out, args.hand, options, _device(args.device), args.resume, args.overwrite)
+    try:
+        _fit(args.data, args.out, args.hand, options, _device(args.device), args.resume, args.overwrite)
+    except KeyboardInterrupt:
+        # main prints this one line instead of its plain "interrupted": what was kept and how to go on.
+        raise KeyboardInterrupt(f"interrupted; the frames done are in {os.path.join(args.out, 'poses.jsonl')}, "
+                                "rerun with --resume to continue") from None
 
 
 def _evaluate(out: str, truth: Optional[str]) -> Dict[str, Any]:
@@ -190,8 +199,8 @@ def _overlay(data: str, out: str, hand_file: Optional[str], fps: float) -> Dict[
 
 
 def cmd_overlay(args: argparse.Namespace) -> None:
-    if not args.fps > 0:
-        raise CommandError(f"--fps must be positive, got {args.fps}")
+    if not 0 < args.fps < float("inf"):
+        raise CommandError(f"--fps must be positive and finite, got {args.fps}")
     _overlay(args.data, args.out, args.hand, args.fps)
 
 
@@ -199,8 +208,8 @@ def cmd_demo(args: argparse.Namespace) -> None:
     data, fit = os.path.join(args.out, "data"), os.path.join(args.out, "fit")
     _threads(args.threads)
     print(f"1/4 synthesising a {args.frames}-frame binary {args.gesture!r} sequence from {args.cameras} cameras")
-    cmd_synth(argparse.Namespace(out=data, hand=None, gesture=args.gesture, cameras=args.cameras, frames=args.frames,
-                                 size=args.size, binary=True, noise=0.0, seed=0, overwrite=True))
+    _report_synth(data, synthesize(data, HandModel.default(), args.gesture, args.cameras, args.frames, args.size,
+                                   binary=True, overwrite=True))
     print("2/4 tracking it")
     _fit(data, fit, None, TrackOptions(), _device(args.device), resume=False, overwrite=True)
     print("3/4 evaluating against the ground truth")
@@ -227,6 +236,41 @@ def _threshold(text: str) -> Optional[float]:
     return value
 
 
+class _CommandParser(argparse.ArgumentParser):
+    """The parser of one command: positionals may come between options (``fit DATA --iterations 3 OUT``),
+    and the output folder of :meth:`add_output` is given as the positional OUT or as ``--out OUT``."""
+
+    _output = False
+    _parsing = False
+
+    def add_output(self, help: str) -> None:
+        """The command's output folder, ``args.out``: ``OUT`` or ``--out OUT`` (both: the same folder)."""
+        self.add_argument("out", nargs="?", metavar="OUT", help=f"{help} (or --out OUT)")
+        self.add_argument("--out", dest="out_option", metavar="OUT", help="the same as the positional OUT")
+        self._output = True
+
+    def parse_known_args(self, args=None, namespace=None):
+        """argparse's parse, with the positionals taken from anywhere among the options and ``out`` resolved."""
+        if self._parsing:  # parse_known_intermixed_args parses through this method
+            return super().parse_known_args(args, namespace)
+        self._parsing = True
+        try:
+            namespace, extras = self.parse_known_intermixed_args(args, namespace)
+        finally:
+            self._parsing = False
+        if self._output:
+            namespace.out = self._output_folder(namespace.out, vars(namespace).pop("out_option"))
+        return namespace, extras
+
+    def _output_folder(self, positional: Optional[str], option: Optional[str]) -> str:
+        """The folder given as OUT or as ``--out``; a usage error (exit 2) for neither, or two that differ."""
+        if positional is None and option is None:
+            self.error("the following arguments are required: OUT (or --out OUT)")
+        if positional is not None and option is not None and os.path.abspath(positional) != os.path.abspath(option):
+            self.error(f"give the output folder once: OUT {positional} and --out {option} differ")
+        return option if positional is None else positional
+
+
 def _add_sequence_arguments(parser: argparse.ArgumentParser, size: Tuple[int, int]) -> None:
     """--gesture, --cameras, --frames and --size of a synthetic sequence (synth and demo)."""
     parser.add_argument("--gesture", choices=gesture_names(), default="fist", help="gesture (default fist)")
@@ -238,10 +282,10 @@ def _add_sequence_arguments(parser: argparse.ArgumentParser, size: Tuple[int, in
 
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="torchconic", description=__doc__.split("\n")[0])
-    sub = parser.add_subparsers(dest="command", required=True)
+    sub = parser.add_subparsers(dest="command", required=True, parser_class=_CommandParser)
 
     render = sub.add_parser("render", help="render the hand at rest from N cameras")
-    render.add_argument("out", help="output folder")
+    render.add_output("output folder")
     render.add_argument("--hand", help="hand data file (default: the built-in hand)")
     render.add_argument("--cameras", type=_positive_int, default=3, help="number of cameras (default 3)")
     render.add_argument("--size", type=parse_size, default=(240, 320), help="image size WxH (default 320x240)")
@@ -249,7 +293,7 @@ def build_parser() -> argparse.ArgumentParser:
     render.set_defaults(run=cmd_render)
 
     synth = sub.add_parser("synth", help="render a gesture sequence as a data folder with ground truth")
-    synth.add_argument("out", help="data folder to write")
+    synth.add_output("data folder to write")
     _add_sequence_arguments(synth, size=(240, 320))
     synth.add_argument("--binary", action="store_true",
                        help="write binary masks (default: the model's field as grey levels)")
@@ -261,8 +305,8 @@ def build_parser() -> argparse.ArgumentParser:
     synth.set_defaults(run=cmd_synth)
 
     fit = sub.add_parser("fit", help="track a data folder frame by frame")
-    fit.add_argument("data", help="data folder (see the README's data layout)")
-    fit.add_argument("--out", required=True, help="output folder for run.json, poses.jsonl, summary.json")
+    fit.add_argument("data", metavar="DATA", help="data folder (see the README's data layout)")
+    fit.add_output("output folder for run.json, poses.jsonl, summary.json")
     fit.add_argument("--hand", help="hand data file (default: the built-in hand)")
     fit.add_argument("--iterations", type=int, default=TrackOptions.iterations,
                      help=f"LM iterations per frame, all parameters (default {TrackOptions.iterations})")
@@ -283,19 +327,19 @@ def build_parser() -> argparse.ArgumentParser:
     fit.set_defaults(run=cmd_fit)
 
     overlay = sub.add_parser("overlay", help="draw a fit on its input: PNGs and an MP4 per camera")
-    overlay.add_argument("data", help="the data folder that was fitted")
-    overlay.add_argument("out", help="the fit's output folder (holds poses.jsonl); writes OUT/overlay/")
+    overlay.add_argument("data", metavar="DATA", help="the data folder that was fitted")
+    overlay.add_output("the fit's output folder (holds poses.jsonl); writes OUT/overlay/")
     overlay.add_argument("--hand", help="hand data file (default: the fit's, from run.json)")
     overlay.add_argument("--fps", type=float, default=25.0, help="video frame rate (default 25)")
     overlay.set_defaults(run=cmd_overlay)
 
     evaluate = sub.add_parser("evaluate", help="3D joint errors of a fit against ground truth")
-    evaluate.add_argument("out", help="the fit's output folder (holds poses.jsonl)")
+    evaluate.add_output("the fit's output folder (holds poses.jsonl)")
     evaluate.add_argument("--truth", help="ground_truth.jsonl (default: the fitted data folder's)")
     evaluate.set_defaults(run=cmd_evaluate)
 
     demo = sub.add_parser("demo", help="synth, fit, evaluate and overlay a short sequence")
-    demo.add_argument("out", help="output folder (data/ and fit/ inside; a previous demo there is replaced)")
+    demo.add_output("output folder (data/ and fit/ inside; a previous demo there is replaced)")
     _add_sequence_arguments(demo, size=(120, 160))
     demo.add_argument("--device", choices=["cpu", "cuda"], default="cpu", help="where to fit (default cpu)")
     demo.add_argument("--threads", type=_positive_int, default=1,
@@ -328,7 +372,10 @@ def console(argv: Optional[List[str]] = None) -> int:
 
 
 def main(argv: Optional[List[str]] = None) -> int:
-    """Entry point of the ``torchconic`` console script; returns the exit status."""
+    """Run the ``torchconic`` command ``argv`` (default ``sys.argv[1:]``) in this process; returns the exit status.
+
+    Bad input prints one line and returns 2, Ctrl-C one line and 130; argparse's errors exit with 2;
+    anything else propagates. The logging setup and torch's thread count are restored on return."""
     args = build_parser().parse_args(argv)
     threads = torch.get_num_threads()  # --threads is undone on return, for in-process callers
     handler = _Handler()
@@ -338,13 +385,12 @@ def main(argv: Optional[List[str]] = None) -> int:
     log.propagate = False
     try:
         args.run(args)
-    except (CommandError, HandFileError, CameraFileError, DataError, PoseFileError, RunError, ValueError,
-            OSError) as err:
+    except (TorchconicError, OSError) as err:  # bad input; any other exception is a bug: its traceback stays
         message = " ".join(str(err).split())
         print(f"torchconic: error: {message}", file=sys.stderr)
         return 2
-    except KeyboardInterrupt:
-        print("torchconic: interrupted", file=sys.stderr)
+    except KeyboardInterrupt as err:  # a command may say more than "interrupted" (fit: where its frames are)
+        print(f"torchconic: {str(err) or 'interrupted'}", file=sys.stderr)
         return 130
     finally:
         log.removeHandler(handler)
@@ -354,5 +400,5 @@ def main(argv: Optional[List[str]] = None) -> int:
     return 0
 
 
-if __name__ == "__main__":
+if __name__ == "__main__":  # python -m torchconic.app.cli: the same console() as python -m torchconic
     sys.exit(console())

@@ -31,9 +31,7 @@ Every problem raises :class:`DataError` with one line naming the file and the pr
 """
 from __future__ import annotations
 
-import json
 import logging
-import math
 import os
 import re
 from typing import Any, Dict, List, Optional, Sequence, Tuple
@@ -43,9 +41,11 @@ import numpy as np
 import torch
 
 from ..cameras import Cameras
+from ..errors import InputFileError, TorchconicError
+from ..jsonfile import numbers, read_json, shown
 
-__all__ = ["DataError", "Dataset", "IMAGE_EXTENSIONS", "METHODS", "read_image", "silhouette_from_image",
-           "write_image"]
+__all__ = ["DataError", "Dataset", "IMAGE_EXTENSIONS", "METHODS", "read_image", "read_synth_info",
+           "silhouette_from_image", "write_image"]
 
 log = logging.getLogger(__name__)
 
@@ -54,7 +54,7 @@ METHODS = ("auto", "mask", "background", "threshold", "field")
 BACKGROUND_FLOOR = 20  # the smallest background difference (of 255) that counts as hand
 
 
-class DataError(ValueError):
+class DataError(InputFileError):
     """A data folder is malformed; the one-line message names the file and the problem."""
 
 
@@ -143,7 +143,7 @@ def silhouette_from_image(image: np.ndarray, method: str, background: Optional[n
         if grey.min() == grey.max():
             return np.zeros_like(mask)
         return ~mask if _border_fraction(~mask) < _border_fraction(mask) else mask
-    raise ValueError(f"unknown silhouette method {method!r}")
+    raise TorchconicError(f"unknown silhouette method {method!r}; expected mask, background, threshold or field")
 
 
 class Dataset:
@@ -191,7 +191,7 @@ class Dataset:
         frames = sorted(reference, key=_natural_key)
         files = [[os.path.join(root, name, listing[f]) for f in frames] for name, listing in
                  zip(cameras.names, listings)]
-        return cls(root, cameras, frames, files, cls._synth_info(root))
+        return cls(root, cameras, frames, files, read_synth_info(root))
 
     @staticmethod
     def _listing(root: str, camera: str) -> Dict[str, str]:
@@ -211,16 +211,6 @@ class Dataset:
             raise DataError(f"{folder}: no images ({' '.join(IMAGE_EXTENSIONS)})")
         return listing
 
-    @staticmethod
-    def _synth_info(root: str) -> Dict[str, Any]:
-        path = os.path.join(root, "synth.json")
-        if not os.path.exists(path):
-            return {}
-        data = _load_json(path)
-        if not isinstance(data, dict):
-            raise DataError(f"{path}: expected a JSON object")
-        return data
-
     def __len__(self) -> int:
         return len(self.frames)
 
@@ -236,9 +226,9 @@ class Dataset:
             the method of each camera.
         """
         if method not in METHODS:
-            raise ValueError(f"silhouette method must be one of {', '.join(METHODS)}, got {method!r}")
+            raise TorchconicError(f"silhouette method must be one of {', '.join(METHODS)}, got {method!r}")
         if threshold is not None and not 0 <= threshold <= 255:
-            raise ValueError(f"threshold must be within 0-255, got {threshold}")
+            raise TorchconicError(f"threshold must be within 0-255, got {threshold}")
         self._threshold = threshold
         methods = []
         for c, name in enumerate(self.cameras.names):
@@ -331,18 +321,16 @@ class Dataset:
         path = os.path.join(self.root, "init.json")
         if not os.path.exists(path):
             return None
-        data = _load_json(path)
-        if not isinstance(data, dict):
-            raise DataError(f"{path}: expected a JSON object")
+        data = _json_object(path)
         x = hand.rest_state(1, dtype=dtype)
         if "state" in data:
-            x[0] = torch.as_tensor(_vector(data["state"], hand.num_dof, f"{path}: state"), dtype=dtype)
+            x[0] = numbers(data["state"], (hand.num_dof,), f"{path}: state", DataError, dtype)
             return x
         if "root_position" not in data:
             raise DataError(f"{path}: expected a \"state\" or a \"root_position\" entry")
-        x[0, :3] = torch.as_tensor(_vector(data["root_position"], 3, f"{path}: root_position"), dtype=dtype)
+        x[0, :3] = numbers(data["root_position"], (3,), f"{path}: root_position", DataError, dtype)
         if "root_rotation" in data:
-            rotation = _vector(data["root_rotation"], 3, f"{path}: root_rotation")
+            rotation = numbers(data["root_rotation"], (3,), f"{path}: root_rotation", DataError).tolist()
             mobile = hand.mobility[0].tolist()
             columns = hand.root_mask().nonzero().flatten().tolist()[3:]
             for axis, value in enumerate(rotation):
@@ -355,22 +343,23 @@ class Dataset:
 
 
 def _few(names: Sequence[str], limit: int = 3) -> str:
-    shown = ", ".join(names[:limit])
-    return shown + (f" and {len(names) - limit} more" if len(names) > limit else "")
+    text = ", ".join(names[:limit])
+    return text + (f" and {len(names) - limit} more" if len(names) > limit else "")
 
 
-def _load_json(path: str) -> Any:
-    try:
-        with open(path, encoding="utf-8") as f:
-            return json.load(f)
-    except json.JSONDecodeError as err:
-        raise DataError(f"{path}: invalid JSON at line {err.lineno} column {err.colno}: {err.msg}") from None
-    except (OSError, UnicodeDecodeError) as err:
-        raise DataError(f"{path}: cannot read: {err}") from None
+def _json_object(path: str) -> Dict[str, Any]:
+    """The JSON object in ``path``; DataError when it cannot be read or is not an object."""
+    data = read_json(path, DataError)
+    if not isinstance(data, dict):
+        raise DataError(f"{path}: expected a JSON object, got {shown(data)}")
+    return data
 
 
-def _vector(value: Any, size: int, where: str) -> List[float]:
-    if not (isinstance(value, list) and len(value) == size
-            and all(type(v) in (int, float) and math.isfinite(v) for v in value)):
-        raise DataError(f"{where}: expected a list of {size} finite numbers")
-    return [float(v) for v in value]
+def read_synth_info(root: str) -> Dict[str, Any]:
+    """The entries of ``root/synth.json`` (what ``torchconic synth`` wrote), or ``{}`` when there is none.
+
+    Raises:
+        DataError: the file cannot be read, is not valid JSON or not a JSON object.
+    """
+    path = os.path.join(root, "synth.json")
+    return _json_object(path) if os.path.exists(path) else {}

@@ -1,4 +1,4 @@
-"""3D joint errors of a fit against ground truth, as text, JSON and a plot drawn with OpenCV.
+"""3D joint errors of a fit against ground truth, as text, JSON and a plot (matplotlib, Agg).
 
 The error of a joint is the distance (mm) between its fitted and true positions (the ``joints``
 of ``poses.jsonl`` and ``ground_truth.jsonl``, in ``HandModel.joints`` order, the root included).
@@ -8,15 +8,15 @@ the max. Frames are matched by name; every fitted frame needs a truth line.
 from __future__ import annotations
 
 import json
-import math
-from typing import Any, Dict, Sequence
+from typing import Any, Dict, Sequence, Tuple
 
-import cv2
 import numpy as np
+from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.figure import Figure
 
 from .poses import PoseFileError
 
-__all__ = ["joint_errors", "format_report", "plot_errors"]
+__all__ = ["figure_to_bgr", "format_report", "joint_errors", "new_figure", "plot_errors", "to_json"]
 
 
 def joint_errors(poses: Sequence[Dict[str, Any]], truth: Sequence[Dict[str, Any]], truth_name: str = "truth"
@@ -65,60 +65,62 @@ def format_report(result: Dict[str, Any]) -> str:
     return "\n".join(lines) + "\n"
 
 
-def _nice_step(span: float) -> float:
-    raw = span / 5
-    power = 10 ** math.floor(math.log10(raw))
-    return next(m * power for m in (1, 2, 5, 10) if m * power >= raw)
+def new_figure(size: Tuple[int, int] = (360, 640), dpi: int = 100) -> Figure:
+    """A matplotlib figure of exactly ``size = (H, W)`` pixels on its own Agg canvas.
 
-
-def plot_errors(result: Dict[str, Any], size=(360, 640)) -> np.ndarray:
-    """A line plot (BGR uint8, ``size = (H, W)``) of the per-frame mean and max joint errors.
-
-    Frames that were not tracked are shaded grey.
+    Agg through :class:`~matplotlib.figure.Figure` rather than pyplot: no global state, so a user's
+    interactive backend and open figures are left alone.
     """
     H, W = size
-    image = np.full((H, W, 3), 255, np.uint8)
-    left, right, top, bottom = 60, 20, 30, 45
+    # Agg truncates the size in pixels: half a pixel more keeps float rounding from losing one.
+    figure = Figure(figsize=((W + 0.5) / dpi, (H + 0.5) / dpi), dpi=dpi)
+    FigureCanvasAgg(figure)
+    return figure
+
+
+def figure_to_bgr(figure: Figure) -> np.ndarray:
+    """Render ``figure`` (from :func:`new_figure`) to an (H, W, 3) BGR uint8 image, OpenCV's layout."""
+    figure.canvas.draw()
+    rgba = np.asarray(figure.canvas.buffer_rgba())
+    return np.ascontiguousarray(rgba[..., 2::-1])
+
+
+def plot_errors(result: Dict[str, Any], size: Tuple[int, int] = (360, 640)) -> np.ndarray:
+    """A line plot (BGR uint8, ``size = (H, W)``) of the per-frame mean and max joint errors.
+
+    Args:
+        result: :func:`joint_errors`'s result.
+        size: (H, W) pixels.
+
+    Returns:
+        (H, W, 3) uint8 BGR image; frames that were not tracked are shaded grey.
+    """
     rows = result["frames"]
-    n = len(rows)
-    top_value = max(1e-3, max(r["max_mm"] for r in rows)) * 1.05
-    step = _nice_step(top_value)
-    top_value = step * math.ceil(top_value / step)
-
-    def xy(i: float, value: float):
-        x = left + (W - left - right) * (i / max(n - 1, 1))
-        y = H - bottom - (H - top - bottom) * value / top_value
-        return int(round(x)), int(round(y))
-
-    font, grey = cv2.FONT_HERSHEY_SIMPLEX, (120, 120, 120)
-    half = (W - left - right) / max(n - 1, 1) / 2
+    figure = new_figure(size)
+    axes = figure.add_subplot()
+    frames = np.arange(len(rows))
     for i, r in enumerate(rows):
         if not r["tracked"]:
-            x = xy(i, 0)[0]
-            cv2.rectangle(image, (int(x - half), top), (int(x + half), H - bottom), (225, 225, 225), -1)
-    for k in range(int(round(top_value / step)) + 1):
-        value = k * step
-        y = xy(0, value)[1]
-        cv2.line(image, (left, y), (W - right, y), (235, 235, 235), 1)
-        cv2.putText(image, f"{value:g}", (5, y + 4), font, 0.4, grey, 1, cv2.LINE_AA)
-    for k in range(0, n, max(1, n // 10)):
-        x = xy(k, 0)[0]
-        cv2.putText(image, rows[k]["frame"][-4:], (x - 14, H - bottom + 16), font, 0.35, grey, 1, cv2.LINE_AA)
-    cv2.rectangle(image, (left, top), (W - right, H - bottom), grey, 1)
-    for key, colour in (("max_mm", (40, 40, 220)), ("mean_mm", (200, 90, 20))):
-        points = np.array([xy(i, r[key]) for i, r in enumerate(rows)], np.int32)
-        cv2.polylines(image, [points], False, colour, 2, cv2.LINE_AA)
-        if n == 1:
-            cv2.circle(image, tuple(points[0]), 3, colour, -1)
-    cv2.putText(image, f"3D joint error (mm) per frame: mean {result['mean_mm']:.2f}, max {result['max_mm']:.2f}",
-                (left, 20), font, 0.45, (0, 0, 0), 1, cv2.LINE_AA)
-    cv2.putText(image, "frame", (W // 2 - 20, H - 10), font, 0.4, grey, 1, cv2.LINE_AA)
-    for j, (label, colour) in enumerate((("max", (40, 40, 220)), ("mean", (200, 90, 20)))):
-        x = W - right - 110 + 55 * j
-        cv2.line(image, (x, top + 12), (x + 18, top + 12), colour, 2)
-        cv2.putText(image, label, (x + 21, top + 16), font, 0.4, colour, 1, cv2.LINE_AA)
-    return image
+            axes.axvspan(i - 0.5, i + 0.5, color="0.88", lw=0)
+    marker = "o" if len(rows) == 1 else None  # a single frame is a point, not a line
+    axes.plot(frames, [r["max_mm"] for r in rows], color="tab:red", lw=1.8, marker=marker, label="max")
+    axes.plot(frames, [r["mean_mm"] for r in rows], color="tab:blue", lw=1.8, marker=marker, label="mean")
+    ticks = frames[::max(1, len(rows) // 10)]
+    axes.set_xticks(ticks, [rows[k]["frame"][-4:] for k in ticks], fontsize=7)
+    axes.tick_params(axis="y", labelsize=7)
+    axes.set_xlim(-0.5, max(len(rows) - 0.5, 0.5))
+    axes.set_ylim(0, max(1e-3, max(r["max_mm"] for r in rows)) * 1.08)
+    axes.grid(axis="y", color="0.92")
+    axes.set_xlabel("frame", fontsize=8)
+    axes.set_ylabel("3D joint error (mm)", fontsize=8)
+    untracked = len(rows) - result["tracked"]
+    axes.set_title(f"joint error per frame: mean {result['mean_mm']:.2f} mm, max {result['max_mm']:.2f} mm"
+                   + (f" ({untracked} untracked, shaded)" if untracked else ""), fontsize=9)
+    axes.legend(fontsize=7, loc="best")
+    figure.tight_layout()
+    return figure_to_bgr(figure)
 
 
 def to_json(result: Dict[str, Any]) -> str:
+    """:func:`joint_errors`'s result as indented JSON text."""
     return json.dumps(result, indent=1) + "\n"

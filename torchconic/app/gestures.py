@@ -26,6 +26,8 @@ from typing import Dict, List, Sequence, Tuple
 
 import torch
 
+from ..errors import TorchconicError
+
 __all__ = ["GESTURES", "gesture_names", "gesture_states"]
 
 Pose = Dict[str, float]
@@ -94,17 +96,17 @@ def gesture_states(hand, name: str, num_frames: int, dtype: torch.dtype = torch.
         (num_frames, hand.num_dof) states: the rest state plus the gesture's offsets.
 
     Raises:
-        ValueError: unknown gesture, ``num_frames < 1``, or a hand with none of the gesture's entries.
+        TorchconicError: unknown gesture, ``num_frames < 1``, or a hand with none of the gesture's entries.
     """
     if name not in GESTURES:
-        raise ValueError(f"unknown gesture {name!r}; known: {', '.join(GESTURES)}")
+        raise TorchconicError(f"unknown gesture {name!r}; known: {', '.join(GESTURES)}")
     if num_frames < 1:
-        raise ValueError(f"gesture {name}: need at least one frame, got {num_frames}")
+        raise TorchconicError(f"gesture {name}: need at least one frame, got {num_frames}")
     gesture = GESTURES[name]
     used = {k for _, pose in gesture for k in pose}
     column = {k: hand.dof_names.index(k) for k in used if k in hand.dof_names}
     if not column:
-        raise ValueError(f"gesture {name}: the hand has none of its state entries ({', '.join(sorted(used))})")
+        raise TorchconicError(f"gesture {name}: the hand has none of its state entries ({', '.join(sorted(used))})")
     states = hand.rest_state(num_frames, dtype=dtype)
     for f in range(num_frames):
         t = f / (num_frames - 1) if num_frames > 1 else 0.0

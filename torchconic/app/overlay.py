@@ -19,9 +19,9 @@ import numpy as np
 import torch
 
 from ..cameras import Cameras
-from .dataset import DataError, Dataset, write_image
 from ..ellipsoids import dual_quadric_to_ellipsoid
 from ..renderer import SilhouetteRenderer
+from .dataset import DataError, Dataset, write_image
 
 __all__ = ["ellipsoid_colours", "raycast", "write_overlays"]
 

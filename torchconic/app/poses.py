@@ -12,9 +12,11 @@ bit-identical to the one written (float32 and float64): ``--resume`` relies on i
 from __future__ import annotations
 
 import json
-import math
 import os
-from typing import IO, Any, Dict, List, Sequence, Tuple
+from typing import IO, Any, Callable, Dict, List, Sequence, Tuple
+
+from ..errors import InputFileError
+from ..jsonfile import is_number, numbers, parse_json, read_text, shown
 
 __all__ = ["PoseFileError", "append_record", "read_records"]
 
@@ -22,8 +24,17 @@ POSE_KEYS = ("frame", "state", "joints", "cost", "iterations", "converged", "tra
 TRUTH_KEYS = ("frame", "state", "joints")
 
 
-class PoseFileError(ValueError):
+class PoseFileError(InputFileError):
     """A pose file cannot be read; the one-line message names the file, the line and the field."""
+
+
+# The fit's fields of a poses.jsonl line: what each must be, and how an error says it.
+_FIT_FIELDS: Dict[str, Tuple[Callable[[Any], bool], str]] = {
+    "cost": (is_number, "a finite number"),
+    "iterations": (lambda v: type(v) is int and is_number(v) and v >= 0, "a count of iterations"),
+    "converged": (lambda v: type(v) is bool, "true or false"),
+    "tracked": (lambda v: type(v) is bool, "true or false"),
+}
 
 
 def append_record(f: IO[str], record: Dict[str, Any]) -> None:
@@ -33,24 +44,21 @@ def append_record(f: IO[str], record: Dict[str, Any]) -> None:
     os.fsync(f.fileno())
 
 
-def _numbers(value: Any) -> bool:
-    return isinstance(value, list) and all(
-        type(v) in (int, float) and math.isfinite(v) for v in value)
-
-
 def _check(record: Any, keys: Sequence[str], where: str) -> None:
+    """Raise PoseFileError naming ``where`` and the field unless ``record`` is a valid line with ``keys``."""
     if not isinstance(record, dict):
-        raise PoseFileError(f"{where}: expected a JSON object")
+        raise PoseFileError(f"{where}: expected a JSON object, got {shown(record)}")
     for key in keys:
         if key not in record:
             raise PoseFileError(f"{where}: {key}: missing")
     if not isinstance(record["frame"], str):
-        raise PoseFileError(f"{where}: frame: expected a string")
-    if not _numbers(record["state"]) or not record["state"]:
-        raise PoseFileError(f"{where}: state: expected a list of finite numbers")
-    joints = record["joints"]
-    if not (isinstance(joints, list) and joints and all(_numbers(j) and len(j) == 3 for j in joints)):
-        raise PoseFileError(f"{where}: joints: expected a list of [x, y, z] finite numbers")
+        raise PoseFileError(f"{where}: frame: expected a string, got {shown(record['frame'])}")
+    for key, shape in (("state", (-1,)), ("joints", (-1, 3))):
+        if not numbers(record[key], shape, f"{where}: {key}", PoseFileError).numel():
+            raise PoseFileError(f"{where}: {key}: expected at least one number, got []")
+    for key in keys:
+        if key in _FIT_FIELDS and not _FIT_FIELDS[key][0](record[key]):
+            raise PoseFileError(f"{where}: {key}: expected {_FIT_FIELDS[key][1]}, got {shown(record[key])}")
 
 
 def read_records(path: str, keys: Sequence[str] = TRUTH_KEYS,
@@ -69,27 +77,20 @@ def read_records(path: str, keys: Sequence[str] = TRUTH_KEYS,
     Raises:
         PoseFileError: missing file, bad JSON or a missing/malformed field, naming the line.
     """
-    try:
-        with open(path, encoding="utf-8") as f:
-            text = f.read()
-    except FileNotFoundError:
-        raise PoseFileError(f"{path}: no such file") from None
-    except (OSError, UnicodeDecodeError) as err:
-        raise PoseFileError(f"{path}: cannot read: {err}") from None
-    lines = text.split("\n")
+    lines = read_text(path, PoseFileError).split("\n")
     records, dropped = [], False
     for number, line in enumerate(lines, 1):
         if not line.strip():
             continue
-        last = number == len(lines)  # text after the final newline
+        where = f"{path}: line {number}"
         try:
-            record = json.loads(line)
-        except json.JSONDecodeError as err:
-            if last and drop_partial:
+            record = parse_json(line, where, PoseFileError)
+        except PoseFileError:
+            if number == len(lines) and drop_partial:  # text after the final newline: a cut-short write
                 dropped = True
                 break
-            raise PoseFileError(f"{path}: line {number}: invalid JSON: {err.msg}") from None
-        _check(record, keys, f"{path}: line {number}")
+            raise
+        _check(record, keys, where)
         records.append(record)
     seen = set()
     for record in records:

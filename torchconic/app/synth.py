@@ -1,7 +1,7 @@
 """Synthetic tracking sequences (the paper's simulated experiments, section 5) written as a data folder.
 
 :func:`synthesize` renders a gesture (:mod:`torchconic.app.gestures`) of the hand from N cameras
-placed around it (:func:`demo_cameras`, palm view first) and writes the data
+placed around it (:func:`~torchconic.cameras.demo_cameras`, palm view first) and writes the data
 layout of :mod:`torchconic.app.dataset`, plus ``ground_truth.jsonl`` and ``synth.json``:
 
 * without ``binary``: the model's alpha field, ``round(255 * alpha)`` (the paper's "purely
@@ -17,9 +17,8 @@ per axis, so that the tracker's automatic first-frame placement is exercised.
 """
 from __future__ import annotations
 
-import math
-
 import json
+import math
 import os
 import shutil
 from typing import Any, Dict, Optional, Tuple
@@ -28,12 +27,14 @@ import numpy as np
 import torch
 
 from ..cameras import demo_cameras
-from .dataset import DataError, write_image
+from ..errors import TorchconicError
+from ..jsonfile import shown
+from ..renderer import SilhouetteRenderer
+from .dataset import DataError, read_synth_info, write_image
 from .gestures import gesture_states
 from .poses import append_record
-from ..renderer import SilhouetteRenderer
 
-__all__ = ["demo_cameras", "recovery_trials", "synthesize"]
+__all__ = ["recovery_trials", "synthesize"]
 
 MAX_OFFSET_MM = 15.0
 MAX_TURN = 0.04
@@ -53,13 +54,13 @@ def _prepare_folder(out: str, overwrite: bool) -> None:
                         "choose another output folder")
     if not overwrite:
         raise DataError(f"{out}: already holds a synthetic sequence; use --overwrite to replace it")
-    try:
-        with open(info_path, encoding="utf-8") as f:
-            cameras = json.load(f).get("cameras", [])
-    except (OSError, ValueError, AttributeError):
-        cameras = []
+    cameras = read_synth_info(out).get("cameras", [])
+    # These folders are deleted: only plain names inside out, never "..", "/x" or "a/b".
+    if not (isinstance(cameras, list) and all(isinstance(name, str) and name not in ("", ".", "..")
+                                              and os.path.basename(name) == name for name in cameras)):
+        raise DataError(f"{info_path}: cameras: expected a list of camera folder names, got {shown(cameras)}")
     for name in cameras:
-        if isinstance(name, str) and name and os.path.isdir(os.path.join(out, name)):
+        if os.path.isdir(os.path.join(out, name)):
             shutil.rmtree(os.path.join(out, name))
     for name in ("cameras.json", "ground_truth.jsonl", "synth.json"):
         if os.path.exists(os.path.join(out, name)):
@@ -94,9 +95,9 @@ def synthesize(out: str, hand, gesture: str, num_cameras: int, num_frames: int, 
         the ``synth.json`` entries.
     """
     if num_cameras < 1 or num_frames < 1:
-        raise ValueError(f"need at least one camera and one frame, got {num_cameras} and {num_frames}")
+        raise TorchconicError(f"need at least one camera and one frame, got {num_cameras} and {num_frames}")
     if not noise >= 0:
-        raise ValueError(f"noise must be >= 0, got {noise}")
+        raise TorchconicError(f"noise must be >= 0, got {noise}")
     states = gesture_states(hand, gesture, num_frames)
     _prepare_folder(out, overwrite)
     rng = np.random.default_rng(seed)

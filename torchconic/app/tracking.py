@@ -1,22 +1,26 @@
-"""Frame-by-frame tracking of a data folder (paper section 5): silhouettes in, ``poses.jsonl`` out.
+"""Frame-by-frame tracking (paper section 5): silhouettes in, poses out.
+
+:func:`track_sequence` is the tracking policy over any sequence of (C, H, W) silhouettes (a
+list, a data folder, a live camera stream): a generator yielding one :class:`FrameFit` per
+frame. :func:`track_folder` runs it over a data folder into a run folder (``poses.jsonl``).
 
 Each frame starts from the previous frame's estimate (the paper's rule) and is fitted by
 Levenberg-Marquardt in two stages (:func:`~torchconic.solvers.fit_staged`): the 6 root
 parameters first (``root_iterations``), then all of them (``iterations``), within the hand's
 joint limits (``hand.joint_limits()``, the hand file's ``limits``) unless ``limits=False``.
 
-**First frame.** From ``DATA/init.json`` when there is one; otherwise the rest pose is placed
-at the silhouettes' visual-hull centre: each camera's silhouette centroid defines a ray
-through its centre, and the point nearest to all the rays (least squares) is where the hand
-should be. The same construction on the rest pose's own rendered silhouettes gives where it
-is, and the root moves by the difference (three rounds, as perspective makes this slightly
-non-linear). With one camera the depth stays the rest pose's. The orientation is the rest
-pose's (as in the paper, which set it by hand: supply ``init.json`` when it differs much).
-The first frame gets ``first_root_iterations`` root iterations.
+**First frame.** From the given start (a data folder's ``init.json``) when there is one;
+otherwise the rest pose is placed at the silhouettes' visual-hull centre: each camera's
+silhouette centroid defines a ray through its centre, and the point nearest to all the rays
+(least squares) is where the hand should be. The same construction on the rest pose's own
+rendered silhouettes gives where it is, and the root moves by the difference (three rounds, as
+perspective makes this slightly non-linear). With one camera the depth stays the rest pose's.
+The orientation is the rest pose's (as in the paper, which set it by hand: supply a start when
+it differs much). The first frame gets ``first_root_iterations`` root iterations.
 
 **Empty silhouettes.** A frame where some camera sees no hand is not fitted: it is written
 with ``"tracked": false``, the previous pose carried over (its cost is that pose's; before any
-frame: ``init.json``'s or the rest pose), and the next frame starts from it. Until a frame is
+frame: the given start or the rest pose), and the next frame starts from it. Until a frame is
 tracked, each frame starts as the first one.
 
 **Run folder.** ``OUT/run.json`` records the data folder, the hand and every option that
@@ -27,6 +31,7 @@ holds a different run is refused unless ``overwrite``.
 """
 from __future__ import annotations
 
+import copy
 import dataclasses
 import hashlib
 import json
@@ -34,26 +39,28 @@ import logging
 import os
 import time
 from dataclasses import dataclass
-from typing import Any, Callable, Dict, List, Optional, Tuple
+from typing import Any, Callable, Dict, Iterable, Iterator, List, Optional, Tuple, Union
 
 import numpy as np
 import torch
 
 from ..cameras import Cameras
-from .dataset import DataError, Dataset
-from .poses import POSE_KEYS, append_record, read_records
+from ..errors import TorchconicError
+from ..jsonfile import read_json
 from ..renderer import SilhouetteRenderer
 from ..solvers import fit_staged
+from .dataset import DataError, Dataset
+from .poses import POSE_KEYS, append_record, read_records
 
-__all__ = ["RunError", "TrackOptions", "Tracker", "prepare_run", "read_run", "run_description", "track_folder",
-           "visual_hull_centre"]
+__all__ = ["FrameFit", "RunError", "TrackOptions", "Tracker", "prepare_run", "read_run", "run_description",
+           "track_folder", "track_sequence", "visual_hull_centre"]
 
 log = logging.getLogger(__name__)
 
 BINARY_SATURATION = 0.5  # measured in tests/test_recovery.py: fits binary silhouettes better than 1.0
 
 
-class RunError(ValueError):
+class RunError(TorchconicError):
     """The output folder cannot take this run; one line saying why."""
 
 
@@ -87,24 +94,36 @@ class TrackOptions:
     ftol: float = 1e-3
 
     def __post_init__(self) -> None:
+        """Raises :class:`~torchconic.errors.TorchconicError` for a negative iteration count, a saturation
+        outside (0, 1] or an unknown dtype."""
         for name in ("iterations", "root_iterations", "first_root_iterations"):
             if getattr(self, name) < 0:
-                raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
+                raise TorchconicError(f"{name} must be >= 0, got {getattr(self, name)}")
         if self.saturation is not None and not 0 < self.saturation <= 1:
-            raise ValueError(f"saturation must be in (0, 1], got {self.saturation}")
+            raise TorchconicError(f"saturation must be in (0, 1], got {self.saturation}")
         if self.dtype not in ("float32", "float64"):
-            raise ValueError(f"dtype must be float32 or float64, got {self.dtype!r}")
+            raise TorchconicError(f"dtype must be float32 or float64, got {self.dtype!r}")
 
 
 @dataclass
 class FrameFit:
-    """One frame's outcome."""
+    """One frame's outcome.
 
-    state: torch.Tensor  # (1, D)
+    Attributes:
+        state: (1, D) the frame's pose, on the tracker's device and dtype.
+        cost: the fit's final cost (an untracked frame: the carried pose's cost against its target).
+        iterations: LM iterations (0 when not tracked).
+        converged: whether the last stage converged.
+        tracked: False for a frame not fitted because some camera's silhouette is empty.
+        empty: the cameras (indices) whose silhouette is empty.
+    """
+
+    state: torch.Tensor
     cost: float
     iterations: int
     converged: bool
     tracked: bool
+    empty: Tuple[int, ...] = ()
 
 
 def visual_hull_centre(cameras: Cameras, silhouettes: torch.Tensor,
@@ -155,7 +174,8 @@ class Tracker:
     """Fits one frame at a time (see the module docstring).
 
     Args:
-        hand: the :class:`~torchconic.hand.HandModel` (moved to ``device``).
+        hand: the :class:`~torchconic.hand.HandModel`; the tracker fits a copy on ``device``
+            (``self.hand``), so the caller's hand stays where it is.
         cameras: the data's cameras.
         options: :class:`TrackOptions`.
         binary: whether the silhouettes are binary (picks the default saturation).
@@ -166,7 +186,8 @@ class Tracker:
         self.options = options
         self.dtype = getattr(torch, options.dtype)
         self.device = torch.device(device)
-        self.hand = hand.to(self.device)
+        # nn.Module.to moves in place: a copy keeps the caller's hand (and its buffers) untouched.
+        self.hand = copy.deepcopy(hand).to(self.device)
         self.cameras = cameras.to(self.device, self.dtype)
         self.saturation = options.saturation if options.saturation is not None else (
             BINARY_SATURATION if binary else 1.0)
@@ -176,8 +197,8 @@ class Tracker:
         self.lower, self.upper = (self.hand.joint_limits(self.dtype, self.device) if options.limits
                                   else (None, None))
 
-    def target(self, silhouettes: np.ndarray) -> torch.Tensor:
-        """(C, H, W) numpy silhouettes -> the (1, C, H, W) target on the tracker's device and dtype."""
+    def target(self, silhouettes: Union[np.ndarray, torch.Tensor]) -> torch.Tensor:
+        """(C, H, W) silhouettes (numpy or tensor) -> the (1, C, H, W) target on the tracker's device and dtype."""
         return torch.as_tensor(silhouettes, dtype=self.dtype, device=self.device)[None]
 
     @torch.no_grad()
@@ -207,10 +228,10 @@ class Tracker:
         return FrameFit(result.state, float(result.cost[0]), int(result.iterations[0]), bool(result.converged[0]),
                         True)
 
-    def carry(self, target: torch.Tensor, state: torch.Tensor) -> FrameFit:
-        """An untracked frame: ``state`` carried over, with its cost against ``target``."""
+    def carry(self, target: torch.Tensor, state: torch.Tensor, empty: Tuple[int, ...] = ()) -> FrameFit:
+        """An untracked frame: ``state`` (1, D) carried over, with its cost against ``target`` (1, C, H, W)."""
         state = state.to(self.device, self.dtype)
-        return FrameFit(state, float(self.renderer.cost(state, target)[0]), 0, False, False)
+        return FrameFit(state, float(self.renderer.cost(state, target)[0]), 0, False, False, tuple(empty))
 
     def record(self, frame: str, fit: FrameFit) -> Dict[str, Any]:
         """The ``poses.jsonl`` line of a frame (joints from the state, in float64)."""
@@ -218,6 +239,53 @@ class Tracker:
         joints = self.hand.joints(state.double()[None].to(self.device))[0].cpu()
         return {"frame": frame, "state": state.tolist(), "joints": joints.tolist(), "cost": fit.cost,
                 "iterations": fit.iterations, "converged": fit.converged, "tracked": fit.tracked}
+
+
+def track_sequence(tracker: Tracker, targets: Iterable[Union[np.ndarray, torch.Tensor]],
+                   init: Optional[torch.Tensor] = None, state: Optional[torch.Tensor] = None,
+                   any_tracked: bool = False) -> Iterator[FrameFit]:
+    """The tracking policy (see the module docstring) over ``targets``, one :class:`FrameFit` per frame.
+
+    A generator: it takes the next target only after yielding the previous frame's fit, so
+    ``targets`` may be a live stream (a generator of camera frames) and the caller can save each
+    frame before the next is read. Stopping and calling again with the last fit's ``state`` and
+    ``any_tracked`` continues exactly as an uninterrupted run.
+
+    Args:
+        tracker: the :class:`Tracker` (cameras, options, device).
+        targets: any iterable of (C, H, W) silhouettes, numpy or tensor, in the tracker's cameras'
+            order; a camera whose silhouette is all zeros makes the frame untracked.
+        init: (1, D) the first tracked frame's start (e.g. :meth:`Dataset.init_state`); None: the rest
+            pose placed at the silhouettes' visual-hull centre (:meth:`Tracker.place`).
+        state: (1, D) the previous frame's pose, when continuing a sequence; None at its start.
+        any_tracked: whether a frame before ``targets`` was tracked (continuing a sequence); until one
+            is, each frame starts as the first one.
+
+    Yields:
+        :class:`FrameFit` per target: fitted (``tracked``), or the previous pose carried over (before
+        any frame: ``init`` or the rest pose) with ``empty`` naming the empty cameras.
+
+    Example (``masks()`` yields each new frame's (C, H, W) silhouettes from the cameras):
+        >>> tracker = Tracker(HandModel.default(), cameras, TrackOptions())
+        >>> for fit in track_sequence(tracker, masks()):
+        ...     joints = tracker.hand.joints(fit.state)  # (1, J, 3) mm
+    """
+    for silhouettes in targets:
+        target = tracker.target(silhouettes)
+        seen = target[0].flatten(1).any(-1).tolist()  # one device sync for all cameras
+        empty = tuple(c for c, any_pixel in enumerate(seen) if not any_pixel)
+        if empty:
+            if state is None:
+                state = init if init is not None else tracker.hand.rest_state(1, dtype=tracker.dtype)
+            fit = tracker.carry(target, state, empty)
+        else:
+            start = state
+            if not any_tracked:
+                start = init if init is not None else tracker.place(target)
+            fit = tracker.fit(target, start, first=not any_tracked)
+            any_tracked = True
+        state = fit.state
+        yield fit
 
 
 # --------------------------------------------------------------------------- run folders
@@ -244,18 +312,18 @@ def read_run(out: str) -> Dict[str, Any]:
     """``out/run.json`` as a dict ({} when there is none).
 
     Raises:
-        RunError: the file exists but is not a JSON object.
+        RunError: the file exists but cannot be read or is not a JSON object (one line, ending
+            ``"; use --overwrite to replace the run"``).
     """
     path = os.path.join(out, "run.json")
     if not os.path.exists(path):
         return {}
     try:
-        with open(path, encoding="utf-8") as f:
-            run = json.load(f)
-        if not isinstance(run, dict):
-            raise ValueError("not a JSON object")
-    except (OSError, ValueError) as err:
-        raise RunError(f"{path}: unreadable ({err}); use --overwrite to replace the run") from None
+        run = read_json(path, RunError)
+    except RunError as err:
+        raise RunError(f"{err}; use --overwrite to replace the run") from None
+    if not isinstance(run, dict):
+        raise RunError(f"{path}: expected a JSON object; use --overwrite to replace the run")
     return run
 
 
@@ -339,40 +407,30 @@ def track_folder(data: str, out: str, hand, options: TrackOptions = TrackOptions
                    "device": str(device)}, f, indent=1)
         f.write("\n")
 
+    def targets():
+        for index in range(len(done), len(dataset)):
+            try:
+                yield dataset.silhouettes(index)[0]
+            except DataError as err:
+                raise DataError(f"{err} (the {index} frames before it are kept in {poses_path}: fix the "
+                                "file and rerun with --resume)") from None
+
     state = None
     if done:
         state = torch.tensor([done[-1]["state"]], dtype=tracker.dtype, device=tracker.device)
-    any_tracked = any(r["tracked"] for r in done)
+    fits = track_sequence(tracker, targets(), init=dataset.init_state(tracker.hand, tracker.dtype), state=state,
+                          any_tracked=any(r["tracked"] for r in done))
     records = list(done)
     start = time.perf_counter()
     if progress:
         progress(len(done), len(dataset))
     with open(poses_path, "a", encoding="utf-8") as f:
-        for index in range(len(done), len(dataset)):
+        for index, fit in enumerate(fits, start=len(done)):
             frame = dataset.frames[index]
-            try:
-                silhouettes, empty = dataset.silhouettes(index)
-            except DataError as err:
-                raise DataError(f"{err} (the {len(records)} frames before it are kept in {poses_path}: fix the "
-                                "file and rerun with --resume)") from None
-            target = tracker.target(silhouettes)
-            if empty:
-                if state is None:
-                    state = dataset.init_state(tracker.hand, tracker.dtype)
-                    state = tracker.hand.rest_state(1, dtype=tracker.dtype) if state is None else state
-                names = ", ".join(dataset.files[c][index] for c in empty)
+            if fit.empty:
+                names = ", ".join(dataset.files[c][index] for c in fit.empty)
                 log.warning("%s: empty silhouette; frame %s not tracked, previous pose carried over", names, frame)
-                result = tracker.carry(target, state)
-            else:
-                init = state
-                if not any_tracked:
-                    init = dataset.init_state(tracker.hand, tracker.dtype)
-                    if init is None:
-                        init = tracker.place(target)
-                result = tracker.fit(target, init, first=not any_tracked)
-                any_tracked = True
-            state = result.state
-            record = tracker.record(frame, result)
+            record = tracker.record(frame, fit)
             append_record(f, record)
             records.append(record)
             if progress:

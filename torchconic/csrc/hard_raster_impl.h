@@ -1,0 +1,384 @@
+/* The kernels of hard_raster.c for one real type: included once per type, with
+ *   real         the element type of every real tensor (float or double),
+ *   SUFFIX(name) the type's public or private name of each function (name_f32, name_f64),
+ * and SUM_MAX_POWER, twist_work_layout() and the shared notes defined in hard_raster.c.
+ * No include guard: the second inclusion is the double-precision copy.
+ */
+
+/* Ceil of the clipped lower end and floor of the clipped upper end of a span (raster.span). */
+static void SUFFIX(span)(real lo, real hi, int64_t size, int64_t *first, int64_t *last) {
+    lo = isnan(lo) ? (real)size : lo;
+    hi = isnan(hi) ? (real)-1 : hi;
+    lo = lo < (real)0 ? (real)0 : (lo > (real)size ? (real)size : lo);
+    hi = hi < (real)-1 ? (real)-1 : (hi > (real)(size - 1) ? (real)(size - 1) : hi);
+    *first = (int64_t)ceil(lo);
+    *last = (int64_t)floor(hi);
+}
+
+/* Per-conic alpha and d alpha / d s (raster._profile). */
+static real SUFFIX(profile)(real s, real w, real sat, real *slope) {
+    real alpha;
+    if (w == (real)0) {
+        alpha = s > (real)0 ? s : (real)0;
+        *slope = s > (real)0 ? (real)1 : (real)0;
+    } else {
+        real ramp = s + w;
+        ramp = ramp > (real)0 ? ramp : (real)0;
+        if (s >= w) {
+            alpha = s;
+            *slope = (real)1;
+        } else {
+            alpha = ramp * ramp / (real)(4 * (double)w);
+            *slope = ramp / (real)(2 * (double)w);
+        }
+    }
+    if (sat != (real)1) {
+        if (alpha < sat) {
+            alpha = alpha / sat;
+            *slope = *slope / sat;
+        } else {
+            alpha = (real)1;
+            *slope = (real)0;
+        }
+    }
+    return alpha;
+}
+
+/* Visit every pixel of conic k's support: the body sees u, v, du, dv, s, pixel index p. */
+typedef struct {
+    real cu, cv, a, b, c, det, ra, inv_a, slope;
+    int64_t v_lo, v_hi, base;
+    int ok;
+} SUFFIX(conic);
+
+static SUFFIX(conic) SUFFIX(setup)(const real *center, const real *prec, const uint8_t *valid,
+                                     int64_t k, int64_t E, int64_t H, int64_t W, real reach) {
+    SUFFIX(conic) q;
+    q.cu = center[2 * k];
+    q.cv = center[2 * k + 1];
+    q.a = prec[4 * k];
+    q.b = prec[4 * k + 1];
+    q.c = prec[4 * k + 3];
+    q.det = q.a * q.c - q.b * q.b;
+    q.ok = valid[k] && q.det > (real)0 && q.a > (real)0;
+    if (!q.ok) {
+        q.det = (real)1;
+        q.a = (real)1;
+    }
+    real r = reach * q.a / q.det;
+    real half_v = (real)sqrt(r > (real)0 ? r : (real)0);
+    SUFFIX(span)(q.cv - half_v, q.cv + half_v, H, &q.v_lo, &q.v_hi);
+    if (!q.ok) q.v_hi = q.v_lo - 1;
+    q.slope = q.b / q.a;
+    q.ra = reach * q.a;
+    q.inv_a = (real)1 / q.a;
+    q.base = (k / E) * H * W;
+    return q;
+}
+
+static void SUFFIX(row_span)(const SUFFIX(conic) *q, int64_t v, int64_t W, int64_t *u_lo,
+                              int64_t *u_hi, real *dv) {
+    *dv = (real)v - q->cv;
+    real rest = q->ra - q->det * *dv * *dv;
+    real half_u = (real)sqrt(rest > (real)0 ? rest : (real)0) * q->inv_a;
+    real mid = q->cu - q->slope * *dv;
+    SUFFIX(span)(mid - half_u, mid + half_u, W, u_lo, u_hi);
+}
+
+/* Render: image = per-pixel max of the conics' alpha, winner = first conic reaching it.
+ * With target != NULL also: sums (K, num_sums) of the winners' moments, sum j being
+ * layout[j] = {weight, a, b, factor}: factor * sum over conic k's winning pixels of
+ * (c^2 if weight == 0 else c r) du^a dv^b (c the profile slope, r = target - image), and
+ * cost (num_images) = sum (target - image)^2 per image.
+ * center (K, 2), prec (K, 2, 2), valid (K), image and target (num_images, H, W),
+ * winner (num_images * H * W) with K = num_images * E. Returns 0, or 1 for a layout that
+ * asks for a weight other than 0 and 1 or a power above SUM_MAX_POWER (nothing written). */
+int SUFFIX(hard_raster)(int64_t num_images, int64_t E, int64_t H, int64_t W, const real *center,
+                        const real *prec, const uint8_t *valid, double reach_d, double edge_d,
+                        double sat_d, const real *target, real *image, int32_t *winner,
+                        int64_t num_sums, const int64_t *layout, double *sums, double *cost) {
+    const real reach = (real)reach_d, w = (real)edge_d, sat = (real)sat_d;
+    const int64_t K = num_images * E, P = num_images * H * W;
+    if (target != 0 && !sum_layout_ok(num_sums, layout)) return 1;
+    memset(image, 0, sizeof(real) * P);
+    for (int64_t p = 0; p < P; ++p) winner[p] = -1;
+    for (int64_t k = 0; k < K; ++k) {
+        SUFFIX(conic) q = SUFFIX(setup)(center, prec, valid, k, E, H, W, reach);
+        for (int64_t v = q.v_lo; v <= q.v_hi; ++v) {
+            int64_t u_lo, u_hi;
+            real dv;
+            SUFFIX(row_span)(&q, v, W, &u_lo, &u_hi, &dv);
+            const int64_t row = q.base + v * W;
+            for (int64_t u = u_lo; u <= u_hi; ++u) {
+                real du = (real)u - q.cu;
+                real adu = q.a * du + q.b * dv, adv = q.b * du + q.c * dv;
+                real s = (real)1 - (du * adu + dv * adv);
+                real slope;
+                real alpha = SUFFIX(profile)(s, w, sat, &slope);
+                if (alpha > image[row + u]) {
+                    image[row + u] = alpha;
+                    winner[row + u] = (int32_t)k;
+                }
+            }
+        }
+    }
+    if (target == 0) return 0;
+    memset(sums, 0, sizeof(double) * K * num_sums);
+    for (int64_t k = 0; k < K; ++k) {
+        SUFFIX(conic) q = SUFFIX(setup)(center, prec, valid, k, E, H, W, reach);
+        double *out = sums + k * num_sums;
+        for (int64_t v = q.v_lo; v <= q.v_hi; ++v) {
+            int64_t u_lo, u_hi;
+            real dv;
+            SUFFIX(row_span)(&q, v, W, &u_lo, &u_hi, &dv);
+            const int64_t row = q.base + v * W;
+            /* dv is constant along the row: accumulate the weighted powers of du only, then
+             * combine them with the powers of dv. acc[0][a] = sum c^2 du^a, acc[1][a] = sum c r du^a. */
+            double acc[2][SUM_MAX_POWER + 1] = {{0}};
+            for (int64_t u = u_lo; u <= u_hi; ++u) {
+                if (winner[row + u] != k) continue;
+                real du = (real)u - q.cu;
+                real adu = q.a * du + q.b * dv, adv = q.b * du + q.c * dv;
+                real s = (real)1 - (du * adu + dv * adv);
+                real slope;
+                SUFFIX(profile)(s, w, sat, &slope);
+                const double c = slope, c2 = c * c, cr = c * (double)(target[row + u] - image[row + u]);
+                double xa = 1; /* du^a */
+                for (int a = 0; a <= SUM_MAX_POWER; ++a) {
+                    acc[0][a] += c2 * xa;
+                    acc[1][a] += cr * xa;
+                    xa *= (double)du;
+                }
+            }
+            double yb[SUM_MAX_POWER + 1] = {1}; /* dv^b */
+            for (int b = 1; b <= SUM_MAX_POWER; ++b) yb[b] = yb[b - 1] * (double)dv;
+            for (int64_t j = 0; j < num_sums; ++j) {
+                const int64_t *L = layout + 4 * j;
+                out[j] += (double)L[3] * acc[L[0]][L[1]] * yb[L[2]];
+            }
+        }
+    }
+    for (int64_t i = 0; i < num_images; ++i) {
+        /* Four partial sums: a single accumulator would serialise on the add latency. */
+        double part[4] = {0, 0, 0, 0};
+        const real *ti = target + i * H * W, *ai = image + i * H * W;
+        int64_t p = 0;
+        for (; p + 4 <= H * W; p += 4)
+            for (int j = 0; j < 4; ++j) {
+                double r = (double)ti[p + j] - (double)ai[p + j];
+                part[j] += r * r;
+            }
+        for (; p < H * W; ++p) {
+            double r = (double)ti[p] - (double)ai[p];
+            part[0] += r * r;
+        }
+        cost[i] = (part[0] + part[1]) + (part[2] + part[3]);
+    }
+    return 0;
+}
+
+
+/* 3x3 products, row-major, summed left to right (the order the torch path's matmuls use). */
+static void SUFFIX(mm)(const real *a, const real *b, real *out) { /* a b */
+    for (int r = 0; r < 3; ++r)
+        for (int q = 0; q < 3; ++q)
+            out[3 * r + q] = a[3 * r] * b[q] + a[3 * r + 1] * b[3 + q] + a[3 * r + 2] * b[6 + q];
+}
+static void SUFFIX(mmt)(const real *a, const real *b, real *out) { /* a b^T */
+    for (int r = 0; r < 3; ++r)
+        for (int q = 0; q < 3; ++q)
+            out[3 * r + q] = a[3 * r] * b[3 * q] + a[3 * r + 1] * b[3 * q + 1] + a[3 * r + 2] * b[3 * q + 2];
+}
+static void SUFFIX(mv)(const real *a, const real *x, real *out) { /* a x */
+    for (int r = 0; r < 3; ++r) out[r] = a[3 * r] * x[0] + a[3 * r + 1] * x[1] + a[3 * r + 2] * x[2];
+}
+
+
+/* Normalised conics of ellipsoids and their field tangents under the 6 world twists: the
+ * loop form of torchconic.projection.project_ellipsoid_twists followed by
+ * torchconic.jacobian.field_tangents (same formulas, same order of operations; see the
+ * docstring there for the derivation). centers (B, E, 3), shapes (B, E, 3, 3), Kc and Rc
+ * (C, 3, 3), tc (C, 3); per (b, c, e): centre (2), precision (a, b, b, c), valid, and
+ * W (6, 5). A conic is valid when in front and kappa > min_kappa z^2. Returns 0. */
+int SUFFIX(project_twists)(int64_t B, int64_t C, int64_t E, const real *centers, const real *shapes,
+                             const real *Kc, const real *Rc, const real *tc, double min_kappa,
+                             real *center_out, real *prec_out, uint8_t *valid_out, real *W_out) {
+    for (int64_t b = 0; b < B; ++b)
+        for (int64_t c = 0; c < C; ++c) {
+            const real *K = Kc + 9 * c, *R = Rc + 9 * c, *t = tc + 3 * c;
+            for (int64_t e = 0; e < E; ++e) {
+                const int64_t i = (b * C + c) * E + e;
+                const real *ce = centers + 3 * (b * E + e), *Se = shapes + 9 * (b * E + e);
+                real x[3], RS[9], S[9];
+                SUFFIX(mv)(R, ce, x); /* camera frame: x = R c + t, S = R S_e R^T */
+                for (int r = 0; r < 3; ++r) x[r] += t[r];
+                SUFFIX(mm)(R, Se, RS);
+                SUFFIX(mmt)(RS, R, S);
+                const real z = x[2];
+                const int in_front = z > (real)0;
+                const real zs = in_front ? z : (real)1;
+                real mu[2], Kp[9], SKt[9], G[9];
+                for (int r = 0; r < 2; ++r)
+                    mu[r] = (x[0] * K[3 * r] + x[1] * K[3 * r + 1] + x[2] * K[3 * r + 2]) / zs;
+                for (int r = 0; r < 9; ++r) Kp[r] = K[r];
+                Kp[2] -= mu[0];
+                Kp[5] -= mu[1];
+                SUFFIX(mmt)(S, Kp, SKt); /* S K'^T */
+                SUFFIX(mm)(Kp, SKt, G); /* G = K' S K'^T */
+                real kappa = zs * zs - G[8];
+                int valid = in_front && kappa > (real)min_kappa * zs * zs;
+                if (!valid) kappa = zs * zs;
+                const real delta[2] = {-G[2] / kappa, -G[5] / kappa};
+                const real spread[4] = {G[0] / kappa, G[1] / kappa, G[3] / kappa, G[4] / kappa};
+                const real cov[4] = {spread[0] + delta[0] * delta[0], spread[1] + delta[0] * delta[1],
+                                  spread[2] + delta[1] * delta[0], spread[3] + delta[1] * delta[1]};
+                real det = cov[0] * cov[3] - cov[1] * cov[1];
+                valid = valid && det > (real)0 && cov[0] > (real)0;
+                if (!valid) det = (real)1;
+                real A[4] = {cov[3] / det, -cov[1] / det, -cov[1] / det, cov[0] / det};
+                if (!valid) { A[0] = (real)1; A[1] = A[2] = (real)0; A[3] = (real)1; }
+                center_out[2 * i] = mu[0] + delta[0];
+                center_out[2 * i + 1] = mu[1] + delta[1];
+                for (int r = 0; r < 4; ++r) prec_out[4 * i + r] = A[r];
+                valid_out[i] = (uint8_t)valid;
+                real *Wi = W_out + 30 * i;
+                for (int j = 0; j < 6; ++j) {
+                    real Wg[9] = {0, 0, 0, 0, 0, 0, 0, 0, 0}, u[3];
+                    if (j < 3) { /* rotation about world axis j: W = [R e_j]_x, u = -W t */
+                        const real w0 = R[j], w1 = R[3 + j], w2 = R[6 + j];
+                        Wg[1] = -w2; Wg[2] = w1; Wg[3] = w2; Wg[5] = -w0; Wg[6] = -w1; Wg[7] = w0;
+                        SUFFIX(mv)(Wg, t, u);
+                        for (int r = 0; r < 3; ++r) u[r] = -u[r];
+                    } else { /* translation along world axis j - 3: u = R e_(j-3) */
+                        for (int r = 0; r < 3; ++r) u[r] = R[3 * r + j - 3];
+                    }
+                    real dx[3], KW[9], N[9], Kdx[3];
+                    SUFFIX(mv)(Wg, x, dx); /* dx = W x + u */
+                    for (int r = 0; r < 3; ++r) dx[r] += u[r];
+                    SUFFIX(mm)(Kp, Wg, KW);
+                    SUFFIX(mm)(KW, SKt, N); /* N = -K' W S K'^T + z (K' dx) e3^T */
+                    for (int r = 0; r < 9; ++r) N[r] = -N[r];
+                    SUFFIX(mv)(Kp, dx, Kdx);
+                    for (int r = 0; r < 3; ++r) N[3 * r + 2] += z * Kdx[r]; /* z (K' dx) e3^T */
+                    const real d_kappa = 2 * N[8];
+                    const real rel = d_kappa / kappa;
+                    real dd[2] = {(N[2] + N[6] - delta[0] * d_kappa) / kappa,
+                               (N[5] + N[7] - delta[1] * d_kappa) / kappa};
+                    real dcov[4];
+                    dcov[0] = -(N[0] + N[0]) / kappa - spread[0] * rel + dd[0] * delta[0] + dd[0] * delta[0];
+                    dcov[1] = -(N[1] + N[3]) / kappa - spread[1] * rel + dd[0] * delta[1] + dd[1] * delta[0];
+                    dcov[2] = -(N[3] + N[1]) / kappa - spread[2] * rel + dd[1] * delta[0] + dd[0] * delta[1];
+                    dcov[3] = -(N[4] + N[4]) / kappa - spread[3] * rel + dd[1] * delta[1] + dd[1] * delta[1];
+                    /* dA = -A dcov A */
+                    real AD[4] = {A[0] * dcov[0] + A[1] * dcov[2], A[0] * dcov[1] + A[1] * dcov[3],
+                               A[2] * dcov[0] + A[3] * dcov[2], A[2] * dcov[1] + A[3] * dcov[3]};
+                    real dA[4] = {-(AD[0] * A[0] + AD[1] * A[2]), -(AD[0] * A[1] + AD[1] * A[3]),
+                               -(AD[2] * A[0] + AD[3] * A[2]), -(AD[2] * A[1] + AD[3] * A[3])};
+                    if (!valid) { dd[0] = dd[1] = (real)0; dA[0] = dA[1] = dA[2] = dA[3] = (real)0; }
+                    real *Wj = Wi + 5 * j; /* field tangents: [-dA_uu, -dA_uv, -dA_vv, 2 (A dm0)] */
+                    Wj[0] = -dA[0];
+                    Wj[1] = -dA[1];
+                    Wj[2] = -dA[3];
+                    Wj[3] = 2 * (A[0] * dd[0] + A[1] * dd[1]);
+                    Wj[4] = 2 * (A[2] * dd[0] + A[3] * dd[1]);
+                }
+            }
+        }
+    return 0;
+}
+
+
+/* The hand's ellipsoids and the world twist of every state parameter acting on each: the loop
+ * form of torchconic.hand.HandModel.ellipsoid_twists (eqs 5-9, 11, 34; same formulas). Bones
+ * are listed parents first (the hand file's rule), so one pass in order builds the chain.
+ * x (B, D) states (3 position entries, then D - 3 rotation entries), rest (NB, 3), mobile (D - 3)
+ * flat (bone, axis) index of each rotation entry, parents (NB) (-1: the root), lengths (NB),
+ * ebone (E), etrans (E, 3), eshape (E, 3, 3), moves (E, D) bool; below |v|^2 < series_below
+ * the half-angle terms [cos t, sin t / t, (cos t - sin t / t) / t^2] come from the Taylor
+ * series (series_terms, 3) in powers of t^2 (rotations._SERIES). Out: centers (B, E, 3),
+ * shapes (B, E, 3, 3), directions (B, E, 6, D); work has work_size reals, at least
+ * hand_twists_work_size(NB, D). Returns 0, or 1 for a work buffer too small (nothing written). */
+int SUFFIX(hand_twists)(int64_t B, int64_t NB, int64_t D, int64_t E, const real *x, const real *rest,
+                        const int64_t *mobile, const int64_t *parents, const real *lengths,
+                        const int64_t *ebone, const real *etrans, const real *eshape,
+                        const uint8_t *moves, double series_below, const double *series,
+                        int64_t series_terms, real *centers, real *shapes, real *directions,
+                        real *work, int64_t work_size) {
+    const twist_work at = twist_work_layout(NB, D);
+    if (work_size < at.size) return 1;
+    const int64_t Dr = D - 3;
+    real *rot = work + at.rot, *rates = work + at.rates, *tips = work + at.tips, *rv = work + at.rv;
+    real *tw = work + at.tw; /* (6, D) */
+    for (int64_t b = 0; b < B; ++b) {
+        const real *xb = x + b * D;
+        for (int64_t i = 0; i < 3 * NB; ++i) rv[i] = rest[i]; /* rest, mobile entries from x */
+        for (int64_t s = 0; s < Dr; ++s) rv[mobile[s]] = xb[3 + s];
+        for (int64_t n = 0; n < NB; ++n) {
+            const real *v0 = rv + 3 * n;
+            const real t2 = v0[0] * v0[0] + v0[1] * v0[1] + v0[2] * v0[2];
+            real cs, sn, ds;
+            if (t2 < (real)series_below) { /* Taylor series in t^2 (rotations._half_angle_terms) */
+                real pw = (real)1, acc[3] = {0, 0, 0}; /* pw = t^(2k) */
+                for (int64_t k = 0; k < series_terms; ++k, pw *= t2)
+                    for (int m = 0; m < 3; ++m) acc[m] += pw * (real)series[3 * k + m];
+                cs = acc[0]; sn = acc[1]; ds = acc[2];
+            } else {
+                const real th = (real)sqrt(t2);
+                cs = (real)cos(th);
+                sn = (real)sin(th) / th;
+                ds = (cs - sn) / t2;
+            }
+            const real v[3] = {sn * v0[0], sn * v0[1], sn * v0[2]};
+            const real vx[9] = {0, -v[2], v[1], v[2], 0, -v[0], -v[1], v[0], 0};
+            real Rl[9], vv[9];
+            SUFFIX(mm)(vx, vx, vv);
+            for (int r = 0; r < 9; ++r) /* R = I + 2 (c [v]x + [v]x^2) (eq. 6, Rodrigues) */
+                Rl[r] = (r % 4 == 0 ? (real)1 : (real)0) + 2 * (cs * vx[r] + vv[r]);
+            real *W = rates + 9 * n; /* 2 ((c ds + s^2) x x^T + c s I + s [v]x), eqs 37-39 */
+            const real k1 = cs * ds + sn * sn, k2 = cs * sn;
+            for (int r = 0; r < 3; ++r)
+                for (int q = 0; q < 3; ++q)
+                    W[3 * r + q] = 2 * (k1 * v0[r] * v0[q] + (r == q ? k2 : (real)0) + sn * vx[3 * r + q]);
+            const int64_t p = parents[n];
+            real *G = rot + 9 * n;
+            const real *base = p < 0 ? xb : tips + 3 * p;
+            if (p < 0) {
+                for (int r = 0; r < 9; ++r) G[r] = Rl[r];
+            } else {
+                SUFFIX(mm)(rot + 9 * p, Rl, G); /* eq. (8): R^S_b = R^S_parent R^B_b */
+            }
+            for (int r = 0; r < 3; ++r) tips[3 * n + r] = base[r] + lengths[n] * G[3 * r + 1]; /* eq. (9) */
+        }
+        for (int64_t i = 0; i < 6 * D; ++i) tw[i] = (real)0;
+        for (int r = 0; r < 3; ++r) tw[(3 + r) * D + r] = (real)1; /* position: pure translation */
+        for (int64_t s = 0; s < Dr; ++s) {
+            const int64_t j = mobile[s] / 3, a = mobile[s] % 3, p = parents[j];
+            const real *W = rates + 9 * j, *base = p < 0 ? xb : tips + 3 * p;
+            const real w[3] = {W[a], W[3 + a], W[6 + a]};
+            real om[3];
+            for (int r = 0; r < 3; ++r) /* omega = R^S_parent w (eq. 34) */
+                om[r] = p < 0 ? w[r]
+                              : rot[9 * p + 3 * r] * w[0] + rot[9 * p + 3 * r + 1] * w[1] + rot[9 * p + 3 * r + 2] * w[2];
+            const real vel[3] = {base[1] * om[2] - base[2] * om[1], base[2] * om[0] - base[0] * om[2],
+                              base[0] * om[1] - base[1] * om[0]};
+            for (int r = 0; r < 3; ++r) {
+                tw[r * D + 3 + s] = om[r];
+                tw[(3 + r) * D + 3 + s] = vel[r];
+            }
+        }
+        for (int64_t e = 0; e < E; ++e) {
+            const int64_t n = ebone[e];
+            const real *G = rot + 9 * n, *te = etrans + 3 * e, *Se = eshape + 9 * e;
+            real *ce = centers + 3 * (b * E + e), *S = shapes + 9 * (b * E + e), GS[9];
+            for (int r = 0; r < 3; ++r) /* bone centre = tip - s/2 R e2, plus R t^E */
+                ce[r] = tips[3 * n + r] - (real)0.5 * (lengths[n] * G[3 * r + 1])
+                        + (G[3 * r] * te[0] + G[3 * r + 1] * te[1] + G[3 * r + 2] * te[2]);
+            SUFFIX(mm)(G, Se, GS);
+            SUFFIX(mmt)(GS, G, S);
+            real *out = directions + (b * E + e) * 6 * D;
+            for (int r = 0; r < 6; ++r)
+                for (int64_t s = 0; s < D; ++s) out[r * D + s] = moves[e * D + s] ? tw[r * D + s] : (real)0;
+        }
+    }
+    return 0;
+}
