@@ -21,6 +21,7 @@ from contextlib import contextmanager
 from typing import Iterator
 
 import torch
+from torch.autograd import forward_ad
 
 from . import cpu_kernel
 
@@ -29,13 +30,20 @@ __all__ = ["kernel_applies", "torch_only", "wants_derivative"]
 _torch_only = 0  # depth of torch_only() blocks
 
 
+def _transform_active() -> bool:
+    """A ``torch.func`` transform or a forward-mode AD level is active (else no tensor can carry a tangent)."""
+    return torch._C._functorch.maybe_current_level() is not None or forward_ad._current_level >= 0
+
+
 def wants_derivative(x: torch.Tensor) -> bool:
     """True under autograd recording, forward-mode AD, or a ``torch.func`` transform of ``x``."""
     if torch.is_grad_enabled() and x.requires_grad:
         return True
+    if not _transform_active():  # the common case, checked once instead of per tensor (hot path)
+        return False
     if torch._C._functorch.is_functorch_wrapped_tensor(x):
         return True
-    return torch.autograd.forward_ad.unpack_dual(x).tangent is not None
+    return forward_ad.unpack_dual(x).tangent is not None
 
 
 def kernel_applies(x: torch.Tensor, *others: torch.Tensor) -> bool:
@@ -48,9 +56,15 @@ def kernel_applies(x: torch.Tensor, *others: torch.Tensor) -> bool:
     """
     if _torch_only or x.device.type != "cpu" or x.dtype not in (torch.float32, torch.float64):
         return False
-    if wants_derivative(x) or any(t.is_floating_point() and wants_derivative(t) for t in others):
+    if wants_derivative(x):
         return False
-    return cpu_kernel.available()
+    # One global test instead of a per-tensor one (the hot path): without a transform or a
+    # forward-AD level, only requires_grad can ask for a derivative.
+    if _transform_active():
+        wanted = any(t.is_floating_point() and wants_derivative(t) for t in others)
+    else:
+        wanted = torch.is_grad_enabled() and any(t.requires_grad for t in others)
+    return not wanted and cpu_kernel.available()
 
 
 @contextmanager

@@ -290,7 +290,8 @@ class HandModel(nn.Module):
             :class:`EllipsoidTwists`: centers (B, E, 3), shapes (B, E, 3, 3), and twists (B, E, 6, D):
             column s holds ``(omega, v)`` of parameter s if it moves the ellipsoid's bone, else zeros.
         """
-        if kernel_applies(x, *self.buffers()):  # the same values, as loops in C
+        # The same values, as loops in C. (The module's own dicts: .buffers() costs tens of us per call.)
+        if kernel_applies(x, *self._parameters.values(), *self._buffers.values()):
             return EllipsoidTwists(*cpu_kernel.hand_twists(self, x))
         B = x.shape[0]
         local, rates = rotvec_to_rotmat_with_rates(self.full_rotations(x))  # eqs (5)-(6), (36)-(39)

@@ -232,18 +232,23 @@ class SilhouetteRenderer(nn.Module):
         return self._render(x)
 
     def _render(self, x: torch.Tensor) -> torch.Tensor:
-        if self._kernel_serves(x):  # the same image, in loops
-            centers, shapes, _ = self.hand.ellipsoid_twists(x)
-            projected = cpu_kernel.project_twists(centers, shapes, *self._cameras_like(x))
-            return cpu_kernel.hard_raster(projected.center, projected.precision, projected.valid, self.image_size,
-                                          self.settings)
+        kernel = self._kernel_projection(x)
+        if kernel is not None:  # the same image, in loops
+            _, p = kernel
+            return cpu_kernel.hard_raster(p.center, p.precision, p.valid, self.image_size, self.settings)
         return render_conics(self.conics(x), self.image_size, settings=self.settings)
 
-    def _kernel_serves(self, x: torch.Tensor) -> bool:
-        """The CPU kernel can do this call: hard mode, culled, and no derivative of anything involved."""
-        cams = self.cameras
-        return self.settings.hard and self.method == "culled" and kernel_applies(
-            x, *self.hand.parameters(), *self.hand.buffers(), cams.K, cams.R, cams.t)
+    def _kernel_projection(self, x: torch.Tensor) -> Optional[Tuple[torch.Tensor, cpu_kernel.ProjectedTwists]]:
+        """The body's twists and the C kernel's projection of its ellipsoids, or None where the kernel
+        does not apply: soft or dense settings, or a derivative wanted of the state, the cameras, or
+        the ellipsoids (the body's own tensors; the body decides where it computes them)."""
+        cams = self._cameras_like(x)
+        if not (self.settings.hard and self.method == "culled" and kernel_applies(x, *cams)):
+            return None
+        centers, shapes, twists = self.hand.ellipsoid_twists(x)
+        if not kernel_applies(centers, shapes):
+            return None
+        return twists, cpu_kernel.project_twists(centers, shapes, *cams)
 
     def _check_target(self, x: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
         """``target`` as (B, C, H, W) in ``x``'s dtype; a ShapeError (a ValueError) naming ``target`` otherwise."""
@@ -308,16 +313,12 @@ class SilhouetteRenderer(nn.Module):
             JtJ (B, D, D), Jtr (B, D), cost (B,) = sum r^2.
         """
         target = self._check_target(x, target)
-        if self._kernel_serves(x):
-            return self._kernel_normal_equations(x, target)
-        return _jac.normal_equations(self.linearize(x), target, self.settings)
-
-    @torch.no_grad()
-    def _kernel_normal_equations(self, x: torch.Tensor, target: torch.Tensor):
-        """The CPU fast path: projection and pixels in :mod:`torchconic.cpu_kernel` (the body computes
-        its twists where it decides to); equal to the torch path (tests/test_cpu_kernel.py)."""
-        centers, shapes, twists = self.hand.ellipsoid_twists(x)
-        center, precision, valid, w = cpu_kernel.project_twists(centers, shapes, *self._cameras_like(x))
+        with torch.no_grad():
+            kernel = self._kernel_projection(x)
+        if kernel is None:
+            return _jac.normal_equations(self.linearize(x), target, self.settings)
+        # The CPU fast path: pixels and moments in C, equal to the torch path (tests/test_cpu_kernel.py).
+        twists, (center, precision, valid, w) = kernel
         _, sums, cost = cpu_kernel.hard_moments(center, precision, valid, self.image_size, self.settings, target)
         moments, g = _jac.moments_from_sums(sums.to(x.dtype))
         return (*_jac.reduced_normal_equations(w.flatten(0, 2), twists, moments, g), cost.to(x.dtype))

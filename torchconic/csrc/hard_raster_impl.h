@@ -133,8 +133,10 @@ int SUFFIX(hard_raster)(int64_t num_images, int64_t E, int64_t H, int64_t W, con
             SUFFIX(row_span)(&q, v, W, &u_lo, &u_hi, &dv);
             const int64_t row = q.base + v * W;
             /* dv is constant along the row: accumulate the weighted powers of du only, then
-             * combine them with the powers of dv. acc[0][a] = sum c^2 du^a, acc[1][a] = sum c r du^a. */
-            double acc[2][SUM_MAX_POWER + 1] = {{0}};
+             * combine them with the powers of dv. In scalars while the row runs (an array indexed
+             * by the layout below would live in memory and serialise the adds), c^2 du^a in s_a
+             * and c r du^a in r_a, a = 0..SUM_MAX_POWER. */
+            double s0 = 0, s1 = 0, s2 = 0, s3 = 0, s4 = 0, r0 = 0, r1 = 0, r2 = 0, r3 = 0, r4 = 0;
             for (int64_t u = u_lo; u <= u_hi; ++u) {
                 if (winner[row + u] != k) continue;
                 real du = (real)u - q.cu;
@@ -143,13 +145,11 @@ int SUFFIX(hard_raster)(int64_t num_images, int64_t E, int64_t H, int64_t W, con
                 real slope;
                 SUFFIX(profile)(s, w, sat, &slope);
                 const double c = slope, c2 = c * c, cr = c * (double)(target[row + u] - image[row + u]);
-                double xa = 1; /* du^a */
-                for (int a = 0; a <= SUM_MAX_POWER; ++a) {
-                    acc[0][a] += c2 * xa;
-                    acc[1][a] += cr * xa;
-                    xa *= (double)du;
-                }
+                const double x = du, x2 = x * x, x3 = x2 * x, x4 = x2 * x2;
+                s0 += c2; s1 += c2 * x; s2 += c2 * x2; s3 += c2 * x3; s4 += c2 * x4;
+                r0 += cr; r1 += cr * x; r2 += cr * x2; r3 += cr * x3; r4 += cr * x4;
             }
+            const double acc[2][SUM_MAX_POWER + 1] = {{s0, s1, s2, s3, s4}, {r0, r1, r2, r3, r4}};
             double yb[SUM_MAX_POWER + 1] = {1}; /* dv^b */
             for (int b = 1; b <= SUM_MAX_POWER; ++b) yb[b] = yb[b - 1] * (double)dv;
             for (int64_t j = 0; j < num_sums; ++j) {
