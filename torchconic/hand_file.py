@@ -14,7 +14,7 @@ import os
 from typing import Any, Dict, List
 
 from .errors import InputFileError
-from .jsonfile import is_number, read_json, shown
+from .jsonfile import is_number, numbers, read_json, shown
 
 __all__ = ["FORMAT", "HandFileError", "dof_names", "hand_to_spec", "parse_hand_spec", "read_hand_file"]
 
@@ -26,11 +26,11 @@ class HandFileError(InputFileError):
 
 
 def _vector(value: Any, where: str, size: int, positive: bool = False) -> List[float]:
-    if not (isinstance(value, list) and len(value) == size and all(is_number(v) for v in value)):
-        raise HandFileError(f"{where}: expected a list of {size} finite numbers, got {shown(value)}")
-    if positive and min(value) <= 0:
+    """A list of ``size`` finite numbers (the project's one validator, :func:`~torchconic.jsonfile.numbers`)."""
+    values = numbers(value, (size,), where, HandFileError).tolist()
+    if positive and min(values) <= 0:
         raise HandFileError(f"{where}: every entry must be positive, got {shown(value)}")
-    return [float(v) for v in value]
+    return values
 
 
 def _positive(value: Any, where: str) -> float:
