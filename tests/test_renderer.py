@@ -419,3 +419,29 @@ def test_camera_looking_away(hand, method, tau, edge_width):
     assert torch.isfinite(J).all() and (J == 0).all()
     # the same camera turned round sees the hand
     assert (tc.SilhouetteRenderer(hand, towards, tau=tau, edge_width=edge_width, method=method)(x) > 0).any()
+
+
+@pytest.mark.parametrize("tau", [0.0, 0.05])
+def test_autocast_renders_in_float32(hand, tau):
+    """Under torch.autocast (CPU bfloat16 here; CUDA float16/bfloat16 alike) the renderer computes in
+    float32: bfloat16 fields were 0.24 off in alpha. States in bfloat16 are taken as their float32 values."""
+    cams = cameras_around(hand, num=2, size=(30, 40))
+    r = tc.SilhouetteRenderer(hand, cams, tau=tau)
+    x = random_poses(hand, 2, seed=4, dtype=torch.float32)
+    target = (r(x.detach()) > 0).float()
+    ref_image, ref_ne = r(x), r.normal_equations(x, target)
+    ref_dual = tc.render_dual_quadrics(hand.dual_quadrics(x), cams, tau=tau)
+    xg = x.clone().requires_grad_()
+    (ref_grad,) = torch.autograd.grad(r(xg).square().sum(), xg)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        image, ne = r(x), r.normal_equations(x, target)
+        (grad,) = torch.autograd.grad(r(xg).square().sum(), xg)
+        dual = tc.render_dual_quadrics(hand.dual_quadrics(x), cams, tau=tau)
+        half = r(x.bfloat16())
+    assert image.dtype == torch.float32 and half.dtype == torch.float32
+    torch.testing.assert_close(image, ref_image, atol=1e-5, rtol=0)
+    torch.testing.assert_close(dual, ref_dual, atol=1e-5, rtol=0)
+    torch.testing.assert_close(grad, ref_grad, atol=1e-5 * ref_grad.abs().max().item(), rtol=0)
+    for got, want in zip(ne, ref_ne):
+        torch.testing.assert_close(got, want, atol=1e-5 * want.abs().max().item(), rtol=0)
+    torch.testing.assert_close(half, r(x.bfloat16().float()), atol=1e-5, rtol=0)

@@ -29,6 +29,7 @@ from .backend import kernel_applies
 from .check import check_shape
 from .hand_file import HandFileError, dof_names, hand_to_spec, parse_hand_spec, read_hand_file
 from .jsonfile import parse_json
+from .precision import outside_autocast
 from .ellipsoids import ellipsoid_dual_quadric, ellipsoid_shape
 from .rotations import dx_rotvec_to_rotmat, rotvec_to_rotmat, rotvec_to_rotmat_with_rates
 from .skeleton import BonePoses, BonePoseTangents, bone_chains, bone_levels, chain_kinematics, forward_kinematics_tangents
@@ -237,6 +238,7 @@ class HandModel(nn.Module):
         fixed = self._cast("rest_rotations", x).reshape(-1) * (1 - select.sum(0))
         return (fixed + x[:, 3:] @ select).unflatten(-1, (self.num_bones, 3))
 
+    @outside_autocast
     def bone_poses(self, x: torch.Tensor) -> BonePoses:
         """Global bone rotations, centres and tips, eqs (7)-(9).
 
@@ -249,6 +251,7 @@ class HandModel(nn.Module):
         local = rotvec_to_rotmat(self.full_rotations(x))
         return chain_kinematics(x[:, :3], local, self._chains, self._cast("lengths", x))
 
+    @outside_autocast
     def bone_pose_tangents(self, x: torch.Tensor) -> BonePoseTangents:
         """:meth:`bone_poses` and their derivatives w.r.t. every state parameter, eqs (31)-(39).
 
@@ -269,6 +272,7 @@ class HandModel(nn.Module):
         return forward_kinematics_tangents(x[:, :3], local, self.parents, self._cast("lengths", x), self._levels(),
                                            d_root, d_local)
 
+    @outside_autocast
     def ellipsoid_twists(self, x: torch.Tensor) -> "EllipsoidTwists":
         """Ellipsoids and the world-frame twist of every state parameter acting on each.
 
@@ -310,6 +314,7 @@ class HandModel(nn.Module):
         centers, shapes = self._place_ellipsoids(poses, x)
         return EllipsoidTwists(centers, shapes, twists[:, None] * self._cast("_ellipsoid_moves", x)[None, :, None, :])
 
+    @outside_autocast
     def joints(self, x: torch.Tensor) -> torch.Tensor:
         """3D joint positions in mm.
 
@@ -323,6 +328,7 @@ class HandModel(nn.Module):
         poses = self.bone_poses(x)
         return torch.cat([x[:, None, :3], poses.tips], dim=1)
 
+    @outside_autocast
     def ellipsoids(self, x: torch.Tensor) -> Tuple[torch.Tensor, torch.Tensor]:
         """World centres and shape matrices of all ellipsoids, eq. (11).
 
@@ -334,6 +340,7 @@ class HandModel(nn.Module):
         """
         return self._place_ellipsoids(self.bone_poses(x), x)
 
+    @outside_autocast
     def ellipsoid_tangents(self, x: torch.Tensor) -> EllipsoidTangents:
         """:meth:`ellipsoids` and their derivatives w.r.t. the state, eq. (30) (the paper's chain).
 
@@ -361,6 +368,7 @@ class HandModel(nn.Module):
         centers = poses.centers[:, b] + (rot @ self._cast("ellipsoid_translation", x)[..., None])[..., 0]
         return centers, rot @ self._cast("ellipsoid_local_shape", x) @ rot.transpose(-1, -2)
 
+    @outside_autocast
     def dual_quadrics(self, x: torch.Tensor) -> torch.Tensor:
         """Dual quadrics ``Q*' = T Q* T^T`` of all ellipsoids, eqs (10)-(12), (16).
 

@@ -20,6 +20,7 @@ from .cameras import Cameras
 from .check import check_shape
 from .ellipsoids import dual_quadric_to_ellipsoid
 from .errors import TorchconicError
+from .precision import LOW_PRECISION, autocast_disabled, outside_autocast
 from .projection import Conics, project_ellipsoid_tangents, project_ellipsoid_twists, project_ellipsoids
 from .raster import Method, RenderSettings, rasterize_culled, rasterize_dense
 
@@ -73,14 +74,17 @@ class _AnalyticRender(torch.autograd.Function):
 
     @staticmethod
     def backward(ctx, grad_image, *_):
-        grad = _jac.vjp(_AnalyticRender._linearization(ctx), grad_image)
+        with autocast_disabled():  # backward runs under the caller's autocast state, not the forward's
+            grad = _jac.vjp(_AnalyticRender._linearization(ctx), grad_image.float()
+                            if grad_image.dtype in LOW_PRECISION else grad_image)
         return grad.reshape(ctx.param_shape), None, None
 
     @staticmethod
     def jvp(ctx, params_dot, *_):
         lin = _AnalyticRender._linearization(ctx)
         x_dot = params_dot.reshape(params_dot.shape[0], ctx.groups, -1)
-        return _jac.jvp(lin, x_dot), None, None, None, None, None
+        with autocast_disabled():
+            return _jac.jvp(lin, x_dot), None, None, None, None, None
 
 
 def _camera_tensors(cameras: Cameras, like: torch.Tensor):
@@ -88,6 +92,7 @@ def _camera_tensors(cameras: Cameras, like: torch.Tensor):
     return cameras.K.to(like), cameras.R.to(like), cameras.t.to(like)
 
 
+@outside_autocast
 def render_conics(conics: Conics, image_size, tau: float = 0.0, edge_width: float = 0.0, method: Method = "culled",
                   saturation: float = 1.0, *, settings: Optional[RenderSettings] = None) -> torch.Tensor:
     """Rasterise normalised conics.
@@ -106,6 +111,7 @@ def render_conics(conics: Conics, image_size, tau: float = 0.0, edge_width: floa
     return _RASTERIZERS[settings.method](conics.center, conics.precision, conics.valid, image_size, settings)
 
 
+@outside_autocast
 def render_ellipsoids(centers: torch.Tensor, shapes: torch.Tensor, cameras: Cameras, tau: float = 0.0,
                       edge_width: float = 0.0, method: Method = "culled", saturation: float = 1.0, *,
                       settings: Optional[RenderSettings] = None) -> torch.Tensor:
@@ -125,6 +131,7 @@ def render_ellipsoids(centers: torch.Tensor, shapes: torch.Tensor, cameras: Came
     return render_conics(conics, cameras.image_size, settings=settings)
 
 
+@outside_autocast
 def render_dual_quadrics(dual_quadrics: torch.Tensor, cameras: Cameras, tau: float = 0.0, edge_width: float = 0.0,
                          method: Method = "culled", saturation: float = 1.0, *,
                          settings: Optional[RenderSettings] = None) -> torch.Tensor:
@@ -217,6 +224,7 @@ class SilhouetteRenderer(nn.Module):
         centers, shapes = self.hand.ellipsoids(x)
         return project_ellipsoids(centers, shapes, *self._cameras_like(x))
 
+    @outside_autocast
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         """Render states.
 
@@ -300,6 +308,7 @@ class SilhouetteRenderer(nn.Module):
             return self._render(xi[None]).reshape(-1)
         return torch.stack([torch.func.jacfwd(single)(xi) for xi in x])
 
+    @outside_autocast
     def normal_equations(self, x: torch.Tensor, target: torch.Tensor):
         """Gauss-Newton normal equations for ``r = target - renderer(x)`` (paper eq. 3).
 
@@ -323,6 +332,7 @@ class SilhouetteRenderer(nn.Module):
         moments, g = _jac.moments_from_sums(sums.to(x.dtype))
         return (*_jac.reduced_normal_equations(w.flatten(0, 2), twists, moments, g), cost.to(x.dtype))
 
+    @outside_autocast
     @torch.no_grad()
     def cost(self, x: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
         """``sum (target - renderer(x))^2`` per batch item, (B,); ``target`` as for :meth:`normal_equations`."""
