@@ -3,7 +3,8 @@
 The library, in the order the data flows: state -> :mod:`~torchconic.skeleton` ->
 :mod:`~torchconic.hand` (ellipsoids) -> :mod:`~torchconic.projection` (conics, eqs 15-17) ->
 :mod:`~torchconic.raster` (fields, eqs 18-19) -> :mod:`~torchconic.renderer` ->
-:mod:`~torchconic.jacobian` (eqs 21-39) -> :mod:`~torchconic.solvers` (GN / LM, eq. 3).
+:mod:`~torchconic.jacobian` (eqs 21-39) -> :mod:`~torchconic.solvers` (GN / LM, eq. 3) ->
+:mod:`~torchconic.multistart` (the best of several starts).
 The tracking application (data folders, the tracker, the ``torchconic`` command) is
 :mod:`torchconic.app`; importing the library does not import it (nor OpenCV).
 """
@@ -12,6 +13,7 @@ from .ellipsoids import ellipsoid_dual_quadric
 from .errors import ShapeError, TorchconicError
 from .hand import HandModel
 from .hand_file import HandFileError
+from .multistart import StartSpread, fit_multistart
 from .projection import Conics, dual_quadric_to_conic, project_ellipsoids
 from .renderer import RenderSettings, SilhouetteRenderer, render_conics, render_dual_quadrics, render_ellipsoids
 from .rotations import quat_to_rotmat, rotvec_to_quat, rotvec_to_rotmat
@@ -23,5 +25,6 @@ __all__ = [
     "CameraFileError", "Cameras", "Conics", "FitOptions", "FitResult", "FitStatus", "HandFileError", "HandModel",
     "RenderSettings", "ShapeError", "SilhouetteRenderer", "TorchconicError", "dual_quadric_to_conic",
     "ellipsoid_dual_quadric", "fit", "fit_staged", "project_ellipsoids", "quat_to_rotmat", "render_conics",
-    "render_dual_quadrics", "render_ellipsoids", "rotvec_to_quat", "rotvec_to_rotmat",
+    "render_dual_quadrics", "render_ellipsoids", "rotvec_to_quat", "rotvec_to_rotmat", "StartSpread",
+    "fit_multistart",
 ]

@@ -1,0 +1,229 @@
+"""Tests for torchconic.multistart: the hypothesis search around the LM fit."""
+import dataclasses
+
+import pytest
+import torch
+
+import torchconic as tc
+from torchconic.app.synth import recovery_trials
+from torchconic.cameras import demo_cameras
+from torchconic.errors import TorchconicError
+from torchconic.multistart import MultistartResult, StartSpread, finger_groups, fit_multistart, make_starts
+from torchconic.solvers import FitResult
+
+D = torch.float64
+
+
+@pytest.fixture(scope="module")
+def hand():
+    return tc.HandModel.default()
+
+
+@pytest.fixture(scope="module")
+def renderer(hand):
+    return tc.SilhouetteRenderer(hand, demo_cameras(3, (60, 80)).to(dtype=D))
+
+
+@pytest.fixture(scope="module")
+def wide(hand, renderer):
+    """12 seeded problems at 10 deg / 10 mm start errors (the wide basin setting), small images."""
+    truth, init = recovery_trials(hand, 12, 5, 10.0, 10.0)
+    with torch.no_grad():
+        target = renderer(truth)
+    return truth, init, target
+
+
+def staged(hand, renderer, target, init):
+    return tc.fit_staged(renderer, target, init, [(hand.root_mask(), 10), (None, 40)])
+
+
+def worst_joint(hand, state, truth):
+    return (hand.joints(state) - hand.joints(truth)).norm(dim=-1).amax(-1)
+
+
+def test_recovers_problems_plain_lm_loses(hand, renderer, wide):
+    truth, init, target = wide
+    single = staged(hand, renderer, target, init)
+    multi = fit_multistart(renderer, target, init, hypotheses=16, keep=4, seed=0)
+    single_ok = worst_joint(hand, single.state, truth) < 0.5
+    multi_ok = worst_joint(hand, multi.state, truth) < 0.5
+    # Measured: staged LM from the init 3 of 12, the search 10 of 12.
+    assert single_ok.double().mean() <= 0.5
+    assert multi_ok.double().mean() >= 0.75
+    # Never worse than the init's own run (the init is always refined; batch sizes differ: rounding).
+    assert bool((multi.cost <= single.cost * (1 + 1e-9) + 1e-9).all())
+    # Where the search won with another start, it is recorded.
+    assert bool((multi.start_index[multi_ok & ~single_ok] > 0).all())
+
+
+def test_result_is_a_fit_result(hand, renderer, wide):
+    truth, init, target = wide[0][:3], wide[1][:3], wide[2][:3]
+    result = fit_multistart(renderer, target, init, hypotheses=6, keep=3)
+    assert isinstance(result, MultistartResult) and isinstance(result, FitResult)
+    B, n = init.shape
+    assert result.state.shape == (B, n) and result.cost.shape == (B,) and result.history.shape[1] == B
+    assert result.starts.shape == (6, B, n) and result.start_cost.shape == (6, B)
+    assert result.refined.shape == (3, B) and bool((result.refined[0] == 0).all())
+    assert torch.equal(result.starts[0], init)  # start 0 is the init itself
+    # The refined starts are the init and the best screened others.
+    others = result.start_cost[1:].argsort(0)[:2] + 1
+    assert torch.equal(result.refined[1:].sort(0).values, others.sort(0).values)
+    assert bool((result.refined[:, None] == result.start_index).any(0).all())
+    assert torch.allclose(result.cost, renderer.cost(result.state, target))
+    dataclasses.replace(result, state=result.state.clone())  # a plain dataclass
+
+
+def test_single_hypothesis_is_fit_staged(hand, renderer, wide):
+    truth, init, target = wide[0][:2], wide[1][:2], wide[2][:2]
+    result = fit_multistart(renderer, target, init, hypotheses=1)
+    reference = staged(hand, renderer, target, init)
+    # The same iterations, to rounding (the batch is split between the workers).
+    assert torch.allclose(result.state, reference.state, atol=1e-9)
+    assert torch.allclose(result.cost, reference.cost, rtol=1e-9, atol=1e-9)
+    assert bool((result.start_index == 0).all())
+
+
+def test_finish_runs_fewer_starts_through_the_last_stage(hand, renderer, wide):
+    truth, init, target = wide[0][:4], wide[1][:4], wide[2][:4]
+    full = fit_multistart(renderer, target, init, hypotheses=8, keep=4)
+    fast = fit_multistart(renderer, target, init, hypotheses=8, keep=4, finish=2)
+    single = staged(hand, renderer, target, init)
+    assert torch.equal(fast.refined, full.refined)  # the same screening
+    assert bool((fast.refined == fast.start_index).any(0).all())
+    assert bool((fast.cost <= single.cost * (1 + 1e-9) + 1e-9).all())  # the init still runs every stage
+    assert torch.allclose(fast.cost, renderer.cost(fast.state, target))
+    assert fast.history.shape[1] == 4 and bool((fast.iterations <= 50).all())
+    with pytest.raises(TorchconicError, match="finish"):
+        fit_multistart(renderer, target, init, hypotheses=8, keep=4, finish=5)
+
+
+def test_same_seed_same_result_and_batch_equals_one_by_one(hand, renderer, wide):
+    truth, init, target = wide[0][:3], wide[1][:3], wide[2][:3]
+    options = dict(hypotheses=8, keep=2, seed=3)
+    batch = fit_multistart(renderer, target, init, **options)
+    again = fit_multistart(renderer, target, init, **options)
+    assert torch.equal(batch.state, again.state) and torch.equal(batch.start_index, again.start_index)
+    assert not torch.equal(make_starts(renderer, init, 8, seed=3), make_starts(renderer, init, 8, seed=4))
+    for b in range(3):
+        alone = fit_multistart(renderer, target[b:b + 1], init[b:b + 1], **options)
+        assert torch.allclose(alone.state[0], batch.state[b], atol=1e-9)
+        assert int(alone.start_index[0]) == int(batch.start_index[b])
+
+
+def test_workers_do_not_change_the_result(hand, renderer, wide):
+    truth, init, target = wide[0][:3], wide[1][:3], wide[2][:3]
+    one = fit_multistart(renderer, target, init, hypotheses=8, keep=2, workers=1)
+    two = fit_multistart(renderer, target, init, hypotheses=8, keep=2, workers=2)
+    assert torch.allclose(one.state, two.state, atol=1e-9) and torch.equal(one.start_index, two.start_index)
+    assert torch.equal(one.start_cost, two.start_cost)
+
+
+def test_screening_on_a_pyramid_level(hand, renderer, wide):
+    from kornia.geometry.transform import pyrdown
+
+    truth, init, target = wide[0][:2], wide[1][:2], wide[2][:2]
+    coarse = tc.SilhouetteRenderer(hand, renderer.cameras.downsampled(2))
+    small = pyrdown(target)
+    result = fit_multistart(renderer, target, init, hypotheses=6, keep=2, screen=(coarse, small))
+    screened = coarse.cost(result.starts.flatten(0, 1), small.repeat(6, 1, 1, 1)).view(6, 2)
+    assert torch.allclose(result.start_cost, screened)
+    assert torch.allclose(result.cost, renderer.cost(result.state, target))  # refined at full resolution
+    with pytest.raises(TorchconicError, match="screen target"):
+        fit_multistart(renderer, target, init, hypotheses=6, keep=2, screen=(coarse, small[:1]))
+
+
+def test_finger_groups_from_the_bone_tree(hand):
+    groups = finger_groups(hand)
+    assert list(groups) == ["proximal_thumb", "proximal_index", "proximal_middle", "proximal_ring",
+                            "proximal_little"]
+    for name, mask in groups.items():
+        assert mask.sum() == 4 and not bool((mask & hand.root_mask()).any())
+        finger = name.split("_", 1)[1]
+        assert all(finger in hand.dof_names[s] for s in mask.nonzero().flatten().tolist())
+
+
+def test_spread_kinds(hand, renderer):
+    init = hand.rest_state(2, dtype=D)
+    init[1, 3:] += 0.1
+    lower, upper = hand.joint_limits(dtype=D)
+    spread = StartSpread(root_rotation_deg=8.0, root_position_mm=5.0, finger_share=0.4, uniform_share=0.2)
+    starts = make_starts(renderer, init, 11, seed=1, spread=spread)  # 4 root, 4 finger, 2 uniform
+    root = hand.root_mask()
+    delta = starts - init
+    assert torch.equal(delta[0], torch.zeros_like(delta[0]))
+    # Root starts: only the root moves, within the documented ranges.
+    assert bool((delta[1:5][..., ~root] == 0).all())
+    assert delta[1:5][..., :3].abs().max() <= 5.0 and delta[1:5][..., 3:6].abs().max() <= torch.deg2rad(
+        torch.tensor(8.0 / 2))
+    # Finger re-seeds: one finger's flexion entries at a level of its range, the rest held.
+    thumb_flexion = torch.tensor([6, 8, 9])
+    level0 = starts[5]
+    assert torch.allclose(level0[:, thumb_flexion], lower[thumb_flexion].expand(2, -1))
+    changed = (delta[5] != 0).any(0)
+    assert set(changed.nonzero().flatten().tolist()) <= set(thumb_flexion.tolist())
+    # Uniform starts: within the limits, the root held; shared by both problems.
+    uniform = starts[-2:]
+    assert bool(((uniform[..., ~root] >= lower[~root]) & (uniform[..., ~root] <= upper[~root])).all())
+    assert torch.equal(uniform[..., root], init[:, root].expand(2, -1, -1))
+    assert torch.equal(uniform[:, 0, ~root], uniform[:, 1, ~root])
+
+
+class Wavy:
+    """A model without a hand: r = target - (sin(3 x), 0.5 x) per parameter, many local minima."""
+
+    def _residual(self, x, target):
+        return target - torch.cat([torch.sin(3 * x), 0.5 * x], -1)
+
+    def normal_equations(self, x, target):
+        r = self._residual(x, target)
+        J = torch.cat([torch.diag_embed(3 * torch.cos(3 * x)), 0.5 * torch.eye(x.shape[1]).expand(x.shape[0], -1, -1)],
+                      1)
+        return J.mT @ J, (J.mT @ r[..., None])[..., 0], (r * r).sum(-1)
+
+    def cost(self, x, target):
+        r = self._residual(x, target)
+        return (r * r).sum(-1)
+
+
+def test_model_without_a_hand_gets_generic_starts():
+    truth = torch.tensor([[0.4, -0.3], [0.2, 0.5]], dtype=D)
+    target = torch.cat([torch.sin(3 * truth), 0.5 * truth], -1)
+    init = truth + 2.1  # two periods away in the sine: plain LM stops in a wrong minimum
+    single = tc.fit(Wavy(), target, init, max_iters=50)
+    spread = StartSpread(generic_scale=3.0)
+    multi = fit_multistart(Wavy(), target, init, hypotheses=64, keep=8, spread=spread)
+    assert multi.starts.shape == (64, 2, 2)
+    assert bool((multi.cost <= single.cost + 1e-12).all())
+    assert multi.cost.max() < 1e-12 < single.cost.min()
+
+
+@pytest.mark.parametrize("bad, match", [
+    (dict(hypotheses=0), "hypotheses"),
+    (dict(hypotheses=2.5), "hypotheses"),
+    (dict(hypotheses=4, keep=5), "keep"),
+    (dict(keep=0), "keep"),
+    (dict(workers=0), "workers"),
+    (dict(spread=dict(root_rotation_deg=5)), "spread"),
+    (dict(lower=torch.zeros(3)), "lower"),
+    (dict(target_rows=2), "target"),
+    (dict(init_shape=(26,)), "init"),
+])
+def test_bad_arguments_raise(renderer, hand, bad, match):
+    init = hand.rest_state(3, dtype=D)
+    with torch.no_grad():
+        target = renderer(init)
+    if "target_rows" in bad:
+        target = target[:bad.pop("target_rows")]
+    if "init_shape" in bad:
+        init = init[0]
+        bad.pop("init_shape")
+    with pytest.raises(TorchconicError, match=match):
+        fit_multistart(renderer, target, init, **bad)
+
+
+@pytest.mark.parametrize("bad", [dict(root_rotation_deg=-1.0), dict(finger_share=0.7, uniform_share=0.5),
+                                 dict(finger_levels=()), dict(finger_levels=(1.5,)),
+                                 dict(root_position_mm=float("nan"))])
+def test_bad_spread_raises(bad):
+    with pytest.raises(TorchconicError, match="StartSpread"):
+        StartSpread(**bad)
