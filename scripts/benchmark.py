@@ -122,7 +122,7 @@ def headline(args, dtype, device):
 
 
 def tracking_fps(dtype, device, frames: int = 50, num_cameras: int = 3, size=(240, 320)):
-    """Frames/s of the tracker (default options) on a binary fist-closing sequence, in memory."""
+    """Frames/s of the tracker (default options, hull placement) on a binary fist-closing sequence, in memory."""
     from torchconic.app.gestures import gesture_states
     from torchconic.app.tracking import TrackOptions, Tracker, track_sequence
 
@@ -131,7 +131,10 @@ def tracking_fps(dtype, device, frames: int = 50, num_cameras: int = 3, size=(24
     truth = gesture_states(hand, "fist", frames)
     with torch.no_grad():
         targets = (tc.SilhouetteRenderer(hand, cams)(truth) > 0).double()
-    tracker = Tracker(hand, cams, TrackOptions(dtype=str(dtype).split(".")[-1]), binary=True, device=device)
+    # placement="hull": the steady tracking rate; the first-frame search (about 0.7 s once per
+    # sequence, scripts/placement.py) would dominate a 50-frame sequence.
+    options = TrackOptions(dtype=str(dtype).split(".")[-1], placement="hull")
+    tracker = Tracker(hand, cams, options, binary=True, device=device)
     t0 = time.perf_counter()
     states = [fit.state.double().cpu() for fit in track_sequence(tracker, targets.numpy())]
     seconds = time.perf_counter() - t0

@@ -90,7 +90,7 @@ def test_synth_noise_and_field_images(tmp_path, capsys):
 def test_fit_then_evaluate_recovers_the_joints(sequence, capsys):
     data, out = sequence
     records = read_records(str(out / "poses.jsonl"), POSE_KEYS)[0]
-    assert len(records) == FRAMES and all(list(r) == list(POSE_KEYS) for r in records)
+    assert len(records) == FRAMES and all(list(r)[:len(POSE_KEYS)] == list(POSE_KEYS) for r in records)
     status, text, _ = run(capsys, "evaluate", out, "--truth", data / "ground_truth.jsonl")
     assert status == 0
     with open(out / "evaluation.json") as f:

@@ -88,7 +88,8 @@ def test_tracks_a_sequence(full_run, sequence):
     out, summary, records = full_run
     assert [r["frame"] for r in records] == [f"{k:06d}" for k in range(FRAMES)]
     for r in records:
-        assert list(r) == list(POSE_KEYS)
+        assert list(r)[:len(POSE_KEYS)] == list(POSE_KEYS)  # then the distrust signals
+        assert r["starts"] >= 1 and len(r["iou"]) == 3 and min(r["iou"]) > 0.9 and r["suspect"] is False
         assert len(r["state"]) == 26 and np.array(r["joints"]).shape == (26, 3)
         assert r["tracked"] is True and r["iterations"] > 0 and r["cost"] >= 0
     err = _errors(records, _truth(sequence))

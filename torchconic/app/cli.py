@@ -5,6 +5,9 @@
   a synthetic sequence written as a data folder plus ``ground_truth.jsonl`` (:mod:`torchconic.app.synth`).
 * ``torchconic fit DATA OUT [--iterations N] [--device cpu|cuda] [--resume | --overwrite]``:
   frame-by-frame tracking into ``OUT/poses.jsonl`` (:mod:`torchconic.app.tracking`).
+* ``torchconic fit-many ROOT OUT [--workers N] [--ray [ADDRESS]] [fit options]``: every data folder
+  under ROOT tracked as ``fit`` would, into ``OUT/<relative path>/``, on a local process pool or on Ray
+  (:mod:`torchconic.app.batch`).
 * ``torchconic overlay DATA OUT``: contours and shaded views, PNGs and an MP4 per camera
   (:mod:`torchconic.app.overlay`).
 * ``torchconic evaluate OUT [--truth FILE]``: 3D joint errors, text and a plot (:mod:`torchconic.app.evaluation`).
@@ -19,10 +22,11 @@ Progress and the silhouette method go to stderr, results to stdout.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import logging
 import os
 import sys
-from typing import Any, Dict, List, Optional, Tuple
+from typing import Any, Dict, Iterator, List, Optional, Tuple
 
 import numpy as np
 import torch
@@ -113,18 +117,25 @@ def cmd_synth(args: argparse.Namespace) -> None:
                                        hand_file=args.hand, overwrite=args.overwrite))
 
 
+@contextlib.contextmanager
+def _progress_bar(label: str) -> Iterator[ProgressBar]:
+    """A :class:`ProgressBar` that log lines erase first (:class:`_Handler`), closed on the way out."""
+    bar = ProgressBar(label)
+    _Handler.bar = bar
+    try:
+        yield bar
+    finally:
+        bar.close()
+        _Handler.bar = None
+
+
 def _fit(data: str, out: str, hand_file: Optional[str], options: TrackOptions, device: str, resume: bool,
          overwrite: bool) -> Dict[str, Any]:
     """Track ``data`` into ``out`` with a progress bar and print the summary; returns it."""
     hand = _load_hand(hand_file)
-    bar = ProgressBar("fit")
-    _Handler.bar = bar
-    try:
+    with _progress_bar("fit") as bar:
         summary = track_folder(data, out, hand, options, hand_file=hand_file, device=device, resume=resume,
                                overwrite=overwrite, progress=bar)
-    finally:
-        bar.close()
-        _Handler.bar = None
     rate = summary["frames_per_second"]
     missing = summary["not_tracked"]
     print(f"tracked {summary['tracked']}/{summary['frames']} frames"
@@ -136,11 +147,17 @@ def _fit(data: str, out: str, hand_file: Optional[str], options: TrackOptions, d
     return summary
 
 
-def cmd_fit(args: argparse.Namespace) -> None:
+def _track_options(args: argparse.Namespace) -> TrackOptions:
+    """The :class:`TrackOptions` of the fit options (:func:`_add_fit_options`), shared by fit and fit-many."""
     if args.resume and args.overwrite:
         raise CommandError("--resume and --overwrite exclude each other")
-    options = TrackOptions(iterations=args.iterations, saturation=args.saturation, dtype=args.dtype,
-                           silhouette=args.silhouette, threshold=args.threshold, limits=not args.no_limits)
+    return TrackOptions(iterations=args.iterations, saturation=args.saturation, dtype=args.dtype,
+                        silhouette=args.silhouette, threshold=args.threshold, limits=not args.no_limits,
+                        placement=args.placement)
+
+
+def cmd_fit(args: argparse.Namespace) -> None:
+    options = _track_options(args)
     _threads(args.threads)
     try:
         _fit(args.data, args.out, args.hand, options, _device(args.device), args.resume, args.overwrite)
@@ -148,6 +165,25 @@ def cmd_fit(args: argparse.Namespace) -> None:
         # main prints this one line instead of its plain "interrupted": what was kept and how to go on.
         raise KeyboardInterrupt(f"interrupted; the frames done are in {os.path.join(args.out, 'poses.jsonl')}, "
                                 "rerun with --resume to continue") from None
+
+
+def cmd_fit_many(args: argparse.Namespace) -> None:
+    from .batch import BatchError, fit_many, format_table
+
+    options = _track_options(args)
+    device = _device(args.device)
+    try:
+        with _progress_bar("fit-many") as bar:
+            summary = fit_many(args.root, args.out, options, hand_file=args.hand, device=device,
+                               overwrite=args.overwrite, workers=args.workers, ray_address=args.ray, progress=bar)
+    except KeyboardInterrupt:
+        raise KeyboardInterrupt(f"interrupted; the frames done are in {args.out}, rerun the same command "
+                                "(without --overwrite) to continue") from None
+    print(format_table(summary) + f"summary: {os.path.join(args.out, 'summary.json')}")
+    failed = summary["total"]["failed"]
+    if failed:  # exit status 2, after every other recording was done
+        raise BatchError(f"{failed} of {summary['total']['recordings']} recordings failed (see above); fix them "
+                         "and rerun the same command to continue")
 
 
 def _evaluate(out: str, truth: Optional[str]) -> Dict[str, Any]:
@@ -280,6 +316,28 @@ def _add_sequence_arguments(parser: argparse.ArgumentParser, size: Tuple[int, in
                         help=f"image size WxH (default {size[1]}x{size[0]})")
 
 
+def _add_fit_options(parser: argparse.ArgumentParser, resume: str, overwrite: str) -> None:
+    """The options of a fit, shared by fit and fit-many (``resume`` and ``overwrite``: their help texts)."""
+    parser.add_argument("--hand", help="hand data file (default: the built-in hand)")
+    parser.add_argument("--iterations", type=int, default=TrackOptions.iterations,
+                        help=f"LM iterations per frame, all parameters (default {TrackOptions.iterations})")
+    parser.add_argument("--device", choices=["cpu", "cuda"], default="cpu", help="where to fit (default cpu)")
+    parser.add_argument("--resume", action="store_true", help=resume)
+    parser.add_argument("--overwrite", action="store_true", help=overwrite)
+    parser.add_argument("--silhouette", choices=METHODS, default="auto",
+                        help="how images become silhouettes (default auto: see the README)")
+    parser.add_argument("--threshold", type=_threshold, default=None, metavar="otsu|T",
+                        help="threshold for the threshold/background methods (default otsu)")
+    parser.add_argument("--saturation", type=float, default=None,
+                        help="renderer profile (default 0.5 for binary silhouettes, 1 for field images)")
+    parser.add_argument("--dtype", choices=["float32", "float64"], default=TrackOptions.dtype,
+                        help=f"fit precision (default {TrackOptions.dtype})")
+    parser.add_argument("--no-limits", action="store_true", help="fit without the hand's joint limits")
+    parser.add_argument("--placement", choices=["search", "hull"], default=TrackOptions.placement,
+                        help="first frame without init.json: search the hand's orientation, or move the rest "
+                             f"pose to the silhouettes' visual-hull centre (default {TrackOptions.placement})")
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="torchconic", description=__doc__.split("\n")[0])
     sub = parser.add_subparsers(dest="command", required=True, parser_class=_CommandParser)
@@ -307,24 +365,22 @@ def build_parser() -> argparse.ArgumentParser:
     fit = sub.add_parser("fit", help="track a data folder frame by frame")
     fit.add_argument("data", metavar="DATA", help="data folder (see the README's data layout)")
     fit.add_output("output folder for run.json, poses.jsonl, summary.json")
-    fit.add_argument("--hand", help="hand data file (default: the built-in hand)")
-    fit.add_argument("--iterations", type=int, default=TrackOptions.iterations,
-                     help=f"LM iterations per frame, all parameters (default {TrackOptions.iterations})")
-    fit.add_argument("--device", choices=["cpu", "cuda"], default="cpu", help="where to fit (default cpu)")
-    fit.add_argument("--resume", action="store_true", help="continue the run in OUT where it stopped")
-    fit.add_argument("--overwrite", action="store_true", help="replace the run in OUT")
-    fit.add_argument("--silhouette", choices=METHODS, default="auto",
-                     help="how images become silhouettes (default auto: see the README)")
-    fit.add_argument("--threshold", type=_threshold, default=None, metavar="otsu|T",
-                     help="threshold for the threshold/background methods (default otsu)")
-    fit.add_argument("--saturation", type=float, default=None,
-                     help="renderer profile (default 0.5 for binary silhouettes, 1 for field images)")
-    fit.add_argument("--dtype", choices=["float32", "float64"], default=TrackOptions.dtype,
-                     help=f"fit precision (default {TrackOptions.dtype})")
-    fit.add_argument("--no-limits", action="store_true", help="fit without the hand's joint limits")
+    _add_fit_options(fit, resume="continue the run in OUT where it stopped", overwrite="replace the run in OUT")
     fit.add_argument("--threads", type=_positive_int, default=1,
                      help="torch CPU threads (default 1: fastest for small images, and on a busy machine)")
     fit.set_defaults(run=cmd_fit)
+
+    many = sub.add_parser("fit-many", help="track every data folder under ROOT, locally or on Ray")
+    many.add_argument("root", metavar="ROOT", help="folder searched for data folders (folders holding cameras.json)")
+    many.add_output("output root: OUT/<path of the data folder under ROOT>/ as fit writes it, OUT/summary.json")
+    _add_fit_options(many, resume="continue every recording where it stopped (the default)",
+                     overwrite="start every recording again")
+    many.add_argument("--workers", type=_positive_int, default=None,
+                      help="recordings at once (default: one per CPU; with --ray: as many as the cluster runs)")
+    many.add_argument("--ray", nargs="?", const="local", default=None, metavar="ADDRESS",
+                      help="run each recording as a Ray task on the cluster at ADDRESS (default: start a local "
+                           "Ray); give OUT as --out, or put --ray last")
+    many.set_defaults(run=cmd_fit_many)
 
     overlay = sub.add_parser("overlay", help="draw a fit on its input: PNGs and an MP4 per camera")
     overlay.add_argument("data", metavar="DATA", help="the data folder that was fitted")

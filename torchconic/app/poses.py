@@ -5,6 +5,11 @@ One JSON object per line, one line per frame, in frame order::
     {"frame": "000000", "state": [26], "joints": [[x, y, z], ...], "cost": c, "iterations": n,
      "converged": true, "tracked": true}
 
+Since the tracker's loss signals, a ``poses.jsonl`` line may also have ``"starts"`` (how many
+starts LM refined), ``"iou"`` (per camera, model against data silhouette) and ``"suspect"``
+(the loss test fired); files without them (older runs) are read as before, and the keys are
+checked only where present (:data:`OPTIONAL_POSE_KEYS`).
+
 ``ground_truth.jsonl`` has the ``frame``, ``state`` and ``joints`` keys. Joints are in mm, in
 ``HandModel.joints`` order. Floats are written with ``repr`` precision, so a state read back is
 bit-identical to the one written (float32 and float64): ``--resume`` relies on it.
@@ -18,9 +23,10 @@ from typing import IO, Any, Callable, Dict, List, Sequence, Tuple
 from ..errors import InputFileError
 from ..jsonfile import is_number, numbers, parse_json, read_text, shown
 
-__all__ = ["PoseFileError", "append_record", "read_records"]
+__all__ = ["OPTIONAL_POSE_KEYS", "PoseFileError", "append_record", "read_records"]
 
 POSE_KEYS = ("frame", "state", "joints", "cost", "iterations", "converged", "tracked")
+OPTIONAL_POSE_KEYS = ("starts", "iou", "suspect")
 TRUTH_KEYS = ("frame", "state", "joints")
 
 
@@ -34,6 +40,10 @@ _FIT_FIELDS: Dict[str, Tuple[Callable[[Any], bool], str]] = {
     "iterations": (lambda v: type(v) is int and is_number(v) and v >= 0, "a count of iterations"),
     "converged": (lambda v: type(v) is bool, "true or false"),
     "tracked": (lambda v: type(v) is bool, "true or false"),
+    "starts": (lambda v: type(v) is int and v >= 0, "a count of starts"),
+    "iou": (lambda v: isinstance(v, list) and all(is_number(u) and 0 <= u <= 1 for u in v),
+            "a list of numbers in [0, 1]"),
+    "suspect": (lambda v: type(v) is bool, "true or false"),
 }
 
 
@@ -56,7 +66,7 @@ def _check(record: Any, keys: Sequence[str], where: str) -> None:
     for key, shape in (("state", (-1,)), ("joints", (-1, 3))):
         if not numbers(record[key], shape, f"{where}: {key}", PoseFileError).numel():
             raise PoseFileError(f"{where}: {key}: expected at least one number, got []")
-    for key in keys:
+    for key in (*keys, *(k for k in OPTIONAL_POSE_KEYS if k in record and k not in keys)):
         if key in _FIT_FIELDS and not _FIT_FIELDS[key][0](record[key]):
             raise PoseFileError(f"{where}: {key}: expected {_FIT_FIELDS[key][1]}, got {shown(record[key])}")
 

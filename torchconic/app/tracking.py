@@ -15,8 +15,19 @@ silhouette centroid defines a ray through its centre, and the point nearest to a
 (least squares) is where the hand should be. The same construction on the rest pose's own
 rendered silhouettes gives where it is, and the root moves by the difference (three rounds, as
 perspective makes this slightly non-linear). With one camera the depth stays the rest pose's.
-The orientation is the rest pose's (as in the paper, which set it by hand: supply a start when
-it differs much). The first frame gets ``first_root_iterations`` root iterations.
+That is ``placement="hull"``: the orientation is the rest pose's (as in the paper, which set it by
+hand). The default, ``placement="search"``, finds the orientation (:meth:`Tracker.search`): a
+near-uniform set of root orientations (:func:`rotation_candidates`) times three hand shapes
+(open, fist, pointing), each placed by the same visual-hull construction and screened by cost
+at 1/8 resolution; the best 16 are improved by hill climbing over small turns at 1/4, the
+better 8 fitted by LM at 1/2 (each also with open fingers) and the best ``search_starts`` by LM
+at full resolution (with one camera it falls back to the hull placement). It is the default as
+measured better on seeded turned hands (``scripts/placement.py``, README). The first frame gets
+``first_root_iterations`` root iterations.
+
+**Distrust.** Every frame records the starts LM refined (``starts``), the per-camera IoU of
+model and data silhouettes (``iou``, one extra render) and the loss test's flag (``suspect``,
+:meth:`Tracker.suspect`): signals only, the frame is kept as fitted.
 
 **Empty silhouettes.** A frame where some camera sees no hand is not fitted: it is written
 with ``"tracked": false``, the previous pose carried over (its cost is that pose's; before any
@@ -31,15 +42,19 @@ holds a different run is refused unless ``overwrite``.
 """
 from __future__ import annotations
 
+import collections
 import copy
 import dataclasses
 import hashlib
+import itertools
 import json
 import logging
+import math
 import os
+import statistics
 import time
 from dataclasses import dataclass
-from typing import Any, Callable, Dict, Iterable, Iterator, List, Optional, Tuple, Union
+from typing import Any, Callable, Dict, Iterable, Iterator, List, Optional, Sequence, Tuple, Union
 
 import numpy as np
 import torch
@@ -50,14 +65,21 @@ from ..jsonfile import read_json
 from ..renderer import SilhouetteRenderer
 from ..solvers import fit_staged
 from .dataset import DataError, Dataset
+from .gestures import gesture_states
 from .poses import POSE_KEYS, append_record, read_records
 
-__all__ = ["FrameFit", "RunError", "TrackOptions", "Tracker", "prepare_run", "read_run", "run_description",
-           "track_folder", "track_sequence", "visual_hull_centre"]
+__all__ = ["FrameFit", "RunError", "TrackOptions", "Tracker", "hull_centres", "prepare_run", "read_run",
+           "rotation_candidates", "run_description", "track_folder", "track_sequence", "visual_hull_centre"]
 
 log = logging.getLogger(__name__)
 
 BINARY_SATURATION = 0.5  # measured in tests/test_recovery.py: fits binary silhouettes better than 1.0
+PLACEMENTS = ("search", "hull")
+SEARCH_SHAPES = ("open", "fist", "point")  # hand shapes of the first-frame search (gestures' end poses)
+SEARCH_KEEP = 16  # candidates kept after the search's coarsest screening (half of them after the next)
+SEARCH_STEPS = (12.0, 6.0, 3.0)  # degrees: the hill climb's turns
+SEARCH_LM = (20, 30)  # the search's LM at 1/2 resolution: root, then all iterations
+SEARCH_CHUNK = 256  # candidates per screening render: bounds the memory of a batch of images
 
 
 class RunError(TorchconicError):
@@ -81,6 +103,20 @@ class TrackOptions:
             errors as 1e-6, 1.93 mm mean, at 2.8 instead of 2.0 frames/s).
         limits: keep the fit within the hand's joint limits (measured on a 40-frame 3-camera fist:
             mean joint error 2.1 mm instead of 2.6, max 26 mm instead of 39, same speed).
+        placement: the first frame's start when no ``init.json`` (or ``init``) is given:
+            ``"search"``, the global search over the root's orientation (:meth:`Tracker.search`),
+            or ``"hull"``, the rest pose moved to the visual-hull centre (:meth:`Tracker.place`).
+            Measured by ``scripts/placement.py`` (see the README).
+        search_rotations: root orientations the search screens (times 3 hand shapes).
+        search_starts: hypotheses the search hands to the full-resolution LM.
+        search_iterations: that LM's all-parameter iterations (instead of ``iterations``):
+            measured on 30 turned hands (``scripts/placement.py --seed 4242``, 320x240), 80
+            instead of 30 places 24 instead of 22 (3 cameras) and 22 instead of 20 (4 cameras)
+            within 5 mm, in the same time (0.7 s and 0.9 s per first frame).
+        suspect_iou, suspect_cost, suspect_window: the loss test (:meth:`Tracker.suspect`): a
+            tracked frame is ``"suspect"`` when some camera's IoU is below ``suspect_iou`` or its
+            cost exceeds ``suspect_cost`` times the median of the last ``suspect_window`` tracked
+            frames that were not suspect.
     """
 
     iterations: int = 30
@@ -92,13 +128,25 @@ class TrackOptions:
     threshold: Optional[float] = None
     limits: bool = True
     ftol: float = 1e-3
+    placement: str = "search"
+    search_rotations: int = 256
+    search_starts: int = 4
+    search_iterations: int = 80
+    suspect_iou: float = 0.8
+    suspect_cost: float = 3.0
+    suspect_window: int = 10
 
     def __post_init__(self) -> None:
         """Raises :class:`~torchconic.errors.TorchconicError` for a negative iteration count, a saturation
-        outside (0, 1] or an unknown dtype."""
+        outside (0, 1], an unknown dtype or placement, or a search or loss test without candidates."""
         for name in ("iterations", "root_iterations", "first_root_iterations"):
             if getattr(self, name) < 0:
                 raise TorchconicError(f"{name} must be >= 0, got {getattr(self, name)}")
+        for name in ("search_rotations", "search_starts", "search_iterations", "suspect_window"):
+            if getattr(self, name) < 1:
+                raise TorchconicError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if self.placement not in PLACEMENTS:
+            raise TorchconicError(f"placement must be one of {', '.join(PLACEMENTS)}, got {self.placement!r}")
         if self.saturation is not None and not 0 < self.saturation <= 1:
             raise TorchconicError(f"saturation must be in (0, 1], got {self.saturation}")
         if self.dtype not in ("float32", "float64"):
@@ -116,6 +164,11 @@ class FrameFit:
         converged: whether the last stage converged.
         tracked: False for a frame not fitted because some camera's silhouette is empty.
         empty: the cameras (indices) whose silhouette is empty.
+        starts: how many starts LM refined for the frame (1 from the previous pose, ``search_starts``
+            for a searched first frame, 0 when not tracked).
+        iou: per camera (C,), intersection over union of the model's silhouette (alpha > 0) at
+            ``state`` and the data's (> 0.5); 1 where both are empty.
+        suspect: the loss test (:meth:`Tracker.suspect`) flags the frame; False when not tracked.
     """
 
     state: torch.Tensor
@@ -124,6 +177,66 @@ class FrameFit:
     converged: bool
     tracked: bool
     empty: Tuple[int, ...] = ()
+    starts: int = 1
+    iou: Tuple[float, ...] = ()
+    suspect: bool = False
+
+
+def rotation_candidates(count: int, dtype: torch.dtype = torch.float64) -> torch.Tensor:
+    """A deterministic near-uniform set of ``count`` rotations (a super-Fibonacci spiral, Alexa 2022).
+
+    Returns:
+        (count, 3) half-angle rotation vectors (the state's convention, norm <= pi/2): the
+        quaternions ``q`` and ``-q`` are one rotation, so each is taken with ``q0 >= 0``.
+    """
+    phi, psi = math.sqrt(2.0), 1.533751168755204288118041
+    s = torch.arange(count, dtype=torch.float64) + 0.5
+    r, R = torch.sqrt(s / count), torch.sqrt(1.0 - s / count)
+    alpha, beta = 2 * math.pi * s / phi, 2 * math.pi * s / psi
+    q = torch.stack([r * torch.sin(alpha), r * torch.cos(alpha), R * torch.sin(beta), R * torch.cos(beta)], -1)
+    q = q * torch.where(q[:, :1] < 0, -1.0, 1.0)
+    v = q[:, 1:]
+    norm = v.norm(dim=-1, keepdim=True)
+    half = torch.atan2(norm, q[:, :1])  # in [0, pi/2]
+    return (v * torch.where(norm > 0, half / norm.clamp_min(1e-300), torch.zeros_like(norm))).to(dtype)
+
+
+def _centroid_rays(cameras: Cameras, silhouettes: torch.Tensor) -> Tuple[torch.Tensor, torch.Tensor]:
+    """Each camera's ray through its silhouette centroid, for B sets of silhouettes (B, C, H, W).
+
+    Returns:
+        rays (B, C, 3) float64 world directions (unnormalised, camera z = 1) and seen (B, C) bool
+        (the camera's silhouette has mass; its ray is meaningless otherwise).
+    """
+    sil = silhouettes.detach().to("cpu", torch.float64)
+    H, W = sil.shape[-2:]
+    mass = sil.sum((-2, -1))
+    safe = mass.clamp_min(1e-300)
+    u = (sil.sum(-2) * torch.arange(W, dtype=torch.float64)).sum(-1) / safe  # eq. pixel (i, j) at (u, v) = (j, i)
+    v = (sil.sum(-1) * torch.arange(H, dtype=torch.float64)).sum(-1) / safe
+    K, R = cameras.K.detach().cpu().double(), cameras.R.detach().cpu().double()
+    pixels = torch.stack([u, v, torch.ones_like(u)], -1)  # (B, C, 3)
+    rays = torch.einsum("cji,cjk,bck->bci", R, torch.linalg.inv(K), pixels)
+    return rays, mass > 0
+
+
+def hull_centres(cameras: Cameras, silhouettes: torch.Tensor) -> Tuple[torch.Tensor, torch.Tensor]:
+    """:func:`visual_hull_centre` of B sets of silhouettes (B, C, H, W) at once (no depth fallback).
+
+    Returns:
+        (B, 3) float64 points and (B,) bool: whether the rays fix the point (two or more cameras
+        see something, not all along one line); the point is 0 where they do not.
+    """
+    rays, seen = _centroid_rays(cameras, silhouettes)
+    d = rays / rays.norm(dim=-1, keepdim=True)
+    P = (torch.eye(3, dtype=torch.float64) - d[..., :, None] * d[..., None, :]) * seen[..., None, None]
+    A = P.sum(1)
+    b = (P @ cameras.centers().detach().cpu().double()[None, :, :, None]).sum(1)[..., 0]
+    used = seen.sum(-1)
+    ok = (used >= 2) & (torch.linalg.eigvalsh(A)[:, 0] > 1e-6 * used)
+    eye = torch.eye(3, dtype=torch.float64).expand_as(A)
+    point = torch.linalg.solve(torch.where(ok[:, None, None], A, eye), b)
+    return torch.where(ok[:, None], point, torch.zeros_like(point)), ok
 
 
 def visual_hull_centre(cameras: Cameras, silhouettes: torch.Tensor,
@@ -140,34 +253,16 @@ def visual_hull_centre(cameras: Cameras, silhouettes: torch.Tensor,
         (3,) float64 world point in mm, or None when no camera sees anything (or one does and no
         ``depths`` were given).
     """
-    sil = silhouettes.detach().to("cpu", torch.float64)
-    H, W = sil.shape[-2:]
-    rows = torch.arange(H, dtype=torch.float64)[:, None]
-    cols = torch.arange(W, dtype=torch.float64)[None, :]
-    K, R = cameras.K.detach().cpu().double(), cameras.R.detach().cpu().double()
-    centres = cameras.centers().detach().cpu().double()
-    A = torch.zeros(3, 3, dtype=torch.float64)
-    b = torch.zeros(3, dtype=torch.float64)
-    used: List[Tuple[int, torch.Tensor]] = []
-    for c in range(sil.shape[0]):
-        mass = sil[c].sum()
-        if mass <= 0:
-            continue
-        u, v = (sil[c] * cols).sum() / mass, (sil[c] * rows).sum() / mass  # eq. pixel (i, j) at (u, v) = (j, i)
-        ray = R[c].T @ torch.linalg.solve(K[c], torch.stack([u, v, torch.ones_like(u)]))
-        d = ray / ray.norm()
-        P = torch.eye(3, dtype=torch.float64) - torch.outer(d, d)
-        A += P
-        b += P @ centres[c]
-        used.append((c, ray))
-    if not used:
+    point, ok = hull_centres(cameras, silhouettes[None])
+    if ok[0]:
+        return point[0]
+    rays, seen = _centroid_rays(cameras, silhouettes[None])
+    if depths is None or not seen.any():
         return None
-    if len(used) >= 2 and torch.linalg.eigvalsh(A)[0] > 1e-6 * len(used):
-        return torch.linalg.solve(A, b)
-    if depths is None:
-        return None
-    c, ray = used[0]
-    return centres[c] + ray * (depths[c] / (R[c] @ ray)[2])
+    c = int(seen[0].nonzero()[0])
+    ray = rays[0, c]
+    R = cameras.R.detach().cpu().double()
+    return cameras.centers().detach().cpu().double()[c] + ray * (depths[c] / (R[c] @ ray)[2])
 
 
 class Tracker:
@@ -194,6 +289,7 @@ class Tracker:
         self.renderer = SilhouetteRenderer(self.hand, self.cameras, saturation=self.saturation)
         self._outline = SilhouetteRenderer(self.hand, self.cameras)  # model silhouettes (alpha > 0)
         self.root_mask = self.hand.root_mask()
+        self._scales: Dict[int, Tuple[Cameras, SilhouetteRenderer]] = {}  # the search's, made when needed
         self.lower, self.upper = (self.hand.joint_limits(self.dtype, self.device) if options.limits
                                   else (None, None))
 
@@ -218,32 +314,228 @@ class Tracker:
             x[0, :3] += (data_centre - model_centre).to(x)
         return x
 
-    def fit(self, target: torch.Tensor, init: torch.Tensor, first: bool = False) -> FrameFit:
-        """Fit one frame from ``init`` (1, D)."""
+    def fit(self, target: torch.Tensor, init: torch.Tensor, first: bool = False,
+            iterations: Optional[int] = None) -> FrameFit:
+        """Fit one frame (target (1, C, H, W)) from each start of ``init`` (K, D), keeping the lowest cost.
+
+        The K starts are fitted as one batch; the frame's ``starts`` is K. ``iterations``: of the
+        all-parameter stage (None: the options').
+        """
         o = self.options
-        stages = [(self.root_mask, o.first_root_iterations if first else o.root_iterations), (None, o.iterations)]
+        result = self._refine(target, init, o.first_root_iterations if first else o.root_iterations,
+                              o.iterations if iterations is None else iterations)
+        best = int(result.cost.argmin()) if init.shape[0] > 1 else 0
+        state = result.state[best:best + 1]
+        return FrameFit(state, float(result.cost[best]), int(result.iterations[best]), bool(result.converged[best]),
+                        True, starts=init.shape[0], iou=self.iou(target, state))
+
+    def _refine(self, target: torch.Tensor, init: torch.Tensor, root_iterations: int, iterations: int,
+                factor: int = 1):
+        """LM on each of ``init`` (K, D) against ``target`` (1, C, H, W) at ``1/factor`` resolution: the
+        root for ``root_iterations``, then everything; the :class:`~torchconic.solvers.FitResult`."""
+        renderer = self.renderer if factor == 1 else self._scale(factor)[1]
+        if factor > 1:
+            target = torch.nn.functional.avg_pool2d(target, factor)
+        init = init.to(self.device, self.dtype)
         # linearize_trials: one render + normal equations per LM iteration (most steps are accepted).
-        result = fit_staged(self.renderer, target, init.to(self.device, self.dtype), stages, method="lm",
-                            lower=self.lower, upper=self.upper, linearize_trials=True, ftol=o.ftol)
-        return FrameFit(result.state, float(result.cost[0]), int(result.iterations[0]), bool(result.converged[0]),
-                        True)
+        return fit_staged(renderer, target.expand(init.shape[0], *target.shape[1:]), init,
+                          [(self.root_mask, root_iterations), (None, iterations)], method="lm",
+                          lower=self.lower, upper=self.upper, linearize_trials=True, ftol=self.options.ftol)
+
+    def iou(self, target: torch.Tensor, state: torch.Tensor) -> Tuple[float, ...]:
+        """Per camera, IoU of the model's silhouette (alpha > 0) at ``state`` (1, D) and the data's (> 0.5).
+
+        One render (the C kernel on the CPU). Returns a C-tuple; a camera where both are empty gets 1.
+        """
+        with torch.no_grad():
+            model = self._outline(state.to(self.device, self.dtype))[0] > 0
+        data = target[0] > 0.5
+        inter = (model & data).flatten(1).sum(-1)
+        union = (model | data).flatten(1).sum(-1)
+        ratio = torch.where(union > 0, inter.double() / union.clamp_min(1).double(), torch.ones_like(union).double())
+        return tuple(ratio.tolist())
+
+    def suspect(self, fit: FrameFit, recent_costs: Sequence[float]) -> bool:
+        """The loss test: is a tracked frame likely lost?
+
+        Suspect when some camera's IoU is below ``suspect_iou``, or when at least 3 recent costs are
+        known and the cost exceeds ``suspect_cost`` times their median (``recent_costs``: the costs of
+        the last ``suspect_window`` tracked frames that were not suspect). An untracked frame is not
+        suspect (``tracked`` already says it was not fitted).
+        """
+        o = self.options
+        if not fit.tracked:
+            return False
+        if fit.iou and min(fit.iou) < o.suspect_iou:
+            return True
+        return len(recent_costs) >= 3 and fit.cost > o.suspect_cost * statistics.median(recent_costs)
 
     def carry(self, target: torch.Tensor, state: torch.Tensor, empty: Tuple[int, ...] = ()) -> FrameFit:
         """An untracked frame: ``state`` (1, D) carried over, with its cost against ``target`` (1, C, H, W)."""
         state = state.to(self.device, self.dtype)
-        return FrameFit(state, float(self.renderer.cost(state, target)[0]), 0, False, False, tuple(empty))
+        return FrameFit(state, float(self.renderer.cost(state, target)[0]), 0, False, False, tuple(empty),
+                        starts=0, iou=self.iou(target, state))
+
+    # ------------------------------------------------------------------ first-frame search
+    def _root_rotations(self, count: int) -> torch.Tensor:
+        """(N, k) values of the root bone's k mobile rotation entries covering its orientations.
+
+        k = 3: ``count`` near-uniform rotations (:func:`rotation_candidates`). k = 1 or 2: a grid of
+        about ``count ** (1/k)`` values per entry over the half-angle period [-pi/2, pi/2) (or the
+        entry's joint limits when finite). k = 0: one empty row.
+        """
+        index = self.root_mask.nonzero().flatten()[3:]
+        k = len(index)
+        if k == 3:
+            return rotation_candidates(count, self.dtype).to(self.device)
+        lower, upper = self.hand.joint_limits(torch.float64, "cpu")
+        axes = []
+        for i in index.tolist():
+            n = max(1, round(count ** (1.0 / k)))
+            if math.isfinite(lower[i]) and math.isfinite(upper[i]):
+                axes.append(torch.linspace(float(lower[i]), float(upper[i]), n, dtype=torch.float64))
+            else:
+                axes.append(torch.arange(n, dtype=torch.float64) * (math.pi / n) - math.pi / 2)
+        grid = torch.cartesian_prod(*axes).reshape(-1, k) if k else torch.zeros(1, 0, dtype=torch.float64)
+        return grid.to(self.device, self.dtype)
+
+    def _shapes(self) -> torch.Tensor:
+        """(S, D) hand shapes of the search: the rest pose and the ends of :data:`SEARCH_SHAPES`' gestures
+        that the hand has (by its DOF names), root entries at rest."""
+        rest = self.hand.rest_state(1, dtype=self.dtype, device=self.device)
+        shapes = [rest]
+        for name in SEARCH_SHAPES[1:]:
+            try:
+                shape = gesture_states(self.hand, name, 2, dtype=self.dtype)[-1:].to(self.device)
+            except TorchconicError:  # a user hand with none of the gesture's entries
+                continue
+            shape[:, self.root_mask] = rest[:, self.root_mask]
+            shapes.append(shape)
+        return torch.cat(shapes)
+
+    def candidates(self) -> torch.Tensor:
+        """The search's first starts (before placing): every root orientation times every hand shape,
+        (N * S, D), the root position at rest."""
+        rotations, shapes = self._root_rotations(self.options.search_rotations), self._shapes()
+        x = shapes.repeat_interleave(rotations.shape[0], 0)
+        x[:, self.root_mask.nonzero().flatten()[3:]] = rotations.repeat(shapes.shape[0], 1)
+        return x
+
+    def _neighbours(self, x: torch.Tensor, step_deg: float) -> torch.Tensor:
+        """Each state of ``x`` (B, D) and its 2k (k = 3: 14) neighbours turned by about ``step_deg``
+        about the hand's centroid: the root's k mobile rotation entries moved along each axis and
+        (k = 3) each diagonal by half the angle (the state's half-angle convention), the root
+        position moved to keep the centroid; (B * (1 + neighbours), D), each state's group together."""
+        index = self.root_mask.nonzero().flatten()[3:]
+        k = len(index)
+        if k == 0:  # a root that cannot turn: nothing to climb
+            return x.clone()
+        signs = torch.tensor(list(itertools.product((-1.0, 0.0, 1.0), repeat=k)), dtype=self.dtype,
+                             device=self.device).reshape(-1, k)
+        ones = signs.abs().sum(-1)
+        directions = signs[(ones <= 1) | ((ones == 3) & (k == 3))]
+        directions = directions / directions.norm(dim=-1, keepdim=True).clamp_min(1)
+        y = x.repeat_interleave(directions.shape[0], 0)
+        y[:, index] += directions.repeat(x.shape[0], 1) * math.radians(step_deg) / 2
+        # Turn about the hand's centroid, not the wrist: the turned hand stays where it was placed.
+        y[:, :3] += self._centroids(x).repeat_interleave(directions.shape[0], 0) - self._centroids(y)
+        return y
+
+    def _centroids(self, x: torch.Tensor) -> torch.Tensor:
+        """(B, 3) volume-weighted mean of the ellipsoid centres of states ``x`` (B, D)."""
+        centres, _ = self.hand.ellipsoids(x)
+        weight = self.hand.ellipsoid_radii.prod(-1).to(x)
+        return (centres * weight[:, None]).sum(-2) / weight.sum()
+
+    def _scale(self, factor: int) -> Tuple[Cameras, SilhouetteRenderer]:
+        """The cameras and renderer at ``1/factor`` resolution (made once per factor)."""
+        if factor not in self._scales:
+            cameras = self.cameras.downsampled(factor)
+            self._scales[factor] = cameras, SilhouetteRenderer(self.hand, cameras, saturation=self.saturation)
+        return self._scales[factor]
+
+    def search_factors(self) -> Tuple[int, int, int]:
+        """The search's screening scales, coarse to fine: the coarsest factor of (8, 4, 2) that divides
+        the image and keeps >= 30 pixels across, then halved twice (at least 1): a 30x40 image
+        still tells the hand's orientation apart, and costs little more than its geometry."""
+        H, W = self.cameras.image_size
+        coarse = next((f for f in (8, 4, 2) if H % f == 0 and W % f == 0 and min(H, W) // f >= 30), 1)
+        return coarse, max(coarse // 2, 1), max(coarse // 4, 1)
+
+    @torch.no_grad()
+    def screen(self, target: torch.Tensor, x: torch.Tensor, factor: int, rounds: int = 2) -> torch.Tensor:
+        """Place states ``x`` (B, D) in place on ``target`` (1, C, H, W) and return their costs (B,),
+        both at ``1/factor`` resolution, in chunks of :data:`SEARCH_CHUNK`.
+
+        Placing is :meth:`place` for a batch: each state's root moves by the difference of the
+        data's and its own silhouettes' visual-hull centres (``rounds`` times); the two centres'
+        common bias (perspective, the shape) cancels, which matching the ellipsoids' 3D centroid
+        to the data's centre does not (15-30 mm off for a turned hand).
+        """
+        cameras, renderer = self._scale(factor)
+        small = torch.nn.functional.avg_pool2d(target, factor) if factor > 1 else target
+        data, _ = hull_centres(cameras, small > 0)
+        costs = []
+        for chunk in x.split(SEARCH_CHUNK):  # views: placing writes into x
+            for _ in range(rounds):
+                model, ok = hull_centres(cameras, renderer(chunk) > 0)
+                chunk[:, :3] += torch.where(ok[:, None], data - model, torch.zeros_like(model)).to(chunk)
+            costs.append(renderer.cost(chunk, small.expand(chunk.shape[0], *small.shape[1:])))
+        return torch.cat(costs)
+
+    def search(self, target: torch.Tensor) -> FrameFit:
+        """The first frame without a given start: a global search over the root's orientation.
+
+        With ``coarse, middle, fine`` the :meth:`search_factors` (8, 4, 2 at 320x240):
+
+        1. every candidate of :meth:`candidates` (``search_rotations`` orientations times the
+           hand shapes) is placed and screened by cost at 1/coarse; the best :data:`SEARCH_KEEP` go on;
+        2. each climbs at 1/middle: it is replaced by the best of itself and its :meth:`_neighbours`,
+           turns of :data:`SEARCH_STEPS` degrees in turn; the better half goes on;
+        3. each, and a copy with open fingers, is fitted by LM (:data:`SEARCH_LM` iterations) at
+           1/fine;
+        4. the ``search_starts`` lowest costs are fitted by LM at full resolution (:meth:`fit`,
+           ``first_root_iterations``, then ``search_iterations``); the lowest cost wins.
+
+        Falls back to :meth:`place` (the rest pose at the visual-hull centre) when the silhouettes
+        give no centre (one camera). Returns the frame's :class:`FrameFit` (``starts``: search_starts).
+        """
+        if visual_hull_centre(self.cameras, target[0]) is None:
+            return self.fit(target, self.place(target), first=True)
+        coarse, middle, fine = self.search_factors()
+        x = self.candidates()
+        x = x[self.screen(target, x, coarse).argsort()[:SEARCH_KEEP]]
+        self.screen(target, x, middle, rounds=1)  # placed again at this scale
+        for step in SEARCH_STEPS:
+            # Hill climbing per hypothesis: each keeps its best neighbour (itself included), so one
+            # hypothesis's neighbours cannot crowd out the others (the flipped hand often wins coarse).
+            group = self._neighbours(x, step)
+            best, pick = self.screen(target, group, middle, rounds=0).view(x.shape[0], -1).min(-1)
+            x = group.view(x.shape[0], -1, x.shape[1])[torch.arange(x.shape[0]), pick]
+        x = x[best.argsort()[:SEARCH_KEEP // 2]]  # LM's time grows with its starts: the better half goes on
+        # A right orientation with the wrong fingers can cost more than a flipped hand, and LM does
+        # not open a fist: each hypothesis also goes on with open fingers, and hypotheses are
+        # compared only once LM (cheap at this scale) has fitted them whole.
+        opened = x.clone()
+        opened[:, ~self.root_mask] = self.hand.rest_state(1, dtype=self.dtype, device=self.device)[:, ~self.root_mask]
+        x = torch.cat([x, opened])
+        self.screen(target, x, fine, rounds=1)
+        result = self._refine(target, x, *SEARCH_LM, fine)
+        x = result.state[result.cost.argsort()[:self.options.search_starts]]
+        return self.fit(target, x, first=True, iterations=self.options.search_iterations)
 
     def record(self, frame: str, fit: FrameFit) -> Dict[str, Any]:
         """The ``poses.jsonl`` line of a frame (joints from the state, in float64)."""
         state = fit.state[0].detach().cpu()
         joints = self.hand.joints(state.double()[None].to(self.device))[0].cpu()
         return {"frame": frame, "state": state.tolist(), "joints": joints.tolist(), "cost": fit.cost,
-                "iterations": fit.iterations, "converged": fit.converged, "tracked": fit.tracked}
+                "iterations": fit.iterations, "converged": fit.converged, "tracked": fit.tracked,
+                "starts": fit.starts, "iou": list(fit.iou), "suspect": fit.suspect}
 
 
 def track_sequence(tracker: Tracker, targets: Iterable[Union[np.ndarray, torch.Tensor]],
                    init: Optional[torch.Tensor] = None, state: Optional[torch.Tensor] = None,
-                   any_tracked: bool = False) -> Iterator[FrameFit]:
+                   any_tracked: bool = False, recent_costs: Sequence[float] = ()) -> Iterator[FrameFit]:
     """The tracking policy (see the module docstring) over ``targets``, one :class:`FrameFit` per frame.
 
     A generator: it takes the next target only after yielding the previous frame's fit, so
@@ -255,11 +547,14 @@ def track_sequence(tracker: Tracker, targets: Iterable[Union[np.ndarray, torch.T
         tracker: the :class:`Tracker` (cameras, options, device).
         targets: any iterable of (C, H, W) silhouettes, numpy or tensor, in the tracker's cameras'
             order; a camera whose silhouette is all zeros makes the frame untracked.
-        init: (1, D) the first tracked frame's start (e.g. :meth:`Dataset.init_state`); None: the rest
-            pose placed at the silhouettes' visual-hull centre (:meth:`Tracker.place`).
+        init: (1, D) the first tracked frame's start (e.g. :meth:`Dataset.init_state`); None: the
+            options' ``placement``: the global search (:meth:`Tracker.search`) or the rest pose placed
+            at the silhouettes' visual-hull centre (:meth:`Tracker.place`).
         state: (1, D) the previous frame's pose, when continuing a sequence; None at its start.
         any_tracked: whether a frame before ``targets`` was tracked (continuing a sequence); until one
             is, each frame starts as the first one.
+        recent_costs: when continuing, the costs of the last tracked frames that were not suspect
+            (oldest first; the loss test's history, see :meth:`Tracker.suspect`).
 
     Yields:
         :class:`FrameFit` per target: fitted (``tracked``), or the previous pose carried over (before
@@ -270,6 +565,7 @@ def track_sequence(tracker: Tracker, targets: Iterable[Union[np.ndarray, torch.T
         >>> for fit in track_sequence(tracker, masks()):
         ...     joints = tracker.hand.joints(fit.state)  # (1, J, 3) mm
     """
+    recent = collections.deque(recent_costs, maxlen=tracker.options.suspect_window)
     for silhouettes in targets:
         target = tracker.target(silhouettes)
         seen = target[0].flatten(1).any(-1).tolist()  # one device sync for all cameras
@@ -279,11 +575,18 @@ def track_sequence(tracker: Tracker, targets: Iterable[Union[np.ndarray, torch.T
                 state = init if init is not None else tracker.hand.rest_state(1, dtype=tracker.dtype)
             fit = tracker.carry(target, state, empty)
         else:
-            start = state
-            if not any_tracked:
-                start = init if init is not None else tracker.place(target)
-            fit = tracker.fit(target, start, first=not any_tracked)
+            if any_tracked:
+                fit = tracker.fit(target, state)
+            elif init is not None:
+                fit = tracker.fit(target, init, first=True)
+            elif tracker.options.placement == "search":
+                fit = tracker.search(target)
+            else:
+                fit = tracker.fit(target, tracker.place(target), first=True)
             any_tracked = True
+            fit.suspect = tracker.suspect(fit, recent)
+            if not fit.suspect:
+                recent.append(fit.cost)
         state = fit.state
         yield fit
 
@@ -301,8 +604,19 @@ def run_description(data: str, hand, hand_file: Optional[str], options: TrackOpt
             "options": dataclasses.asdict(options)}
 
 
+# Options added after run.json first recorded options, with what a run.json without them meant:
+# the old first-frame placement; the search's options do not matter with it, and the loss test's
+# only flag frames (older records have no flag), so any values of those match.
+_ADDED_OPTIONS = {"placement": "hull"}
+_FLAG_OPTIONS = ("suspect_iou", "suspect_cost", "suspect_window", "search_rotations", "search_starts",
+                 "search_iterations")
+
+
 def _differences(old: Dict[str, Any], new: Dict[str, Any]) -> List[str]:
-    flat_old = {**{k: v for k, v in old.items() if k != "options"}, **(old.get("options") or {})}
+    options = old.get("options") or {}
+    if isinstance(options, dict) and "iterations" in options and "placement" not in options:  # an older run
+        options = {**_ADDED_OPTIONS, **{k: new["options"][k] for k in _FLAG_OPTIONS}, **options}
+    flat_old = {**{k: v for k, v in old.items() if k != "options"}, **options}
     flat_new = {**{k: v for k, v in new.items() if k != "options"}, **new["options"]}
     return [f"{k} {flat_old.get(k)!r} vs {flat_new[k]!r}" for k in flat_new
             if k not in ("device",) and flat_old.get(k) != flat_new[k]]
@@ -418,8 +732,10 @@ def track_folder(data: str, out: str, hand, options: TrackOptions = TrackOptions
     state = None
     if done:
         state = torch.tensor([done[-1]["state"]], dtype=tracker.dtype, device=tracker.device)
+    # The loss test's history, as the uninterrupted run had it (older records: no "suspect", not flagged).
+    recent = [r["cost"] for r in done if r["tracked"] and not r.get("suspect", False)][-options.suspect_window:]
     fits = track_sequence(tracker, targets(), init=dataset.init_state(tracker.hand, tracker.dtype), state=state,
-                          any_tracked=any(r["tracked"] for r in done))
+                          any_tracked=any(r["tracked"] for r in done), recent_costs=recent)
     records = list(done)
     start = time.perf_counter()
     if progress:

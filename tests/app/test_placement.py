@@ -1,0 +1,177 @@
+"""The first frame's global search (placement="search") and the per-frame distrust signals."""
+import importlib.util
+import json
+import math
+import os
+import shutil
+
+import numpy as np
+import pytest
+import torch
+
+import torchconic as tc
+from torchconic.app.gestures import gesture_states
+from torchconic.app.poses import POSE_KEYS, PoseFileError, read_records
+from torchconic.app.synth import demo_cameras, synthesize
+from torchconic.app.tracking import TrackOptions, Tracker, rotation_candidates, track_folder, track_sequence
+from torchconic.errors import TorchconicError
+from torchconic.rotations import rotvec_to_quat
+
+from test_tracking import hand, one_thread  # noqa: F401 (fixtures: the default hand, one torch thread)
+
+_SCRIPT = os.path.join(os.path.dirname(__file__), "..", "..", "scripts", "placement.py")
+_spec = importlib.util.spec_from_file_location("placement_script", _SCRIPT)
+placement_script = importlib.util.module_from_spec(_spec)
+_spec.loader.exec_module(placement_script)  # its turned_hands: the measured cases' generator
+
+
+def _angles(a, b):
+    """Rotation angles (degrees) between half-angle rotation vectors a (N, 3) and b (M, 3): (N, M)."""
+    qa, qb = rotvec_to_quat(a.double()), rotvec_to_quat(b.double())
+    return torch.rad2deg(2 * torch.acos((qa @ qb.T).abs().clamp(max=1)))
+
+
+def test_rotation_candidates_cover_the_rotations():
+    x = rotation_candidates(256)
+    assert x.shape == (256, 3) and float(x.norm(dim=-1).max()) <= math.pi / 2 + 1e-9
+    assert torch.equal(x, rotation_candidates(256))  # deterministic
+    gen = torch.Generator().manual_seed(0)
+    q = torch.randn(500, 4, generator=gen, dtype=torch.float64)
+    q = q / q.norm(dim=-1, keepdim=True) * torch.sign(q[:, :1])
+    probe = q[:, 1:] / q[:, 1:].norm(dim=-1, keepdim=True) * torch.atan2(q[:, 1:].norm(dim=-1, keepdim=True), q[:, :1])
+    nearest = _angles(probe, x).min(-1).values
+    random = _angles(probe, probe[:256]).fill_diagonal_(360.0).min(-1).values  # 256 random rotations
+    assert float(nearest.max()) < 36.0 and float(nearest.mean()) < 20.0, (nearest.max(), nearest.mean())
+    assert float(nearest.max()) < float(random.max()) and float(nearest.mean()) < float(random.mean())
+
+
+def test_search_finds_turned_hands_the_hull_placement_does_not(hand):
+    cams = demo_cameras(3, (120, 160))
+    truth = placement_script.turned_hands(hand, 3, seed=11)
+    with torch.no_grad():
+        targets = (tc.SilhouetteRenderer(hand, cams)(truth) > 0).float()
+    search, hull = (Tracker(hand, cams, TrackOptions(placement=p)) for p in ("search", "hull"))
+    errors = {}
+    for name, tracker in (("search", search), ("hull", hull)):
+        fits = [next(track_sequence(tracker, [targets[k]])) for k in range(len(truth))]
+        errors[name] = torch.stack([(hand.joints(f.state.double()) - hand.joints(truth[k:k + 1])).norm(dim=-1).max()
+                                    for k, f in enumerate(fits)])
+        if name == "search":
+            assert all(f.starts == TrackOptions().search_starts and min(f.iou) > 0.9 for f in fits)
+    assert float(errors["search"].max()) < 5.0, errors
+    assert float(errors["hull"].max()) > 20.0, errors
+
+
+def test_search_handles_a_root_with_fewer_axes(hand):
+    spec = json.loads(json.dumps(hand.to_dict()))
+    spec["bones"][0]["mobility"] = [0, 0, 1]  # the wrist turns about z only
+    spec.pop("dof", None)
+    flat = tc.HandModel(spec)
+    assert int(flat.root_mask()[3:].sum()) == 1
+    cams = demo_cameras(3, (120, 160))
+    truth = flat.rest_state(1, dtype=torch.float64)
+    truth[0, flat.root_mask().nonzero().flatten()[3]] = 0.9  # about 100 degrees about z
+    with torch.no_grad():
+        target = (tc.SilhouetteRenderer(flat, cams)(truth) > 0).float()
+    tracker = Tracker(flat, cams, TrackOptions(search_rotations=64))
+    assert tracker._root_rotations(64).shape == (64, 1)
+    fit = tracker.search(tracker.target(target[0]))
+    assert float((flat.joints(fit.state.double()) - flat.joints(truth)).norm(dim=-1).max()) < 5.0
+
+
+def test_options_check_the_search_and_the_loss_test():
+    with pytest.raises(TorchconicError, match="placement"):
+        TrackOptions(placement="guess")
+    with pytest.raises(TorchconicError, match="search_starts"):
+        TrackOptions(search_starts=0)
+
+
+# --------------------------------------------------------------------------- distrust signals
+
+@pytest.fixture(scope="module")
+def closing(hand):
+    """3 cameras and 5 binary targets of a closing fist, then one whose pose jumped (turned 60 degrees)."""
+    cams = demo_cameras(3, (90, 120))
+    states = gesture_states(hand, "fist", 15)[:5]  # small steps: tracked well
+    jumped = states[-1:].clone()
+    jumped[0, 5] += math.radians(60) / 2
+    with torch.no_grad():
+        targets = (tc.SilhouetteRenderer(hand, cams)(torch.cat([states, jumped])) > 0).float().numpy()
+    return cams, list(targets)
+
+
+def test_frames_record_starts_iou_and_no_suspicion_when_tracked_well(closing, hand):
+    cams, targets = closing
+    tracker = Tracker(hand, cams, TrackOptions(placement="hull"))
+    fits = list(track_sequence(tracker, targets[:5]))
+    assert [f.starts for f in fits] == [1] * 5
+    assert all(len(f.iou) == 3 and min(f.iou) > 0.9 and max(f.iou) <= 1.0 for f in fits), [f.iou for f in fits]
+    assert not any(f.suspect for f in fits)
+    record = tracker.record("000000", fits[0])
+    assert list(record)[:len(POSE_KEYS)] == list(POSE_KEYS)
+    assert record["starts"] == 1 and record["iou"] == list(fits[0].iou) and record["suspect"] is False
+
+
+def test_a_frame_whose_pose_jumped_is_suspect(closing, hand):
+    cams, targets = closing
+    tracker = Tracker(hand, cams, TrackOptions(placement="hull", iterations=5, root_iterations=2))
+    fits = list(track_sequence(tracker, targets))
+    assert [f.suspect for f in fits] == [False] * 5 + [True], [(f.cost, min(f.iou)) for f in fits]
+    # the cost rule alone: a cost far above the recent ones
+    lost = fits[-1]
+    lost.iou = (1.0, 1.0, 1.0)
+    assert tracker.suspect(lost, [f.cost for f in fits[:5]])
+    assert not tracker.suspect(lost, [f.cost for f in fits[:2]])  # too little history: IoU only
+    blank = track_sequence(tracker, [targets[0] * np.array([1, 0, 1])[:, None, None]])
+    untracked = next(blank)
+    assert not untracked.tracked and untracked.starts == 0 and untracked.iou[1] == 0.0 and not untracked.suspect
+
+
+@pytest.fixture(scope="module")
+def sequence(tmp_path_factory, hand):
+    root = str(tmp_path_factory.mktemp("placement") / "data")
+    synthesize(root, hand, "spread", 3, 4, (90, 120), binary=True, seed=3)
+    return root
+
+
+def test_resume_of_a_run_written_without_the_new_keys(sequence, hand, tmp_path):
+    full = str(tmp_path / "full")
+    track_folder(sequence, full, hand)
+    records = read_records(os.path.join(full, "poses.jsonl"), POSE_KEYS)[0]
+    assert all({"starts", "iou", "suspect"} <= set(r) for r in records)
+    assert records[0]["starts"] == TrackOptions().search_starts and records[1]["starts"] == 1
+    old = str(tmp_path / "old")
+    shutil.copytree(full, old)
+    with open(os.path.join(old, "run.json")) as f:
+        run = json.load(f)
+    for key in ("placement", "search_rotations", "search_starts", "search_iterations", "suspect_iou", "suspect_cost",
+                "suspect_window"):
+        del run["options"][key]
+    with open(os.path.join(old, "run.json"), "w") as f:
+        json.dump(run, f)
+    with open(os.path.join(old, "poses.jsonl"), "w") as f:
+        for r in records[:2]:
+            f.write(json.dumps({k: r[k] for k in POSE_KEYS}) + "\n")
+    # an older run.json meant the hull placement
+    with pytest.raises(Exception, match="placement 'hull' vs 'search'"):
+        track_folder(sequence, old, hand, resume=True)
+    summary = track_folder(sequence, old, hand, TrackOptions(placement="hull"), resume=True)
+    assert summary["new_frames"] == 2
+    resumed = read_records(os.path.join(old, "poses.jsonl"), POSE_KEYS)[0]
+    assert [list(r) for r in resumed[:2]] == [list(POSE_KEYS)] * 2
+    assert all(r["starts"] == 1 and len(r["iou"]) == 3 and r["suspect"] is False for r in resumed[2:])
+    assert [r["state"] for r in resumed[2:]] == [r["state"] for r in records[2:]]  # from the same poses
+
+
+def test_pose_files_check_the_new_keys_where_present(tmp_path):
+    line = {"frame": "0", "state": [0.0], "joints": [[0.0, 0.0, 0.0]], "cost": 1.0, "iterations": 1,
+            "converged": True, "tracked": True}
+    path = tmp_path / "poses.jsonl"
+    for key, value, message in (("iou", [1.5], "iou: expected a list of numbers in"),
+                                ("starts", -1, "starts: expected a count of starts"),
+                                ("suspect", 1, "suspect: expected true or false")):
+        path.write_text(json.dumps({**line, key: value}) + "\n")
+        with pytest.raises(PoseFileError, match=message):
+            read_records(str(path), POSE_KEYS)
+    path.write_text(json.dumps({**line, "starts": 4, "iou": [0.9, 1.0], "suspect": False}) + "\n")
+    assert read_records(str(path), POSE_KEYS)[0][0]["iou"] == [0.9, 1.0]
