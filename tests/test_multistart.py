@@ -107,14 +107,21 @@ def test_same_seed_same_result_and_batch_equals_one_by_one(hand, renderer, wide)
     for b in range(3):
         alone = fit_multistart(renderer, target[b:b + 1], init[b:b + 1], **options)
         assert torch.allclose(alone.state[0], batch.state[b], atol=1e-9)
-        assert int(alone.start_index[0]) == int(batch.start_index[b])
+        # Two starts may reach the same optimum; which of them "wins" is then decided by rounding
+        # (torch's batched reductions depend on the batch size), so compare what was won, not the label.
+        scale = target[b].double().square().sum()  # the problem's cost scale (the cost at zero alpha)
+        assert (alone.cost[0] - batch.cost[b]).abs() <= 1e-9 * scale
 
 
 def test_workers_do_not_change_the_result(hand, renderer, wide):
     truth, init, target = wide[0][:3], wide[1][:3], wide[2][:3]
     one = fit_multistart(renderer, target, init, hypotheses=8, keep=2, workers=1)
     two = fit_multistart(renderer, target, init, hypotheses=8, keep=2, workers=2)
-    assert torch.allclose(one.state, two.state, atol=1e-9) and torch.equal(one.start_index, two.start_index)
+    assert torch.allclose(one.state, two.state, atol=1e-9)
+    # (The winning start's index is not compared: where two starts reach one optimum, rounding that
+    # depends on how the batch is split decides between them; the state and cost are what matter.)
+    scale = target.double().square().flatten(1).sum(-1)
+    assert ((one.cost - two.cost).abs() <= 1e-9 * scale).all()
     assert torch.equal(one.start_cost, two.start_cost)
 
 
