@@ -31,7 +31,7 @@ import time
 import torch
 
 import torchconic as tc
-from torchconic import backend, cpu_kernel
+from torchconic import backend
 from torchconic.app.allocator import keep_freed_memory
 from torchconic.cameras import demo_cameras
 

@@ -301,11 +301,9 @@ def _image_size(image_size: Tuple[int, int]) -> Tuple[int, int]:
 
 
 def _hard_settings(settings: "RenderSettings") -> "RenderSettings":
-    from .raster import RenderSettings
+    from .raster import check_settings  # raster imports this module: no cycle at import time
 
-    if not isinstance(settings, RenderSettings):
-        raise TorchconicError(f"settings: expected a RenderSettings, got {type(settings).__name__}")
-    if not settings.hard:
+    if not check_settings(settings).hard:
         raise TorchconicError(f"settings: the CPU kernel renders the hard min only (tau = 0), got tau = {settings.tau}")
     return settings
 

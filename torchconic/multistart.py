@@ -45,6 +45,7 @@ from typing import Any, Dict, List, Optional, Sequence, Tuple
 import torch
 from torch import Tensor
 
+from .check import check_shape
 from .errors import TorchconicError
 from .solvers import FitResult, fit_staged
 
@@ -209,7 +210,7 @@ def make_starts(model: Any, init: Tensor, hypotheses: int, seed: int = 0, spread
     """
     _check_int(hypotheses, "hypotheses", 1)
     spread = spread or StartSpread()
-    S, (B, n) = hypotheses, init.shape
+    S, n = hypotheses, check_shape(init, ["B", "n"], "init")["n"]
     gen = torch.Generator().manual_seed(seed)
     f64 = torch.float64
     hand = _hand_of(model)

@@ -44,7 +44,8 @@ from .backend import kernel_applies, wants_derivative
 from .check import check_shape
 from .errors import TorchconicError
 
-__all__ = ["PixelPairs", "RenderSettings", "pixel_pairs", "rasterize_culled", "rasterize_dense", "rasterize_pairs"]
+__all__ = ["PixelPairs", "RenderSettings", "check_settings", "pixel_pairs", "rasterize_culled", "rasterize_dense",
+           "rasterize_pairs"]
 
 
 Method = Literal["culled", "dense"]
@@ -96,13 +97,19 @@ class RenderSettings:
         return self.tau == 0
 
 
+def check_settings(settings: RenderSettings) -> RenderSettings:
+    """``settings`` if it is a :class:`RenderSettings` (validated when made), else a TorchconicError naming it."""
+    if not isinstance(settings, RenderSettings):
+        raise TorchconicError(f"settings: expected a RenderSettings, got {type(settings).__name__}")
+    return settings
+
+
 def _check_conics(center: torch.Tensor, precision: torch.Tensor, valid: torch.Tensor, settings: RenderSettings) -> None:
     """The shared argument checks of the rasterisers (both take the same arguments)."""
     bound = check_shape(center, ["B", "C", "E", "2"], "center")
     check_shape(precision, [str(bound[k]) for k in "BCE"] + ["2", "2"], "precision")
     check_shape(valid, [str(bound[k]) for k in "BCE"], "valid")
-    if not isinstance(settings, RenderSettings):
-        raise TorchconicError(f"settings: expected a RenderSettings, got {type(settings).__name__}")
+    check_settings(settings)
 
 
 def _profile(s: torch.Tensor, settings: RenderSettings) -> Tuple[torch.Tensor, torch.Tensor]:

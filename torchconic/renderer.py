@@ -22,7 +22,7 @@ from .ellipsoids import dual_quadric_to_ellipsoid
 from .errors import TorchconicError
 from .precision import LOW_PRECISION, autocast_disabled, outside_autocast
 from .projection import Conics, project_ellipsoid_tangents, project_ellipsoid_twists, project_ellipsoids
-from .raster import Method, RenderSettings, rasterize_culled, rasterize_dense
+from .raster import Method, RenderSettings, check_settings, rasterize_culled, rasterize_dense
 
 __all__ = ["RenderSettings", "SilhouetteRenderer", "render_conics", "render_dual_quadrics", "render_ellipsoids"]
 
@@ -36,8 +36,7 @@ def _settings(settings: Optional[RenderSettings], tau: float, edge_width: float,
     """One validated :class:`RenderSettings` from either ``settings`` or the loose keyword arguments."""
     if settings is None:
         return RenderSettings(tau, edge_width, saturation, method)
-    if not isinstance(settings, RenderSettings):
-        raise TorchconicError(f"settings: expected a RenderSettings, got {type(settings).__name__}")
+    check_settings(settings)
     if (tau, edge_width, saturation, method) != (_DEFAULT.tau, _DEFAULT.edge_width, _DEFAULT.saturation,
                                                  _DEFAULT.method):
         raise TorchconicError("give either settings or tau/edge_width/saturation/method, not both")

@@ -17,7 +17,7 @@ bookkeeping; it is tested equal to :func:`forward_kinematics`.
 """
 from __future__ import annotations
 
-from typing import List, NamedTuple, Optional, Sequence, Tuple
+from typing import List, NamedTuple, Sequence
 
 import torch
 
