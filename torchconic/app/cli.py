@@ -38,7 +38,7 @@ from ..renderer import SilhouetteRenderer
 from .allocator import keep_freed_memory
 from .dataset import METHODS, Dataset, write_image
 from .gestures import gesture_names
-from .poses import POSE_KEYS, TRUTH_KEYS, read_records
+from .poses import POSE_KEYS, read_records
 from .progress import ProgressBar
 from .synth import synthesize
 from .tracking import TrackOptions, read_run, track_folder
@@ -187,7 +187,7 @@ def cmd_fit_many(args: argparse.Namespace) -> None:
 
 
 def _evaluate(out: str, truth: Optional[str]) -> Dict[str, Any]:
-    from .evaluation import format_report, joint_errors, plot_errors, to_json
+    from .evaluation import format_report, joint_errors, plot_errors, read_truth, to_json
 
     if truth is None:
         run = read_run(out)
@@ -197,7 +197,7 @@ def _evaluate(out: str, truth: Optional[str]) -> Dict[str, Any]:
     poses, dropped = read_records(os.path.join(out, "poses.jsonl"), POSE_KEYS, drop_partial=True)
     if dropped:
         log.info("left out the partial last line of %s", os.path.join(out, "poses.jsonl"))
-    result = joint_errors(poses, read_records(truth, TRUTH_KEYS)[0], truth)
+    result = joint_errors(poses, read_truth(truth), truth)
     report = format_report(result)
     paths = [os.path.join(out, f"evaluation.{ext}") for ext in ("txt", "json", "png")]
     with open(paths[0], "w", encoding="utf-8") as f:

@@ -214,6 +214,20 @@ class Dataset:
     def __len__(self) -> int:
         return len(self.frames)
 
+    def select(self, frames: slice) -> "Dataset":
+        """The same folder restricted to ``self.frames[frames]`` (``fit --start/--stop/--step``).
+
+        Raises:
+            DataError: the selection holds no frame.
+        """
+        picked = range(len(self.frames))[frames]
+        if not picked:
+            raise DataError(f"{self.root}: frames {frames.start}:{frames.stop}:{frames.step} select none of "
+                            f"the {len(self.frames)} frames")
+        chosen = Dataset(self.root, self.cameras, [self.frames[f] for f in picked],
+                         [[names[f] for f in picked] for names in self.files], self.synth)
+        return chosen
+
     # ----------------------------------------------------------- silhouettes
     def choose_methods(self, method: str = "auto", threshold: Optional[float] = None) -> List[str]:
         """Decide, and log, how each camera's images become silhouettes (see the module docstring).

@@ -8,15 +8,24 @@ the max. Frames are matched by name; every fitted frame needs a truth line.
 from __future__ import annotations
 
 import json
-from typing import Any, Dict, Sequence, Tuple
+from typing import Any, Dict, List, Sequence, Tuple
 
 import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
-from .poses import PoseFileError
+from .poses import TRUTH_KEYS, PoseFileError, read_records
 
-__all__ = ["figure_to_bgr", "format_report", "joint_errors", "new_figure", "plot_errors", "to_json"]
+__all__ = ["figure_to_bgr", "format_report", "joint_errors", "new_figure", "plot_errors", "read_truth", "to_json"]
+
+
+def read_truth(path: str) -> List[Dict[str, Any]]:
+    """The ground-truth records of ``path`` (``ground_truth.jsonl``: ``frame``, ``state``, ``joints``).
+
+    Raises:
+        PoseFileError: one line naming the file, the line and the field.
+    """
+    return read_records(path, TRUTH_KEYS)[0]
 
 
 def joint_errors(poses: Sequence[Dict[str, Any]], truth: Sequence[Dict[str, Any]], truth_name: str = "truth"

@@ -618,8 +618,9 @@ def _differences(old: Dict[str, Any], new: Dict[str, Any]) -> List[str]:
         options = {**_ADDED_OPTIONS, **{k: new["options"][k] for k in _FLAG_OPTIONS}, **options}
     flat_old = {**{k: v for k, v in old.items() if k != "options"}, **options}
     flat_new = {**{k: v for k, v in new.items() if k != "options"}, **new["options"]}
-    return [f"{k} {flat_old.get(k)!r} vs {flat_new[k]!r}" for k in flat_new
-            if k not in ("device",) and flat_old.get(k) != flat_new[k]]
+    keys = list(flat_new) + ["frames"] * ("frames" not in flat_new)  # a selection, or none, must match too
+    return [f"{k} {flat_old.get(k)!r} vs {flat_new.get(k)!r}" for k in keys
+            if k not in ("device",) and flat_old.get(k) != flat_new.get(k)]
 
 
 def read_run(out: str) -> Dict[str, Any]:
@@ -686,8 +687,9 @@ def _rewrite(path: str, records: List[Dict[str, Any]]) -> None:
 
 def track_folder(data: str, out: str, hand, options: TrackOptions = TrackOptions(), hand_file: Optional[str] = None,
                  device="cpu", resume: bool = False, overwrite: bool = False,
-                 progress: Optional[Callable[[int, int], None]] = None) -> Dict[str, Any]:
-    """Track every frame of the data folder ``data`` into ``out/poses.jsonl``.
+                 progress: Optional[Callable[[int, int], None]] = None,
+                 frames: Optional[slice] = None) -> Dict[str, Any]:
+    """Track every frame of the data folder ``data`` (or ``frames`` of them) into ``out/poses.jsonl``.
 
     Args:
         data: the data folder (:class:`~torchconic.app.dataset.Dataset` layout).
@@ -697,6 +699,8 @@ def track_folder(data: str, out: str, hand, options: TrackOptions = TrackOptions
         device: where to fit.
         resume, overwrite: see :func:`prepare_run`.
         progress: called as ``progress(done, total)`` after each frame.
+        frames: a slice of the data's frames to track (``fit --start/--stop/--step``); recorded in
+            ``run.json``, so a resume with another selection is refused. None: all of them.
 
     Returns:
         a summary: frames, tracked, not_tracked (names), converged, new_frames, seconds (of this call),
@@ -707,6 +711,9 @@ def track_folder(data: str, out: str, hand, options: TrackOptions = TrackOptions
     """
     dataset = Dataset.open(data)
     description = run_description(data, hand, hand_file, options)
+    if frames is not None and frames != slice(None):
+        dataset = dataset.select(frames)
+        description["frames"] = [frames.start, frames.stop, frames.step]
     done = prepare_run(out, description, dataset.frames, resume, overwrite)
     methods = dataset.choose_methods(options.silhouette, options.threshold)
     tracker = Tracker(hand, dataset.cameras, options, binary=dataset.binary, device=device)
