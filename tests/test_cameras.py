@@ -365,3 +365,42 @@ def test_upsampled_cameras_keep_pixel_centres():
     point = torch.tensor([5.0, 30.0, -4.0], dtype=torch.float64)
     assert torch.allclose(big.project_points(point), 3 * cams.project_points(point) + 1, atol=1e-9)
     assert torch.allclose(big.downsampled(3).K, cams.K, atol=1e-12)
+
+
+# ---------------------------------------------------------------- frame offsets
+def test_frame_offsets_default_to_zero_and_follow_subsets():
+    cams, _ = random_cameras(3)
+    assert cams.frame_offsets == [0, 0, 0]
+    cams = Cameras(cams.K, cams.R, cams.t, (240, 320), frame_offsets=[0, 5, 12])
+    assert cams.frame_offsets == [0, 5, 12]
+    assert cams[1].frame_offsets == [5] and cams[[2, 0]].frame_offsets == [12, 0]
+    assert cams.to(dtype=torch.float32).frame_offsets == [0, 5, 12]
+    assert cams.downsampled(2).frame_offsets == [0, 5, 12] and cams.upsampled(2).frame_offsets == [0, 5, 12]
+    assert Cameras(cams.K, cams.R, cams.t, (240, 320), frame_offsets=np.array([1, 2, 3])).frame_offsets == [1, 2, 3]
+
+
+@pytest.mark.parametrize("offsets", [[0, 1], [0, -1, 2], [0, 1.0, 2], [0, True, 2], 3, ["1", 0, 0]])
+def test_bad_frame_offsets_raise(offsets):
+    cams, _ = random_cameras(3)
+    with pytest.raises(ValueError, match="frame_offsets: expected 3 non-negative integers"):
+        Cameras(cams.K, cams.R, cams.t, (240, 320), frame_offsets=offsets)
+
+
+def test_frame_offsets_save_and_load(tmp_path):
+    cams, _ = random_cameras(3)
+    cams = Cameras(cams.K, cams.R, cams.t, (240, 320), frame_offsets=[0, 5, 12])
+    cams.save(tmp_path / "c.json")
+    assert [c["frame_offset"] for c in json.loads((tmp_path / "c.json").read_text())["cameras"]] == [0, 5, 12]
+    assert Cameras.load(tmp_path / "c.json").frame_offsets == [0, 5, 12]
+    # Files without offsets load as all zero; a camera without one is at 0.
+    data = good_file_data(3)
+    data["cameras"][2]["frame_offset"] = 7
+    assert Cameras.load(write_file(tmp_path, data)).frame_offsets == [0, 0, 7]
+
+
+@pytest.mark.parametrize("value", [-1, 2.0, True, "3", None])
+def test_load_rejects_bad_frame_offset(tmp_path, value):
+    path = write_file(tmp_path, _edit(("cameras", 1, "frame_offset"), value))
+    with pytest.raises(CameraFileError, match=r"cameras\[1\]\.frame_offset: expected a non-negative integer") as info:
+        Cameras.load(path)
+    assert "\n" not in str(info.value) and str(info.value).startswith(str(path))

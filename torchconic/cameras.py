@@ -75,6 +75,19 @@ def _image_size(size: Any) -> tuple[int, int]:
     return height, width
 
 
+def _frame_offsets(offsets: Sequence[int] | None, num: int) -> list[int]:
+    """Check ``num`` non-negative integer frame offsets (bools and floats are refused); None: all 0."""
+    if offsets is None:
+        return [0] * num
+    try:
+        checked = [None if isinstance(o, bool) else operator.index(o) for o in offsets]
+    except TypeError:
+        checked = [None]
+    if len(checked) != num or any(o is None or o < 0 for o in checked):
+        raise TorchconicError(f"frame_offsets: expected {num} non-negative integers, got {offsets!r}")
+    return checked
+
+
 def _first(mask: torch.Tensor) -> int | None:
     """Index of the first true entry of a 1-D mask, or ``None``."""
     hits = mask.nonzero()
@@ -120,16 +133,21 @@ class Cameras:
         names: ``C`` unique names, default ``["cam0", "cam1", ...]``.
         dist: optional OpenCV distortion coefficients ``(C, k)``, ``k`` in 4, 5, 8, 12, 14. Only
             stored and saved: :meth:`project_points` ignores it (images are undistorted upstream).
+        frame_offsets: optional ``C`` non-negative integers, default all 0: camera ``c``'s frame ``f``
+            of the (synchronised) sequence is its own recorded frame ``f + frame_offsets[c]``, for
+            streams whose recordings started at different times. Only stored and saved, as
+            ``"frame_offset"`` in the camera file; the video input applies it.
 
     Tensors keep their floating dtype (promoted to a common one) and device; array-likes become
     float64. ``K``, ``R`` and ``t`` may require grad: :meth:`project_points` is differentiable in them.
 
     Raises:
         TorchconicError: on bad shapes (:class:`~torchconic.check.ShapeError`), non-finite values, a bad
-            last row of ``K``, a non-rotation ``R``, a bad image size, or bad names.
+            last row of ``K``, a non-rotation ``R``, a bad image size, bad names or bad frame offsets.
     """
 
-    def __init__(self, K, R, t, image_size, names: Sequence[str] | None = None, dist=None) -> None:
+    def __init__(self, K, R, t, image_size, names: Sequence[str] | None = None, dist=None,
+                 frame_offsets: Sequence[int] | None = None) -> None:
         K, R, t, dist = _as_float_tensors(K, R, t, dist)
         num = check_shape(K, ["C", "3", "3"], "K")["C"]
         check_shape(R, [str(num), "3", "3"], "R")
@@ -156,6 +174,7 @@ class Cameras:
             raise TorchconicError(f"names: expected {num} unique names, got {names}")
         self.K, self.R, self.t, self.dist = K, R, t, dist
         self.names: list[str] = names
+        self.frame_offsets: list[int] = _frame_offsets(frame_offsets, num)
         self._image_size = _image_size(image_size)
 
     # ------------------------------------------------------------------ basic properties
@@ -193,14 +212,14 @@ class Cameras:
             raise TorchconicError(f"to: expected a floating dtype, got {dtype}")
         K, R, t, dist = (None if x is None else x.to(device=device, dtype=dtype)
                          for x in (self.K, self.R, self.t, self.dist))
-        return Cameras(K, R, t, self._image_size, self.names, dist)
+        return Cameras(K, R, t, self._image_size, self.names, dist, self.frame_offsets)
 
     def __getitem__(self, index: int | slice | list[int] | torch.Tensor) -> Cameras:
         """Subset of the cameras; an ``int`` gives a set of one camera (shapes stay ``(1, 3, 3)`` ...)."""
         keep = torch.arange(self.num_cameras)[index].reshape(-1).tolist()
         dist = None if self.dist is None else self.dist[keep]
         return Cameras(self.K[keep], self.R[keep], self.t[keep], self._image_size,
-                       [self.names[i] for i in keep], dist)
+                       [self.names[i] for i in keep], dist, [self.frame_offsets[i] for i in keep])
 
     def downsampled(self, factor: int = 2) -> Cameras:
         """The same cameras at ``1/factor`` resolution (one image pyramid level).
@@ -227,7 +246,7 @@ class Cameras:
         """Pixel grid scaled by ``scale`` about the image corner, pixel centres kept consistent."""
         shift = 0.5 * scale - 0.5
         S = torch.tensor([[scale, 0, shift], [0, scale, shift], [0, 0, 1]], dtype=self.K.dtype, device=self.K.device)
-        return Cameras(S @ self.K, self.R, self.t, image_size, self.names, self.dist)
+        return Cameras(S @ self.K, self.R, self.t, image_size, self.names, self.dist, self.frame_offsets)
 
     def __repr__(self) -> str:
         return (f"Cameras(num_cameras={self.num_cameras}, image_size={self._image_size}, names={self.names}, "
@@ -262,7 +281,8 @@ class Cameras:
     def save(self, path: str | os.PathLike) -> None:
         """Write the cameras as indented JSON (mm, OpenCV convention), creating parent directories.
 
-        Format: ``{"cameras": [{"name", "K": 3x3, "R": 3x3, "t": [3], "width", "height"[, "dist": [k]]}]}``.
+        Format: ``{"cameras": [{"name", "K": 3x3, "R": 3x3, "t": [3], "width", "height"[, "dist": [k]]
+        [, "frame_offset": int]}]}``; ``frame_offset`` is written only when some camera's is not 0.
         Floats are written with ``repr`` precision, so :meth:`load` gives back the same (float64) values.
         """
         K, R, t = (x.detach().cpu().double().tolist() for x in (self.K, self.R, self.t))
@@ -272,6 +292,8 @@ class Cameras:
             cam = {"name": name, "K": K[i], "R": R[i], "t": t[i], "width": self.width, "height": self.height}
             if dist is not None:
                 cam["dist"] = dist[i]
+            if any(self.frame_offsets):
+                cam["frame_offset"] = self.frame_offsets[i]
             cameras.append(cam)
         os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
         with open(path, "w", encoding="utf-8") as f:
@@ -283,7 +305,8 @@ class Cameras:
         """Read a camera file written by :meth:`save` (or by hand) into float64 tensors.
 
         Distortion vectors of different lengths are zero-padded to the longest, which OpenCV reads
-        as the same models; ``dist`` must be given for all cameras or none.
+        as the same models; ``dist`` must be given for all cameras or none. ``frame_offset`` (a
+        non-negative integer) is optional per camera, 0 where missing.
 
         Raises:
             CameraFileError: one line ``"<path>: <field>: <problem>"``.
@@ -413,7 +436,7 @@ def _parse_cameras(data: Any) -> Cameras:
     cameras = data.get("cameras") if isinstance(data, dict) else None
     if not isinstance(cameras, list) or not cameras:
         raise TorchconicError('cameras: expected a non-empty "cameras" list')
-    fields: dict[str, list] = {"name": [], "K": [], "R": [], "t": [], "dist": []}
+    fields: dict[str, list] = {"name": [], "K": [], "R": [], "t": [], "dist": [], "frame_offset": []}
     size = None
     for i, cam in enumerate(cameras):
         where = f"cameras[{i}]"
@@ -447,6 +470,10 @@ def _parse_cameras(data: Any) -> Cameras:
             if not isinstance(dist, list) or len(dist) not in _DIST_LENGTHS:
                 raise TorchconicError(f"{where}.dist: expected a list of 4, 5, 8, 12 or 14 numbers")
             fields["dist"].append(numbers(dist, (len(dist),), f"{where}.dist", TorchconicError))
+        offset = cam.get("frame_offset", 0)
+        if type(offset) is not int or offset < 0:
+            raise TorchconicError(f"{where}.frame_offset: expected a non-negative integer, got {offset!r}")
+        fields["frame_offset"].append(offset)
         for key, value in (("name", cam["name"]), ("K", K), ("R", R), ("t", t)):
             fields[key].append(value)
     dist = None
@@ -454,7 +481,7 @@ def _parse_cameras(data: Any) -> Cameras:
         k = max(len(d) for d in fields["dist"])
         dist = torch.stack([torch.nn.functional.pad(d, (0, k - len(d))) for d in fields["dist"]])
     return Cameras(torch.stack(fields["K"]), torch.stack(fields["R"]), torch.stack(fields["t"]),
-                   size, fields["name"], dist)
+                   size, fields["name"], dist, fields["frame_offset"])
 
 
 def demo_cameras(num_cameras: int, image_size: tuple[int, int], distance: float = 450.0,

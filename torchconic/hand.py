@@ -12,6 +12,12 @@ bone in file order, the mobile entries (``mobility[i] = 1``) of that bone's
 half-angle rotation vector (eq. 5), in x, y, z order. For the default hand:
 wrist (3), then per finger thumb..little: proximal (flexion rx, abduction rz),
 intermediate (rx), distal (rx). ``hand.dof_names`` lists them.
+
+Left hands: ``HandModel.default(side="left")`` is the default (right) hand mirrored through
+its ``x = 0`` plane (:func:`~torchconic.hand_file.mirror_hand_spec`: the reflection and how the
+state's entries change), shipped as ``data/left_hand.json``; :attr:`HandModel.handedness` says
+which hand a model is, :meth:`HandModel.mirrored` gives the other one, and
+:meth:`HandModel.mirror_state` the state that poses it as the mirror image of this hand's pose.
 """
 from __future__ import annotations
 
@@ -27,7 +33,9 @@ from torch import nn
 from . import cpu_kernel
 from .backend import kernel_applies
 from .check import check_shape
-from .hand_file import HandFileError, dof_names, hand_to_spec, parse_hand_spec, read_hand_file
+from .errors import TorchconicError
+from .hand_file import (HANDEDNESS, HandFileError, dof_names, hand_to_spec, mirror_hand_spec, mirror_state_signs,
+                        parse_hand_spec, read_hand_file)
 from .jsonfile import parse_json
 from .precision import outside_autocast
 from .ellipsoids import ellipsoid_dual_quadric, ellipsoid_shape
@@ -82,6 +90,7 @@ class HandModel(nn.Module):
         p = parse_hand_spec(spec, source)
         self.bone_names: List[str] = p["names"]
         self._extra = p["extra"]
+        self._handedness: str = p["handedness"]
         f64 = torch.float64
         self.register_buffer("parents", torch.tensor(p["parents"], dtype=torch.long))
         self.register_buffer("lengths", torch.tensor(p["lengths"], dtype=f64))
@@ -127,6 +136,8 @@ class HandModel(nn.Module):
         self.register_buffer("_dof_parent", self.parents[mobile // 3], persistent=False)
         self._casts: Dict[Any, torch.Tensor] = {}
         self.dof_names: List[str] = dof_names(p["names"], p["mobility"])
+        self.register_buffer("_mirror_signs", torch.tensor(mirror_state_signs(p["mobility"]), dtype=f64),
+                             persistent=False)
 
     def _cast(self, name: str, like: torch.Tensor) -> torch.Tensor:
         """Buffer ``name`` in ``like``'s dtype and device, converted once (the fast paths' constants).
@@ -149,10 +160,24 @@ class HandModel(nn.Module):
 
     # ------------------------------------------------------------------ loading
     @classmethod
-    def default(cls) -> "HandModel":
-        """The paper's hand: 25 bones, 26 DOF, 46 ellipsoids (``data/default_hand.json``)."""
-        text = resources.files("torchconic").joinpath("data/default_hand.json").read_text()
-        return cls(parse_json(text, "default_hand.json", HandFileError), source="default_hand.json")
+    def default(cls, side: str = "right") -> "HandModel":
+        """The paper's hand: 25 bones, 26 DOF, 46 ellipsoids (``data/default_hand.json``).
+
+        Args:
+            side: ``"right"`` (the paper's hand) or ``"left"``: its mirror image (``data/left_hand.json``,
+                equal to ``HandModel.default().mirrored()``).
+        """
+        name = os.path.basename(cls.default_file(side))
+        text = resources.files("torchconic").joinpath(f"data/{name}").read_text()
+        return cls(parse_json(text, name, HandFileError), source=name)
+
+    @staticmethod
+    def default_file(side: str = "right") -> str:
+        """The path of the built-in hand's data file for ``side`` (``"right"`` or ``"left"``)."""
+        if side not in HANDEDNESS:
+            raise TorchconicError(f"side: expected 'right' or 'left', got {side!r}")
+        name = "default_hand.json" if side == "right" else "left_hand.json"
+        return str(resources.files("torchconic").joinpath(f"data/{name}"))
 
     @classmethod
     def from_file(cls, path: "str | os.PathLike") -> "HandModel":
@@ -172,7 +197,34 @@ class HandModel(nn.Module):
         with open(path, "w", encoding="utf-8") as f:
             json.dump(self.to_dict(), f, indent=1)
 
+    def mirrored(self) -> "HandModel":
+        """The mirror image of this hand through its ``x = 0`` plane: a right hand becomes a left
+        one and back (:func:`~torchconic.hand_file.mirror_hand_spec`). Same bones, ellipsoids and
+        state layout; ``mirrored().joints(mirror_state(x))`` is ``joints(x)`` with its x coordinates negated."""
+        return HandModel(mirror_hand_spec(self.to_dict()), source=f"mirrored {self._handedness} hand")
+
+    def mirror_state(self, x: torch.Tensor) -> torch.Tensor:
+        """The state of :meth:`mirrored` that poses it as the mirror image of this hand at ``x``.
+
+        The root's x position and every ``ry`` / ``rz`` entry change sign (conjugating a rotation by
+        ``M = diag(-1, 1, 1)`` maps its half-angle rotation vector ``v`` to ``-M v``); flexion entries
+        (``rx``) keep theirs. The map is its own inverse and the same for both hands.
+
+        Args:
+            x: (B, num_dof) states.
+
+        Returns:
+            (B, num_dof).
+        """
+        self._check_state(x)
+        return x * self._cast("_mirror_signs", x)
+
     # --------------------------------------------------------------- properties
+    @property
+    def handedness(self) -> str:
+        """``"right"`` or ``"left"``: the hand file's ``handedness`` (default ``"right"``)."""
+        return self._handedness
+
     @property
     def num_bones(self) -> int:
         return len(self.bone_names)
@@ -382,4 +434,4 @@ class HandModel(nn.Module):
         return ellipsoid_dual_quadric(centers, shape=shapes)
 
     def extra_repr(self) -> str:
-        return f"bones={self.num_bones}, dof={self.num_dof}, ellipsoids={self.num_ellipsoids}"
+        return f"{self._handedness}, bones={self.num_bones}, dof={self.num_dof}, ellipsoids={self.num_ellipsoids}"

@@ -6,6 +6,18 @@ field and returns plain lists for :class:`~torchconic.hand.HandModel`; :func:`ha
 is its inverse; :func:`read_hand_file` reads a file through the project's one JSON reader
 (:mod:`torchconic.jsonfile`). Every problem raises :class:`HandFileError` with one line naming
 the file and the field, e.g. ``hand.json: bones[3].length: expected a positive finite number, got -2``.
+
+``"handedness": "right" | "left"`` (optional, default ``"right"``, so files without it load as
+before) says which hand the file describes; :func:`mirror_hand_spec` turns one into the other by
+the reflection ``M = diag(-1, 1, 1)`` through the hand's ``x = 0`` plane (for the default hand the
+plane through the wrist and the middle finger, palm and fingers in it: the thumb goes from ``+x``
+to ``-x``). Every bone frame ``F`` becomes ``M F M`` (a proper rotation again), so each bone still
+lies along its local ``+y``, and a rotation ``R(v)`` becomes ``M R(v) M = R(-M v)``: a rotation
+vector ``(x, y, z)`` becomes ``(x, -y, -z)``. Positions and ellipsoid translations ``(x, y, z)``
+become ``(-x, y, z)``; radii stay. The state keeps its entries and names: an ``rx`` entry
+(flexion) keeps its sign and meaning, ``ry`` / ``rz`` entries (abduction, wrist deviation) and
+their limits change sign (``[lo, hi]`` -> ``[-hi, -lo]``), and the root's ``x`` position too
+(:func:`mirror_state_signs`).
 """
 from __future__ import annotations
 
@@ -16,9 +28,12 @@ from typing import Any, Dict, List
 from .errors import InputFileError
 from .jsonfile import is_number, numbers, read_json, shown
 
-__all__ = ["FORMAT", "HandFileError", "dof_names", "hand_to_spec", "parse_hand_spec", "read_hand_file"]
+__all__ = ["FORMAT", "HANDEDNESS", "HandFileError", "dof_names", "hand_to_spec", "mirror_hand_spec",
+           "mirror_state_signs", "parse_hand_spec", "read_hand_file"]
 
 FORMAT = "torchconic-hand"
+HANDEDNESS = ("right", "left")
+_MIRRORED = "Mirror image (through x = 0) of: "  # prefix of a mirrored hand's description
 
 
 class HandFileError(InputFileError):
@@ -123,6 +138,9 @@ def parse_hand_spec(spec: Any, source: str) -> Dict[str, Any]:
         e_radii.append(_vector(_get(ell, "radii", where), f"{where}.radii", 3, positive=True))
         e_trans.append(_vector(_get(ell, "translation", where, [0.0, 0.0, 0.0]), f"{where}.translation", 3))
         e_rot.append(_vector(_get(ell, "rotation", where, [0.0, 0.0, 0.0]), f"{where}.rotation", 3))
+    handedness = spec.get("handedness", "right")
+    if handedness not in HANDEDNESS:
+        raise HandFileError(f"{source}: handedness: expected 'right' or 'left', got {shown(handedness)}")
     position = _vector(_get(spec, "rest_position", f"{source}:", [0.0, 0.0, 0.0]), f"{source}: rest_position", 3)
     dof = spec.get("dof")
     if dof is not None:
@@ -131,8 +149,9 @@ def parse_hand_spec(spec: Any, source: str) -> Dict[str, Any]:
             raise HandFileError(f"{source}: dof: does not match the bones' mobility; expected {shown(expected)}...")
     return dict(
         names=names, parents=parents, lengths=lengths, mobility=mobility, rest=rest, position=position, limits=limits,
+        handedness=handedness,
         e_bone=e_bone, e_radii=e_radii, e_trans=e_trans, e_rot=e_rot, extra={
-            k: v for k, v in spec.items() if k not in ("bones", "ellipsoids", "rest_position", "dof")
+            k: v for k, v in spec.items() if k not in ("bones", "ellipsoids", "rest_position", "dof", "handedness")
         },
     )
 
@@ -165,5 +184,70 @@ def hand_to_spec(hand) -> Dict[str, Any]:
             hand.ellipsoid_translation.tolist(), hand.ellipsoid_rotation.tolist(),
         )
     ]
-    return {**hand._extra, "format": FORMAT, "rest_position": hand.rest_position.tolist(),
+    # "handedness" only for a left hand: a right hand's description (and run.json's digest of it) stays as before.
+    side = {"handedness": "left"} if hand.handedness == "left" else {}
+    return {**hand._extra, "format": FORMAT, **side, "rest_position": hand.rest_position.tolist(),
             "dof": hand.dof_names, "bones": bones, "ellipsoids": ellipsoids}
+
+
+def _negated(value: float) -> float:
+    return 0.0 - value  # not -value: a zero stays 0.0, not -0.0, in the written file
+
+
+def _mirror_rotation(v: List[float]) -> List[float]:
+    """``M R(v) M = R(-M v)`` for ``M = diag(-1, 1, 1)``: ``(x, y, z) -> (x, -y, -z)``."""
+    return [v[0], _negated(v[1]), _negated(v[2])]
+
+
+def _mirror_point(v: List[float]) -> List[float]:
+    return [_negated(v[0]), v[1], v[2]]
+
+
+def _mirror_limits(limits: List[Any], mobility: List[int]) -> List[Any]:
+    """Each mobile entry's [lower, upper]: kept for x (flexion), ``[-upper, -lower]`` for y and z."""
+    axes = [a for a in range(3) if mobility[a]]
+    flip = lambda b: None if b is None else _negated(b)  # noqa: E731 (null: unbounded on that side)
+    return [pair if axis == 0 else [flip(pair[1]), flip(pair[0])] for axis, pair in zip(axes, limits)]
+
+
+def mirror_hand_spec(spec: Dict[str, Any], source: str = "hand") -> Dict[str, Any]:
+    """The mirror image of a hand description through its ``x = 0`` plane (see the module docstring):
+    a right hand becomes a left one and back; mirroring twice gives the description back.
+
+    Raises:
+        HandFileError: ``spec`` is not a valid description (checked by :func:`parse_hand_spec`).
+    """
+    p = parse_hand_spec(spec, source)
+    # Only the fields given are rewritten (a missing one is zero, its own mirror image), so that mirroring
+    # twice gives the description back as it was.
+    bones = []
+    for bone in spec["bones"]:
+        mirrored = dict(bone)
+        if "rest_rotation" in bone:
+            mirrored["rest_rotation"] = _mirror_rotation(list(bone["rest_rotation"]))
+        if bone.get("limits") is not None:
+            mirrored["limits"] = _mirror_limits(bone["limits"], bone["mobility"])
+        bones.append(mirrored)
+    ellipsoids = []
+    for ellipsoid in spec["ellipsoids"]:
+        mirrored = dict(ellipsoid)
+        if "translation" in ellipsoid:
+            mirrored["translation"] = _mirror_point(list(ellipsoid["translation"]))
+        if "rotation" in ellipsoid:
+            mirrored["rotation"] = _mirror_rotation(list(ellipsoid["rotation"]))
+        ellipsoids.append(mirrored)
+    out = {**spec, "handedness": "left" if p["handedness"] == "right" else "right", "bones": bones,
+           "ellipsoids": ellipsoids}
+    if "rest_position" in spec:
+        out["rest_position"] = _mirror_point(list(spec["rest_position"]))
+    description = spec.get("description")
+    if isinstance(description, str):
+        out["description"] = (description[len(_MIRRORED):] if description.startswith(_MIRRORED)
+                              else _MIRRORED + description)
+    return out
+
+
+def mirror_state_signs(mobility: List[List[int]]) -> List[float]:
+    """The factor of each state entry that maps a pose to its mirror image (state layout of
+    :func:`dof_names`): ``-1`` for the root's x position and every ``ry`` / ``rz`` entry, ``+1`` else."""
+    return [-1.0, 1.0, 1.0] + [1.0 if axis == 0 else -1.0 for mob in mobility for axis in range(3) if mob[axis]]

@@ -1,4 +1,5 @@
-"""The ``torchconic`` command end to end: synth -> fit -> evaluate -> overlay, bad input, resume."""
+"""The ``torchconic`` command end to end: synth -> fit -> evaluate -> overlay, bad input, resume; frame
+selections, left hands, smoothing, export, camera import and check, calibrate."""
 import json
 import os
 import shutil
@@ -8,8 +9,10 @@ import numpy as np
 import pytest
 import torch
 
+from torchconic import HandModel
 from torchconic.app import cli
 from torchconic.app.poses import POSE_KEYS, read_records
+from torchconic.cameras import Cameras, demo_cameras
 from torchconic.app.progress import ProgressBar
 
 FRAMES = 8
@@ -363,3 +366,165 @@ def test_fit_data_out_is_fit_data_dash_dash_out(sequence, tmp_path, capsys):
     assert status == 0 and (tmp_path / "fit" / "evaluation.json").exists()
     status, _, _ = run(capsys, "render", "--out", tmp_path / "r", "--cameras", "1", "--size", "40x30")
     assert status == 0 and sorted(os.listdir(tmp_path / "r")) == ["cam0.png", "cameras.json"]
+
+
+# ------------------------------------------------------------- issue 14: frames, left hands, new commands
+
+def test_fit_start_stop_step_tracks_only_those_frames(sequence, tmp_path, capsys):
+    data, full = sequence
+    out = tmp_path / "part"
+    status, text, _ = run(capsys, "fit", data, out, "--start", "2", "--stop", "7", "--step", "2", "--iterations", "2")
+    assert status == 0 and text.startswith("tracked 3/3 frames")
+    records = read_records(str(out / "poses.jsonl"), POSE_KEYS)[0]
+    assert [r["frame"] for r in records] == ["000002", "000004", "000006"]
+    with open(out / "run.json") as f:
+        assert json.load(f)["frames"] == [2, 7, 2]
+    status, _, err = run(capsys, "fit", data, out, "--start", "3", "--stop", "7", "--step", "2", "--iterations", "2",
+                         "--resume")
+    assert status == 2 and "holds a different run (frames [2, 7, 2] vs [3, 7, 2]); use --overwrite" in error_line(err)
+    status, _, err = run(capsys, "fit", data, out, "--iterations", "2", "--resume")  # no selection: another run too
+    assert status == 2 and "frames [2, 7, 2] vs None" in error_line(err)
+    status, text, _ = run(capsys, "fit", data, out, "--start", "2", "--stop", "7", "--step", "2", "--iterations", "2",
+                          "--resume")
+    assert status == 0 and "nothing new to fit" in text
+    # The defaults spelt out select what no option does: the full run resumes with them.
+    shutil.copytree(full, tmp_path / "all")
+    status, text, _ = run(capsys, "fit", data, tmp_path / "all", "--start", "0", "--step", "1", "--resume")
+    assert status == 0 and "nothing new to fit" in text
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--step", "0"], "--step must be >= 1, got 0"),
+    (["--start", "-1"], "--start must be >= 0, got -1"),
+    (["--stop", "-2"], "--stop must be >= 0, got -2"),
+    (["--start", "8"], "frames 8:None:None select none of the 8 frames"),
+    (["--start", "5", "--stop", "5"], "frames 5:5:None select none of the 8 frames"),
+])
+def test_fit_frame_selection_errors_are_one_line(sequence, tmp_path, capsys, argv, message):
+    status, _, err = run(capsys, "fit", sequence[0], tmp_path / "out", *argv)
+    assert status == 2 and message in error_line(err)
+    assert not (tmp_path / "out" / "poses.jsonl").exists()
+
+
+def test_hand_left_and_right_are_the_built_in_hands(tmp_path, capsys):
+    data, out = tmp_path / "data", tmp_path / "fit"
+    status, _, _ = run(capsys, "synth", data, "--hand", "left", "--cameras", "3", "--frames", "2", "--size", "120x90",
+                       "--binary", "--gesture", "pinch", "--seed", "2")
+    assert status == 0
+    left_file = HandModel.default_file("left")
+    with open(data / "synth.json") as f:
+        assert json.load(f)["hand"] == os.path.abspath(left_file)
+    status, _, err = run(capsys, "fit", data, out, "--hand", "left")
+    assert status == 0, err
+    with open(out / "run.json") as f:
+        assert json.load(f)["hand"] == os.path.abspath(left_file)
+    run(capsys, "evaluate", out)
+    with open(out / "evaluation.json") as f:
+        result = json.load(f)
+    assert result["mean_mm"] < 3.0, result["mean_mm"]  # the left hand fits its own silhouettes
+    status, _, err = run(capsys, "fit", data, out, "--hand", "right", "--resume")  # another hand: another run
+    assert status == 2 and "holds a different run (hand" in error_line(err)
+    status, text, _ = run(capsys, "overlay", data, out)  # the fit's hand from run.json: the left one
+    assert status == 0 and "wrote 6 PNGs" in text
+    args = cli.build_parser().parse_args(["fit", "D", "O", "--hand", "right"])
+    assert args.hand is None  # right: the built-in hand, recorded in run.json as no file
+    assert cli.build_parser().parse_args(["fit", "D", "O", "--hand", "./left"]).hand == "./left"
+
+
+def test_fit_smooth_writes_smoothed_poses_beside_the_raw_ones(sequence, tmp_path, capsys):
+    out = tmp_path / "fit"
+    status, text, _ = run(capsys, "fit", sequence[0], out, "--iterations", "2", "--smooth", "savgol")
+    smoothed = out / "poses_smoothed.savgol.jsonl"
+    assert status == 0 and f"smoothed poses (savgol): {smoothed}" in text
+    raw = read_records(str(out / "poses.jsonl"), POSE_KEYS)[0]
+    assert [r["frame"] for r in read_records(str(smoothed), POSE_KEYS)[0]] == [r["frame"] for r in raw]
+    with pytest.raises(SystemExit) as exit:
+        cli.main(["fit", str(sequence[0]), str(out), "--smooth", "median"])
+    assert exit.value.code == 2 and "invalid choice: 'median'" in capsys.readouterr().err
+
+
+def test_export_writes_the_files_it_names(sequence, tmp_path, capsys):
+    _, fit = sequence
+    out = tmp_path / "fit"
+    shutil.copytree(fit, out)
+    before = (out / "poses.jsonl").read_text()
+    status, text, _ = run(capsys, "export", out, "--format", "csv")
+    assert status == 0 and str(out / "export" / "poses.csv") in text and (out / "export" / "poses.csv").exists()
+    target = tmp_path / "anim" / "hand.bvh"
+    status, text, _ = run(capsys, "export", "--out", out, "--format", "bvh", "--smooth", "one-euro", "--to", target)
+    assert status == 0 and text.strip().endswith(str(target)) and "smoothed by one-euro" in text
+    assert target.read_text().startswith("HIERARCHY")
+    assert (out / "poses.jsonl").read_text() == before  # the export never changes the raw poses
+    for argv, message in [(["export", tmp_path / "nothing", "--format", "npz"], "poses.jsonl: no such file"),
+                          (["export", out, "--format", "npz", "--fps", "0"], "--fps must be positive")]:
+        status, _, err = run(capsys, *argv)
+        assert status == 2 and message in error_line(err), argv
+
+
+def _opencv_camera_file(path, cameras, c):
+    """Camera ``c`` of ``cameras`` as an OpenCV FileStorage YAML file (camera_matrix, R, T, image size)."""
+    storage = cv2.FileStorage(str(path), cv2.FILE_STORAGE_WRITE)
+    storage.write("camera_matrix", cameras.K[c].numpy())
+    storage.write("R", cameras.R[c].numpy())
+    storage.write("T", cameras.t[c].numpy().reshape(3, 1))
+    storage.write("image_width", cameras.width)
+    storage.write("image_height", cameras.height)
+    storage.release()
+
+
+def test_cameras_import_writes_a_camera_file_and_refuses_to_overwrite(tmp_path, capsys):
+    cameras = demo_cameras(2, (90, 120))
+    paths = [tmp_path / f"{name}.yml" for name in cameras.names]
+    for c, path in enumerate(paths):
+        _opencv_camera_file(path, cameras, c)
+    target = tmp_path / "data" / "cameras.json"
+    status, text, _ = run(capsys, "cameras", "import", "opencv", *paths, "--out", target)
+    assert status == 0 and "wrote 2 cameras (120x90: cam0, cam1) from opencv" in text and str(target) in text
+    back = Cameras.load(target)
+    assert back.names == cameras.names and back.image_size == (90, 120)
+    for a, b in ((back.K, cameras.K), (back.R, cameras.R), (back.t, cameras.t)):
+        torch.testing.assert_close(a, b, rtol=0, atol=1e-12)  # FileStorage writes doubles exactly enough
+    status, _, err = run(capsys, "cameras", "import", "opencv", *paths, "--out", target)
+    assert status == 2 and f"--out {target}: exists; use --overwrite to replace it" in error_line(err)
+    assert run(capsys, "cameras", "import", "opencv", *paths, "--out", target, "--overwrite")[0] == 0
+    for argv, message in [(["opencv", *paths, "--out", tmp_path], "is a folder; give the camera file to write"),
+                          (["blender", *paths, "--out", tmp_path / "c.json"], "unknown calibration format 'blender'"),
+                          (["opencv", tmp_path / "none.yml", "--out", tmp_path / "c.json"], "none.yml")]:
+        status, _, err = run(capsys, "cameras", "import", *argv)
+        assert status == 2 and message in error_line(err), argv
+    with pytest.raises(SystemExit):  # --out names the file and is required
+        cli.build_parser().parse_args(["cameras", "import", "opencv", "a.yml"])
+    capsys.readouterr()
+
+
+def test_cameras_check_draws_one_image_per_camera(sequence, tmp_path, capsys):
+    data = tmp_path / "data"
+    shutil.copytree(sequence[0], data)
+    status, text, _ = run(capsys, "cameras", "check", data)
+    names = [str(data / "camera_check" / f"cam{c}.png") for c in range(3)]
+    assert status == 0 and text.strip() == f"wrote 3 camera check images: {', '.join(names)}"
+    assert all(cv2.imread(name) is not None for name in names)
+    status, _, _ = run(capsys, "cameras", "check", data, "--out", tmp_path / "check")
+    assert status == 0 and sorted(os.listdir(tmp_path / "check")) == ["cam0.png", "cam1.png", "cam2.png"]
+    status, _, err = run(capsys, "cameras", "check", tmp_path / "nowhere")
+    assert status == 2 and "nowhere: no such data folder" in error_line(err)
+
+
+def test_calibrate_passes_its_options_and_prints_the_message(sequence, tmp_path, capsys, monkeypatch):
+    from torchconic.app import calibrate
+
+    status, _, err = run(capsys, "calibrate", sequence[0], tmp_path / "hand.json", "--frames", "2")
+    assert status == 2 and "need at least 3" in error_line(err)  # the real function's one-line refusal
+    calls = []
+
+    def calibrated(data, out, base_hand_file=None, frames=None, progress=None):
+        calls.append((data, out, base_hand_file, frames))
+        progress(1, 1)
+        return {"message": "calibrated on 3 frames", "hand": out}
+
+    monkeypatch.setattr(calibrate, "calibrate_folder", calibrated)
+    status, text, _ = run(capsys, "calibrate", sequence[0], "--out", tmp_path / "hand.json", "--hand", "left",
+                          "--frames", "000001,000003,000005")
+    assert status == 0 and text == "calibrated on 3 frames\n"
+    assert calls == [(str(sequence[0]), str(tmp_path / "hand.json"), HandModel.default_file("left"),
+                      "000001,000003,000005")]

@@ -3,17 +3,34 @@
 * ``torchconic render OUT``: the hand at rest from N cameras, ``OUT/<camera>.png`` and ``OUT/cameras.json``.
 * ``torchconic synth OUT --gesture G --cameras N --frames F --size WxH [--binary] [--noise S] [--seed S]``:
   a synthetic sequence written as a data folder plus ``ground_truth.jsonl`` (:mod:`torchconic.app.synth`).
-* ``torchconic fit DATA OUT [--iterations N] [--device cpu|cuda] [--resume | --overwrite]``:
-  frame-by-frame tracking into ``OUT/poses.jsonl`` (:mod:`torchconic.app.tracking`).
+* ``torchconic fit DATA OUT [--iterations N] [--device cpu|cuda] [--resume | --overwrite] [--start N]
+  [--stop N] [--step N] [--smooth one-euro|savgol]``: frame-by-frame tracking into ``OUT/poses.jsonl``
+  (:mod:`torchconic.app.tracking`), of every frame or of the frames ``start:stop:step`` (positions in
+  the data's frame order, as a Python slice); ``--smooth`` also writes ``OUT/poses_smoothed.<method>.jsonl``
+  (:mod:`torchconic.app.smoothing`).
 * ``torchconic fit-many ROOT OUT [--workers N] [--ray [ADDRESS]] [fit options]``: every data folder
   under ROOT tracked as ``fit`` would, into ``OUT/<relative path>/``, on a local process pool or on Ray
   (:mod:`torchconic.app.batch`).
 * ``torchconic overlay DATA OUT``: contours and shaded views, PNGs and an MP4 per camera
   (:mod:`torchconic.app.overlay`).
 * ``torchconic evaluate OUT [--truth FILE]``: 3D joint errors, text and a plot (:mod:`torchconic.app.evaluation`).
+* ``torchconic export OUT --format bvh|gltf|csv|npz|joints2d [--smooth one-euro|savgol] [--to PATH] [--fps F]``:
+  a fit's poses as an animation or a table, default ``OUT/export/poses.<ext>`` (:mod:`torchconic.app.export`).
+* ``torchconic cameras import FORMAT PATH... --out DATA/cameras.json [--size WxH] [--overwrite]``: a
+  calibration of another tool (opencv, easymocap, anipose, colmap) as a camera file
+  (:mod:`torchconic.app.camera_formats`); ``--out`` names the file.
+* ``torchconic cameras check DATA [--out FOLDER]``: each camera's view of the others' frustums and centres,
+  default ``DATA/camera_check/`` (:mod:`torchconic.app.camera_check`).
+* ``torchconic calibrate DATA HAND.json [--hand BASE] [--frames N|NAME,NAME,...]``: the user's hand fitted to
+  the silhouettes, written as a hand file (:mod:`torchconic.app.calibrate`).
 * ``torchconic demo OUT``: synth, fit, evaluate and overlay a short 3-camera sequence.
 
-Every command takes its output folder either as the positional ``OUT`` or as ``--out OUT``.
+``--hand`` takes a hand data file, or ``left`` / ``right`` for the built-in hands (``right``, the
+default, is the paper's hand; ``left`` its mirror image, ``torchconic/data/left_hand.json``). The
+words win over files of those names: give a file called ``left`` in the current folder as ``./left``.
+
+Every command takes its output folder either as the positional ``OUT`` or as ``--out OUT``
+(``calibrate``: its hand file; ``cameras import`` and ``cameras check``: ``--out`` only).
 Bad input (a :class:`~torchconic.errors.TorchconicError`, or an ``OSError``) gives a one-line
 ``torchconic: error: ...`` message and exit status 2; what a command already wrote stays. Any
 other exception is a bug and keeps its traceback. Ctrl-C gives one line and status 130.
@@ -37,9 +54,11 @@ from ..hand import HandModel
 from ..renderer import SilhouetteRenderer
 from .allocator import keep_freed_memory
 from .dataset import METHODS, Dataset, write_image
+from .export import EXPORT_FORMATS
 from .gestures import gesture_names
 from .poses import POSE_KEYS, read_records
 from .progress import ProgressBar
+from .smoothing import SMOOTHERS
 from .synth import synthesize
 from .tracking import TrackOptions, read_run, track_folder
 
@@ -73,8 +92,33 @@ def _positive_int(text: str) -> int:
     return value
 
 
+def _hand_option(text: str) -> Optional[str]:
+    """``--hand``: ``right`` (None: the built-in hand), ``left`` (the built-in left hand's file) or a file.
+
+    ``left`` becomes the path of ``torchconic/data/left_hand.json``, so that ``run.json``, ``fit-many``'s
+    workers and ``overlay`` load the same hand as any other hand file."""
+    if text == "right":
+        return None
+    if text == "left":
+        return HandModel.default_file("left")
+    return text
+
+
 def _load_hand(path: Optional[str]) -> HandModel:
     return HandModel.default() if path is None else HandModel.from_file(path)
+
+
+def _frame_selection(start: Optional[int], stop: Optional[int], step: Optional[int]) -> Optional[slice]:
+    """``--start/--stop/--step`` as the slice of the data's frames (None: all of them).
+
+    The defaults are left out (``--start 0`` and ``--step 1`` select what no option does), so a run
+    resumes whether they were spelt out or not."""
+    for name, value, least in (("--start", start, 0), ("--stop", stop, 0), ("--step", step, 1)):
+        if value is not None and value < least:
+            raise CommandError(f"{name} must be >= {least}, got {value}")
+    start = None if start == 0 else start
+    step = None if step == 1 else step
+    return None if start is None and stop is None and step is None else slice(start, stop, step)
 
 
 def _device(name: str) -> str:
@@ -130,12 +174,12 @@ def _progress_bar(label: str) -> Iterator[ProgressBar]:
 
 
 def _fit(data: str, out: str, hand_file: Optional[str], options: TrackOptions, device: str, resume: bool,
-         overwrite: bool) -> Dict[str, Any]:
-    """Track ``data`` into ``out`` with a progress bar and print the summary; returns it."""
+         overwrite: bool, frames: Optional[slice] = None) -> Dict[str, Any]:
+    """Track ``data`` (or ``frames`` of it) into ``out`` with a progress bar and print the summary; returns it."""
     hand = _load_hand(hand_file)
     with _progress_bar("fit") as bar:
         summary = track_folder(data, out, hand, options, hand_file=hand_file, device=device, resume=resume,
-                               overwrite=overwrite, progress=bar)
+                               overwrite=overwrite, progress=bar, frames=frames)
     rate = summary["frames_per_second"]
     missing = summary["not_tracked"]
     print(f"tracked {summary['tracked']}/{summary['frames']} frames"
@@ -158,13 +202,18 @@ def _track_options(args: argparse.Namespace) -> TrackOptions:
 
 def cmd_fit(args: argparse.Namespace) -> None:
     options = _track_options(args)
+    frames = _frame_selection(args.start, args.stop, args.step)
     _threads(args.threads)
     try:
-        _fit(args.data, args.out, args.hand, options, _device(args.device), args.resume, args.overwrite)
+        _fit(args.data, args.out, args.hand, options, _device(args.device), args.resume, args.overwrite, frames)
     except KeyboardInterrupt:
         # main prints this one line instead of its plain "interrupted": what was kept and how to go on.
         raise KeyboardInterrupt(f"interrupted; the frames done are in {os.path.join(args.out, 'poses.jsonl')}, "
                                 "rerun with --resume to continue") from None
+    if args.smooth is not None:
+        from .smoothing import write_smoothed_poses
+
+        print(f"smoothed poses ({args.smooth}): {write_smoothed_poses(args.out, args.smooth)}")
 
 
 def cmd_fit_many(args: argparse.Namespace) -> None:
@@ -240,6 +289,46 @@ def cmd_overlay(args: argparse.Namespace) -> None:
     _overlay(args.data, args.out, args.hand, args.fps)
 
 
+def cmd_export(args: argparse.Namespace) -> None:
+    from .export import export_run
+
+    if not 0 < args.fps < float("inf"):
+        raise CommandError(f"--fps must be positive and finite, got {args.fps}")
+    written = export_run(args.out, args.format, args.to, args.smooth, fps=args.fps)
+    what = args.format + ("" if args.smooth is None else f", smoothed by {args.smooth}")
+    print(f"exported the poses of {os.path.join(args.out, 'poses.jsonl')} ({what}): {', '.join(written)}")
+
+
+def cmd_cameras_import(args: argparse.Namespace) -> None:
+    from .camera_formats import import_cameras
+
+    if os.path.isdir(args.out):
+        raise CommandError(f"--out {args.out}: is a folder; give the camera file to write, e.g. "
+                           f"{os.path.join(args.out, 'cameras.json')}")
+    if os.path.exists(args.out) and not args.overwrite:
+        raise CommandError(f"--out {args.out}: exists; use --overwrite to replace it")
+    cameras = import_cameras(args.format, args.paths, args.size)
+    cameras.save(args.out)
+    print(f"wrote {len(cameras)} cameras ({cameras.width}x{cameras.height}: {', '.join(cameras.names)}) "
+          f"from {args.format} {' '.join(args.paths)} to {args.out}")
+
+
+def cmd_cameras_check(args: argparse.Namespace) -> None:
+    from .camera_check import check_cameras
+
+    out = args.out if args.out is not None else os.path.join(args.data, "camera_check")
+    paths = check_cameras(args.data, out)
+    print(f"wrote {len(paths)} camera check images: {', '.join(paths)}")
+
+
+def cmd_calibrate(args: argparse.Namespace) -> None:
+    from .calibrate import calibrate_folder
+
+    with _progress_bar("calibrate") as bar:
+        summary = calibrate_folder(args.data, args.out, base_hand_file=args.hand, frames=args.frames, progress=bar)
+    print(summary.get("message") or f"wrote the calibrated hand to {summary.get('hand', args.out)}")
+
+
 def cmd_demo(args: argparse.Namespace) -> None:
     data, fit = os.path.join(args.out, "data"), os.path.join(args.out, "fit")
     _threads(args.threads)
@@ -287,7 +376,8 @@ class _CommandParser(argparse.ArgumentParser):
 
     def parse_known_args(self, args=None, namespace=None):
         """argparse's parse, with the positionals taken from anywhere among the options and ``out`` resolved."""
-        if self._parsing:  # parse_known_intermixed_args parses through this method
+        # parse_known_intermixed_args parses through this method; a parser of subcommands (cameras) cannot intermix
+        if self._parsing or self._subparsers is not None:
             return super().parse_known_args(args, namespace)
         self._parsing = True
         try:
@@ -307,6 +397,10 @@ class _CommandParser(argparse.ArgumentParser):
         return option if positional is None else positional
 
 
+HAND_HELP = ("hand data file, or 'left' / 'right' for the built-in hands (default right; a file named left "
+             "in the current folder: ./left)")
+
+
 def _add_sequence_arguments(parser: argparse.ArgumentParser, size: Tuple[int, int]) -> None:
     """--gesture, --cameras, --frames and --size of a synthetic sequence (synth and demo)."""
     parser.add_argument("--gesture", choices=gesture_names(), default="fist", help="gesture (default fist)")
@@ -318,7 +412,7 @@ def _add_sequence_arguments(parser: argparse.ArgumentParser, size: Tuple[int, in
 
 def _add_fit_options(parser: argparse.ArgumentParser, resume: str, overwrite: str) -> None:
     """The options of a fit, shared by fit and fit-many (``resume`` and ``overwrite``: their help texts)."""
-    parser.add_argument("--hand", help="hand data file (default: the built-in hand)")
+    parser.add_argument("--hand", type=_hand_option, help=HAND_HELP)
     parser.add_argument("--iterations", type=int, default=TrackOptions.iterations,
                         help=f"LM iterations per frame, all parameters (default {TrackOptions.iterations})")
     parser.add_argument("--device", choices=["cpu", "cuda"], default="cpu", help="where to fit (default cpu)")
@@ -344,7 +438,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     render = sub.add_parser("render", help="render the hand at rest from N cameras")
     render.add_output("output folder")
-    render.add_argument("--hand", help="hand data file (default: the built-in hand)")
+    render.add_argument("--hand", type=_hand_option, help=HAND_HELP)
     render.add_argument("--cameras", type=_positive_int, default=3, help="number of cameras (default 3)")
     render.add_argument("--size", type=parse_size, default=(240, 320), help="image size WxH (default 320x240)")
     render.add_argument("--tau", type=float, default=0.0, help="soft-min temperature (default 0: hard)")
@@ -358,7 +452,7 @@ def build_parser() -> argparse.ArgumentParser:
     synth.add_argument("--noise", type=float, default=0.0, metavar="SIGMA",
                        help="std of Gaussian pixel noise, 1 = white (binary: re-thresholded); default 0")
     synth.add_argument("--seed", type=int, default=0, help="seed of the noise and of the hand's placement")
-    synth.add_argument("--hand", help="hand data file (default: the built-in hand)")
+    synth.add_argument("--hand", type=_hand_option, help=HAND_HELP)
     synth.add_argument("--overwrite", action="store_true", help="replace a sequence synth wrote there before")
     synth.set_defaults(run=cmd_synth)
 
@@ -368,6 +462,13 @@ def build_parser() -> argparse.ArgumentParser:
     _add_fit_options(fit, resume="continue the run in OUT where it stopped", overwrite="replace the run in OUT")
     fit.add_argument("--threads", type=_positive_int, default=1,
                      help="torch CPU threads (default 1: fastest for small images, and on a busy machine)")
+    fit.add_argument("--start", type=int, default=None, metavar="N",
+                     help="first frame to track, a position in the data's frame order (default 0)")
+    fit.add_argument("--stop", type=int, default=None, metavar="N",
+                     help="track the frames before this position (default: to the end)")
+    fit.add_argument("--step", type=int, default=None, metavar="N", help="track every N-th frame (default 1)")
+    fit.add_argument("--smooth", choices=SMOOTHERS, default=None,
+                     help="also write OUT/poses_smoothed.<method>.jsonl (poses.jsonl stays raw)")
     fit.set_defaults(run=cmd_fit)
 
     many = sub.add_parser("fit-many", help="track every data folder under ROOT, locally or on Ray")
@@ -385,7 +486,8 @@ def build_parser() -> argparse.ArgumentParser:
     overlay = sub.add_parser("overlay", help="draw a fit on its input: PNGs and an MP4 per camera")
     overlay.add_argument("data", metavar="DATA", help="the data folder that was fitted")
     overlay.add_output("the fit's output folder (holds poses.jsonl); writes OUT/overlay/")
-    overlay.add_argument("--hand", help="hand data file (default: the fit's, from run.json)")
+    overlay.add_argument("--hand", type=_hand_option,
+                         help="hand data file, or left / right (default: the fit's, from run.json)")
     overlay.add_argument("--fps", type=float, default=25.0, help="video frame rate (default 25)")
     overlay.set_defaults(run=cmd_overlay)
 
@@ -393,6 +495,42 @@ def build_parser() -> argparse.ArgumentParser:
     evaluate.add_output("the fit's output folder (holds poses.jsonl)")
     evaluate.add_argument("--truth", help="ground_truth.jsonl (default: the fitted data folder's)")
     evaluate.set_defaults(run=cmd_evaluate)
+
+    export = sub.add_parser("export", help="a fit's poses as BVH, glTF, CSV, NPZ or per-view 2D joints")
+    export.add_output("the fit's output folder (holds poses.jsonl); writes OUT/export/ unless --to")
+    export.add_argument("--format", choices=EXPORT_FORMATS, required=True, help="what to write")
+    export.add_argument("--smooth", choices=SMOOTHERS, default=None, help="smooth the poses first")
+    export.add_argument("--to", metavar="PATH", default=None,
+                        help="the file to write (default OUT/export/poses[_smoothed.METHOD].<ext>)")
+    export.add_argument("--fps", type=float, default=25.0, help="frames per second of the animation (default 25)")
+    export.set_defaults(run=cmd_export)
+
+    cameras = sub.add_parser("cameras", help="import a calibration of another tool, or check cameras.json")
+    actions = cameras.add_subparsers(dest="action", required=True, metavar="{import,check}", parser_class=_CommandParser)
+    imported = actions.add_parser("import", help="convert a calibration file into a torchconic cameras.json")
+    imported.add_argument("format", metavar="FORMAT", help="opencv, easymocap, anipose or colmap")
+    imported.add_argument("paths", metavar="PATH", nargs="+",
+                          help="the file or files of that format (easymocap: intri.yml extri.yml; colmap: "
+                               "cameras.txt images.txt, or their folder)")
+    imported.add_argument("--out", required=True, metavar="FILE", help="the camera file to write (DATA/cameras.json)")
+    imported.add_argument("--size", type=parse_size, default=None,
+                          help="image size WxH, for formats that do not store it")
+    imported.add_argument("--overwrite", action="store_true", help="replace an existing --out file")
+    imported.set_defaults(run=cmd_cameras_import)
+    check = actions.add_parser("check", help="draw each camera's view of the other cameras (frustums, centres)")
+    check.add_argument("data", metavar="DATA", help="data folder (cameras.json, and images or videos if any)")
+    check.add_argument("--out", default=None, metavar="FOLDER", help="where to write (default DATA/camera_check/)")
+    check.set_defaults(run=cmd_cameras_check)
+
+    calibrate = sub.add_parser("calibrate", help="fit the user's hand shape to a data folder, as a hand file")
+    calibrate.add_argument("data", metavar="DATA", help="data folder (see the README's data layout)")
+    calibrate.add_output("the hand file to write (HAND.json)")
+    calibrate.add_argument("--hand", type=_hand_option, metavar="BASE",
+                           help="the hand to start from: a hand file, or left / right (default right)")
+    calibrate.add_argument("--frames", default=None, metavar="N|NAME,NAME,...",
+                           help="how many frames to calibrate on (chosen for diverse poses; default 10), or "
+                                "their names")
+    calibrate.set_defaults(run=cmd_calibrate)
 
     demo = sub.add_parser("demo", help="synth, fit, evaluate and overlay a short sequence")
     demo.add_output("output folder (data/ and fit/ inside; a previous demo there is replaced)")

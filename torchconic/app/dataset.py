@@ -13,6 +13,22 @@ Frames are the image files of a camera folder (``.png .jpg .jpeg .bmp .tif .tiff
 other files are ignored) sorted by name with digit runs compared as numbers; a frame's name is
 its file name without the extension.
 
+Video input: a camera may instead be one video file (``.mp4 .avi .mov .mkv .m4v .webm``), either
+``DATA/<camera>.mp4`` beside ``cameras.json`` or the only video in ``DATA/<camera>/`` (a folder
+holding no images); both forms are accepted, a camera given both ways is refused. Either every
+camera is a video or none is (a mix is refused). Each video is read with ``cv2.VideoCapture``
+frame by frame, never unpacked to disk: the capture stays open, reads in order stay sequential,
+a small forward gap (``--step``) is skipped by grabbing, anything else seeks (OpenCV's
+``CAP_PROP_POS_FRAMES``: once for ``--start`` or a resume). Frame ``f`` of the
+recording is video frame ``f + frame_offset`` of each camera (``cameras.json``'s per-camera
+``"frame_offset"``, default 0, :attr:`~torchconic.cameras.Cameras.frame_offsets`: for cameras
+started at different times); frames are named by ``f`` zero-padded (``000000``, ...), and
+:attr:`Dataset.files` names a video frame ``DATA/cam0.mp4#12`` (the video's own frame number) in
+messages. A video's length is the frame count its container states (OpenCV's
+``CAP_PROP_FRAME_COUNT``); streams of unequal length (after their offsets) end at the shortest,
+with a warning naming each camera's length. Lossy codecs blur mask edges into grey levels, so a
+mask video is silhouetted by ``threshold`` (Otsu), not ``mask``, under ``auto``.
+
 Silhouettes, per camera (the method chosen is logged):
 
 * ``mask``: the images are binary masks, any non-zero pixel is hand. Chosen automatically when
@@ -44,12 +60,16 @@ from ..cameras import Cameras
 from ..errors import InputFileError, TorchconicError
 from ..jsonfile import numbers, read_json, shown
 
-__all__ = ["DataError", "Dataset", "IMAGE_EXTENSIONS", "METHODS", "read_image", "read_synth_info",
-           "silhouette_from_image", "write_image"]
+__all__ = ["DataError", "Dataset", "IMAGE_EXTENSIONS", "METHODS", "VIDEO_EXTENSIONS", "VideoReader", "read_image",
+           "read_synth_info", "silhouette_from_image", "write_image"]
 
 log = logging.getLogger(__name__)
 
 IMAGE_EXTENSIONS = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".pgm", ".ppm")
+VIDEO_EXTENSIONS = (".mp4", ".avi", ".mov", ".mkv", ".m4v", ".webm")
+# A forward gap of at most this many frames is skipped by decoding (grab) rather than by a seek,
+# which restarts decoding at the previous key frame (typically 12-250 frames back).
+GRAB_AHEAD = 32
 METHODS = ("auto", "mask", "background", "threshold", "field")
 BACKGROUND_FLOOR = 20  # the smallest background difference (of 255) that counts as hand
 
@@ -93,6 +113,69 @@ def write_image(path: str, image: np.ndarray) -> None:
         raise DataError(f"{path}: cannot write image")
 
 
+class VideoReader:
+    """One video file read frame by frame with ``cv2.VideoCapture``, kept open between reads.
+
+    Reads in increasing order stay sequential: the next frame is simply decoded, a forward gap of
+    up to :data:`GRAB_AHEAD` frames is decoded and dropped (``grab``), and only other jumps seek
+    (``CAP_PROP_POS_FRAMES``). The last frame read is kept, so reading it again costs nothing.
+
+    Attributes:
+        path: the file.
+        count: its number of frames (the container's ``CAP_PROP_FRAME_COUNT``).
+        size: ``(H, W)`` of its frames.
+        seeks: how many reads had to seek (sequential reading keeps it at 0).
+
+    Raises:
+        DataError: the file cannot be opened as a video, or states no frames.
+    """
+
+    def __init__(self, path: str):
+        self.path = path
+        self._capture = cv2.VideoCapture(path)
+        if not self._capture.isOpened():
+            raise DataError(f"{path}: cannot open video (corrupt, or a codec this OpenCV build cannot read)")
+        self.count = int(self._capture.get(cv2.CAP_PROP_FRAME_COUNT))
+        self.size = (int(self._capture.get(cv2.CAP_PROP_FRAME_HEIGHT)),
+                     int(self._capture.get(cv2.CAP_PROP_FRAME_WIDTH)))
+        if self.count <= 0:
+            raise DataError(f"{path}: the video states no frames")
+        self.seeks = 0
+        self._next: Optional[int] = 0  # the frame the capture decodes next (None: unknown)
+        self._last: Optional[Tuple[int, np.ndarray]] = None
+
+    def read(self, k: int) -> np.ndarray:
+        """Frame ``k`` (0-based) as float32 BGR (H, W, 3) in [0, 1], like :func:`read_image`.
+
+        Raises:
+            DataError: ``k`` is outside the video, or the frame cannot be decoded (``path#k`` named).
+        """
+        if self._last is not None and self._last[0] == k:
+            return self._last[1]
+        if not 0 <= k < self.count:
+            raise DataError(f"{self.path}#{k}: no such frame (the video has {self.count})")
+        if self._next is None or not 0 <= k - self._next <= GRAB_AHEAD:
+            self._capture.set(cv2.CAP_PROP_POS_FRAMES, k)
+            self.seeks += 1
+            self._next = k
+        while self._next < k and self._capture.grab():
+            self._next += 1
+        ok, image = self._capture.read() if self._next == k else (False, None)
+        if not ok or image is None:
+            self._next = None  # unknown position: the next read seeks
+            raise DataError(f"{self.path}#{k}: cannot decode video frame {k} (the file ends early or is corrupt)")
+        self._next = k + 1
+        if image.ndim == 2:
+            image = image[:, :, None].repeat(3, axis=2)
+        frame = image.astype(np.float32) / np.float32(255.0)
+        frame.flags.writeable = False  # kept for a repeated read: callers get it read-only
+        self._last = (k, frame)
+        return frame
+
+    def close(self) -> None:
+        self._capture.release()
+
+
 def _grey(image: np.ndarray) -> np.ndarray:
     return cv2.cvtColor(image, cv2.COLOR_BGR2GRAY) if image.ndim == 3 else image
 
@@ -124,6 +207,8 @@ def silhouette_from_image(image: np.ndarray, method: str, background: Optional[n
     if method == "field":
         return _grey(image).astype(np.float32)
     if method == "background":
+        if image.ndim != background.ndim:  # a colour frame (video: always BGR) against a grey background, or back
+            image, background = (image[:, :, None], background) if image.ndim == 2 else (image, background[:, :, None])
         diff = np.abs(image - background)
         diff = _to_uint8(diff.max(axis=-1) if diff.ndim == 3 else diff)
         if threshold is None:
@@ -152,14 +237,18 @@ class Dataset:
     Attributes:
         root: the folder.
         cameras: :class:`~torchconic.cameras.Cameras` from ``cameras.json`` (float64).
-        frames: frame names (file names without extension), in order.
-        files: ``files[c][f]``: the image file of camera ``c`` at frame ``f``.
+        frames: frame names (file names without extension; for videos the zero-padded frame number), in order.
+        files: ``files[c][f]``: the image file of camera ``c`` at frame ``f`` (a video frame: ``path#k``).
         synth: the ``synth.json`` entries, or ``{}``.
+        videos: one :class:`VideoReader` per camera when the cameras are videos, else None.
     """
 
     def __init__(self, root: str, cameras: Cameras, frames: List[str], files: List[List[str]],
-                 synth: Dict[str, Any]):
+                 synth: Dict[str, Any], videos: Optional[List[VideoReader]] = None,
+                 video_frames: Optional[List[List[int]]] = None):
         self.root, self.cameras, self.frames, self.files, self.synth = root, cameras, frames, files, synth
+        self.videos = videos
+        self._video_frames = video_frames  # [c][f]: the video's own frame number (offset included)
         self.methods: Optional[List[str]] = None
         self._threshold: Optional[float] = None
         self._backgrounds: List[Optional[np.ndarray]] = [None] * len(cameras)
@@ -168,7 +257,7 @@ class Dataset:
     # ----------------------------------------------------------------- opening
     @classmethod
     def open(cls, root: str) -> "Dataset":
-        """Check ``root``'s layout: ``cameras.json``, one folder per camera, the same frame files.
+        """Check ``root``'s layout: ``cameras.json``, one folder (or video) per camera, the same frames.
 
         Raises:
             DataError, CameraFileError: one line naming the file and the problem.
@@ -179,7 +268,15 @@ class Dataset:
         if "background" in cameras.names:
             raise DataError(f"{os.path.join(root, 'cameras.json')}: camera name 'background' is reserved "
                             "for the background folder")
-        listings = [cls._listing(root, name) for name in cameras.names]
+        sources = [cls._source(root, name) for name in cameras.names]
+        videos = [name for name, source in zip(cameras.names, sources) if isinstance(source, str)]
+        if videos and len(videos) < len(cameras):
+            images = [name for name in cameras.names if name not in videos]
+            raise DataError(f"{root}: cameras {_few(videos)} are videos but {_few(images)} image folders; "
+                            "give every camera the same kind")
+        if videos:
+            return cls._open_videos(root, cameras, sources)
+        listings = sources
         reference = listings[0]
         for name, listing in zip(cameras.names[1:], listings[1:]):
             if set(listing) != set(reference):
@@ -193,23 +290,74 @@ class Dataset:
                  zip(cameras.names, listings)]
         return cls(root, cameras, frames, files, read_synth_info(root))
 
+    @classmethod
+    def _open_videos(cls, root: str, cameras: Cameras, paths: List[str]) -> "Dataset":
+        """The dataset of one video per camera: frame ``f`` is video frame ``f + frame_offset``."""
+        readers = [VideoReader(path) for path in paths]
+        offsets = cameras.frame_offsets
+        H, W = cameras.image_size
+        lengths = []
+        for name, reader, offset in zip(cameras.names, readers, offsets):
+            if reader.size != (H, W):
+                raise DataError(f"{reader.path}: video is {reader.size[1]}x{reader.size[0]} but cameras.json "
+                                f"gives camera {name!r} {W}x{H}")
+            if reader.count <= offset:
+                raise DataError(f"{reader.path}: {reader.count} frames, none left after the frame_offset {offset} "
+                                f"that cameras.json gives camera {name!r}")
+            lengths.append(reader.count - offset)
+        count = min(lengths)
+        if max(lengths) > count:
+            log.warning("video streams of unequal length end at the shortest, %d frames: %s", count,
+                        ", ".join(f"{name} {length}" + (f" (after offset {offset})" if offset else "")
+                                  for name, length, offset in zip(cameras.names, lengths, offsets)))
+        width = max(6, len(str(count - 1)))
+        frames = [f"{f:0{width}d}" for f in range(count)]
+        video_frames = [[f + offset for f in range(count)] for offset in offsets]
+        files = [[f"{reader.path}#{k}" for k in numbers] for reader, numbers in zip(readers, video_frames)]
+        return cls(root, cameras, frames, files, read_synth_info(root), readers, video_frames)
+
     @staticmethod
-    def _listing(root: str, camera: str) -> Dict[str, str]:
-        """Frame name -> file name of one camera folder."""
+    def _source(root: str, camera: str) -> "str | Dict[str, str]":
+        """A camera's frames: the path of its video, or its folder's frame name -> image file name."""
         folder = os.path.join(root, camera)
+        beside = sorted(entry for entry in os.listdir(root) if os.path.splitext(entry)[0] == camera
+                        and os.path.splitext(entry)[1].lower() in VIDEO_EXTENSIONS
+                        and os.path.isfile(os.path.join(root, entry)))
+        if len(beside) > 1:
+            raise DataError(f"{root}: two videos for camera {camera!r}: {beside[0]} and {beside[1]}")
         if not os.path.isdir(folder):
-            raise DataError(f"{folder}: camera folder missing (cameras.json lists camera {camera!r})")
+            if beside:
+                return os.path.join(root, beside[0])
+            raise DataError(f"{folder}: camera folder missing (cameras.json lists camera {camera!r}), nor is "
+                            f"there a video {camera}{'/'.join(VIDEO_EXTENSIONS)} beside cameras.json")
         listing: Dict[str, str] = {}
-        for entry in os.listdir(folder):
+        inside: List[str] = []
+        for entry in sorted(os.listdir(folder)):
             stem, ext = os.path.splitext(entry)
-            if ext.lower() not in IMAGE_EXTENSIONS or not os.path.isfile(os.path.join(folder, entry)):
+            if not os.path.isfile(os.path.join(folder, entry)):
+                continue
+            if ext.lower() in VIDEO_EXTENSIONS:
+                inside.append(entry)
+            if ext.lower() not in IMAGE_EXTENSIONS:
                 continue
             if stem in listing:
                 raise DataError(f"{folder}: two images for frame {stem!r}: {listing[stem]} and {entry}")
             listing[stem] = entry
-        if not listing:
-            raise DataError(f"{folder}: no images ({' '.join(IMAGE_EXTENSIONS)})")
-        return listing
+        if beside and (listing or inside):
+            raise DataError(f"{root}: camera {camera!r} is given twice, as {beside[0]} and as the folder "
+                            f"{folder}; keep one")
+        if beside:
+            return os.path.join(root, beside[0])
+        if listing:
+            if inside:
+                raise DataError(f"{folder}: holds both images and a video ({inside[0]}); keep one")
+            return listing
+        if len(inside) > 1:
+            raise DataError(f"{folder}: two videos, {inside[0]} and {inside[1]}; a camera folder holds one")
+        if inside:
+            return os.path.join(folder, inside[0])
+        raise DataError(f"{folder}: no images ({' '.join(IMAGE_EXTENSIONS)}) and no video "
+                        f"({' '.join(VIDEO_EXTENSIONS)})")
 
     def __len__(self) -> int:
         return len(self.frames)
@@ -224,8 +372,9 @@ class Dataset:
         if not picked:
             raise DataError(f"{self.root}: frames {frames.start}:{frames.stop}:{frames.step} select none of "
                             f"the {len(self.frames)} frames")
+        video_frames = None if self._video_frames is None else [[k[f] for f in picked] for k in self._video_frames]
         chosen = Dataset(self.root, self.cameras, [self.frames[f] for f in picked],
-                         [[names[f] for f in picked] for names in self.files], self.synth)
+                         [[names[f] for f in picked] for names in self.files], self.synth, self.videos, video_frames)
         return chosen
 
     # ----------------------------------------------------------- silhouettes
@@ -285,6 +434,8 @@ class Dataset:
         return image
 
     def _read(self, c: int, f: int) -> np.ndarray:
+        if self.videos is not None:
+            return self._checked(self.videos[c].read(self._video_frames[c][f]), self.files[c][f], c)
         return self._checked(read_image(self.files[c][f]), self.files[c][f], c)
 
     def _undistort(self, image: np.ndarray, c: int) -> np.ndarray:
