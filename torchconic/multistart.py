@@ -126,7 +126,8 @@ class MultistartResult(FitResult):
 
     Attributes:
         start_index: (B,) long, which start won (0: the init itself; index into ``starts``).
-        starts: (S, B, n) every start of every problem (S = ``hypotheses``), clamped into the bounds.
+        starts: (S, B, n) every start of every problem (S = ``hypotheses``, plus any
+            ``extra_starts`` after them), clamped into the bounds.
         start_cost: (S, B) the screening cost of every start.
         refined: (K, B) long, the start indices refined by LM (K = ``keep``; row 0 is the init;
             with ``finish`` < K, only ``finish`` of them ran the last stage).
@@ -364,6 +365,7 @@ def fit_multistart(
     *,
     screen: Optional[Tuple[Any, Tensor]] = None,
     workers: Optional[int] = None,
+    extra_starts: Optional[Tensor] = None,
     **fit_options,
 ) -> MultistartResult:
     """Fit B problems from several starts each; per problem, keep the lowest final cost.
@@ -392,11 +394,14 @@ def fit_multistart(
         workers: threads that screen and refine slices of the batch in parallel (the C
             kernel and torch release the GIL; the problems are independent, so the result
             does not depend on it). None: ``torch.get_num_threads()`` on the CPU, else 1.
+        extra_starts: optional (E, B, n) starts of the caller's own (a tracker's motion
+            prediction, earlier poses), screened with the generated ones and placed after
+            them: rows S .. S + E - 1 of ``starts`` (clamped into the bounds too).
         fit_options: passed to :func:`fit_staged` (``method``, :class:`~torchconic.solvers.FitOptions` fields).
 
     Returns:
         :class:`MultistartResult` (a :class:`~torchconic.solvers.FitResult` with B rows, plus
-        ``start_index`` (B,), ``starts`` (S, B, n), ``start_cost`` (S, B), ``refined`` (K, B)).
+        ``start_index`` (B,), ``starts`` (S + E, B, n), ``start_cost`` (S + E, B), ``refined`` (K, B)).
 
     Raises:
         TorchconicError: bad ``hypotheses``, ``keep``, ``workers``, ``spread``, bounds, or a
@@ -426,6 +431,14 @@ def fit_multistart(
         stages = [(None, 50)] if hand is None else [(hand.root_mask(), 10), (None, 40)]
 
     starts = make_starts(model, init, hypotheses, seed, spread, lower, upper)  # (S, B, n)
+    if extra_starts is not None:
+        if not isinstance(extra_starts, Tensor) or extra_starts.dim() != 3 or tuple(extra_starts.shape[1:]) != (B, n):
+            shape = list(extra_starts.shape) if isinstance(extra_starts, Tensor) else type(extra_starts).__name__
+            raise TorchconicError(f"extra_starts: expected a tensor of shape [E, {B}, {n}], got {shape}")
+        extra = extra_starts.to(starts)
+        if lower is not None or upper is not None:
+            extra = torch.clamp(extra, lower, upper)
+        starts = torch.cat([starts, extra])
     screen_model, screen_target = screen if screen is not None else (model, target)
     start_cost = _screen(screen_model, screen_target, starts, workers)
     columns = torch.arange(B, device=init.device)

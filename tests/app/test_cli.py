@@ -14,6 +14,7 @@ from torchconic.app import cli
 from torchconic.app.poses import POSE_KEYS, read_records
 from torchconic.cameras import Cameras, demo_cameras
 from torchconic.app.progress import ProgressBar
+from torchconic.app.tracking import PAPER_TRACKER
 
 FRAMES = 8
 
@@ -409,7 +410,7 @@ def test_fit_frame_selection_errors_are_one_line(sequence, tmp_path, capsys, arg
 def test_hand_left_and_right_are_the_built_in_hands(tmp_path, capsys):
     data, out = tmp_path / "data", tmp_path / "fit"
     status, _, _ = run(capsys, "synth", data, "--hand", "left", "--cameras", "3", "--frames", "2", "--size", "120x90",
-                       "--binary", "--gesture", "pinch", "--seed", "2")
+                       "--binary", "--gesture", "spread", "--seed", "2")  # 2 frames: rest, then the spread hand
     assert status == 0
     left_file = HandModel.default_file("left")
     with open(data / "synth.json") as f:
@@ -528,3 +529,15 @@ def test_calibrate_passes_its_options_and_prints_the_message(sequence, tmp_path,
     assert status == 0 and text == "calibrated on 3 frames\n"
     assert calls == [(str(sequence[0]), str(tmp_path / "hand.json"), HandModel.default_file("left"),
                       "000001,000003,000005")]
+
+
+def test_fit_tracker_paper_records_the_papers_options(sequence, tmp_path, capsys):
+    data, _ = sequence
+    out = tmp_path / "paper"
+    status, text, _ = run(capsys, "fit", data, out, "--tracker", "paper", "--stop", "2", "--iterations", "2")
+    assert status == 0 and text.startswith("tracked 2/2 frames")
+    with open(out / "run.json") as f:
+        options = json.load(f)["options"]
+    assert {k: options[k] for k in PAPER_TRACKER} == PAPER_TRACKER
+    status, _, err = run(capsys, "fit", data, out, "--stop", "2", "--iterations", "2", "--resume")
+    assert status == 2 and "recovery False vs True" in error_line(err)  # the robust default is another run

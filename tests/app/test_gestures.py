@@ -85,3 +85,12 @@ def test_gestures_stay_within_the_joint_limits(hand, name):
     lower, upper = hand.joint_limits(torch.float64)
     x = gesture_states(hand, name, 40)
     assert ((x >= lower) & (x <= upper)).all()
+
+
+@pytest.mark.parametrize("name", gesture_names())
+def test_a_left_hand_makes_the_mirror_image_of_the_gesture(name):
+    right, left = tc.HandModel.default(), tc.HandModel.default(side="left")
+    x_right = gesture_states(right, name, 5)
+    x_left = gesture_states(left, name, 5)
+    mirror = torch.tensor([-1.0, 1.0, 1.0], dtype=torch.float64)
+    torch.testing.assert_close(left.joints(x_left), right.joints(x_right) * mirror, rtol=0, atol=1e-9)

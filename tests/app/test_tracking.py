@@ -12,7 +12,7 @@ from torchconic.app.dataset import Dataset
 from torchconic.app.gestures import gesture_states
 from torchconic.app.poses import POSE_KEYS, read_records
 from torchconic.app.synth import demo_cameras, synthesize
-from torchconic.app.tracking import RunError, TrackOptions, Tracker, prepare_run, read_run, run_description, \
+from torchconic.app.tracking import RunError, TrackHistory, TrackOptions, Tracker, prepare_run, read_run, run_description, \
     track_folder, track_sequence, visual_hull_centre
 from torchconic.errors import TorchconicError
 
@@ -128,7 +128,7 @@ def test_init_json_starts_the_first_frame(sequence, hand, tmp_path):
     wrong[0, :3] += 60.0  # far from the data: visible only if init.json is used
     with open(os.path.join(data, "init.json"), "w") as f:
         json.dump({"state": wrong[0].tolist()}, f)
-    track_folder(data, str(tmp_path / "out"), hand, TrackOptions(iterations=0, first_root_iterations=0))
+    track_folder(data, str(tmp_path / "out"), hand, TrackOptions(iterations=0, first_root_iterations=0, sharp_iterations=0))
     record = read_records(str(tmp_path / "out" / "poses.jsonl"), POSE_KEYS)[0][0]
     assert record["state"] == pytest.approx(wrong[0].tolist(), abs=1e-4)
 
@@ -229,12 +229,15 @@ def test_track_sequence_carries_empty_frames_and_restarts_until_tracked(in_memor
     # the first tracked frame starts as the first one: placed, with first_root_iterations
     assert _states(fits[1:2]) == _states(track_sequence(tracker, targets[1:2]))
     assert torch.equal(fits[3].state, fits[2].state) and fits[3].cost > 0
-    after = track_sequence(tracker, targets[3:4], state=fits[2].state, any_tracked=True)
+    history = TrackHistory()
+    for fit in fits[:4]:
+        history.update(fit)
+    after = track_sequence(tracker, targets[3:4], history=history)
     assert _states(fits[4:]) == _states(after)  # from the carried pose, as a continuation
     # a given start is used for the first tracked frame, and carried before it
     start = rest.clone()
     start[0, :3] += 60.0
-    frozen = Tracker(hand, cams, TrackOptions(iterations=0, first_root_iterations=0))
+    frozen = Tracker(hand, cams, TrackOptions(iterations=0, first_root_iterations=0, sharp_iterations=0))
     fits = list(track_sequence(frozen, [blank, targets[1]], init=start))
     assert torch.equal(fits[0].state, start) and torch.equal(fits[1].state, start)
 
@@ -255,9 +258,15 @@ def test_track_sequence_is_lazy_and_resumable(in_memory, hand):
     rest = list(fits)
     assert len(taken) == len(targets)
     whole = _states([first] + rest)
-    part = list(track_sequence(tracker, targets[:2]))
-    part += track_sequence(tracker, targets[2:], state=part[-1].state, any_tracked=True)
+    history = TrackHistory()
+    part = list(track_sequence(tracker, targets[:2], history=history))
+    assert history.state is part[-1].state and history.any_tracked
+    part += track_sequence(tracker, targets[2:], history=history)
     assert _states(part) == whole
+    # the history rebuilt from saved records continues the same way (what --resume does)
+    records = [tracker.record(f"{k:06d}", fit) for k, fit in enumerate(part[:2])]
+    rebuilt = TrackHistory.from_records(records, tracker.options.suspect_window, tracker.dtype)
+    assert _states(list(track_sequence(tracker, targets[2:], history=rebuilt))) == whole[2:]
 
 
 def test_tracker_leaves_the_callers_hand_where_it_is(hand):

@@ -30,13 +30,12 @@ import cv2
 import numpy as np
 
 from ..cameras import Cameras
-from .dataset import IMAGE_EXTENSIONS, DataError, read_image, write_image
+from .dataset import IMAGE_EXTENSIONS, VIDEO_EXTENSIONS, DataError, read_image, write_image
 
-__all__ = ["VIDEO_EXTENSIONS", "check_cameras", "draw_camera_check"]
+__all__ = ["check_cameras", "draw_camera_check"]
 
 log = logging.getLogger(__name__)
 
-VIDEO_EXTENSIONS = (".mp4", ".avi", ".mov", ".mkv")  # as the video input reads them
 _GREY = 96  # the canvas of a camera without images
 _DIM = 0.6  # images are darkened so that the drawing stands out
 _AXES = ((0, 0, 255), (0, 200, 0), (255, 0, 0))  # BGR: x red, y green, z blue

@@ -60,7 +60,7 @@ from .poses import POSE_KEYS, read_records
 from .progress import ProgressBar
 from .smoothing import SMOOTHERS
 from .synth import synthesize
-from .tracking import TrackOptions, read_run, track_folder
+from .tracking import TRACKERS, TrackOptions, read_run, track_folder
 
 __all__ = ["CommandError", "build_parser", "console", "main", "parse_size"]
 
@@ -195,9 +195,10 @@ def _track_options(args: argparse.Namespace) -> TrackOptions:
     """The :class:`TrackOptions` of the fit options (:func:`_add_fit_options`), shared by fit and fit-many."""
     if args.resume and args.overwrite:
         raise CommandError("--resume and --overwrite exclude each other")
-    return TrackOptions(iterations=args.iterations, saturation=args.saturation, dtype=args.dtype,
-                        silhouette=args.silhouette, threshold=args.threshold, limits=not args.no_limits,
-                        placement=args.placement)
+    options = dict(iterations=args.iterations, saturation=args.saturation, dtype=args.dtype,
+                   silhouette=args.silhouette, threshold=args.threshold, limits=not args.no_limits,
+                   placement=args.placement)
+    return TrackOptions.paper(**options) if args.tracker == "paper" else TrackOptions(**options)
 
 
 def cmd_fit(args: argparse.Namespace) -> None:
@@ -427,6 +428,10 @@ def _add_fit_options(parser: argparse.ArgumentParser, resume: str, overwrite: st
     parser.add_argument("--dtype", choices=["float32", "float64"], default=TrackOptions.dtype,
                         help=f"fit precision (default {TrackOptions.dtype})")
     parser.add_argument("--no-limits", action="store_true", help="fit without the hand's joint limits")
+    parser.add_argument("--tracker", choices=TRACKERS, default="robust",
+                        help="robust (default): motion prediction, temporal prior, sharp profile and recovery "
+                             "of suspect frames; paper: one start per frame from the previous pose, as in the "
+                             "paper (see the README's robustness table)")
     parser.add_argument("--placement", choices=["search", "hull"], default=TrackOptions.placement,
                         help="first frame without init.json: search the hand's orientation, or move the rest "
                              f"pose to the silhouettes' visual-hull centre (default {TrackOptions.placement})")

@@ -85,7 +85,8 @@ def gesture_states(hand, name: str, num_frames: int, dtype: torch.dtype = torch.
     """States of ``hand`` performing gesture ``name`` over ``num_frames`` frames.
 
     Frame ``k`` is the gesture at time ``k / (num_frames - 1)`` (a single frame: time 0): the first
-    frame is the rest pose (for every gesture here), the last one the gesture's end.
+    frame is the rest pose (for every gesture here), the last one the gesture's end. A left hand
+    (``hand.handedness == "left"``) makes the mirror image of the right hand's gesture.
 
     Args:
         hand: a :class:`~torchconic.hand.HandModel`; entries are found by ``hand.dof_names``.
@@ -108,9 +109,13 @@ def gesture_states(hand, name: str, num_frames: int, dtype: torch.dtype = torch.
     if not column:
         raise TorchconicError(f"gesture {name}: the hand has none of its state entries ({', '.join(sorted(used))})")
     states = hand.rest_state(num_frames, dtype=dtype)
+    # The offsets are a right hand's; a left hand (the mirror image) makes the mirrored motion.
+    signs = [1.0] * hand.num_dof
+    if getattr(hand, "handedness", "right") == "left":
+        signs = hand.mirror_state(torch.ones(1, hand.num_dof, dtype=dtype, device=states.device))[0].tolist()
     for f in range(num_frames):
         t = f / (num_frames - 1) if num_frames > 1 else 0.0
         for key, value in _offsets(gesture, t).items():
             if key in column:
-                states[f, column[key]] += value
+                states[f, column[key]] += value * signs[column[key]]
     return states

@@ -30,11 +30,12 @@ from ..cameras import demo_cameras
 from ..errors import TorchconicError
 from ..jsonfile import shown
 from ..renderer import SilhouetteRenderer
+from ..rotations import rotvec_to_quat
 from .dataset import DataError, read_synth_info, write_image
 from .gestures import gesture_states
 from .poses import append_record
 
-__all__ = ["recovery_trials", "synthesize"]
+__all__ = ["random_trajectory", "recovery_trials", "synthesize"]
 
 MAX_OFFSET_MM = 15.0
 MAX_TURN = 0.04
@@ -155,3 +156,78 @@ def recovery_trials(hand, num: int, seed: int, rot_deg: float = 4.0, pos_mm: flo
     init[:, 3:] += (torch.rand(num, D - 3, generator=gen, dtype=dtype) * 2 - 1) * math.radians(rot_deg) / 2
     init[:, :3] += (torch.rand(num, 3, generator=gen, dtype=dtype) * 2 - 1) * pos_mm
     return truth, init
+
+
+def _phases(num: int, frames: int, rng: np.random.Generator, rate=1.0, scale: float = 1.0) -> np.ndarray:
+    """(frames, num) smooth random phases ``phi0 + rate (s + sin(w s + psi) / (2 w))`` at ``s = scale * frame``:
+    each phase advances at between 0.5 and 1.5 times ``rate`` (per unit of ``s``; ``rate`` a scalar or
+    (num,)), and ``scale`` runs the same motion faster or slower."""
+    s = scale * np.arange(frames, dtype=np.float64)[:, None]
+    phi0, psi = rng.uniform(0, 2 * math.pi, (2, num))
+    w = rng.uniform(0.05, 0.2, num)
+    return phi0 + rate * (s + np.sin(w * s + psi) / (2 * w))
+
+
+def _rescaled(values, speed_of, target: float) -> np.ndarray:
+    """Run ``values(k)`` (a sequence at time scale ``k``) with the ``k`` that makes its mean speed ``target``:
+    the speed of ``values(k)`` is ``k`` times that of ``values(1)``, the motion's shape the same."""
+    measured = speed_of(values(1.0))
+    return values(target / measured if measured > 0 else 0.0)
+
+
+def random_trajectory(hand, num_frames: int, wrist_deg: float = 5.0, seed: int = 0,
+                      dtype: torch.dtype = torch.float64) -> torch.Tensor:
+    """Random smooth motion of the whole hand within its joint limits (for robustness measurements).
+
+    * the root turns by ``wrist_deg`` degrees per frame on average (each rotation entry swings
+      smoothly through +-0.5 half-angle radians, +-57 degrees, around a random orientation of up
+      to +-0.3 per entry) and moves ``1.2 * wrist_deg`` mm per frame on average (within +-40 mm
+      per axis of the rest position);
+    * every finger entry with finite limits sweeps smoothly between them, at up to ``1.6 * wrist_deg``
+      degrees of joint angle per frame (so ``wrist_deg = 5``: the issue's "brisk" motion, about
+      5 deg/frame of wrist turn, 6 mm/frame and 8 deg/frame per finger joint).
+
+    Every entry's phase advances at a rate that varies smoothly between half and 1.5 times its
+    mean, so motion speeds up and slows down; ``seed`` fixes everything.
+
+    Returns:
+        (num_frames, D) states.
+    """
+    if num_frames < 1 or not wrist_deg >= 0:
+        raise TorchconicError(f"need num_frames >= 1 and wrist_deg >= 0, got {num_frames} and {wrist_deg}")
+    rng = np.random.default_rng(seed)
+    D = hand.num_dof
+    root = hand.root_mask().numpy()
+    lower, upper = (v.numpy() for v in hand.joint_limits(torch.float64, "cpu"))
+    x = np.repeat(hand.rest_state(1, dtype=torch.float64).numpy(), num_frames, 0)
+    position, rotation = np.flatnonzero(root)[:3], np.flatnonzero(root)[3:]
+    fingers = np.flatnonzero(~root & np.isfinite(lower) & np.isfinite(upper))
+
+    base = x[0, rotation] + rng.uniform(-0.3, 0.3, len(rotation))
+    turn_phase = rng.integers(1 << 31)
+
+    def turns(k: float) -> np.ndarray:
+        return base + 0.5 * np.sin(_phases(len(rotation), num_frames, np.random.default_rng(turn_phase), 0.1, k))
+
+    def angle_per_frame(r: np.ndarray) -> float:
+        if len(r) < 2:
+            return 0.0
+        full = np.zeros((len(r), 3))
+        full[:, :r.shape[1]] = r  # a root with fewer than 3 rotation entries: the rest stay 0
+        q = rotvec_to_quat(torch.as_tensor(full)).numpy()
+        return float(np.degrees(2 * np.arccos(np.clip(np.abs((q[1:] * q[:-1]).sum(-1)), 0, 1))).mean())
+
+    x[:, rotation] = _rescaled(turns, angle_per_frame, wrist_deg)
+    shift_phase = rng.integers(1 << 31)
+
+    def shifts(k: float) -> np.ndarray:
+        return x[0, position] + 40.0 * np.sin(_phases(3, num_frames, np.random.default_rng(shift_phase), 0.1, k))
+
+    x[:, position] = _rescaled(shifts, lambda p: float(np.linalg.norm(np.diff(p, axis=0), axis=1).mean())
+                               if len(p) > 1 else 0.0, 1.2 * wrist_deg)
+    # Finger entries: lower + (upper - lower)(1 - cos phase) / 2 moves at most (upper - lower) / 2 per
+    # radian of phase, and the phase at most 1.5 times its mean rate; the joint angle is twice the entry.
+    span = upper[fingers] - lower[fingers]
+    rate = np.radians(1.6 * wrist_deg) / 2 / (np.maximum(span, 1e-9) / 2 * 1.5)
+    x[:, fingers] = lower[fingers] + span * (1 - np.cos(_phases(len(fingers), num_frames, rng, rate))) / 2
+    return torch.as_tensor(x, dtype=dtype)

@@ -4,10 +4,27 @@
 list, a data folder, a live camera stream): a generator yielding one :class:`FrameFit` per
 frame. :func:`track_folder` runs it over a data folder into a run folder (``poses.jsonl``).
 
-Each frame starts from the previous frame's estimate (the paper's rule) and is fitted by
-Levenberg-Marquardt in two stages (:func:`~torchconic.solvers.fit_staged`): the 6 root
-parameters first (``root_iterations``), then all of them (``iterations``), within the hand's
-joint limits (``hand.joint_limits()``, the hand file's ``limits``) unless ``limits=False``.
+Each frame is fitted by Levenberg-Marquardt in two stages (:func:`~torchconic.solvers.fit_staged`):
+the 6 root parameters first (``root_iterations``), then all of them (``iterations``), within
+the hand's joint limits (``hand.joint_limits()``, the hand file's ``limits``) unless
+``limits=False``. The paper started each frame from the previous frame's estimate and stopped
+there (:meth:`TrackOptions.paper`, ``torchconic fit --tracker paper``). The default tracker
+adds four parts, each measured by ``scripts/robustness.py`` (README, "Robust tracking"):
+
+* **motion model** (``motion="velocity"``): the frame starts from the constant-velocity
+  prediction ``2 x[t-1] - x[t-2]`` when its cost (one render) is below the previous pose's;
+* **temporal prior** (``temporal``): a residual pulling every entry towards that start, which
+  holds what the silhouettes cannot see (:class:`~torchconic.priors.TemporalPrior`);
+* **sharp profile** (``sharp_saturation``): on binary silhouettes, LM on the wide profile
+  (``saturation``, its wide basin) is followed by ``sharp_iterations`` on a sharper one, whose
+  cost also judges the frame: on the wide profile alone, wrong poses cost less than the truth;
+* **recovery** (``recovery``): a frame the loss test flags is fitted again from many starts
+  (:meth:`Tracker.recover`: finger re-seeds, root perturbations, earlier good poses, screened
+  by cost, the best few refined), which also re-acquires a hand after it was lost.
+
+An optional interpenetration prior (``interpenetration``, :class:`~torchconic.priors.Interpenetration`)
+keeps fingers out of each other; it is off by default (measured: the synthetic fist's own
+thumb passes through the middle finger, so the prior moves it away from the truth).
 
 **First frame.** From the given start (a data folder's ``init.json``) when there is one;
 otherwise the rest pose is placed at the silhouettes' visual-hull centre: each camera's
@@ -27,7 +44,7 @@ measured better on seeded turned hands (``scripts/placement.py``, README). The f
 
 **Distrust.** Every frame records the starts LM refined (``starts``), the per-camera IoU of
 model and data silhouettes (``iou``, one extra render) and the loss test's flag (``suspect``,
-:meth:`Tracker.suspect`): signals only, the frame is kept as fitted.
+:meth:`Tracker.suspect`, after any recovery): a frame still suspect is the one to distrust.
 
 **Empty silhouettes.** A frame where some camera sees no hand is not fitted: it is written
 with ``"tracked": false``, the previous pose carried over (its cost is that pose's; before any
@@ -54,7 +71,7 @@ import os
 import statistics
 import time
 from dataclasses import dataclass
-from typing import Any, Callable, Dict, Iterable, Iterator, List, Optional, Sequence, Tuple, Union
+from typing import Any, Callable, Deque, Dict, Iterable, Iterator, List, Optional, Sequence, Tuple, Union
 
 import numpy as np
 import torch
@@ -63,18 +80,29 @@ from ..cameras import Cameras
 from ..errors import TorchconicError
 from ..jsonfile import read_json
 from ..renderer import SilhouetteRenderer
+from ..multistart import StartSpread, fit_multistart
+from ..priors import Interpenetration, PenalizedModel, TemporalPrior
 from ..solvers import fit_staged
 from .dataset import DataError, Dataset
 from .gestures import gesture_states
 from .poses import POSE_KEYS, append_record, read_records
 
-__all__ = ["FrameFit", "RunError", "TrackOptions", "Tracker", "hull_centres", "prepare_run", "read_run",
+__all__ = ["FrameFit", "PAPER_TRACKER", "RunError", "TrackHistory", "TrackOptions", "Tracker", "hull_centres", "prepare_run", "read_run",
            "rotation_candidates", "run_description", "track_folder", "track_sequence", "visual_hull_centre"]
 
 log = logging.getLogger(__name__)
 
 BINARY_SATURATION = 0.5  # measured in tests/test_recovery.py: fits binary silhouettes better than 1.0
 PLACEMENTS = ("search", "hull")
+MOTIONS = ("none", "velocity")
+# The fields that make TrackOptions the paper's single-start tracker (TrackOptions.paper).
+PAPER_TRACKER = dict(recovery=False, motion="none", temporal=0.0, sharp_saturation=None, interpenetration=0.0)
+TRACKERS = ("robust", "paper")
+RECOVERY_MEMORY = 3  # earlier good poses the recovery also starts from
+# The recovery's generated starts: root turns and shifts of the size of a brisk frame's motion,
+# and half of them one finger re-seeded to open / half / closed with the rest held (a lost
+# finger is the commonest loss: fingers barely interact in the image).
+RECOVERY_SPREAD = StartSpread(root_rotation_deg=10.0, root_position_mm=10.0, finger_share=0.5)
 SEARCH_SHAPES = ("open", "fist", "point")  # hand shapes of the first-frame search (gestures' end poses)
 SEARCH_KEEP = 16  # candidates kept after the search's coarsest screening (half of them after the next)
 SEARCH_STEPS = (12.0, 6.0, 3.0)  # degrees: the hill climb's turns
@@ -116,7 +144,30 @@ class TrackOptions:
         suspect_iou, suspect_cost, suspect_window: the loss test (:meth:`Tracker.suspect`): a
             tracked frame is ``"suspect"`` when some camera's IoU is below ``suspect_iou`` or its
             cost exceeds ``suspect_cost`` times the median of the last ``suspect_window`` tracked
-            frames that were not suspect.
+            frames that were not suspect; or when its lowest camera IoU is more than
+            ``suspect_iou_drop`` below the median of theirs.
+        recovery: refit a suspect frame from many starts (:meth:`Tracker.recover`); False is the
+            paper's tracker, one start per frame (with ``motion="none"``).
+        recovery_starts, recovery_keep: the recovery's screened starts (besides the previous
+            and earlier good poses and the prediction) and how many of them LM refines.
+        reacquire_after: a frame still suspect after its recovery, following this many suspect
+            frames in a row or a frame that was not tracked (the hand left the view), also gets
+            the first frame's global search (with ``placement="search"``): re-acquisition.
+        motion: where a frame's LM starts: ``"none"``, the previous frame's pose (the paper's
+            rule), or ``"velocity"``, the constant-velocity prediction from the last two frames
+            (within the joint limits), whichever of the two has the lower cost (one render), and
+            only after a frame that was not suspect. Measured by ``scripts/robustness.py`` (README).
+        interpenetration: weight of the interpenetration prior (:class:`~torchconic.priors.Interpenetration`,
+            per mm of overlap) added to the cost; 0 leaves it out.
+        sharp_saturation, sharp_iterations: the annealed edge on binary silhouettes: after LM on
+            ``saturation``'s wide profile (its wide basin), ``sharp_iterations`` more on the sharper
+            ``sharp_saturation`` profile, whose cost also judges the frame (the loss test, the
+            recovery, the motion prediction). Measured: at saturation 0.5 the tracker's wrong poses
+            cost less than the truth on every lost frame of three seeded sequences, at 0.2 on none
+            (``scripts/robustness.py``, README). None: the wide profile alone (the paper's way).
+        temporal: weight of the temporal prior (:class:`~torchconic.priors.TemporalPrior`) towards
+            the frame's start (the prediction, or the previous pose), per half-angle radian of a
+            rotation entry and per 50 mm of root position, on binary silhouettes; 0 leaves it out.
     """
 
     iterations: int = 30
@@ -135,18 +186,47 @@ class TrackOptions:
     suspect_iou: float = 0.8
     suspect_cost: float = 3.0
     suspect_window: int = 10
+    suspect_iou_drop: float = 0.03
+    recovery: bool = True
+    recovery_starts: int = 32
+    recovery_keep: int = 4
+    motion: str = "velocity"
+    interpenetration: float = 0.0
+    sharp_saturation: Optional[float] = 0.2
+    sharp_iterations: int = 10
+    reacquire_after: int = 5
+    temporal: float = 30.0
+
+    @classmethod
+    def paper(cls, **options) -> "TrackOptions":
+        """The paper's tracker (section 5): one LM start per frame from the previous pose, the wide
+        profile alone, no motion model, priors or recovery (``torchconic fit --tracker paper``);
+        ``options`` override fields as for the constructor."""
+        return cls(**{**PAPER_TRACKER, **options})
 
     def __post_init__(self) -> None:
         """Raises :class:`~torchconic.errors.TorchconicError` for a negative iteration count, a saturation
         outside (0, 1], an unknown dtype or placement, or a search or loss test without candidates."""
-        for name in ("iterations", "root_iterations", "first_root_iterations"):
+        for name in ("iterations", "root_iterations", "first_root_iterations", "sharp_iterations"):
             if getattr(self, name) < 0:
                 raise TorchconicError(f"{name} must be >= 0, got {getattr(self, name)}")
-        for name in ("search_rotations", "search_starts", "search_iterations", "suspect_window"):
+        for name in ("search_rotations", "search_starts", "search_iterations", "suspect_window", "recovery_starts",
+                     "recovery_keep", "reacquire_after"):
             if getattr(self, name) < 1:
                 raise TorchconicError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if self.recovery_keep > self.recovery_starts:
+            raise TorchconicError(f"recovery_keep ({self.recovery_keep}) must be <= recovery_starts "
+                                  f"({self.recovery_starts})")
+        if not (math.isfinite(self.temporal) and self.temporal >= 0):
+            raise TorchconicError(f"temporal must be a finite weight >= 0, got {self.temporal}")
+        if not (math.isfinite(self.interpenetration) and self.interpenetration >= 0):
+            raise TorchconicError(f"interpenetration must be a finite weight >= 0, got {self.interpenetration}")
+        if self.motion not in MOTIONS:
+            raise TorchconicError(f"motion must be one of {', '.join(MOTIONS)}, got {self.motion!r}")
         if self.placement not in PLACEMENTS:
             raise TorchconicError(f"placement must be one of {', '.join(PLACEMENTS)}, got {self.placement!r}")
+        if self.sharp_saturation is not None and not 0 < self.sharp_saturation <= 1:
+            raise TorchconicError(f"sharp_saturation must be in (0, 1] or None, got {self.sharp_saturation}")
         if self.saturation is not None and not 0 < self.saturation <= 1:
             raise TorchconicError(f"saturation must be in (0, 1], got {self.saturation}")
         if self.dtype not in ("float32", "float64"):
@@ -278,7 +358,7 @@ class Tracker:
     """
 
     def __init__(self, hand, cameras: Cameras, options: TrackOptions, binary: bool = True, device="cpu"):
-        self.options = options
+        self.options, self.binary = options, binary
         self.dtype = getattr(torch, options.dtype)
         self.device = torch.device(device)
         # nn.Module.to moves in place: a copy keeps the caller's hand (and its buffers) untouched.
@@ -287,11 +367,30 @@ class Tracker:
         self.saturation = options.saturation if options.saturation is not None else (
             BINARY_SATURATION if binary else 1.0)
         self.renderer = SilhouetteRenderer(self.hand, self.cameras, saturation=self.saturation)
+        # What LM minimises: the silhouette cost, plus the interpenetration prior when weighted; and
+        # on binary silhouettes the same on the sharp profile, which then also judges every frame.
+        self.model = self._with_priors(self.renderer)
+        self.sharp = None
+        if binary and options.sharp_saturation is not None and options.sharp_saturation != self.saturation:
+            self.sharp = self._with_priors(SilhouetteRenderer(self.hand, self.cameras,
+                                                              saturation=options.sharp_saturation))
+        self.judge = self.sharp if self.sharp is not None else self.model
+        # The temporal prior's weights: `temporal` per half-angle radian, and per 50 mm of root position
+        # (a hand's size: a turn of one radian moves its fingertips about that far).
+        self._temporal_weights = torch.full((self.hand.num_dof,), float(options.temporal), dtype=self.dtype,
+                                            device=self.device)
+        self._temporal_weights[:3] /= 50.0
         self._outline = SilhouetteRenderer(self.hand, self.cameras)  # model silhouettes (alpha > 0)
         self.root_mask = self.hand.root_mask()
         self._scales: Dict[int, Tuple[Cameras, SilhouetteRenderer]] = {}  # the search's, made when needed
         self.lower, self.upper = (self.hand.joint_limits(self.dtype, self.device) if options.limits
                                   else (None, None))
+
+    def _with_priors(self, renderer: SilhouetteRenderer):
+        """``renderer`` plus the options' priors (:mod:`torchconic.priors`), or itself without any."""
+        if not self.options.interpenetration:
+            return renderer
+        return PenalizedModel(renderer, Interpenetration(self.hand, self.options.interpenetration))
 
     def target(self, silhouettes: Union[np.ndarray, torch.Tensor]) -> torch.Tensor:
         """(C, H, W) silhouettes (numpy or tensor) -> the (1, C, H, W) target on the tracker's device and dtype."""
@@ -315,25 +414,46 @@ class Tracker:
         return x
 
     def fit(self, target: torch.Tensor, init: torch.Tensor, first: bool = False,
-            iterations: Optional[int] = None) -> FrameFit:
+            iterations: Optional[int] = None, anchor: Optional[torch.Tensor] = None) -> FrameFit:
         """Fit one frame (target (1, C, H, W)) from each start of ``init`` (K, D), keeping the lowest cost.
 
         The K starts are fitted as one batch; the frame's ``starts`` is K. ``iterations``: of the
-        all-parameter stage (None: the options').
+        all-parameter stage (None: the options'). ``anchor``: (1, D) the temporal prior's
+        prediction (:meth:`anchored`), None: no temporal prior.
         """
         o = self.options
         result = self._refine(target, init, o.first_root_iterations if first else o.root_iterations,
-                              o.iterations if iterations is None else iterations)
+                              o.iterations if iterations is None else iterations, anchor=anchor)
+        steps = result.iterations
+        if self.sharp is not None:  # the annealed edge: the same starts refined on the sharper profile
+            result = self._sharpen(target, result.state, anchor)
+            steps = steps + result.iterations
         best = int(result.cost.argmin()) if init.shape[0] > 1 else 0
         state = result.state[best:best + 1]
-        return FrameFit(state, float(result.cost[best]), int(result.iterations[best]), bool(result.converged[best]),
+        return FrameFit(state, float(result.cost[best]), int(steps[best]), bool(result.converged[best]),
                         True, starts=init.shape[0], iou=self.iou(target, state))
 
+    def anchored(self, model, anchor: Optional[torch.Tensor]):
+        """``model`` plus the temporal prior towards ``anchor`` (1, D) (``temporal`` weight,
+        :class:`~torchconic.priors.TemporalPrior`); ``model`` itself without an anchor or weight, and
+        on field images: the model's own profile pins every entry it can see exactly, and the prior
+        then only biases (measured on the paper's 2-camera field experiment: 0.008 -> 0.80 mm mean)."""
+        if anchor is None or not self.options.temporal or not self.binary:
+            return model
+        return PenalizedModel(model, TemporalPrior(anchor.to(self.device, self.dtype), self._temporal_weights))
+
+    def _sharpen(self, target: torch.Tensor, x: torch.Tensor, anchor: Optional[torch.Tensor] = None):
+        """LM of every state of ``x`` (K, D) on the sharp profile (``sharp_saturation``) for
+        ``sharp_iterations``: the :class:`~torchconic.solvers.FitResult`."""
+        return fit_staged(self.anchored(self.sharp, anchor), target.expand(x.shape[0], *target.shape[1:]), x,
+                          [(None, self.options.sharp_iterations)], method="lm", lower=self.lower, upper=self.upper,
+                          linearize_trials=True, ftol=self.options.ftol)
+
     def _refine(self, target: torch.Tensor, init: torch.Tensor, root_iterations: int, iterations: int,
-                factor: int = 1):
+                factor: int = 1, anchor: Optional[torch.Tensor] = None):
         """LM on each of ``init`` (K, D) against ``target`` (1, C, H, W) at ``1/factor`` resolution: the
         root for ``root_iterations``, then everything; the :class:`~torchconic.solvers.FitResult`."""
-        renderer = self.renderer if factor == 1 else self._scale(factor)[1]
+        renderer = self.anchored(self.model, anchor) if factor == 1 else self._scale(factor)[1]
         if factor > 1:
             target = torch.nn.functional.avg_pool2d(target, factor)
         init = init.to(self.device, self.dtype)
@@ -343,24 +463,28 @@ class Tracker:
                           lower=self.lower, upper=self.upper, linearize_trials=True, ftol=self.options.ftol)
 
     def iou(self, target: torch.Tensor, state: torch.Tensor) -> Tuple[float, ...]:
-        """Per camera, IoU of the model's silhouette (alpha > 0) at ``state`` (1, D) and the data's (> 0.5).
+        """Per camera, IoU of the model's silhouette (alpha > 0) at ``state`` (1, D) and the data's
+        (binary silhouettes: > 0.5; field images: > 0).
 
         One render (the C kernel on the CPU). Returns a C-tuple; a camera where both are empty gets 1.
         """
         with torch.no_grad():
             model = self._outline(state.to(self.device, self.dtype))[0] > 0
-        data = target[0] > 0.5
+        data = target[0] > (0.5 if self.binary else 0.0)  # a field image's silhouette is where it is > 0
         inter = (model & data).flatten(1).sum(-1)
         union = (model | data).flatten(1).sum(-1)
         ratio = torch.where(union > 0, inter.double() / union.clamp_min(1).double(), torch.ones_like(union).double())
         return tuple(ratio.tolist())
 
-    def suspect(self, fit: FrameFit, recent_costs: Sequence[float]) -> bool:
+    def suspect(self, fit: FrameFit, recent_costs: Sequence[float], recent_ious: Sequence[float] = ()) -> bool:
         """The loss test: is a tracked frame likely lost?
 
-        Suspect when some camera's IoU is below ``suspect_iou``, or when at least 3 recent costs are
-        known and the cost exceeds ``suspect_cost`` times their median (``recent_costs``: the costs of
-        the last ``suspect_window`` tracked frames that were not suspect). An untracked frame is not
+        Suspect when some camera's IoU is below ``suspect_iou``; when the lowest camera IoU is more
+        than ``suspect_iou_drop`` below the median of ``recent_ious``; or, with at least 3 recent
+        costs known, when the cost exceeds ``suspect_cost`` times the median of ``recent_costs``
+        (each the last ``suspect_window`` tracked frames that were not suspect: their costs, their
+        lowest camera IoUs; the IoU is stable from frame to frame, one frame is enough). The relative tests follow the scene: silhouette noise lowers every
+        frame's IoU alike, a lost finger only the frames it is lost in. An untracked frame is not
         suspect (``tracked`` already says it was not fitted).
         """
         o = self.options
@@ -368,13 +492,56 @@ class Tracker:
             return False
         if fit.iou and min(fit.iou) < o.suspect_iou:
             return True
+        if recent_ious and fit.iou and min(fit.iou) < statistics.median(recent_ious) - o.suspect_iou_drop:
+            return True
         return len(recent_costs) >= 3 and fit.cost > o.suspect_cost * statistics.median(recent_costs)
 
     def carry(self, target: torch.Tensor, state: torch.Tensor, empty: Tuple[int, ...] = ()) -> FrameFit:
         """An untracked frame: ``state`` (1, D) carried over, with its cost against ``target`` (1, C, H, W)."""
         state = state.to(self.device, self.dtype)
-        return FrameFit(state, float(self.renderer.cost(state, target)[0]), 0, False, False, tuple(empty),
+        return FrameFit(state, float(self.judge.cost(state, target)[0]), 0, False, False, tuple(empty),
                         starts=0, iou=self.iou(target, state))
+
+    def predict(self, state: torch.Tensor, previous: torch.Tensor) -> torch.Tensor:
+        """The constant-velocity prediction ``2 state - previous`` ((1, D) each), within the joint limits."""
+        x = 2 * state - previous.to(state)
+        return x if self.lower is None else torch.clamp(x, self.lower, self.upper)
+
+    @torch.no_grad()
+    def choose_start(self, target: torch.Tensor, *starts: torch.Tensor) -> torch.Tensor:
+        """The start (1, D) of lowest cost on ``target`` (1, C, H, W) among ``starts``: one batched render,
+        no derivatives (the first wins ties)."""
+        x = torch.cat(starts)
+        cost = self.judge.cost(x, target.expand(x.shape[0], *target.shape[1:]))
+        best = int(torch.nan_to_num(cost, nan=math.inf).argmin())
+        return x[best:best + 1]
+
+    def recover(self, target: torch.Tensor, fit: FrameFit, start: torch.Tensor, earlier: Sequence[torch.Tensor] = (),
+                anchor: Optional[torch.Tensor] = None) -> FrameFit:
+        """A suspect frame fitted again from many starts (:func:`~torchconic.multistart.fit_multistart`).
+
+        The frame's ``start`` (1, D) (the prediction or the previous pose), ``recovery_starts - 1``
+        starts spread around it (:data:`RECOVERY_SPREAD`: root turns and shifts, one finger
+        re-seeded open / half / closed), the frame's fit and the ``earlier`` (1, D) poses (the last
+        good ones) are screened by cost; LM refines ``start`` and the best ``recovery_keep - 1``
+        others (the same stages as :meth:`fit`, on the judging profile). The lower cost of the
+        result and ``fit`` is kept; ``starts`` counts every start LM refined for the frame.
+        The spread is around the start, not the fit: a lost finger usually drags the fit's root
+        off too, while the start's root is a frame's motion from the truth.
+        """
+        o = self.options
+        extra = torch.cat([fit.state, *[x.to(fit.state) for x in earlier]])[:, None]
+        result = fit_multistart(self.anchored(self.judge, anchor), target, start.to(fit.state),
+                                hypotheses=o.recovery_starts, seed=0, spread=RECOVERY_SPREAD, keep=o.recovery_keep,
+                                stages=[(self.root_mask, o.root_iterations), (None, o.iterations)],
+                                lower=self.lower, upper=self.upper, extra_starts=extra,
+                                method="lm", linearize_trials=True, ftol=o.ftol)
+        refined = fit.starts + o.recovery_keep
+        if not float(result.cost[0]) < fit.cost:
+            return dataclasses.replace(fit, starts=refined)
+        state = result.state[:1]
+        return FrameFit(state, float(result.cost[0]), fit.iterations + int(result.iterations[0]),
+                        bool(result.converged[0]), True, starts=refined, iou=self.iou(target, state))
 
     # ------------------------------------------------------------------ first-frame search
     def _root_rotations(self, count: int) -> torch.Tensor:
@@ -533,15 +700,71 @@ class Tracker:
                 "starts": fit.starts, "iou": list(fit.iou), "suspect": fit.suspect}
 
 
+class TrackHistory:
+    """What the tracking policy carries from frame to frame (:func:`track_sequence` updates it in place).
+
+    Give the same history to a later :func:`track_sequence` call to continue a sequence exactly as
+    an uninterrupted run; :meth:`from_records` rebuilds it from saved frames (``--resume``).
+
+    Attributes:
+        state: (1, D) the last frame's pose (None before any frame).
+        previous: (1, D) the pose of the frame before it when both were tracked (the motion
+            model's velocity), else None.
+        any_tracked: whether some frame was tracked (until then each frame starts as the first).
+        last_tracked, last_good: whether the last frame was tracked, and tracked and not suspect.
+        suspect_run: how many frames at the end were suspect in a row (the re-acquisition's count).
+        recent_costs, recent_ious: the costs and lowest camera IoUs of the last ``suspect_window``
+            tracked frames that were not suspect (the loss test's history).
+        good_states: the last :data:`RECOVERY_MEMORY` such poses (the recovery's earlier poses).
+    """
+
+    def __init__(self, window: int = TrackOptions.suspect_window):
+        self.state: Optional[torch.Tensor] = None
+        self.previous: Optional[torch.Tensor] = None
+        self.any_tracked = self.last_tracked = self.last_good = False
+        self.suspect_run = 0
+        self.recent_costs: Deque[float] = collections.deque(maxlen=window)
+        self.recent_ious: Deque[float] = collections.deque(maxlen=window)
+        self.good_states: Deque[torch.Tensor] = collections.deque(maxlen=RECOVERY_MEMORY)
+
+    def update(self, fit: FrameFit) -> None:
+        """Take in the frame just fitted (or carried over)."""
+        self.previous = self.state if fit.tracked and self.last_tracked else None
+        self.state = fit.state
+        self.last_tracked, self.last_good = fit.tracked, fit.tracked and not fit.suspect
+        self.suspect_run = self.suspect_run + 1 if fit.suspect else 0
+        if fit.tracked:
+            self.any_tracked = True
+            if not fit.suspect:
+                self.recent_costs.append(fit.cost)
+                self.recent_ious.append(min(fit.iou) if fit.iou else 1.0)
+                self.good_states.append(fit.state)
+
+    @classmethod
+    def from_records(cls, records: Sequence[Dict[str, Any]], window: int, dtype: torch.dtype,
+                     device="cpu") -> "TrackHistory":
+        """The history after the ``poses.jsonl`` records (in order), as the run that wrote them had it.
+
+        States read back from the file are bit-identical to the ones written, so the replay gives
+        the same history; records of older runs (no ``iou`` / ``suspect``) count as good frames.
+        """
+        history = cls(window)
+        for r in records:
+            state = torch.tensor([r["state"]], dtype=dtype, device=device)
+            history.update(FrameFit(state, r["cost"], r["iterations"], r["converged"], r["tracked"],
+                                    iou=tuple(r.get("iou") or ()), suspect=r.get("suspect", False)))
+        return history
+
+
 def track_sequence(tracker: Tracker, targets: Iterable[Union[np.ndarray, torch.Tensor]],
-                   init: Optional[torch.Tensor] = None, state: Optional[torch.Tensor] = None,
-                   any_tracked: bool = False, recent_costs: Sequence[float] = ()) -> Iterator[FrameFit]:
+                   init: Optional[torch.Tensor] = None, history: Optional[TrackHistory] = None
+                   ) -> Iterator[FrameFit]:
     """The tracking policy (see the module docstring) over ``targets``, one :class:`FrameFit` per frame.
 
     A generator: it takes the next target only after yielding the previous frame's fit, so
     ``targets`` may be a live stream (a generator of camera frames) and the caller can save each
-    frame before the next is read. Stopping and calling again with the last fit's ``state`` and
-    ``any_tracked`` continues exactly as an uninterrupted run.
+    frame before the next is read. Calling it again with the same ``history`` continues exactly as
+    an uninterrupted run.
 
     Args:
         tracker: the :class:`Tracker` (cameras, options, device).
@@ -550,11 +773,8 @@ def track_sequence(tracker: Tracker, targets: Iterable[Union[np.ndarray, torch.T
         init: (1, D) the first tracked frame's start (e.g. :meth:`Dataset.init_state`); None: the
             options' ``placement``: the global search (:meth:`Tracker.search`) or the rest pose placed
             at the silhouettes' visual-hull centre (:meth:`Tracker.place`).
-        state: (1, D) the previous frame's pose, when continuing a sequence; None at its start.
-        any_tracked: whether a frame before ``targets`` was tracked (continuing a sequence); until one
-            is, each frame starts as the first one.
-        recent_costs: when continuing, the costs of the last tracked frames that were not suspect
-            (oldest first; the loss test's history, see :meth:`Tracker.suspect`).
+        history: a :class:`TrackHistory`, updated in place after every frame; None: a new one
+            (the start of a sequence).
 
     Yields:
         :class:`FrameFit` per target: fitted (``tracked``), or the previous pose carried over (before
@@ -562,33 +782,59 @@ def track_sequence(tracker: Tracker, targets: Iterable[Union[np.ndarray, torch.T
 
     Example (``masks()`` yields each new frame's (C, H, W) silhouettes from the cameras):
         >>> tracker = Tracker(HandModel.default(), cameras, TrackOptions())
-        >>> for fit in track_sequence(tracker, masks()):
+        >>> history = TrackHistory()
+        >>> for fit in track_sequence(tracker, masks(), history=history):
         ...     joints = tracker.hand.joints(fit.state)  # (1, J, 3) mm
     """
-    recent = collections.deque(recent_costs, maxlen=tracker.options.suspect_window)
+    o = tracker.options
+    h = TrackHistory(o.suspect_window) if history is None else history
     for silhouettes in targets:
         target = tracker.target(silhouettes)
         seen = target[0].flatten(1).any(-1).tolist()  # one device sync for all cameras
         empty = tuple(c for c, any_pixel in enumerate(seen) if not any_pixel)
         if empty:
+            state = h.state
             if state is None:
                 state = init if init is not None else tracker.hand.rest_state(1, dtype=tracker.dtype)
             fit = tracker.carry(target, state, empty)
+        elif h.any_tracked:
+            fit = _track_frame(tracker, target, h)
         else:
-            if any_tracked:
-                fit = tracker.fit(target, state)
-            elif init is not None:
+            if init is not None:
                 fit = tracker.fit(target, init, first=True)
-            elif tracker.options.placement == "search":
+            elif o.placement == "search":
                 fit = tracker.search(target)
             else:
                 fit = tracker.fit(target, tracker.place(target), first=True)
-            any_tracked = True
-            fit.suspect = tracker.suspect(fit, recent)
-            if not fit.suspect:
-                recent.append(fit.cost)
-        state = fit.state
+            fit.suspect = tracker.suspect(fit, h.recent_costs, h.recent_ious)
+        h.update(fit)
         yield fit
+
+
+def _track_frame(tracker: Tracker, target: torch.Tensor, h: TrackHistory) -> FrameFit:
+    """A frame after a tracked one: the start, the fit, the loss test, recovery and re-acquisition."""
+    o, state = tracker.options, h.state
+    start = state
+    # The velocity is known between two tracked frames, and a suspect frame's motion is not extrapolated.
+    if o.motion == "velocity" and h.previous is not None and h.last_good:
+        start = tracker.choose_start(target, state, tracker.predict(state, h.previous))
+    fit = tracker.fit(target, start, anchor=start)
+    fit.suspect = tracker.suspect(fit, h.recent_costs, h.recent_ious)
+    if fit.suspect and o.recovery:
+        earlier = [state] * (start is not state) + list(h.good_states)
+        fit = tracker.recover(target, fit, start, earlier, anchor=start)
+        fit.suspect = tracker.suspect(fit, h.recent_costs, h.recent_ious)
+    if fit.suspect and o.recovery and o.placement == "search" and (
+            h.suspect_run + 1 >= o.reacquire_after or not h.last_tracked):
+        # Re-acquisition: still lost after a gap in the data or for `reacquire_after` frames, the
+        # first frame's global search, kept where its silhouette cost is the lower (compared without
+        # the temporal prior: the search has none).
+        found = tracker.search(target)
+        if float(tracker.judge.cost(found.state, target)[0]) < float(tracker.judge.cost(fit.state, target)[0]):
+            found.starts += fit.starts
+            found.suspect = tracker.suspect(found, h.recent_costs, h.recent_ious)
+            fit = found
+    return fit
 
 
 # --------------------------------------------------------------------------- run folders
@@ -605,17 +851,23 @@ def run_description(data: str, hand, hand_file: Optional[str], options: TrackOpt
 
 
 # Options added after run.json first recorded options, with what a run.json without them meant:
-# the old first-frame placement; the search's options do not matter with it, and the loss test's
-# only flag frames (older records have no flag), so any values of those match.
-_ADDED_OPTIONS = {"placement": "hull"}
-_FLAG_OPTIONS = ("suspect_iou", "suspect_cost", "suspect_window", "search_rotations", "search_starts",
-                 "search_iterations")
+# the old first-frame placement, no recovery and no motion model. The search's and the recovery's
+# sizes do not matter without them, and the loss test's only flag frames (older records have no
+# flag), so any values of those match.
+_ADDED_OPTIONS = {"placement": "hull", "recovery": False, "motion": "none", "interpenetration": 0.0,
+                  "sharp_saturation": None, "temporal": 0.0}
+_FLAG_OPTIONS = ("suspect_iou", "suspect_cost", "suspect_window", "suspect_iou_drop", "search_rotations", "search_starts",
+                 "search_iterations", "recovery_starts", "recovery_keep", "sharp_iterations",
+                 "reacquire_after")
 
 
 def _differences(old: Dict[str, Any], new: Dict[str, Any]) -> List[str]:
     options = old.get("options") or {}
-    if isinstance(options, dict) and "iterations" in options and "placement" not in options:  # an older run
-        options = {**_ADDED_OPTIONS, **{k: new["options"][k] for k in _FLAG_OPTIONS}, **options}
+    if isinstance(options, dict) and "iterations" in options:  # fill in what an older run.json lacks
+        older = {k: v for k, v in _ADDED_OPTIONS.items() if k not in options}
+        if older:
+            flags = {k: new["options"][k] for k in _FLAG_OPTIONS if k not in options}
+            options = {**older, **flags, **options}
     flat_old = {**{k: v for k, v in old.items() if k != "options"}, **options}
     flat_new = {**{k: v for k, v in new.items() if k != "options"}, **new["options"]}
     keys = list(flat_new) + ["frames"] * ("frames" not in flat_new)  # a selection, or none, must match too
@@ -736,13 +988,9 @@ def track_folder(data: str, out: str, hand, options: TrackOptions = TrackOptions
                 raise DataError(f"{err} (the {index} frames before it are kept in {poses_path}: fix the "
                                 "file and rerun with --resume)") from None
 
-    state = None
-    if done:
-        state = torch.tensor([done[-1]["state"]], dtype=tracker.dtype, device=tracker.device)
-    # The loss test's history, as the uninterrupted run had it (older records: no "suspect", not flagged).
-    recent = [r["cost"] for r in done if r["tracked"] and not r.get("suspect", False)][-options.suspect_window:]
-    fits = track_sequence(tracker, targets(), init=dataset.init_state(tracker.hand, tracker.dtype), state=state,
-                          any_tracked=any(r["tracked"] for r in done), recent_costs=recent)
+    # The policy's history, as the uninterrupted run had it (older records: no "suspect", not flagged).
+    history = TrackHistory.from_records(done, options.suspect_window, tracker.dtype, tracker.device)
+    fits = track_sequence(tracker, targets(), init=dataset.init_state(tracker.hand, tracker.dtype), history=history)
     records = list(done)
     start = time.perf_counter()
     if progress:

@@ -1,0 +1,213 @@
+"""Tracking robustness: the paper's tracker against the robust one, in the same run (a script, not a test).
+
+    python scripts/robustness.py                       # the README's table and plot
+    python scripts/robustness.py --frames 20 --seeds 0 --speeds 5 --cameras 3 --trackers paper robust
+
+Sequences (binary silhouettes of the model's own hand, 320x240, float32, seeded):
+
+* **random**: :func:`torchconic.app.synth.random_trajectory`, smooth random motion of the root
+  and every finger within the joint limits at ``--speeds`` degrees of wrist turn per frame
+  (the root also moves 1.2 mm and each finger joint up to 1.6 degrees per degree of wrist turn:
+  5 is the issue's "brisk" motion), from ``--cameras`` cameras (:func:`~torchconic.cameras.demo_cameras`),
+  ``--seeds`` sequences each;
+* **fist**: the closing fist of the paper's experiment (``gesture_states(hand, "fist")``) from
+  ``--fist-cameras`` cameras.
+
+Each mask gets speckle: every pixel flips with probability ``--speckle``. Every tracker starts
+at the true first pose (this measures tracking; ``scripts/placement.py`` measures finding the
+hand) and sees the same masks. Trackers (:class:`~torchconic.app.tracking.TrackOptions`), each
+adding one part to the one before: ``paper`` (one start per frame from the previous pose, the
+wide profile alone), ``motion`` (the constant-velocity prediction as the start), ``temporal``
+(the temporal prior towards it), ``sharp`` (the annealed sharp profile) and ``robust`` (the
+default: all of them and the recovery of suspect frames from many starts).
+
+Per setting and tracker: the share of frames with every joint within 10 mm, the mean and worst
+joint error, the longest loss (consecutive frames with some joint beyond 10 mm), the frames
+the loss test flagged, and frames/s of the tracking loop (the fits and the loss signals; the
+images are rendered beforehand). Writes ``robustness.json``, ``robustness.md`` (the table)
+and ``robustness.png`` (success against speed) into ``--out``.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import sys
+import time
+from typing import Dict, List
+
+import numpy as np
+import torch
+
+import torchconic as tc
+from torchconic.app.allocator import keep_freed_memory
+from torchconic.app.dataset import write_image
+from torchconic.app.evaluation import figure_to_bgr, new_figure
+from torchconic.app.gestures import gesture_states
+from torchconic.app.synth import random_trajectory
+from torchconic.app.tracking import TrackOptions, Tracker, track_sequence
+from torchconic.cameras import demo_cameras
+
+# Each tracker adds one part to the one before it; "robust" is TrackOptions() (the default).
+PAPER = dict(recovery=False, motion="none", sharp_saturation=None, temporal=0.0)
+TRACKERS = {
+    "paper": PAPER,
+    "motion": {**PAPER, "motion": "velocity"},
+    "temporal": {**PAPER, "motion": "velocity", "temporal": TrackOptions.temporal},
+    "sharp": {**PAPER, "motion": "velocity", "temporal": TrackOptions.temporal,
+              "sharp_saturation": TrackOptions.sharp_saturation},
+    "robust": {},
+}
+WITHIN_MM = 10.0
+
+
+def _cpu() -> str:
+    try:
+        with open("/proc/cpuinfo") as f:
+            names = [line.split(":", 1)[1].strip() for line in f if line.startswith("model name")]
+        return f"{names[0]}, {len(names)} cores" if names else platform.processor()
+    except OSError:
+        return platform.processor() or platform.machine()
+
+
+def render_masks(hand, cameras, states: torch.Tensor, speckle: float, seed: int) -> np.ndarray:
+    """(F, C, H, W) float32 binary masks of ``states`` (F, D), each pixel flipped with probability ``speckle``."""
+    renderer = tc.SilhouetteRenderer(hand, cameras)
+    with torch.no_grad():
+        masks = torch.cat([renderer(x) > 0 for x in states.split(8)]).numpy()
+    flips = np.random.default_rng(seed).random(masks.shape) < speckle
+    return (masks ^ flips).astype(np.float32)
+
+
+def track(hand, cameras, masks: np.ndarray, truth: torch.Tensor, options: TrackOptions) -> Dict[str, float]:
+    """Track ``masks`` from the true first pose; the errors against ``truth`` (F, D) and the rate."""
+    tracker = Tracker(hand, cameras, options)
+    init = truth[:1].to(tracker.dtype)
+    start = time.perf_counter()
+    fits = list(track_sequence(tracker, masks, init=init))
+    seconds = time.perf_counter() - start
+    states = torch.cat([f.state for f in fits]).double()
+    errors = (hand.joints(states) - hand.joints(truth)).norm(dim=-1)  # (F, J) mm
+    worst = errors.amax(-1).numpy()
+    lost, run = 0, 0
+    for e in worst:
+        run = run + 1 if e > WITHIN_MM else 0
+        lost = max(lost, run)
+    return {"within": float((worst <= WITHIN_MM).mean()), "mean_mm": float(errors.mean()),
+            "max_mm": float(worst.max()), "longest_loss": lost, "suspect": sum(f.suspect for f in fits),
+            "starts": sum(f.starts for f in fits), "fps": len(fits) / seconds}
+
+
+def settings(args) -> List[Dict]:
+    """Every (sequence, cameras, seed) to measure, with its states."""
+    hand = tc.HandModel.default()
+    out = []
+    for speed in args.speeds:
+        for cams in args.cameras:
+            for seed in args.seeds:
+                out.append({"sequence": "random", "speed": speed, "cameras": cams, "seed": seed,
+                            "states": random_trajectory(hand, args.frames, speed, seed=seed)})
+    fist = gesture_states(hand, "fist", args.fist_frames)
+    for cams in args.fist_cameras:
+        out.append({"sequence": "fist", "speed": None, "cameras": cams, "seed": 0, "states": fist})
+    return out
+
+
+def summarise(rows: List[Dict], trackers: List[str]) -> List[Dict]:
+    """Rows grouped by (sequence, speed, cameras): seeds pooled (frame-weighted means, worst maxima)."""
+    groups: Dict[tuple, List[Dict]] = {}
+    for r in rows:
+        groups.setdefault((r["sequence"], r["speed"], r["cameras"], r["tracker"]), []).append(r)
+    table = []
+    for (sequence, speed, cams, name), rs in groups.items():
+        table.append({"sequence": sequence, "speed": speed, "cameras": cams, "tracker": name, "runs": len(rs),
+                      "within": float(np.mean([r["within"] for r in rs])),
+                      "mean_mm": float(np.mean([r["mean_mm"] for r in rs])),
+                      "max_mm": float(max(r["max_mm"] for r in rs)),
+                      "longest_loss": max(r["longest_loss"] for r in rs),
+                      "suspect": sum(r["suspect"] for r in rs),
+                      "fps": float(np.median([r["fps"] for r in rs]))})
+    order = {t: i for i, t in enumerate(trackers)}
+    table.sort(key=lambda r: (r["sequence"] != "random", r["speed"] or 0, r["cameras"], order[r["tracker"]]))
+    return table
+
+
+def markdown(table: List[Dict], header: str) -> str:
+    lines = [header, "",
+             "| sequence | cameras | tracker | frames within 10 mm | mean (mm) | worst (mm) | longest loss | "
+             "flagged | frames/s |", "|---|---:|---|---:|---:|---:|---:|---:|---:|"]
+    for r in table:
+        name = f"random {r['speed']:g} deg/frame" if r["sequence"] == "random" else "fist"
+        lines.append(f"| {name} | {r['cameras']} | {r['tracker']} | {100 * r['within']:.1f}% | {r['mean_mm']:.2f} | "
+                     f"{r['max_mm']:.1f} | {r['longest_loss']} | {r['suspect']} | {r['fps']:.1f} |")
+    return "\n".join(lines) + "\n"
+
+
+def plot(table: List[Dict], path: str) -> None:
+    figure = new_figure((420, 720))
+    axes = figure.add_subplot()
+    styles = {"paper": "--", "motion": ":", "temporal": "-.", "sharp": (0, (1, 3)), "robust": "-"}
+    for cams in sorted({r["cameras"] for r in table if r["sequence"] == "random"}):
+        for name in styles:
+            rs = sorted((r for r in table if r["sequence"] == "random" and r["cameras"] == cams and
+                         r["tracker"] == name), key=lambda r: r["speed"])
+            if rs:
+                axes.plot([r["speed"] for r in rs], [100 * r["within"] for r in rs], linestyle=styles[name],
+                          marker="o", color=f"C{cams}", label=f"{name}, {cams} cameras")
+    axes.set_xlabel("wrist turn (degrees per frame)")
+    axes.set_ylabel("frames with every joint within 10 mm (%)")
+    axes.set_ylim(0, 101)
+    axes.grid(alpha=0.3)
+    axes.legend(fontsize=7, ncol=2)
+    figure.tight_layout()
+    write_image(path, figure_to_bgr(figure))
+
+
+def main() -> int:
+    keep_freed_memory()
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--frames", type=int, default=40)
+    parser.add_argument("--fist-frames", type=int, default=40)
+    parser.add_argument("--speeds", type=float, nargs="+", default=[2.0, 5.0, 10.0])
+    parser.add_argument("--cameras", type=int, nargs="+", default=[2, 3, 4])
+    parser.add_argument("--fist-cameras", type=int, nargs="*", default=[2, 3, 6])
+    parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1])
+    parser.add_argument("--speckle", type=float, default=0.002)
+    parser.add_argument("--trackers", nargs="+", choices=list(TRACKERS), default=list(TRACKERS))
+    parser.add_argument("--size", default="320x240")
+    parser.add_argument("--out", default="robustness")
+    args = parser.parse_args()
+    torch.set_num_threads(1)  # as torchconic fit
+    W, H = (int(v) for v in args.size.split("x"))
+    hand = tc.HandModel.default()
+    os.makedirs(args.out, exist_ok=True)
+    rows = []
+    for setting in settings(args):
+        cameras = demo_cameras(setting["cameras"], (H, W))
+        truth = setting.pop("states")
+        masks = render_masks(hand, cameras, truth, args.speckle, setting["seed"] + 1000)
+        for name in args.trackers:
+            result = track(hand, cameras, masks, truth, TrackOptions(**TRACKERS[name]))
+            rows.append({**setting, "tracker": name, **result})
+            print(f"{setting['sequence']} speed {setting['speed']} cams {setting['cameras']} seed {setting['seed']} "
+                  f"{name:9s}: within {100 * result['within']:5.1f}%  mean {result['mean_mm']:6.2f}  max "
+                  f"{result['max_mm']:6.1f}  loss {result['longest_loss']:2d}  flagged {result['suspect']:2d}  "
+                  f"{result['fps']:5.1f} fps", file=sys.stderr, flush=True)
+    table = summarise(rows, args.trackers)
+    header = (f"Binary masks with {100 * args.speckle:g}% speckle, {W}x{H}, float32, {args.frames}-frame random "
+              f"sequences (seeds {', '.join(map(str, args.seeds))}) and the {args.fist_frames}-frame fist; {_cpu()}; "
+              f"torch {torch.__version__}, 1 thread.\ncommand: python scripts/robustness.py {' '.join(sys.argv[1:])}")
+    text = markdown(table, header)
+    with open(os.path.join(args.out, "robustness.md"), "w", encoding="utf-8") as f:
+        f.write(text)
+    with open(os.path.join(args.out, "robustness.json"), "w", encoding="utf-8") as f:
+        json.dump({"rows": rows, "table": table}, f, indent=1)
+    plot(table, os.path.join(args.out, "robustness.png"))
+    print(text)
+    print(f"wrote {args.out}/robustness.md, robustness.json, robustness.png")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

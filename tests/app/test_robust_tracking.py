@@ -1,0 +1,158 @@
+"""The robust tracker's parts: loss test, recovery, motion prediction, temporal prior, sharp profile."""
+import dataclasses
+
+import pytest
+import torch
+
+import torchconic as tc
+from torchconic.app.tracking import FrameFit, TrackOptions, Tracker, track_sequence
+from torchconic.cameras import demo_cameras
+from torchconic.errors import TorchconicError
+
+from test_tracking import hand, one_thread  # noqa: F401 (fixtures: the default hand, one torch thread)
+
+PAPER = dict(recovery=False, motion="none", temporal=0.0, sharp_saturation=None)
+
+
+def _error(hand, state, truth):
+    return float((hand.joints(state.double()) - hand.joints(truth.double())).norm(dim=-1).max())
+
+
+@pytest.fixture(scope="module")
+def cameras():
+    return demo_cameras(3, (120, 160))
+
+
+def _masks(hand, cameras, x):
+    with torch.no_grad():
+        return (tc.SilhouetteRenderer(hand, cameras)(x) > 0).float()
+
+
+def test_a_drop_in_iou_below_the_recent_frames_is_suspect(hand, cameras):
+    tracker = Tracker(hand, cameras, TrackOptions())
+    fit = FrameFit(hand.rest_state(1), cost=100.0, iterations=1, converged=True, tracked=True,
+                   iou=(0.95, 0.90, 0.93))
+    drop = TrackOptions().suspect_iou_drop
+    assert not tracker.suspect(fit, [100.0], [0.90 + drop / 2])  # within the drop of the recent median
+    assert tracker.suspect(fit, [100.0], [0.90 + 2 * drop])  # a lost finger lowers one view's IoU
+    assert not tracker.suspect(fit, [], [])  # no history: the absolute threshold only (0.8)
+
+
+def test_recovery_refinds_a_finger_that_plain_lm_loses(hand, cameras):
+    names = hand.dof_names
+    truth = hand.rest_state(1)
+    for entry in ("proximal_index.rx", "intermediate_index.rx", "distal_index.rx"):
+        truth[0, names.index(entry)] = 0.7  # a bent index finger; the start has it straight
+    target = _masks(hand, cameras, truth)
+    tracker = Tracker(hand, cameras, TrackOptions())
+    start = hand.rest_state(1).float()
+    fit = tracker.fit(target, start)
+    assert _error(hand, fit.state, truth) > 30.0  # lost, so the test can fail
+    recovered = tracker.recover(target, fit, start)
+    assert recovered.cost < fit.cost and recovered.starts == 1 + TrackOptions().recovery_keep
+    assert _error(hand, recovered.state, truth) < 15.0
+    assert min(recovered.iou) > min(fit.iou)
+
+
+def test_recovery_keeps_the_fit_when_nothing_is_cheaper(hand, cameras):
+    truth = hand.rest_state(1)
+    target = _masks(hand, cameras, truth)
+    tracker = Tracker(hand, cameras, TrackOptions())
+    fit = tracker.fit(target, truth.float())
+    recovered = tracker.recover(target, fit, truth.float())
+    # 160x120 binary masks pin the pose to about a millimetre (the fit from the truth itself moves that far)
+    assert _error(hand, fit.state, truth) < 2.0
+    assert recovered.cost <= fit.cost and _error(hand, recovered.state, truth) < 2.0
+
+
+def test_velocity_prediction_follows_a_brisk_turn_the_paper_tracker_loses(hand, cameras):
+    x = hand.rest_state(8)
+    x[:, 0] += torch.arange(8) * 16.0  # 16 mm and 8 degrees of wrist turn per frame
+    x[:, 5] += torch.arange(8) * 0.07
+    targets = list(_masks(hand, cameras, x))
+    errors = {}
+    for name, options in (("paper", PAPER), ("motion", {**PAPER, "motion": "velocity"})):
+        tracker = Tracker(hand, cameras, TrackOptions(**options))
+        fits = list(track_sequence(tracker, targets, init=x[:1].float()))
+        errors[name] = max(_error(hand, f.state, x[k:k + 1]) for k, f in enumerate(fits))
+    assert errors["motion"] < 5.0 and errors["motion"] < errors["paper"] / 2, errors
+
+
+def test_prediction_is_the_constant_velocity_step_within_the_limits(hand, cameras):
+    tracker = Tracker(hand, cameras, TrackOptions())
+    a, b = hand.rest_state(1), hand.rest_state(1)
+    b[0, :3] += torch.tensor([1.0, 2.0, 3.0])
+    b[0, 10] = tracker.upper[10] - 0.01  # a joint near its limit keeps moving only up to it
+    a[0, 10] = b[0, 10] - 0.1
+    p = tracker.predict(b, a)
+    torch.testing.assert_close(p[0, :3], 2 * b[0, :3] - a[0, :3])
+    assert p[0, 10] == tracker.upper[10]
+
+
+def test_the_temporal_prior_holds_what_the_silhouettes_cannot_see(hand):
+    # One camera looking along the index finger's flexion axis sees no flexion: the prior keeps it
+    # at the prediction, where without it the fit is free to drift.
+    cams = demo_cameras(1, (120, 160))
+    truth = hand.rest_state(1)
+    target = _masks(hand, cams, truth)
+    start = truth.clone()
+    start[0, 6:] += 0.05  # every finger entry a bit off, as a prediction would be
+    fits = {}
+    for weight in (0.0, 1e4):
+        tracker = Tracker(hand, cams, TrackOptions(**{**PAPER, "temporal": weight}))
+        fits[weight] = tracker.fit(target, start.float(), anchor=start.float())
+    held = (fits[1e4].state[0, 6:].double() - start[0, 6:]).abs().max()
+    free = (fits[0.0].state[0, 6:].double() - start[0, 6:]).abs().max()
+    assert held < 0.01 < free, (held, free)
+
+
+def test_the_sharp_profile_judges_binary_frames_only(hand, cameras):
+    binary = Tracker(hand, cameras, TrackOptions())
+    field = Tracker(hand, cameras, TrackOptions(), binary=False)
+    paper = Tracker(hand, cameras, TrackOptions(**PAPER))
+    assert binary.sharp is not None and binary.judge is binary.sharp
+    assert field.sharp is None and field.judge is field.model
+    assert paper.sharp is None and paper.judge is paper.renderer
+
+
+def test_the_paper_options_fit_exactly_as_before(hand, cameras):
+    """recovery=False, motion="none", no priors, no sharp profile: one staged LM from the previous pose."""
+    x = hand.rest_state(3)
+    x[:, 0] += torch.arange(3) * 3.0
+    targets = list(_masks(hand, cameras, x))
+    tracker = Tracker(hand, cameras, TrackOptions(**PAPER))
+    fits = list(track_sequence(tracker, targets, init=x[:1].float()))
+    state = x[:1].float()
+    for k, fit in enumerate(fits):
+        expected = tracker._refine(tracker.target(targets[k]), state, *(
+            (tracker.options.first_root_iterations if k == 0 else tracker.options.root_iterations),
+            tracker.options.iterations))
+        torch.testing.assert_close(fit.state, expected.state)
+        state = fit.state
+        assert fit.starts == 1
+
+
+@pytest.mark.parametrize("field, value", [("temporal", -1.0), ("interpenetration", float("nan")),
+                                          ("motion", "fast"), ("sharp_saturation", 0.0), ("recovery_keep", 99),
+                                          ("sharp_iterations", -1)])
+def test_bad_robust_options_are_refused(field, value):
+    with pytest.raises(TorchconicError, match=field):
+        dataclasses.replace(TrackOptions(), **{field: value})
+
+
+def test_a_hand_that_comes_back_elsewhere_after_a_gap_is_reacquired(hand, cameras):
+    x = hand.rest_state(3)
+    x[:, [10, 14]] = 0.3  # index and middle mildly bent: a flat hand's front and back look alike
+    x[2, :3] += torch.tensor([50.0, -40.0, 30.0])  # after the gap: moved and turned far
+    x[2, 5] += 0.45
+    targets = _masks(hand, cameras, x)
+    targets[1] = 0  # the hand left every view
+    errors = {}
+    for placement in ("search", "hull"):  # hull: no global search to re-acquire with
+        tracker = Tracker(hand, cameras, TrackOptions(placement=placement))
+        fits = list(track_sequence(tracker, list(targets), init=x[:1].float()))
+        assert [f.tracked for f in fits] == [True, False, True]
+        errors[placement] = _error(hand, fits[2].state, x[2:])
+        if placement == "search":
+            assert fits[2].starts > 1 + TrackOptions().recovery_keep and not fits[2].suspect
+    assert errors["search"] < 5.0 < errors["hull"], errors
