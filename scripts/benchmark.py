@@ -3,6 +3,7 @@
     python scripts/benchmark.py                 # headline table + sweep, JSON in benchmark_results/
     python scripts/benchmark.py --quick         # headline table only, fewer repeats
     python scripts/benchmark.py --device cuda --batch 1024   # on a GPU: also batch 1024 (poses/s)
+    python scripts/benchmark.py --learning      # the learning section only (renderer under autograd)
 
 Every figure is the median over repeats of wall time, measured in this run. The
 reference paths (dense rasteriser with a dense Jacobian from torch.func.jvp, and
@@ -11,6 +12,14 @@ each speed-up is a ratio of numbers measured together. On CPU the fast path runs
 the C kernel (torchconic/cpu_kernel.py); the same fast path in torch ops only
 (``*_torch_ms``, the path CUDA and autograd take) is timed beside it, and the
 tracker's error is compared with the torch path's in float64.
+
+The learning section times the renderer as a layer under autograd (hard and soft mode):
+forward, forward + backward (``image.backward(grad)``: the renderer's own cost) and a training
+step (batch 32: forward, L2 loss against target silhouettes, backward, an Adam step on the
+poses), per pose, the fast path (the C kernel's render and VJP) and the torch reference in
+the same run, on ``--learning-threads`` torch threads (default: all cores, torch's default),
+each figure as the min and the median of the repeats (the min is the less noisy one on a
+shared machine).
 
 One solver iteration = what one LM iteration of ``tc.fit(..., linearize_trials=True)``
 costs (the tracker's setting): render, residual and normal equations at the
@@ -142,6 +151,146 @@ def tracking_fps(dtype, device, frames: int = 50, num_cameras: int = 3, size=(24
     return frames / seconds, error
 
 
+LEARNING_TARGETS = {"soft_forward_ms": 1.5, "hard_forward_backward_ms": 2.0, "soft_forward_backward_ms": 3.0,
+                    "batch16_over_batch1": 0.6}
+LEARNING_TAU = 0.05
+
+
+def min_median_ms(fn, repeats: int, warmup: int = 1):
+    """(min, median) wall time and min CPU time (this process, all threads) of ``fn`` in ms over ``repeats`` calls.
+
+    On a machine shared with other processes the wall time includes their time slices; the CPU
+    time does not (it is the work done), so the two together say what the cores gave.
+    """
+    for _ in range(warmup):
+        fn()
+    times, cpu = [], []
+    for _ in range(repeats):
+        _sync()
+        t0, c0 = time.perf_counter(), time.process_time()
+        fn()
+        _sync()
+        times.append(time.perf_counter() - t0)
+        cpu.append(time.process_time() - c0)
+    return 1000 * min(times), 1000 * statistics.median(times), 1000 * min(cpu)
+
+
+def _learning_case(batch, tau, dtype, device):
+    """A renderer (3 cameras 320x240), a batch of poses and its target silhouettes (other poses)."""
+    hand, cams, _, x, _ = _setup(3, (240, 320), batch, dtype, device)
+    renderer = tc.SilhouetteRenderer(hand, cams, tau=tau)
+    gen = torch.Generator().manual_seed(1)
+    with torch.no_grad():
+        target = (tc.SilhouetteRenderer(hand, cams)(x + 0.05 * torch.randn(x.shape, generator=gen, dtype=dtype)
+                                                    .to(device)) > 0).to(dtype)
+    return renderer, x, target
+
+
+def _learning_fns(renderer, x, target):
+    """forward, forward + backward (a fixed cotangent) and a training step (L2 loss, Adam on the poses)."""
+    grad = torch.randn(target.shape, generator=torch.Generator().manual_seed(2), dtype=x.dtype).to(x.device)
+    poses = torch.nn.Parameter(x.clone())
+    optimizer = torch.optim.Adam([poses], lr=1e-3)
+
+    def forward():
+        with torch.no_grad():
+            renderer(x)
+
+    def forward_backward():
+        xg = x.clone().requires_grad_()
+        renderer(xg).backward(grad)
+
+    def step():
+        optimizer.zero_grad()
+        loss = ((renderer(poses) - target) ** 2).mean()
+        loss.backward()
+        optimizer.step()
+
+    return {"forward": forward, "forward_backward": forward_backward, "step": step}
+
+
+def learning(args, dtype, device):
+    """Per-pose ms of the renderer under autograd, fast path and torch reference, hard and soft (see the docstring)."""
+    threads = args.learning_threads or os.cpu_count() or 1
+    saved = torch.get_num_threads()
+    torch.set_num_threads(threads)
+    repeats, ref_repeats = max(5, args.repeats // 2), 3
+    rows = []
+    try:
+        for mode, tau in (("hard", 0.0), ("soft", LEARNING_TAU)):
+            for batch in (1, 16, 32):
+                renderer, x, target = _learning_case(batch, tau, dtype, device)
+                for path in ("fast", "torch"):
+                    fns = _learning_fns(renderer, x, target)
+                    kinds = ["step"] if batch == 32 else ["forward", "forward_backward"]
+                    row = dict(mode=mode, batch=batch, path=path, threads=threads)
+                    for kind in kinds:
+                        if path == "torch":
+                            with backend.torch_only():
+                                best, median, cpu = min_median_ms(fns[kind], ref_repeats)
+                        else:
+                            best, median, cpu = min_median_ms(fns[kind], repeats)
+                        row[f"{kind}_min_ms"], row[f"{kind}_median_ms"] = best / batch, median / batch
+                        row[f"{kind}_cpu_ms"] = cpu / batch
+                    if path == "fast" and batch == 16:  # the same on one thread: what the threads bring
+                        torch.set_num_threads(1)
+                        best, median, cpu = min_median_ms(fns["forward_backward"], repeats)
+                        torch.set_num_threads(threads)
+                        row["forward_backward_1thread_min_ms"] = best / batch
+                        row["forward_backward_1thread_median_ms"] = median / batch
+                        row["forward_backward_1thread_cpu_ms"] = cpu / batch
+                    rows.append(row)
+                    cells = "  ".join(f"{k:>16s} {row[k + '_min_ms']:8.3f} / {row[k + '_median_ms']:8.3f} "
+                                      f"(cpu {row[k + '_cpu_ms']:7.3f})" for k in kinds)
+                    print(f"  {mode:4s} B={batch:2d} {path:5s} {cells}", flush=True)
+        # The L2 loss's own forward + backward at batch 32 (torch ops on B * C * H * W pixels, either path).
+        image = torch.rand(32, 3, 240, 320, dtype=dtype, device=device, requires_grad=True)
+        target = (torch.rand(32, 3, 240, 320, dtype=dtype, device=device) > 0.5).to(dtype)
+        loss_min, loss_median, _ = min_median_ms(lambda: ((image - target) ** 2).mean().backward(), repeats)
+    finally:
+        torch.set_num_threads(saved)
+    summary = _learning_summary(rows)
+    summary.update(loss_step_min_ms=loss_min / 32, loss_step_median_ms=loss_median / 32, threads=threads)
+    return {"rows": rows, "summary": summary}
+
+
+def _learning_summary(rows):
+    """The figures the targets name (min over repeats, ms per pose), and the fast path's speed-ups."""
+    at = {(r["mode"], r["batch"], r["path"]): r for r in rows}
+    out = {}
+    for mode in ("hard", "soft"):
+        fast16, ref16, fast1 = at[mode, 16, "fast"], at[mode, 16, "torch"], at[mode, 1, "fast"]
+        out[f"{mode}_forward_ms"] = fast16["forward_min_ms"]
+        out[f"{mode}_forward_backward_ms"] = fast16["forward_backward_min_ms"]
+        out[f"{mode}_batch16_over_batch1"] = fast16["forward_backward_min_ms"] / fast1["forward_backward_min_ms"]
+        out[f"{mode}_threads_speedup"] = fast16["forward_backward_1thread_min_ms"] / fast16["forward_backward_min_ms"]
+        # CPU time per pose, batch 16 on one thread over batch 1: the work batching saves, whatever the load
+        out[f"{mode}_cpu_batch16_over_batch1"] = fast16["forward_backward_1thread_cpu_ms"] / fast1[
+            "forward_backward_cpu_ms"]
+        out[f"{mode}_forward_backward_speedup_vs_torch"] = ref16["forward_backward_min_ms"] / fast16[
+            "forward_backward_min_ms"]
+        out[f"{mode}_step_ms"] = at[mode, 32, "fast"]["step_min_ms"]
+        out[f"{mode}_step_speedup_vs_torch"] = at[mode, 32, "torch"]["step_min_ms"] / out[f"{mode}_step_ms"]
+    return out
+
+
+def print_learning(summary):
+    t = LEARNING_TARGETS
+    print(f"  per pose at batch 16 ({summary['threads']} threads), fast path, min over repeats:")
+    print(f"    soft forward          {summary['soft_forward_ms']:8.3f} ms   (target <= {t['soft_forward_ms']} ms; "
+          f"hard {summary['hard_forward_ms']:.3f} ms)")
+    for mode in ("hard", "soft"):
+        print(f"    {mode} forward+backward {summary[f'{mode}_forward_backward_ms']:8.3f} ms   (target <= "
+              f"{t[f'{mode}_forward_backward_ms']} ms; {summary[f'{mode}_forward_backward_speedup_vs_torch']:.1f}x "
+              f"the torch path)")
+        print(f"    {mode} batch 16 / batch 1 {summary[f'{mode}_batch16_over_batch1']:8.2f}      (target <= "
+              f"{t['batch16_over_batch1']}; threads vs 1 thread {summary[f'{mode}_threads_speedup']:.2f}x; CPU time "
+              f"per pose, 1 thread: {summary[f'{mode}_cpu_batch16_over_batch1']:.2f})")
+        print(f"    {mode} training step    {summary[f'{mode}_step_ms']:8.3f} ms   (batch 32; "
+              f"{summary[f'{mode}_step_speedup_vs_torch']:.1f}x the torch path)")
+    print(f"    L2 loss forward+backward alone {summary['loss_step_min_ms']:.3f} ms per pose (batch 32, torch ops)")
+
+
 def sweep(args, dtype, device):
     results = []
     configs = [(3, (120, 160), 1), (3, (240, 320), 1), (3, (480, 640), 1)]
@@ -196,6 +345,9 @@ def main(argv=None):
     parser.add_argument("--out", default="benchmark_results")
     parser.add_argument("--batch", type=int, action="append", default=[],
                         help="extra batch size for the sweep (repeatable), e.g. --device cuda --batch 1024")
+    parser.add_argument("--learning", action="store_true", help="the learning section only")
+    parser.add_argument("--learning-threads", type=int, default=0,
+                        help="torch CPU threads for the learning section (default: all cores)")
     args = parser.parse_args(argv)
     keep_freed_memory()  # as the torchconic command does (torchconic/allocator.py)
     if args.quick:
@@ -206,6 +358,8 @@ def main(argv=None):
     machine = f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, torch {torch.__version__}, " \
               f"{torch.get_num_threads()} threads, {args.device}, {args.dtype}"
     print(f"torchconic benchmark on {machine}")
+    if args.learning:
+        return _learning_only(args, dtype, device)
     print("Headline: default hand, 3 cameras 320x240, batch 1")
     rows = headline(args, dtype, device)
     for key, value in rows.items():
@@ -243,10 +397,30 @@ def main(argv=None):
         report["sweep"] = sweep(args, dtype, device)
         os.makedirs(args.out, exist_ok=True)
         plot(report["sweep"], os.path.join(args.out, "scaling.png"))
+        report["learning"] = _learning_section(args, dtype, device)
     os.makedirs(args.out, exist_ok=True)
     with open(os.path.join(args.out, "benchmark.json"), "w") as f:
         json.dump(report, f, indent=1)
     print(f"wrote {args.out}/benchmark.json")
+    return 0
+
+
+def _learning_section(args, dtype, device):
+    print("Learning: the renderer under autograd, 3 cameras 320x240, ms per pose (min / median; forward, "
+          "forward+backward at batch 1 and 16, training step at batch 32):")
+    result = learning(args, dtype, device)
+    print_learning(result["summary"])
+    return result
+
+
+def _learning_only(args, dtype, device):
+    report = {"machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
+                         f"torch {torch.__version__}, {args.device}, {args.dtype}",
+              "learning": _learning_section(args, dtype, device)}
+    os.makedirs(args.out, exist_ok=True)
+    with open(os.path.join(args.out, "learning.json"), "w") as f:
+        json.dump(report, f, indent=1)
+    print(f"wrote {args.out}/learning.json")
     return 0
 
 

@@ -236,13 +236,13 @@ def test_renderer_uses_the_kernel_and_agrees_with_the_torch_path(hand, monkeypat
     cams, x, target = _scene(hand, torch.float64, seed=2)
     renderer = tc.SilhouetteRenderer(hand, cams, edge_width=edge, saturation=sat)
     calls = []
-    for name in ("hard_raster", "hard_moments"):
+    for name in ("field_raster", "hard_moments"):
         real = getattr(cpu_kernel, name)
         monkeypatch.setattr(cpu_kernel, name, lambda *a, _real=real, _name=name, **k: calls.append(_name)
                             or _real(*a, **k))
     fast_image = renderer(x)
     fast = renderer.normal_equations(x, target)
-    assert calls == ["hard_raster", "hard_moments"]
+    assert calls == ["field_raster", "hard_moments"]
     with backend.torch_only():
         assert (renderer(x) - fast_image).abs().max() < 1e-12
         for got, want in zip(fast, renderer.normal_equations(x, target)):
@@ -250,7 +250,7 @@ def test_renderer_uses_the_kernel_and_agrees_with_the_torch_path(hand, monkeypat
     assert len(calls) == 2
 
 
-def test_derivatives_still_take_the_torch_path(hand):
+def test_autograd_derivatives_reach_the_hand_tensors(hand):
     cams, x, _ = _scene(hand, torch.float64, batch=1)
     renderer = tc.SilhouetteRenderer(hand, cams, derivative="autograd")
     radii = hand.ellipsoid_local_shape.clone().requires_grad_()
@@ -300,6 +300,307 @@ def test_another_hand_file_agrees_with_the_torch_path():
             assert torch.allclose(got, want, rtol=1e-9, atol=1e-9 * want.abs().max().item())
 
 
+# ------------------------------------------------------------------------- the learning path
+
+# (tau, edge_width, saturation): hard, hard with soft edges, soft, soft with both, and a small
+# tau whose soft-min margin (cpu_kernel.soft_margin) is below 1 in float32, so that weights are culled.
+LEARN_MODES = [(0.0, 0.0, 1.0), (0.0, 0.3, 0.6), (0.05, 0.0, 1.0), (0.05, 0.3, 0.6), (0.02, 0.0, 1.0)]
+LEARN_IDS = ["hard", "hard-edge-sat", "soft", "soft-edge-sat", "soft-culled"]
+
+
+def _learning_conics(hand, dtype, batch=2, seed=0):
+    """Hand conics in ``dtype``, and the same values in float64 (the reference's exact inputs)."""
+    cams, x, _ = _scene(hand, torch.float64, batch=batch, seed=seed)
+    conics = _conics(hand, cams, x)
+    low = (conics.center.to(dtype), conics.precision.to(dtype), conics.valid)
+    return low, (low[0].double(), low[1].double(), low[2])
+
+
+def _saturation_s(w, sat):
+    """The ``s`` at which the profile reaches ``sat`` (its slope jumps to 0 there)."""
+    if sat >= 1:
+        return None
+    return sat if w == 0 or sat >= w else 2 * (w * sat) ** 0.5 - w
+
+
+def _pair_alpha(center, precision, pairs, settings):
+    """Per pair the profile's alpha, in float64."""
+    c = center.reshape(-1, 2).double()[pairs.conic]
+    A = precision.reshape(-1, 2, 2).double()[pairs.conic]
+    du, dv = pairs.u.double() - c[:, 0], pairs.v.double() - c[:, 1]
+    s = 1 - (du * (A[:, 0, 0] * du + A[:, 0, 1] * dv) + dv * (A[:, 0, 1] * du + A[:, 1, 1] * dv))
+    return _profile64(s, settings.edge_width, settings.saturation)
+
+
+def _reference_vjp(center, precision, valid, settings, grad, dtype):
+    """The torch path's per-conic VJP sums in float64, and per conic a bound on any float implementation's error.
+
+    The sums are ``v_k = sum g coeff psi(d)`` over conic k's pairs (what cpu_kernel.field_vjp returns).
+    Pixels where the derivative is discontinuous within rounding are masked out of ``grad``
+    (an implementation may take either side there): a winner not decided within the
+    :func:`_pair_bounds` of ``dtype``, or a pair whose ``s`` interval holds a jump of the
+    profile's slope (the contour without edge softness, the saturation level). Elsewhere each
+    term's error follows from the error ``ts = 8 eps (1 + m)`` of ``s`` (see _pair_bounds): the
+    alpha moves by ``ts / sat``, the slope by ``ts / (2 w sat)`` (edge softness), the soft
+    coefficient by ``(1 / tau)^2`` times that (two derivatives of ``exp(a / tau)``), and the
+    feature and product roundings add ``4 eps``: with a factor 8 of headroom the bound is
+    ``64 eps (1 + m) (1 + 1 / w + 1 / tau^2) / sat^2 * |g| |psi|`` summed over the conic's pairs
+    (it also covers the culled soft weights, ``u (3 + 1 / tau)`` each).
+
+    Returns:
+        the masked grad (in float64), v (K, 5) and bound (K, 5).
+    """
+    eps = torch.finfo(dtype).eps
+    w, sat, tau = settings.edge_width, settings.saturation, settings.tau
+    pairs, image, coeff, d = _torch_render(center, precision, valid, settings)
+    P = image.numel()
+    A = precision.reshape(-1, 2, 2)[pairs.conic]
+    du, dv = d.unbind(-1)
+    s = 1 - (du * (A[:, 0, 0] * du + A[:, 0, 1] * dv) + dv * (A[:, 0, 1] * du + A[:, 1, 1] * dv))
+    m = du.abs() * (A[:, 0, 0].abs() * du.abs() + A[:, 0, 1].abs() * dv.abs()) + \
+        dv.abs() * (A[:, 0, 1].abs() * du.abs() + A[:, 1, 1].abs() * dv.abs())
+    ts = 8 * eps * (1 + m)
+    kinks = [k for k in ([0.0] if w == 0 else []) + [_saturation_s(w, sat)] if k is not None]
+    jump = torch.zeros_like(s, dtype=torch.bool)
+    for k in kinks:
+        jump |= (s - ts <= k) & (k <= s + ts)
+    masked = torch.zeros(P, dtype=torch.bool).index_put((pairs.pixel,), jump, accumulate=True)
+    if settings.hard:
+        lo, hi = _pair_bounds(center.to(dtype), precision.to(dtype), pairs, settings)
+        masked |= ~_decided_winners(pairs, lo, hi, P)[1]
+    assert masked.float().mean() < 0.05  # the comparison covers almost every pixel
+    g = torch.where(masked, 0.0, grad.reshape(-1).double())
+    psi = _jac.pixel_features(d)
+    K = center.shape[:3].numel()
+    v = torch.zeros(K, 5, dtype=torch.float64).index_add(0, pairs.conic, (g[pairs.pixel] * coeff)[:, None] * psi)
+    scale = 64 * eps * (1 + (1 / w if w else 0) + (1 / tau ** 2 if tau else 0)) / sat ** 2
+    term = (scale * (1 + m) * g[pairs.pixel].abs())[:, None] * psi.abs()
+    bound = torch.zeros(K, 5, dtype=torch.float64).index_add(0, pairs.conic, term)
+    return g.view_as(grad), v, bound
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+@pytest.mark.parametrize("tau,edge,sat", LEARN_MODES, ids=LEARN_IDS)
+def test_field_vjp_agrees_with_the_torch_path(hand, dtype, tau, edge, sat):
+    settings = RenderSettings(tau, edge, sat)
+    low, exact = _learning_conics(hand, dtype, seed=3)
+    grad = torch.randn(2, 3, H, W, generator=torch.Generator().manual_seed(4)).to(dtype)
+    g, v_ref, bound = _reference_vjp(*exact, settings, grad, dtype)
+    raster = cpu_kernel.field_raster(*low, (H, W), settings)
+    v = cpu_kernel.field_vjp(*low, (H, W), settings, raster, g.to(dtype))
+    assert v.dtype == dtype and v.shape == (2, 3, hand.num_ellipsoids, 5)
+    err = (v.reshape(-1, 5).double() - v_ref).abs()
+    assert (err <= bound + 1e-300).all(), float((err / bound.clamp_min(1e-300)).max())
+    assert v_ref.abs().max() > 0 and (v_ref.abs() > bound).float().mean() > 0.5  # a test that can fail
+
+
+@pytest.mark.parametrize("tau,edge,sat", LEARN_MODES, ids=LEARN_IDS)
+def test_soft_and_hard_images_agree_with_the_torch_path(hand, tau, edge, sat):
+    """float32 kernel vs the float64 torch path on the same conics; soft: within the culling bound.
+
+    The kernel's soft blend leaves out weights below u = 2^-24 of the pixel's top one
+    (cpu_kernel.soft_margin): each changes alpha by less than u. The rest is rounding: s is off by
+    ``ts`` (_pair_bounds: ``hi - lo`` per pair), and the blend amplifies that by at most ``3 + 1 / tau``
+    (the sum over conics of ``|d alpha / d a_e| <= (w_e / den) (1 + |a_e - alpha| (2 / a_e + 1 / tau))``;
+    the max of hard mode by 1); the exp and the sums add a few eps.
+    """
+    settings = RenderSettings(tau, edge, sat)
+    low, exact = _learning_conics(hand, torch.float32, seed=5)
+    eps = torch.finfo(torch.float32).eps
+    pairs, ref, _, d = _torch_render(*exact, settings)
+    lo, hi = _pair_bounds(*low[:2], pairs, settings)
+    image = cpu_kernel.field_raster(*low, (H, W), settings).image
+    assert image.dtype == torch.float32 and cpu_kernel.render_threads(6) >= 1
+    # |lo - hi| / 2 bounds alpha's rounding per pair; the worst at each pixel, amplified by the blend
+    spread = torch.zeros(ref.numel(), dtype=torch.float64).scatter_reduce(0, pairs.pixel, (hi - lo), "amax")
+    covering = torch.bincount(pairs.pixel, minlength=ref.numel()).double()
+    bound = spread * (1 if settings.hard else 3 + 1 / tau) + 8 * eps + covering * eps / 2
+    err = (image.reshape(-1).double() - ref).abs()
+    assert (err <= bound).all(), float((err / bound).max())
+    if tau == 0.02:  # the culling happened: some covered pairs lie below their pixel's top by the margin
+        a = _pair_alpha(*exact[:2], pairs, settings)
+        top = torch.zeros(ref.numel(), dtype=torch.float64).scatter_reduce(0, pairs.pixel, a, "amax")
+        assert ((a > 0) & (a < top[pairs.pixel] - cpu_kernel.soft_margin(tau, torch.float32))).sum() > 0
+
+
+def test_an_exact_tie_gives_the_gradient_to_the_first_conic():
+    """Two identical conics: every pixel's winner is the first (the torch path's rule), found again by the VJP."""
+    center = torch.tensor([[[[12.3, 10.4], [12.3, 10.4], [20.0, 12.0]]]], dtype=torch.float64)
+    precision = torch.tensor([[1 / 30, 0.004], [0.004, 1 / 20]], dtype=torch.float64).expand(1, 1, 3, 2, 2)
+    valid = torch.ones(1, 1, 3, dtype=torch.bool)
+    grad = torch.randn(1, 1, H, W, generator=torch.Generator().manual_seed(12), dtype=torch.float64)
+    settings = RenderSettings()
+    v = cpu_kernel.field_vjp(center, precision, valid, (H, W), settings,
+                             cpu_kernel.field_raster(center, precision, valid, (H, W), settings), grad)
+    pairs, image, coeff, d = _torch_render(center, precision, valid, settings)
+    v_ref = torch.zeros(3, 5, dtype=torch.float64).index_add(
+        0, pairs.conic, (grad.reshape(-1)[pairs.pixel] * coeff)[:, None] * _jac.pixel_features(d))
+    assert v_ref[0].abs().max() > 0 and v_ref[1].abs().max() == 0  # the second twin wins nothing
+    assert torch.allclose(v.reshape(3, 5), v_ref, rtol=1e-12, atol=1e-12 * v_ref.abs().max().item())
+
+
+def test_threads_give_the_same_results(hand):
+    """Each image is one thread's, in the same order: any thread count gives the same bits."""
+    low, _ = _learning_conics(hand, torch.float32, batch=3, seed=6)
+    grad = torch.randn(3, 3, H, W, generator=torch.Generator().manual_seed(7))
+    for settings in (RenderSettings(), RenderSettings(tau=0.05, edge_width=0.2)):
+        one = cpu_kernel.field_raster(*low, (H, W), settings, threads=1)
+        for threads in (2, 4, 9):  # 9 images: also more threads than images per thread
+            many = cpu_kernel.field_raster(*low, (H, W), settings, threads=threads)
+            for a, b in zip(one, many):
+                assert (a is None and b is None) or torch.equal(a, b)
+            assert torch.equal(cpu_kernel.field_vjp(*low, (H, W), settings, one, grad, threads=1),
+                               cpu_kernel.field_vjp(*low, (H, W), settings, many, grad, threads=threads))
+
+
+def test_render_threads_follow_torch_and_stay_single_off_the_main_thread(monkeypatch):
+    import threading
+
+    monkeypatch.setattr(torch, "get_num_threads", lambda: 2)
+    assert cpu_kernel.render_threads(48) == 2  # a batch of 16 x 3 cameras: both cores
+    assert cpu_kernel.render_threads(3) == 1  # a single small render (1 x 3 cameras) stays on one
+    monkeypatch.setattr(torch, "get_num_threads", lambda: 1)
+    assert cpu_kernel.render_threads(48) == 1
+    monkeypatch.setattr(torch, "get_num_threads", lambda: 8)
+    seen = []
+    worker = threading.Thread(target=lambda: seen.append(cpu_kernel.render_threads(48)))
+    worker.start()
+    worker.join()
+    assert seen == [1]  # a caller's worker thread (tc.fit_multistart) has spent the budget
+
+
+def _spy(monkeypatch, *names):
+    """Count calls of the named functions of cpu_kernel and of the torch path's VJP."""
+    calls = []
+    for module, name in [(cpu_kernel, n) for n in names] + [(_jac, "vjp")]:
+        real = getattr(module, name)
+        monkeypatch.setattr(module, name, lambda *a, _real=real, _name=name, **k: calls.append(_name)
+                            or _real(*a, **k))
+    return calls
+
+
+@pytest.mark.parametrize("tau,edge", [(0.0, 0.0), (0.05, 0.3)], ids=["hard", "soft-edge"])
+def test_loss_backward_runs_in_the_kernel_and_agrees_with_the_torch_path(hand, monkeypatch, tau, edge):
+    cams, x, target = _scene(hand, torch.float64, seed=8)
+    renderer = tc.SilhouetteRenderer(hand, cams, tau=tau, edge_width=edge)
+    grads = {}
+    for path in ("kernel", "torch"):
+        xg = x.clone().requires_grad_()
+        calls = _spy(monkeypatch, "field_raster", "field_vjp")
+        if path == "torch":
+            with backend.torch_only():
+                ((renderer(xg) - target) ** 2).sum().backward()
+            assert calls == ["vjp"]
+        else:
+            ((renderer(xg) - target) ** 2).sum().backward()
+            assert calls == ["field_raster", "field_vjp"]  # and no torch VJP
+        monkeypatch.undo()
+        grads[path] = xg.grad
+    assert torch.allclose(grads["kernel"], grads["torch"], rtol=1e-9, atol=1e-9 * grads["torch"].abs().max().item())
+
+
+def test_float32_gradients_are_as_close_to_float64_as_the_torch_paths(hand):
+    """float32: the kernel's state gradient is no farther from the float64 one than the torch path's
+    own float32 gradient, up to a factor 4 (both round the geometry and the pixel sums differently),
+    plus 100 eps of the gradient's size (the float32 conditioning of the chain)."""
+    cams, x, target = _scene(hand, torch.float64, seed=9)
+    renderer = tc.SilhouetteRenderer(hand, cams, tau=0.05)
+    reference = tc.SilhouetteRenderer(hand, cams.to(dtype=torch.float32), tau=0.05)
+
+    def grad(r, x, torch_path):
+        xg = x.clone().requires_grad_()
+        with backend.torch_only() if torch_path else _nothing():
+            ((r(xg) - target.to(x.dtype)) ** 2).sum().backward()
+        return xg.grad.double()
+
+    exact = grad(renderer, x, True)
+    kernel32, torch32 = grad(reference, x.float(), False), grad(reference, x.float(), True)
+    scale = exact.abs().max()
+    assert (kernel32 - exact).abs().max() <= 4 * (torch32 - exact).abs().max() + 100 * 1.2e-7 * scale
+
+
+class _nothing:
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *_):
+        return False
+
+
+def test_dual_quadric_gradients_run_in_the_kernel(monkeypatch):
+    cams = tc.Cameras.look_at(torch.tensor([[0.0, 0.0, 300.0], [200.0, 0.0, 220.0]], dtype=torch.float64),
+                              torch.zeros(3, dtype=torch.float64), up=(0.0, 1.0, 0.0), image_size=(24, 32),
+                              fov_deg=30.0)
+    rot = tc.rotvec_to_rotmat(torch.tensor([[0.3, -0.2, 0.5], [-0.4, 0.1, 0.2]], dtype=torch.float64))
+    Q = tc.ellipsoid_dual_quadric(torch.tensor([[5.0, 3.0, 0.0], [-20.0, -8.0, 10.0]], dtype=torch.float64),
+                                  torch.tensor([[40.0, 25.0, 30.0], [30.0, 20.0, 15.0]], dtype=torch.float64),
+                                  rot)[None]
+    g = torch.randn(1, 2, 24, 32, generator=torch.Generator().manual_seed(10), dtype=torch.float64)
+    for tau in (0.0, 0.05):
+        grads = []
+        for torch_path in (False, True):
+            q = Q.clone().requires_grad_()
+            calls = _spy(monkeypatch, "field_vjp")
+            with backend.torch_only() if torch_path else _nothing():
+                (tc.render_dual_quadrics(q, cams, tau=tau, edge_width=0.2) * g).sum().backward()
+            assert calls == (["vjp"] if torch_path else ["field_vjp"])
+            monkeypatch.undo()
+            grads.append(q.grad)
+        assert grads[1].abs().max() > 0
+        assert torch.allclose(grads[0], grads[1], rtol=1e-9, atol=1e-9 * grads[1].abs().max().item())
+
+
+@pytest.mark.parametrize("tau,edge", [(0.0, 0.3), (0.1, 0.0)], ids=["hard-edge", "soft"])
+def test_gradcheck_of_the_kernel_raster(monkeypatch, tau, edge):
+    """float64 gradcheck of the conic render whose backward is the kernel's VJP (reverse mode only)."""
+    from torchconic.raster import rasterize_culled
+
+    gen = torch.Generator().manual_seed(11)
+    center = torch.tensor([[[[10.3, 9.1], [15.2, 12.7], [22.6, 8.4]]]], dtype=torch.float64)
+    axes = torch.tensor([[6.0, 4.0], [5.0, 7.0], [4.5, 3.5]], dtype=torch.float64)
+    angle = torch.rand(3, generator=gen, dtype=torch.float64) * 3
+    rot = torch.stack([angle.cos(), -angle.sin(), angle.sin(), angle.cos()], -1).view(3, 2, 2)
+    precision = torch.linalg.inv(rot @ torch.diag_embed(axes ** 2) @ rot.transpose(-1, -2))[None, None]
+    valid = torch.ones(1, 1, 3, dtype=torch.bool)
+    settings = RenderSettings(tau=tau, edge_width=edge)
+
+    def f(c, p):
+        return rasterize_culled(c, 0.5 * (p + p.transpose(-1, -2)), valid, (20, 30), settings)
+
+    calls = _spy(monkeypatch, "field_vjp")
+    assert torch.autograd.gradcheck(f, (center.clone().requires_grad_(), precision.clone().requires_grad_()),
+                                    eps=1e-6, atol=1e-6, rtol=1e-4)
+    assert "field_vjp" in calls
+
+
+def test_kernel_differentiates_reverse_mode_of_the_main_input_only():
+    x = torch.zeros(2, 3, dtype=torch.float64, requires_grad=True)
+    assert backend.kernel_differentiates(x) and not backend.kernel_applies(x)
+    assert not backend.kernel_differentiates(x, torch.zeros(2, requires_grad=True))  # another wants a gradient
+    assert not backend.kernel_differentiates(x.to("meta")) and not backend.kernel_differentiates(x.half())
+    with backend.torch_only():
+        assert not backend.kernel_differentiates(x)
+    import torch.autograd.forward_ad as fwAD
+    with fwAD.dual_level():
+        assert not backend.kernel_differentiates(fwAD.make_dual(x.detach(), torch.ones_like(x)))
+    seen = []
+    torch.func.grad(lambda y: seen.append(backend.kernel_differentiates(y)) or y.sum())(x.detach())
+    assert seen == [False]  # torch.func transforms: the torch path's rules
+
+
+def test_field_vjp_refuses_a_raster_of_the_other_mode(hand):
+    args = _problem(hand)["hard_raster"]
+    soft = cpu_kernel.field_raster(*args.values(), (H, W), RenderSettings(tau=0.05))
+    hard = cpu_kernel.field_raster(*args.values(), (H, W), RenderSettings())
+    grad = torch.ones_like(hard.image)
+    with pytest.raises(TorchconicError, match="raster: a soft render"):
+        cpu_kernel.field_vjp(*args.values(), (H, W), RenderSettings(), soft, grad)
+    with pytest.raises(TorchconicError, match="raster.top"):
+        cpu_kernel.field_vjp(*args.values(), (H, W), RenderSettings(tau=0.05), hard, grad)
+    with pytest.raises(ShapeError, match="grad_image"):
+        cpu_kernel.field_vjp(*args.values(), (H, W), RenderSettings(), hard, grad[:, :1])
+
+
 # --------------------------------------------------------------------------- checked boundary
 
 def _problem(hand, dtype=torch.float64):
@@ -311,6 +612,7 @@ def _problem(hand, dtype=torch.float64):
     raster = dict(center=conics.center, precision=conics.precision, valid=conics.valid)
     return {
         "hard_raster": raster,
+        "field_raster": raster,
         "hard_moments": dict(raster, target=target),
         "project_twists": dict(centers=centers, shapes=shapes, K=K, R=R, t=t),
         "hand_twists": dict(x=x),
@@ -321,6 +623,9 @@ def _call(hand, entry, args):
     fn = getattr(cpu_kernel, entry)
     if entry == "hand_twists":
         return fn(hand, **args)
+    if entry == "field_raster":  # soft: image, top and den
+        return tuple(t for t in fn(args["center"], args["precision"], args["valid"], (H, W),
+                                   RenderSettings(tau=0.05)) if t is not None)
     if entry.startswith("hard_"):
         return fn(args["center"], args["precision"], args["valid"], (H, W), RenderSettings(),
                   *([args["target"]] if "target" in args else []))
@@ -329,6 +634,7 @@ def _call(hand, entry, args):
 
 _ARGUMENTS = [(entry, name) for entry, names in [
     ("hard_raster", ["center", "precision", "valid"]),
+    ("field_raster", ["center", "precision", "valid"]),
     ("hard_moments", ["center", "precision", "valid", "target"]),
     ("project_twists", ["centers", "shapes", "K", "R", "t"]),
     ("hand_twists", ["x"])] for name in names]

@@ -1,8 +1,10 @@
-"""The quickstart notebook runs headless, top to bottom, without errors."""
+"""The quickstart notebook runs headless, top to bottom, without errors; its learning loop takes the fast path."""
 import os
 
 import nbformat
 from nbclient import NotebookClient
+
+from torchconic import cpu_kernel
 
 NOTEBOOK = os.path.join(os.path.dirname(__file__), "..", "notebooks", "quickstart.ipynb")
 
@@ -15,3 +17,7 @@ def test_quickstart_notebook_runs(tmp_path):
     assert sum("image/png" in o.get("data", {}) for o in outputs) >= 6  # renders, fit, overlay, plots
     text = "".join(o.get("text", "") for o in outputs)
     assert "max joint error" in text and "render loss" in text and "frames/s" in text
+    # The learning loop's backward: the C kernel's wherever this process has it (the notebook's
+    # kernel inherits TORCHCONIC_CPU_KERNEL and the compiler), else the torch reference.
+    fast = cpu_kernel.available()
+    assert f"the renderer's backward is {'_KernelRenderBackward' if fast else '_AnalyticRenderBackward'}" in text

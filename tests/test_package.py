@@ -6,7 +6,7 @@ import torchconic as tc
 
 
 def test_public_api_is_small_and_importable():
-    assert 15 <= len(tc.__all__) <= 25
+    assert 15 <= len(tc.__all__) <= 30
     for name in tc.__all__:
         assert getattr(tc, name) is not None, name
     # Test references and the application stay out of the top level.

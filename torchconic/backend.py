@@ -8,8 +8,11 @@ CPU. Every caller asks :func:`kernel_applies` and nothing else, so the rule live
 * the kernel is built and loaded (``TORCHCONIC_CPU_KERNEL=0`` turns it off for the process),
   and no :func:`torch_only` block is active;
 * the input is a CPU tensor of float32 or float64;
-* no derivative is wanted of any tensor involved (:func:`wants_derivative`): autograd,
-  forward-mode AD and ``torch.func`` transforms all take the torch path.
+* no derivative is wanted of any tensor involved (:func:`wants_derivative`): forward-mode AD
+  and ``torch.func`` transforms take the torch path (its jvp and vmap rules);
+* or, for the culled renders with their own backward (the learning path), autograd's reverse
+  mode is wanted of the main input only (:func:`kernel_differentiates`): the kernel renders
+  and its VJP (``cpu_kernel.field_vjp``) runs the backward, hard and soft mode alike.
 
 Example:
     >>> with torch_only():   # compare the two paths, or time the torch one
@@ -25,7 +28,7 @@ from torch.autograd import forward_ad
 
 from . import cpu_kernel
 
-__all__ = ["kernel_applies", "torch_only", "wants_derivative"]
+__all__ = ["kernel_applies", "kernel_differentiates", "torch_only", "wants_derivative"]
 
 _torch_only = 0  # depth of torch_only() blocks
 
@@ -65,6 +68,26 @@ def kernel_applies(x: torch.Tensor, *others: torch.Tensor) -> bool:
     else:
         wanted = torch.is_grad_enabled() and any(t.requires_grad for t in others)
     return not wanted and cpu_kernel.available()
+
+
+def kernel_differentiates(x: torch.Tensor, *others: torch.Tensor) -> bool:
+    """Whether the C kernel may render from ``x`` and run the backward of that render (reverse mode).
+
+    As :func:`kernel_applies`, except that ``x`` may require grad: no forward-mode AD level
+    or ``torch.func`` transform is active (their rules are the torch path's), and none of
+    ``others`` (tensors whose derivative the kernel's backward would not give) wants one.
+
+    Args:
+        x: the input the kernel's backward differentiates (a state, conic parameters, dual quadrics).
+        others: further tensors the render reads.
+    """
+    if _torch_only or x.device.type != "cpu" or x.dtype not in (torch.float32, torch.float64):
+        return False
+    if _transform_active():
+        return False
+    if torch.is_grad_enabled() and any(t.requires_grad for t in others):
+        return False
+    return cpu_kernel.available()
 
 
 @contextmanager

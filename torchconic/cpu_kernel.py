@@ -1,4 +1,4 @@
-"""The CPU kernel of the hard-min fast path: ``csrc/hard_raster.c``, built on first use.
+"""The CPU kernel of the fast paths (tracking and learning): ``csrc/hard_raster.c``, built on first use.
 
 The torch path (:func:`~torchconic.raster.pixel_pairs`, :func:`~torchconic.raster.rasterize_pairs`,
 the moments of :func:`~torchconic.jacobian.normal_equations`) spends most of a 3-camera
@@ -8,15 +8,28 @@ conic's exact row spans: one renders (per-pixel max and winner), one accumulates
 winners' 5x5 moments and the cost. It follows the torch arithmetic, so it finds the same
 pixels and winners up to rounding; it is tested against the torch path
 (``tests/test_cpu_kernel.py``, by tolerances), which stays the reference and the path for
-CUDA, soft-min and autograd. Which path runs is decided in :mod:`torchconic.backend` only.
+CUDA, forward-mode AD and ``torch.func``. Which path runs is decided in :mod:`torchconic.backend` only.
 
-**Entry points.** :func:`hard_raster`, :func:`hard_moments`, :func:`project_twists` and
-:func:`hand_twists`. Each checks every tensor before it reaches C: the documented shape
-(:class:`~torchconic.errors.ShapeError`, naming the argument), a CPU device and one floating
+**The learning path** (``csrc/field_raster_impl.h``): :func:`field_raster` renders the hard
+or the soft field (the soft-min blend in one pass per pair, with the weights below
+:func:`soft_margin` left out: within rounding), :func:`field_vjp` is its reverse-mode product
+with the same row spans (per-conic sums from which any tangents give the gradient), and
+:func:`tangent_vjp` maps those sums through the analytic tangents to a state or to dual
+quadrics. The renderer's and the rasteriser's autograd Functions use them on the CPU
+(:func:`~torchconic.backend.kernel_differentiates` decides), so ``loss.backward()`` runs no
+torch ops over pixel pairs. Both field kernels split the batch and cameras by image over
+:func:`render_threads` threads (``torch.get_num_threads()``; POSIX threads started per call,
+none spinning between calls; the result does not depend on the count).
+
+**Entry points.** :func:`hard_raster`, :func:`hard_moments`, :func:`project_twists`,
+:func:`hand_twists`, :func:`field_raster`, :func:`field_vjp` and :func:`tangent_vjp`. Each checks
+every tensor before it reaches C: the documented shape (:class:`~torchconic.errors.ShapeError`,
+naming the argument), a CPU device and one floating
 dtype (float32 or float64, the main input's) for all real tensors
 (:class:`~torchconic.errors.TorchconicError`, naming the argument). Non-contiguous tensors
 are accepted and copied to contiguous memory (the C reads dense row-major arrays).
-Gradients are not tracked (the inputs are detached): derivatives take the torch path.
+Gradients are not tracked (the inputs are detached): the autograd Functions of
+:mod:`~torchconic.renderer` and :mod:`~torchconic.raster` call :func:`field_vjp` in their backward.
 
 **Constants.** Everything the C shares with the torch code comes from Python at each call:
 the rotation series and its threshold (:mod:`torchconic.rotations`), ``_MIN_KAPPA``
@@ -25,7 +38,7 @@ from :data:`torchconic.jacobian._MOMENT_TERMS`). Work buffer sizes are asked fro
 
 **Build.** No build step at install: the first call of :func:`available` compiles the C
 sources with the system's C compiler (``$CC``, else ``cc``, ``gcc`` or ``clang``; about a
-second, no torch or Python headers) into ``$TORCHCONIC_CACHE`` (default
+second, no torch or Python headers; ``-pthread``) into ``$TORCHCONIC_CACHE`` (default
 ``~/.cache/torchconic``, else a private temporary folder; a folder or library that another
 user could write is not used) and loads it with :mod:`ctypes`. Building on first use keeps
 ``pip install`` a pure-Python install (editable installs and wheels alike, no compiler
@@ -43,12 +56,14 @@ from __future__ import annotations
 import ctypes
 import hashlib
 import logging
+import math
 import os
 import platform
 import shutil
 import subprocess
 import sys
 import tempfile
+import threading
 import warnings
 import weakref
 from importlib import resources
@@ -63,13 +78,14 @@ if TYPE_CHECKING:  # raster imports this module: no import cycle at run time
     from .hand import HandModel
     from .raster import RenderSettings
 
-__all__ = ["HandTwists", "HardMoments", "ProjectedTwists", "available", "hand_twists", "hard_moments",
-           "hard_raster", "project_twists", "sum_layout"]
+__all__ = ["FieldRaster", "HandTwists", "HardMoments", "ProjectedTwists", "available", "field_raster", "field_vjp",
+           "hand_twists", "hard_moments", "hard_raster", "project_twists", "render_threads", "soft_margin",
+           "sum_layout", "tangent_vjp"]
 
 log = logging.getLogger(__name__)
 
-_SOURCES = ("hard_raster.c", "hard_raster_impl.h")  # hard_raster.c includes the other; all are hashed
-_FLAGS = ["-O3", "-fPIC", "-shared", "-ffp-contract=off", "-fno-fast-math", "-std=c99"]
+_SOURCES = ("hard_raster.c", "hard_raster_impl.h", "field_raster_impl.h")  # the .c includes the rest; all hashed
+_FLAGS = ["-O3", "-fPIC", "-shared", "-ffp-contract=off", "-fno-fast-math", "-std=c99", "-pthread"]
 _library: Optional[ctypes.CDLL] = None
 _failed: Optional[str] = None
 _versions: Dict[str, str] = {}  # compiler path -> first line of its --version, per process
@@ -203,6 +219,9 @@ def _declare(lib: ctypes.CDLL) -> ctypes.CDLL:
         "hard_raster": [i64] * 4 + [ptr] * 3 + [f64] * 3 + [ptr] * 3 + [i64] + [ptr] * 3,
         "project_twists": [i64] * 3 + [ptr] * 5 + [f64] + [ptr] * 4,
         "hand_twists": [i64] * 4 + [ptr] * 9 + [f64, ptr, i64] + [ptr] * 4 + [i64],
+        "field_raster": [i64] * 4 + [ptr] * 3 + [f64] * 5 + [i64] + [ptr] * 3,
+        "field_vjp": [i64] * 4 + [ptr] * 3 + [f64] * 5 + [i64] + [ptr] * 5,
+        "tangent_vjp": [i64] * 5 + [ptr] * 5,
     }
     for name, args in signatures.items():
         for suffix in ("_f32", "_f64"):
@@ -210,6 +229,7 @@ def _declare(lib: ctypes.CDLL) -> ctypes.CDLL:
             fn.argtypes, fn.restype = args, i32
     lib.hand_twists_work_size.argtypes, lib.hand_twists_work_size.restype = [i64, i64], i64
     lib.sum_layout_max_power.argtypes, lib.sum_layout_max_power.restype = [], i64
+    lib.threads_supported.argtypes, lib.threads_supported.restype = [], i64
     return lib
 
 
@@ -403,7 +423,7 @@ def hard_raster(center: torch.Tensor, precision: torch.Tensor, valid: torch.Tens
         ShapeError: a tensor of the wrong shape (naming it). TorchconicError: a tensor not on
         the CPU or of another dtype, bad ``image_size`` or soft ``settings``.
     """
-    return _raster(center, precision, valid, image_size, settings, None)[0]
+    return field_raster(center, precision, valid, image_size, _hard_settings(settings)).image
 
 
 def hard_moments(center: torch.Tensor, precision: torch.Tensor, valid: torch.Tensor, image_size: Tuple[int, int],
@@ -424,6 +444,182 @@ def hard_moments(center: torch.Tensor, precision: torch.Tensor, valid: torch.Ten
         raise TorchconicError("target: expected a tensor, got None (hard_raster renders without one)")
     image, _, sums, cost = _raster(center, precision, valid, image_size, settings, target)
     return HardMoments(image, sums, cost.view(image.shape[0], -1).sum(1))
+
+
+# ------------------------------------------------------------------- the learning path
+
+class FieldRaster(NamedTuple):
+    """:func:`field_raster`'s result: the image and what its VJP (:func:`field_vjp`) reads.
+
+    Hard mode needs nothing but the image: the VJP finds each pixel's winner again (the first
+    conic whose alpha, recomputed by the same operations, equals the pixel's max).
+
+    Attributes:
+        image: (B, C, H, W) alpha in the inputs' dtype.
+        top: soft mode: (B, C, H, W) each pixel's largest alpha (the soft-min weights' shift); else None.
+        den: soft mode: (B, C, H, W) the sum of the pixel's weights ``a^2 exp((a - top) / tau)``; else None.
+    """
+
+    image: torch.Tensor
+    top: Optional[torch.Tensor]
+    den: Optional[torch.Tensor]
+
+
+_MIN_IMAGES_PER_THREAD = 2  # fewer images per thread: the thread start costs more than it saves
+
+
+def render_threads(num_images: int) -> int:
+    """Threads the field kernels use for ``num_images`` (= B * C) images.
+
+    ``torch.get_num_threads()`` (the process's CPU budget, as torch's own ops use it), at most
+    one per ``_MIN_IMAGES_PER_THREAD`` images (a single small render stays on one thread: a
+    thread start costs about what a quarter of a 320x240 camera image does), and 1 off the main
+    thread (a caller that already splits a batch over threads, as ``tc.fit_multistart``'s
+    workers, has spent the budget). Results do not depend on it (each image is one thread's).
+    """
+    if threading.current_thread() is not threading.main_thread():
+        return 1
+    return max(1, min(torch.get_num_threads(), num_images // _MIN_IMAGES_PER_THREAD,
+                      int(_lib().threads_supported())))
+
+
+def soft_margin(tau: float, dtype: torch.dtype) -> float:
+    """How far below a pixel's largest alpha a soft-min weight still counts: ``tau ln(1 / u)``.
+
+    The weight ``a^2 exp((a - top) / tau)`` of a conic with ``a < top - margin`` is below ``u``
+    (the dtype's unit roundoff, 2^-24 for float32, 2^-53 for float64) times the top conic's
+    own ``top^2``, so leaving it out changes the pixel's alpha by less than ``u |a - alpha| <= u``
+    per conic left out, and its derivative ``d alpha / d a`` by less than ``u (3 + 1 / tau)``: within
+    the rounding of the blend. For ``tau <= 1 / ln(1 / u)`` (0.060 in float32, 0.027 in float64)
+    the margin is below 1, so deeply covered pixels skip the exp of the conics underneath.
+    """
+    return tau * math.log(2.0 / torch.finfo(dtype).eps)
+
+
+def _field_operands(center, precision, valid, image_size, settings):
+    from .raster import check_settings  # raster imports this module: no cycle at import time
+
+    _lib()
+    check_settings(settings)
+    H, W = _image_size(image_size)
+    ops = _Operands(H=H, W=W)
+    c = ops.take(center, ["B", "C", "E", "2"], "center")
+    A = ops.take(precision, ["B", "C", "E", "2", "2"], "precision")
+    ok = ops.take(valid, ["B", "C", "E"], "valid", torch.bool)
+    B, C, E = (ops.dims[d] for d in "BCE")
+    if B * C * E >= 2 ** 31:
+        raise TorchconicError(f"center: too many conics for the CPU kernel ({B * C * E})")
+    scalars = (1.0 + settings.edge_width, settings.edge_width, settings.saturation, settings.tau,
+               soft_margin(settings.tau, c.dtype))
+    return ops, c, A, ok, (B, C, E, H, W), scalars
+
+
+def field_raster(center: torch.Tensor, precision: torch.Tensor, valid: torch.Tensor, image_size: Tuple[int, int],
+                 settings: "RenderSettings", threads: Optional[int] = None) -> FieldRaster:
+    """Hard or soft render of normalised conics (the loop form of ``rasterize_culled``), threaded over images.
+
+    Soft mode blends in one pass per pair and leaves out the weights below
+    :func:`soft_margin` (within rounding of the torch path's blend).
+
+    Args:
+        center: (B, C, E, 2) float32 or float64; precision: (B, C, E, 2, 2), same dtype;
+            valid: (B, C, E) bool.
+        image_size: (H, W).
+        settings: a :class:`~torchconic.raster.RenderSettings` (tau, edge_width, saturation).
+        threads: None: :func:`render_threads`.
+
+    Returns:
+        :class:`FieldRaster`.
+
+    Raises:
+        ShapeError: a tensor of the wrong shape (naming it). TorchconicError: a tensor not on
+        the CPU or of another dtype, bad ``image_size`` or ``settings``.
+    """
+    _, c, A, ok, (B, C, E, H, W), scalars = _field_operands(center, precision, valid, image_size, settings)
+    image = torch.empty(B, C, H, W, dtype=c.dtype)
+    top, den = (None, None) if settings.hard else (torch.empty_like(image), torch.empty_like(image))
+    ptr = (lambda x: None if x is None else x.data_ptr())
+    _call("field_raster", c.dtype, B * C, E, H, W, c.data_ptr(), A.data_ptr(), ok.data_ptr(), *scalars,
+          render_threads(B * C) if threads is None else max(1, int(threads)), image.data_ptr(), ptr(top), ptr(den))
+    return FieldRaster(image, top, den)
+
+
+def field_vjp(center: torch.Tensor, precision: torch.Tensor, valid: torch.Tensor, image_size: Tuple[int, int],
+              settings: "RenderSettings", raster: FieldRaster, grad_image: torch.Tensor,
+              threads: Optional[int] = None) -> torch.Tensor:
+    """The reverse-mode product of :func:`field_raster` as five sums per conic.
+
+    ``out[k] = sum_p g_p coeff_p psi(d)`` over conic k's pairs, with ``g`` = ``grad_image``,
+    ``coeff = d alpha / d s`` (eqs 22-23; hard: the winner's profile slope) and
+    ``psi(d) = [du^2, 2 du dv, dv^2, du, dv]`` (docs/model.md section 6). Then
+    ``d loss / d m0 = 2 A out[3:5]``, ``d loss / d A = -[[out0, out1 / 2], [out1 / 2, out2]]``, and any
+    field tangents ``W`` (``ds/dx = psi . W[x]``) give ``d loss / dx = W out``. Summed in double.
+
+    Args:
+        center, precision, valid, image_size, settings: those of the forward.
+        raster: the forward's :class:`FieldRaster`.
+        grad_image: (B, C, H, W) in the inputs' dtype.
+        threads: None: :func:`render_threads`.
+
+    Returns:
+        (B, C, E, 5) in the inputs' dtype.
+
+    Raises:
+        as :func:`field_raster`, for ``grad_image`` and ``raster`` too.
+    """
+    ops, c, A, ok, (B, C, E, H, W), scalars = _field_operands(center, precision, valid, image_size, settings)
+    g = ops.take(grad_image, ["B", "C", "H", "W"], "grad_image")
+    image = ops.take(raster.image, ["B", "C", "H", "W"], "raster.image")
+    if settings.hard:
+        if raster.top is not None or raster.den is not None:
+            raise TorchconicError("raster: a soft render (with top and den) given to a hard render's VJP")
+        extra = [None, None]
+    else:
+        if raster.top is None or raster.den is None:
+            raise TorchconicError("raster.top: a soft render's VJP needs top and den (render with tau > 0)")
+        extra = [ops.take(raster.top, ["B", "C", "H", "W"], "raster.top"),
+                 ops.take(raster.den, ["B", "C", "H", "W"], "raster.den")]
+    out = torch.empty(B, C, E, 5, dtype=c.dtype)
+    ptr = (lambda x: None if x is None else x.data_ptr())
+    fn = getattr(_lib(), "field_vjp" + ("_f32" if c.dtype == torch.float32 else "_f64"))
+    status = fn(B * C, E, H, W, c.data_ptr(), A.data_ptr(), ok.data_ptr(), *scalars,
+                render_threads(B * C) if threads is None else max(1, int(threads)), image.data_ptr(),
+                *(ptr(t) for t in extra), g.data_ptr(), out.data_ptr())
+    if status == 2:
+        raise MemoryError(f"torchconic CPU kernel field_vjp: no memory for a {H}x{W} byte work buffer")
+    if status != 0:
+        raise RuntimeError(f"torchconic CPU kernel field_vjp refused its arguments (status {status})")
+    return out
+
+
+def tangent_vjp(v: torch.Tensor, tangents: torch.Tensor, directions: Optional[torch.Tensor] = None) -> torch.Tensor:
+    """:func:`field_vjp`'s sums through field tangents: the gradient of the tangents' parameters.
+
+    Per conic ``W v`` (``W`` the tangents, ``ds/dt = psi . W[t]``), summed over the cameras, and
+    with ``directions`` mapped to the batch item's shared parameters; as loops (these small
+    products cost more as torch ops than the render's VJP itself). Summed in double.
+
+    Args:
+        v: (B, C, E, 5) from :func:`field_vjp`.
+        tangents: (B, C, E, T, 5) in ``v``'s dtype.
+        directions: optional (B, E, T, D): each parameter's derivative in the T directions
+            (the hand's twists).
+
+    Returns:
+        (B, D) with ``directions``, else (B, E, T), in ``v``'s dtype.
+    """
+    _lib()
+    ops = _Operands(F="5")
+    v = ops.take(v, ["B", "C", "E", "5"], "v")
+    W = ops.take(tangents, ["B", "C", "E", "T", "5"], "tangents")
+    V = None if directions is None else ops.take(directions, ["B", "E", "T", "D"], "directions")
+    B, C, E, T = (ops.dims[d] for d in "BCET")
+    D = ops.dims.get("D", 0)
+    out = torch.empty((B, D) if V is not None else (B, E, T), dtype=v.dtype)
+    work = torch.empty(E * T + D, dtype=torch.float64)
+    _call("tangent_vjp", v.dtype, B, C, E, T, D, v.data_ptr(), W.data_ptr(), None if V is None else V.data_ptr(),
+          out.data_ptr(), work.data_ptr())
+    return out
 
 
 # ----------------------------------------------------------------------------- geometry

@@ -29,8 +29,10 @@ autograd; the reference) and :func:`rasterize_culled`, which evaluates only the
 pixel-conic pairs inside each conic's support (exact row spans) and carries its own analytic
 backward and forward-mode derivative: the field is linear in the conic's
 coefficients (docs/model.md section 6), ``ds/dm0 = 2 A d``, ``ds/dA = -d d^T``.
-On CPU a hard-mode render that needs no derivative runs the same computation as
-loops in C (:mod:`torchconic.cpu_kernel`: the same pixels, winners and values).
+On CPU the same computation runs as loops in C (:mod:`torchconic.cpu_kernel`: the same
+pixels, winners and values; soft mode within rounding, see
+:func:`~torchconic.cpu_kernel.soft_margin`), and so does its backward where only reverse
+mode is wanted (:func:`~torchconic.backend.kernel_differentiates`).
 """
 from __future__ import annotations
 
@@ -38,9 +40,10 @@ from dataclasses import dataclass
 from typing import Literal, NamedTuple, Tuple
 
 import torch
+from torch.autograd.function import once_differentiable
 
 from . import cpu_kernel
-from .backend import kernel_applies, wants_derivative
+from .backend import kernel_applies, kernel_differentiates, wants_derivative
 from .check import check_shape
 from .errors import TorchconicError
 
@@ -358,6 +361,35 @@ class _CulledRaster(torch.autograd.Function):
         return image_dot, None
 
 
+class _KernelRaster(torch.autograd.Function):
+    """The culled render in the C kernel, its backward the kernel's VJP (CPU, reverse mode only).
+
+    :func:`~torchconic.cpu_kernel.field_vjp` gives per conic ``v = sum g coeff psi(d)``; as in
+    :class:`_CulledRaster`, ``d/dm0 = sum 2 g A d = 2 A (v_u, v_v)`` and ``d/dA = -sum g d d^T``.
+    """
+
+    @staticmethod
+    def forward(ctx, center, precision, valid, image_size, settings):
+        raster = cpu_kernel.field_raster(center, precision, valid, image_size, settings)
+        ctx.save_for_backward(center, precision, valid, raster.image)
+        ctx.rest = raster.top, raster.den  # not outputs: kept on ctx
+        ctx.image_size, ctx.settings = image_size, settings
+        return raster.image
+
+    @staticmethod
+    @once_differentiable  # second derivatives: the torch path has none either
+    def backward(ctx, grad_image):
+        center, precision, valid, image = ctx.saved_tensors
+        raster = cpu_kernel.FieldRaster(image, *ctx.rest)
+        v = cpu_kernel.field_vjp(center, precision, valid, ctx.image_size, ctx.settings, raster,
+                                 grad_image.to(center.dtype))
+        a, b, c = precision[..., 0, 0], precision[..., 0, 1], precision[..., 1, 1]  # A d reads A_uv only
+        grad_center = 2 * torch.stack([a * v[..., 3] + b * v[..., 4], b * v[..., 3] + c * v[..., 4]], -1)
+        off = -0.5 * v[..., 1]
+        grad_precision = torch.stack([-v[..., 0], off, off, -v[..., 2]], -1).unflatten(-1, (2, 2))
+        return grad_center, grad_precision, None, None, None
+
+
 def rasterize_culled(
     center: torch.Tensor,
     precision: torch.Tensor,
@@ -377,8 +409,10 @@ def rasterize_culled(
     _check_conics(center, precision, valid, settings)
     H, W = image_size
     B, C, _ = valid.shape
-    if settings.hard and kernel_applies(center, precision):  # the C loops: the same pixels and winners
-        return cpu_kernel.hard_raster(center, precision, valid, image_size, settings)
+    if kernel_applies(center, precision):  # the C loops: the same pixels, winners and blend
+        return cpu_kernel.field_raster(center, precision, valid, image_size, settings).image
+    if kernel_differentiates(center) and kernel_differentiates(precision):  # and its VJP as the backward
+        return _KernelRaster.apply(center, precision, valid, (H, W), settings)
     pairs = pixel_pairs(center.detach(), precision.detach(), valid, image_size, settings.edge_width)
     flat = (center.reshape(-1, 2), precision.reshape(-1, 2, 2))
     if not (wants_derivative(center) or wants_derivative(precision)):

@@ -12,10 +12,11 @@ from typing import Callable, Literal, Optional, Tuple
 
 import torch
 from torch import nn
+from torch.autograd.function import once_differentiable
 
 from . import cpu_kernel
 from . import jacobian as _jac
-from .backend import kernel_applies, wants_derivative
+from .backend import kernel_applies, kernel_differentiates, wants_derivative
 from .cameras import Cameras
 from .check import check_shape
 from .ellipsoids import dual_quadric_to_ellipsoid
@@ -84,6 +85,41 @@ class _AnalyticRender(torch.autograd.Function):
         x_dot = params_dot.reshape(params_dot.shape[0], ctx.groups, -1)
         with autocast_disabled():
             return _jac.jvp(lin, x_dot), None, None, None, None, None
+
+
+class _KernelRender(torch.autograd.Function):
+    """Render in the C kernel; the backward is the kernel's VJP through the analytic tangents (CPU, reverse mode).
+
+    The fast path of :class:`_AnalyticRender` (the same derivative, docs/model.md section 6):
+    ``prepare(params)`` gives the conics ``center`` (B, C, E, 2), ``precision`` (B, C, E, 2, 2),
+    ``valid`` (B, C, E), their field tangents (B, C, E, T, 5) in T directions (``ds/dt = psi . W[t]``)
+    and either directions (B, E, T, D) mapping those to the batch item's D shared parameters
+    (a hand state: the bones' twists) or None, when the T directions are the parameters of the
+    conic's own ellipsoid (``params`` (B, E, ...) with T entries each: dual quadrics). The
+    kernel's per-conic sums ``v = sum g coeff psi`` (:func:`~torchconic.cpu_kernel.field_vjp`)
+    then give ``d loss / dt = W v``, summed over the cameras and mapped by the directions.
+    """
+
+    @staticmethod
+    def forward(ctx, params, prepare: Callable, image_size, settings: RenderSettings):
+        with torch.no_grad():
+            conics = prepare(params.detach())
+        raster = cpu_kernel.field_raster(*conics[:3], image_size, settings)
+        ctx.save_for_backward(raster.image)
+        ctx.conics, ctx.rest = conics, raster[1:]  # not outputs: kept on ctx
+        ctx.image_size, ctx.settings, ctx.param_shape = image_size, settings, params.shape
+        return raster.image
+
+    @staticmethod
+    @once_differentiable  # second derivatives: the torch path has none either
+    def backward(ctx, grad_image):
+        image, = ctx.saved_tensors
+        center, precision, valid, tangents, directions = ctx.conics
+        with autocast_disabled():  # backward runs under the caller's autocast state, not the forward's
+            v = cpu_kernel.field_vjp(center, precision, valid, ctx.image_size, ctx.settings,
+                                     cpu_kernel.FieldRaster(image, *ctx.rest), grad_image.to(center.dtype))
+            grad = cpu_kernel.tangent_vjp(v, tangents, directions)
+        return grad.reshape(ctx.param_shape), None, None, None
 
 
 def _camera_tensors(cameras: Cameras, like: torch.Tensor):
@@ -156,6 +192,16 @@ def render_dual_quadrics(dual_quadrics: torch.Tensor, cameras: Cameras, tau: flo
     check_shape(dual_quadrics, ["B", "E", "4", "4"], "dual_quadrics")
     if settings.method == "culled" and wants_derivative(dual_quadrics):
         # Analytic derivative w.r.t. each ellipsoid's own 16 entries (eqs 25-26 and the pixel moments).
+        if kernel_differentiates(dual_quadrics):  # the C kernel renders and runs the backward
+            def prepare(q):
+                centers, shapes, d_centers, d_shapes = _jac.dual_quadric_tangents(q)
+                conics, d_m, d_a = project_ellipsoid_tangents(centers, shapes, *_camera_tensors(cameras, q),
+                                                              d_centers, d_shapes)
+                tangents = _jac.field_tangents(conics.precision, d_m, d_a)
+                return conics.center, conics.precision, conics.valid, tangents, None
+
+            return _KernelRender.apply(dual_quadrics, prepare, cameras.image_size, settings)
+
         def linearize(q):
             centers, shapes, d_centers, d_shapes = _jac.dual_quadric_tangents(q)
             conics, d_m, d_a = project_ellipsoid_tangents(centers, shapes, *_camera_tensors(cameras, q),
@@ -184,8 +230,11 @@ class SilhouetteRenderer(nn.Module):
         settings: tau, edge_width, saturation and method as one :class:`~torchconic.raster.RenderSettings`
             (instead of the loose arguments).
 
-    On the CPU, without derivatives and in hard mode, the compiled kernel computes the same
-    images and normal equations (:func:`torchconic.backend.kernel_applies` decides).
+    On the CPU the compiled kernel computes the same images (hard and soft), the hard-mode
+    normal equations (:func:`torchconic.backend.kernel_applies` decides) and, for autograd's
+    reverse mode with the analytic derivative, the backward (``loss.backward()``: the kernel's
+    VJP, :func:`torchconic.backend.kernel_differentiates` decides); forward-mode AD,
+    ``torch.func`` transforms and CUDA take the torch path.
 
     Example:
         >>> hand = HandModel.default()
@@ -235,22 +284,34 @@ class SilhouetteRenderer(nn.Module):
         """
         if self.method == "culled" and self.derivative == "analytic" and wants_derivative(x):
             self.hand._check_state(x)
+            if kernel_differentiates(x):  # the learning path: render and backward in the C kernel
+                return _KernelRender.apply(x, self._kernel_conics, self.image_size, self.settings)
             return _AnalyticRender.apply(x, self.linearize, 1)[0]
         return self._render(x)
+
+    def _kernel_conics(self, x: torch.Tensor):
+        """``_KernelRender``'s conics of ``x`` (no derivative wanted): centres, precisions, valid,
+        field tangents under the bones' 6 twists, and the twists (B, E, 6, D) of the state."""
+        cams = self._cameras_like(x)
+        centers, shapes, twists = self.hand.ellipsoid_twists(x)
+        if kernel_applies(centers, shapes, *cams):
+            return (*cpu_kernel.project_twists(centers, shapes, *cams), twists)
+        conics, d_m, d_a = project_ellipsoid_twists(centers, shapes, *cams)
+        return conics.center, conics.precision, conics.valid, _jac.field_tangents(conics.precision, d_m, d_a), twists
 
     def _render(self, x: torch.Tensor) -> torch.Tensor:
         kernel = self._kernel_projection(x)
         if kernel is not None:  # the same image, in loops
             _, p = kernel
-            return cpu_kernel.hard_raster(p.center, p.precision, p.valid, self.image_size, self.settings)
+            return cpu_kernel.field_raster(p.center, p.precision, p.valid, self.image_size, self.settings).image
         return render_conics(self.conics(x), self.image_size, settings=self.settings)
 
     def _kernel_projection(self, x: torch.Tensor) -> Optional[Tuple[torch.Tensor, cpu_kernel.ProjectedTwists]]:
         """The body's twists and the C kernel's projection of its ellipsoids, or None where the kernel
-        does not apply: soft or dense settings, or a derivative wanted of the state, the cameras, or
+        does not apply: dense settings, or a derivative wanted of the state, the cameras, or
         the ellipsoids (the body's own tensors; the body decides where it computes them)."""
         cams = self._cameras_like(x)
-        if not (self.settings.hard and self.method == "culled" and kernel_applies(x, *cams)):
+        if not (self.method == "culled" and kernel_applies(x, *cams)):
             return None
         centers, shapes, twists = self.hand.ellipsoid_twists(x)
         if not kernel_applies(centers, shapes):
@@ -322,7 +383,7 @@ class SilhouetteRenderer(nn.Module):
         """
         target = self._check_target(x, target)
         with torch.no_grad():
-            kernel = self._kernel_projection(x)
+            kernel = self._kernel_projection(x) if self.settings.hard else None  # soft: covered-pixel rows
         if kernel is None:
             return _jac.normal_equations(self.linearize(x), target, self.settings)
         # The CPU fast path: pixels and moments in C, equal to the torch path (tests/test_cpu_kernel.py).

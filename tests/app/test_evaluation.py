@@ -1,10 +1,11 @@
+import json
 import sys
 
 import matplotlib
 import numpy as np
 import pytest
 
-from torchconic.app.evaluation import format_report, joint_errors, plot_errors
+from torchconic.app.evaluation import format_report, joint_errors, plot_errors, read_truth
 from torchconic.app.poses import PoseFileError
 
 
@@ -67,3 +68,19 @@ def test_plot_has_the_default_size_and_leaves_matplotlib_state_alone():
     assert matplotlib.get_backend() == backend  # no backend switch, no pyplot figure left open
     pyplot = sys.modules.get("matplotlib.pyplot")
     assert pyplot is None or pyplot.get_fignums() == []
+
+
+def test_truth_with_joints_only_is_scored(tmp_path):
+    # 3D joints from another source, no state: read_truth (what `evaluate --truth` calls) takes them.
+    path = tmp_path / "mocap.jsonl"
+    lines = [{"frame": f"{k:06d}", "joints": (np.zeros((3, 3)) + [0, 0, k]).tolist()} for k in range(2)]
+    path.write_text("".join(json.dumps(line) + "\n" for line in lines))
+    truth = read_truth(str(path))
+    result = joint_errors(_records([[0, 0, 0], [0, 0, 0]]), truth, str(path))
+    assert [r["mean_mm"] for r in result["frames"]] == pytest.approx([0.0, 1.0])
+    path.write_text(json.dumps({"frame": "000000", "joints": [[0, 0]]}) + "\n")
+    with pytest.raises(PoseFileError, match=r"mocap.jsonl: line 1: joints"):
+        read_truth(str(path))
+    path.write_text(json.dumps({"frame": "000000", "state": [0.0]}) + "\n")
+    with pytest.raises(PoseFileError, match="joints: missing"):
+        read_truth(str(path))

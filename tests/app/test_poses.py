@@ -5,7 +5,7 @@ import re
 import pytest
 
 from torchconic.errors import InputFileError, TorchconicError
-from torchconic.app.poses import POSE_KEYS, PoseFileError, append_record, read_records
+from torchconic.app.poses import JOINT_TRUTH_KEYS, POSE_KEYS, TRUTH_KEYS, PoseFileError, append_record, read_records
 
 RECORD = {"frame": "000000", "state": [0.1] * 26, "joints": [[1.0, 2.0, 3.0]] * 26, "cost": 1.5,
           "iterations": 7, "converged": True, "tracked": True}
@@ -86,3 +86,16 @@ def test_pose_file_errors_are_torchconic_file_errors(tmp_path):
     path.write_text('{"frame": "0",\n')
     with pytest.raises(PoseFileError, match=f"^{re.escape(str(path))}: line 1: invalid JSON at line 1 column"):
         read_records(str(path))
+
+
+def test_truth_with_joints_only(tmp_path):
+    # Ground truth from other sources: no state; the state is still required where asked for.
+    path = tmp_path / "truth.jsonl"
+    path.write_text(json.dumps({"frame": "000000", "joints": [[1.0, 2.0, 3.0]] * 4}) + "\n")
+    records, _ = read_records(str(path), JOINT_TRUTH_KEYS)
+    assert records == [{"frame": "000000", "joints": [[1.0, 2.0, 3.0]] * 4}]
+    with pytest.raises(PoseFileError, match="line 1: state: missing"):
+        read_records(str(path), TRUTH_KEYS)
+    path.write_text(json.dumps({"frame": "000000", "joints": [[1.0, 2.0, 3.0]], "state": []}) + "\n")
+    with pytest.raises(PoseFileError, match="state: expected at least one number"):
+        read_records(str(path), JOINT_TRUTH_KEYS)  # a state that is there is still checked

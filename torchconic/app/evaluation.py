@@ -4,6 +4,15 @@ The error of a joint is the distance (mm) between its fitted and true positions 
 of ``poses.jsonl`` and ``ground_truth.jsonl``, in ``HandModel.joints`` order, the root included).
 Per frame: the mean and the max over the joints; overall: the mean over all frames' joints and
 the max. Frames are matched by name; every fitted frame needs a truth line.
+
+Ground truth (``--truth FILE``) is a JSON-lines file, one object per frame. ``torchconic synth``
+writes ``{"frame": "000000", "state": [26 numbers], "joints": [[x, y, z], ...]}``; only ``frame``
+(the frame's name, as in ``poses.jsonl``) and ``joints`` (mm, in the cameras' world frame, one
+``[x, y, z]`` per joint in ``HandModel.joints`` order: the root, then each bone's far end in the
+hand file's bone order, 26 for the default hand) are needed, so 3D joints from any other source
+(a motion-capture system, a rigged mesh's joints mapped to the model's) can be scored without a
+state: ``{"frame": "000000", "joints": [[x, y, z], ...]}``. A ``state``, when present, is checked
+but not used.
 """
 from __future__ import annotations
 
@@ -14,18 +23,21 @@ import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
-from .poses import TRUTH_KEYS, PoseFileError, read_records
+from .poses import JOINT_TRUTH_KEYS, PoseFileError, read_records
 
 __all__ = ["figure_to_bgr", "format_report", "joint_errors", "new_figure", "plot_errors", "read_truth", "to_json"]
 
 
 def read_truth(path: str) -> List[Dict[str, Any]]:
-    """The ground-truth records of ``path`` (``ground_truth.jsonl``: ``frame``, ``state``, ``joints``).
+    """The ground-truth records of ``path``: ``frame`` and ``joints`` per line, ``state`` optional.
+
+    See the module docstring for the format (``ground_truth.jsonl`` of ``torchconic synth``, or
+    joints only).
 
     Raises:
         PoseFileError: one line naming the file, the line and the field.
     """
-    return read_records(path, TRUTH_KEYS)[0]
+    return read_records(path, JOINT_TRUTH_KEYS)[0]
 
 
 def joint_errors(poses: Sequence[Dict[str, Any]], truth: Sequence[Dict[str, Any]], truth_name: str = "truth"

@@ -10,7 +10,9 @@ starts LM refined), ``"iou"`` (per camera, model against data silhouette) and ``
 (the loss test fired); files without them (older runs) are read as before, and the keys are
 checked only where present (:data:`OPTIONAL_POSE_KEYS`).
 
-``ground_truth.jsonl`` has the ``frame``, ``state`` and ``joints`` keys. Joints are in mm, in
+``ground_truth.jsonl`` has the ``frame``, ``state`` and ``joints`` keys (``torchconic synth``
+writes all three); truth from other sources may have only ``frame`` and ``joints``
+(:data:`JOINT_TRUTH_KEYS`, what ``torchconic evaluate --truth`` needs). Joints are in mm, in
 ``HandModel.joints`` order. Floats are written with ``repr`` precision, so a state read back is
 bit-identical to the one written (float32 and float64): ``--resume`` relies on it.
 """
@@ -23,11 +25,13 @@ from typing import IO, Any, Callable, Dict, List, Sequence, Tuple
 from ..errors import InputFileError
 from ..jsonfile import is_number, numbers, parse_json, read_text, shown
 
-__all__ = ["OPTIONAL_POSE_KEYS", "PoseFileError", "append_record", "read_records"]
+__all__ = ["JOINT_TRUTH_KEYS", "OPTIONAL_POSE_KEYS", "POSE_KEYS", "PoseFileError", "TRUTH_KEYS", "append_record",
+           "read_records"]
 
 POSE_KEYS = ("frame", "state", "joints", "cost", "iterations", "converged", "tracked")
 OPTIONAL_POSE_KEYS = ("starts", "iou", "suspect")
 TRUTH_KEYS = ("frame", "state", "joints")
+JOINT_TRUTH_KEYS = ("frame", "joints")  # ground truth from other sources: 3D joints only, no state
 
 
 class PoseFileError(InputFileError):
@@ -64,6 +68,8 @@ def _check(record: Any, keys: Sequence[str], where: str) -> None:
     if not isinstance(record["frame"], str):
         raise PoseFileError(f"{where}: frame: expected a string, got {shown(record['frame'])}")
     for key, shape in (("state", (-1,)), ("joints", (-1, 3))):
+        if key not in record:  # not required here (``keys`` said so): nothing to check
+            continue
         if not numbers(record[key], shape, f"{where}: {key}", PoseFileError).numel():
             raise PoseFileError(f"{where}: {key}: expected at least one number, got []")
     for key in (*keys, *(k for k in OPTIONAL_POSE_KEYS if k in record and k not in keys)):

@@ -80,6 +80,7 @@ from ..cameras import Cameras
 from ..errors import TorchconicError
 from ..jsonfile import read_json
 from ..renderer import SilhouetteRenderer
+from ..rotations import rotvec_to_quat
 from ..multistart import StartSpread, fit_multistart
 from ..priors import Interpenetration, PenalizedModel, TemporalPrior
 from ..solvers import fit_staged
@@ -608,6 +609,28 @@ class Tracker:
         y[:, :3] += self._centroids(x).repeat_interleave(directions.shape[0], 0) - self._centroids(y)
         return y
 
+    def _turned_over(self, x: torch.Tensor) -> torch.Tensor:
+        """States ``x`` (B, D) turned by 180 degrees about each hand's long axis (wrist to centroid)
+        through its centroid; ``x`` itself for a root that cannot turn freely (fewer than 3 rotation entries)."""
+        index = self.root_mask.nonzero().flatten()[3:]
+        if len(index) != 3:
+            return x.clone()
+        centroid = self._centroids(x)
+        axis = centroid - self.hand.joints(x)[:, 0]
+        axis = axis / axis.norm(dim=-1, keepdim=True).clamp_min(1e-9)
+        q = rotvec_to_quat(x[:, index].double())  # the root's rotation (eq. 5), world from hand
+        w, v = q[:, :1], q[:, 1:]
+        # (0, a) * (w, v): the turn by pi about the world axis a after the root's rotation.
+        a = axis.double()
+        turned_w = -(a * v).sum(-1, keepdim=True)
+        turned_v = w * a + torch.cross(a, v, dim=-1)
+        turned_w, turned_v = torch.where(turned_w < 0, -turned_w, turned_w), torch.where(turned_w < 0, -turned_v, turned_v)
+        half = torch.atan2(turned_v.norm(dim=-1, keepdim=True), turned_w)  # half the rotation angle
+        y = x.clone()
+        y[:, index] = (turned_v / turned_v.norm(dim=-1, keepdim=True).clamp_min(1e-12) * half).to(x)
+        y[:, :3] += centroid - self._centroids(y)
+        return y
+
     def _centroids(self, x: torch.Tensor) -> torch.Tensor:
         """(B, 3) volume-weighted mean of the ellipsoid centres of states ``x`` (B, D)."""
         centres, _ = self.hand.ellipsoids(x)
@@ -685,7 +708,9 @@ class Tracker:
         # compared only once LM (cheap at this scale) has fitted them whole.
         opened = x.clone()
         opened[:, ~self.root_mask] = self.hand.rest_state(1, dtype=self.dtype, device=self.device)[:, ~self.root_mask]
-        x = torch.cat([x, opened])
+        # A flat-ish hand seen from its front or its back casts nearly the same silhouettes: each
+        # hypothesis also goes on turned over (180 degrees about its own long axis).
+        x = torch.cat([x, opened, self._turned_over(x)])
         self.screen(target, x, fine, rounds=1)
         result = self._refine(target, x, *SEARCH_LM, fine)
         x = result.state[result.cost.argsort()[:self.options.search_starts]]

@@ -20,12 +20,20 @@
  * H x W, row-major, consecutive. Pixel (u, v) of conic k is inside its support when
  * d^T A d <= reach (d = (u, v) - m0, reach = 1 + edge_width).
  *
- * The kernels are written once, in hard_raster_impl.h, and included below once per real
- * type: `real` is the element type, SUFFIX(name) pastes the type's suffix onto a name.
+ * The kernels are written once, in hard_raster_impl.h (tracking: render, moments, geometry) and
+ * field_raster_impl.h (learning: the hard or soft field and its VJP, threaded over images), and
+ * included below once per real type: `real` is the element type, EXP its exp, SUFFIX(name)
+ * pastes the type's suffix onto a name.
  */
+#define _POSIX_C_SOURCE 200809L /* pthreads under -std=c99 */
 #include <math.h>
 #include <stdint.h>
+#include <stdlib.h>
 #include <string.h>
+#ifndef _WIN32
+#include <pthread.h>
+#define TORCHCONIC_THREADS 1
+#endif
 
 /* The highest power of du or dv a moment sum may ask for (the accumulators' size). */
 #define SUM_MAX_POWER 4
@@ -63,14 +71,75 @@ static twist_work twist_work_layout(int64_t NB, int64_t D) {
 /* The size (in reals) of the work buffer hand_twists_f32/_f64 need. */
 int64_t hand_twists_work_size(int64_t NB, int64_t D) { return twist_work_layout(NB, D).size; }
 
+/* ------------------------------------------------------------------------- threads
+ * The field kernels (field_raster, field_vjp) split their work by image: image i of the
+ * num_images = B * C reads only its own E conics and writes only its own pixels and its
+ * conics' sums, so threads share nothing but a counter and the result does not depend on
+ * the number of threads (each image is computed by one thread, in the same order). The
+ * caller picks the count (torch.get_num_threads(), see cpu_kernel.py); threads are started
+ * per call and joined before it returns (nothing spins between calls, where torch's own
+ * pool runs), and a thread that cannot be started leaves its share to the others. */
+#define MAX_THREADS 256
+
+typedef void (*image_fn)(const void *job, int64_t image);
+
+typedef struct {
+    image_fn fn;
+    const void *job;
+    int64_t count;
+    int64_t *next; /* the next image to take */
+} image_queue;
+
+static void *image_worker(void *arg) {
+    const image_queue *queue = (const image_queue *)arg;
+    for (;;) {
+        const int64_t i = __atomic_fetch_add(queue->next, 1, __ATOMIC_RELAXED);
+        if (i >= queue->count) return 0;
+        queue->fn(queue->job, i);
+    }
+}
+
+/* fn(job, i) for every image i in [0, count), on up to `threads` threads (the caller's included). */
+static void for_each_image(int64_t count, int64_t threads, image_fn fn, const void *job) {
+    int64_t next = 0;
+    image_queue queue = {fn, job, count, &next};
+#ifdef TORCHCONIC_THREADS
+    pthread_t extra[MAX_THREADS];
+    int64_t started = 0;
+    if (threads > count) threads = count;
+    if (threads > MAX_THREADS) threads = MAX_THREADS;
+    for (int64_t t = 1; t < threads; ++t)
+        if (pthread_create(&extra[started], 0, image_worker, &queue) == 0) ++started;
+    image_worker(&queue);
+    for (int64_t t = 0; t < started; ++t) pthread_join(extra[t], 0);
+#else
+    (void)threads;
+    image_worker(&queue);
+#endif
+}
+
+int64_t threads_supported(void) {
+#ifdef TORCHCONIC_THREADS
+    return MAX_THREADS;
+#else
+    return 1;
+#endif
+}
+
 #define real float
+#define EXP expf
 #define SUFFIX(name) name##_f32
 #include "hard_raster_impl.h"
+#include "field_raster_impl.h"
 #undef real
+#undef EXP
 #undef SUFFIX
 
 #define real double
+#define EXP exp
 #define SUFFIX(name) name##_f64
 #include "hard_raster_impl.h"
+#include "field_raster_impl.h"
 #undef real
+#undef EXP
 #undef SUFFIX
