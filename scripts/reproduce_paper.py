@@ -64,9 +64,11 @@ def render_sequence(hand, cameras, states, binary: bool, noise: float, seed: int
     return images
 
 
-def track(hand, cameras, targets: torch.Tensor, binary: bool, limits: bool):
-    """Track the (F, C, H, W) ``targets`` with the application's policy; (F, D) states, seconds, iterations."""
-    tracker = Tracker(hand, cameras, TrackOptions(limits=limits), binary=binary)
+def track(hand, cameras, targets: torch.Tensor, binary: bool, limits: bool, robust: bool = False):
+    """Track the (F, C, H, W) ``targets`` with the paper's tracker (``TrackOptions.paper``, the first frame
+    placed at the visual-hull centre) or the default one; (F, D) states, seconds, iterations."""
+    options = TrackOptions(limits=limits) if robust else TrackOptions.paper(limits=limits, placement="hull")
+    tracker = Tracker(hand, cameras, options, binary=binary)
     t0 = time.perf_counter()
     fits = list(track_sequence(tracker, targets))
     seconds = time.perf_counter() - t0
@@ -105,6 +107,8 @@ def main(argv=None):
     parser.add_argument("--size", default="320x240", help="image size WxH")
     parser.add_argument("--out", default=DOCS)
     parser.add_argument("--replot", action="store_true", help="only redraw the figures from OUT/results.json")
+    parser.add_argument("--tracker", choices=["paper", "robust"], default="paper",
+                        help="the paper's tracker (default: this is its reproduction) or torchconic's default one")
     args = parser.parse_args(argv)
     W, H = (int(v) for v in args.size.split("x"))
     os.makedirs(args.out, exist_ok=True)
@@ -129,7 +133,7 @@ def main(argv=None):
         cameras = demo_cameras(num_cameras, (H, W))
         targets = render_sequence(data, cameras, truth, binary, noise, seed=num_cameras)
         for limits in (False, True):
-            states, seconds, iterations = track(hand, cameras, targets, binary, limits)
+            states, seconds, iterations = track(hand, cameras, targets, binary, limits, args.tracker == "robust")
             per_frame = (hand.joints(states) - truth_joints).norm(dim=-1).mean(-1).numpy()
             all_errors = (hand.joints(states) - truth_joints).norm(dim=-1).flatten().numpy()
             row = dict(experiment=name, cameras=num_cameras, binary=binary, noise=noise, limits=limits,
@@ -142,7 +146,7 @@ def main(argv=None):
                   f"{row['iterations_per_frame']:5.1f} it/frame", flush=True)
     plot_figures(rows, args.out)
     machine = f"{platform.machine()}, {os.cpu_count()} CPU cores, torch {torch.__version__}, {torch.get_num_threads()} threads"
-    lines = [f"Measured with `python scripts/reproduce_paper.py --frames {args.frames} --size {args.size}` on {machine}; "
+    lines = [f"Measured with `python scripts/reproduce_paper.py --frames {args.frames} --size {args.size} --tracker {args.tracker}` on {machine}; "
              f"fist-closing gesture, {args.frames} frames, {W}x{H}, float32 tracker.", "",
              "| experiment | cameras | joint limits | mean (mm) | 95th pct (mm) | max (mm) | frames/s | iterations/frame |",
              "|---|---|---|---|---|---|---|---|"]

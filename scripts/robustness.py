@@ -18,8 +18,9 @@ at the true first pose (this measures tracking; ``scripts/placement.py`` measure
 hand) and sees the same masks. Trackers (:class:`~torchconic.app.tracking.TrackOptions`), each
 adding one part to the one before: ``paper`` (one start per frame from the previous pose, the
 wide profile alone), ``motion`` (the constant-velocity prediction as the start), ``temporal``
-(the temporal prior towards it), ``sharp`` (the annealed sharp profile) and ``robust`` (the
-default: all of them and the recovery of suspect frames from many starts).
+(the temporal prior towards it), ``sharp`` (the annealed sharp profile), ``recovery`` (suspect
+frames refitted from many starts, re-acquisition) and ``robust`` (the default: all of them and
+the forearm's erasing, which should cost nothing here: these masks have no forearm).
 
 Per setting and tracker: the share of frames with every joint within 10 mm, the mean and worst
 joint error, the longest loss (consecutive frames with some joint beyond 10 mm), the frames
@@ -46,17 +47,18 @@ from torchconic.app.dataset import write_image
 from torchconic.app.evaluation import figure_to_bgr, new_figure
 from torchconic.app.gestures import gesture_states
 from torchconic.app.synth import random_trajectory
-from torchconic.app.tracking import TrackOptions, Tracker, track_sequence
+from torchconic.app.tracking import PAPER_TRACKER, TrackOptions, Tracker, track_sequence
 from torchconic.cameras import demo_cameras
 
 # Each tracker adds one part to the one before it; "robust" is TrackOptions() (the default).
-PAPER = dict(recovery=False, motion="none", sharp_saturation=None, temporal=0.0)
+PAPER = PAPER_TRACKER
 TRACKERS = {
     "paper": PAPER,
     "motion": {**PAPER, "motion": "velocity"},
     "temporal": {**PAPER, "motion": "velocity", "temporal": TrackOptions.temporal},
     "sharp": {**PAPER, "motion": "velocity", "temporal": TrackOptions.temporal,
               "sharp_saturation": TrackOptions.sharp_saturation},
+    "recovery": {"forearm": "none"},
     "robust": {},
 }
 WITHIN_MM = 10.0
@@ -147,7 +149,8 @@ def markdown(table: List[Dict], header: str) -> str:
 def plot(table: List[Dict], path: str) -> None:
     figure = new_figure((420, 720))
     axes = figure.add_subplot()
-    styles = {"paper": "--", "motion": ":", "temporal": "-.", "sharp": (0, (1, 3)), "robust": "-"}
+    styles = {"paper": "--", "motion": ":", "temporal": "-.", "sharp": (0, (1, 3)), "recovery": (0, (5, 1)),
+              "robust": "-"}
     for cams in sorted({r["cameras"] for r in table if r["sequence"] == "random"}):
         for name in styles:
             rs = sorted((r for r in table if r["sequence"] == "random" and r["cameras"] == cams and

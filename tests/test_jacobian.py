@@ -129,7 +129,8 @@ def test_autograd_and_jacfwd_use_the_analytic_derivative(hand, cams):
     g = torch.randn(2, 2, H, W, dtype=DTYPE, generator=torch.Generator().manual_seed(3))
     xr = x.clone().requires_grad_()
     out = renderer(xr)
-    assert out.grad_fn is not None and "AnalyticRender" in type(out.grad_fn).__name__
+    # the analytic derivative: the torch path's, or on the CPU the kernel's own VJP (issue 15)
+    assert out.grad_fn is not None and type(out.grad_fn).__name__ in ("_AnalyticRenderBackward", "_KernelRenderBackward")
     (grad,) = torch.autograd.grad((out * g).sum(), xr)
     J = renderer.jacobian(x)
     assert torch.allclose(grad, (J.transpose(1, 2) @ g.reshape(2, -1, 1))[..., 0], atol=1e-9)

@@ -14,6 +14,7 @@ from .calibration import CalibrationOptions, CalibrationResult, calibrate
 from .cameras import CameraFileError, Cameras
 from .ellipsoids import ellipsoid_dual_quadric
 from .errors import ShapeError, TorchconicError
+from .forearm import with_forearm
 from .hand import HandModel
 from .hand_file import HandFileError
 from .multistart import StartSpread, fit_multistart
@@ -29,5 +30,5 @@ __all__ = [
     "RenderSettings", "ShapeError", "SilhouetteRenderer", "TorchconicError", "dual_quadric_to_conic",
     "ellipsoid_dual_quadric", "fit", "fit_staged", "project_ellipsoids", "quat_to_rotmat", "render_conics",
     "render_dual_quadrics", "render_ellipsoids", "rotvec_to_quat", "rotvec_to_rotmat", "StartSpread",
-    "fit_multistart", "CalibrationOptions", "CalibrationResult", "calibrate",
+    "fit_multistart", "CalibrationOptions", "CalibrationResult", "calibrate", "with_forearm",
 ]

@@ -5,13 +5,13 @@ import pytest
 import torch
 
 import torchconic as tc
-from torchconic.app.tracking import FrameFit, TrackOptions, Tracker, track_sequence
+from torchconic.app.tracking import PAPER_TRACKER, FrameFit, TrackOptions, Tracker, track_sequence
 from torchconic.cameras import demo_cameras
 from torchconic.errors import TorchconicError
 
 from test_tracking import hand, one_thread  # noqa: F401 (fixtures: the default hand, one torch thread)
 
-PAPER = dict(recovery=False, motion="none", temporal=0.0, sharp_saturation=None)
+PAPER = PAPER_TRACKER
 
 
 def _error(hand, state, truth):

@@ -80,11 +80,13 @@ from ..cameras import Cameras
 from ..errors import TorchconicError
 from ..jsonfile import read_json
 from ..renderer import SilhouetteRenderer
+from ..forearm import FOREARM_BONES
 from ..rotations import rotvec_to_quat
 from ..multistart import StartSpread, fit_multistart
 from ..priors import Interpenetration, PenalizedModel, TemporalPrior
 from ..solvers import fit_staged
 from .dataset import DataError, Dataset
+from .forearm import MARGIN_MM, MIN_SEEN, erase_forearm
 from .gestures import gesture_states
 from .poses import POSE_KEYS, append_record, read_records
 
@@ -96,8 +98,10 @@ log = logging.getLogger(__name__)
 BINARY_SATURATION = 0.5  # measured in tests/test_recovery.py: fits binary silhouettes better than 1.0
 PLACEMENTS = ("search", "hull")
 MOTIONS = ("none", "velocity")
+FOREARMS = ("erase", "none")
 # The fields that make TrackOptions the paper's single-start tracker (TrackOptions.paper).
-PAPER_TRACKER = dict(recovery=False, motion="none", temporal=0.0, sharp_saturation=None, interpenetration=0.0)
+PAPER_TRACKER = dict(recovery=False, motion="none", temporal=0.0, sharp_saturation=None, interpenetration=0.0,
+                     forearm="none")
 TRACKERS = ("robust", "paper")
 RECOVERY_MEMORY = 3  # earlier good poses the recovery also starts from
 # The recovery's generated starts: root turns and shifts of the size of a brisk frame's motion,
@@ -154,6 +158,11 @@ class TrackOptions:
         reacquire_after: a frame still suspect after its recovery, following this many suspect
             frames in a row or a frame that was not tracked (the hand left the view), also gets
             the first frame's global search (with ``placement="search"``): re-acquisition.
+        forearm: ``"erase"``: before each frame is fitted, the silhouettes beyond the hand along
+            its forearm direction at the previous pose are erased (:func:`~torchconic.app.forearm.erase_forearm`:
+            real silhouettes hold the arm; a first frame found by the search is refitted once
+            erased at its pose); nothing is erased for a hand with its own forearm
+            (:func:`~torchconic.forearm.with_forearm`). ``"none"``: the data as it is.
         motion: where a frame's LM starts: ``"none"``, the previous frame's pose (the paper's
             rule), or ``"velocity"``, the constant-velocity prediction from the last two frames
             (within the joint limits), whichever of the two has the lower cost (one render), and
@@ -196,6 +205,7 @@ class TrackOptions:
     sharp_saturation: Optional[float] = 0.2
     sharp_iterations: int = 10
     reacquire_after: int = 5
+    forearm: str = "erase"
     temporal: float = 30.0
 
     @classmethod
@@ -222,6 +232,8 @@ class TrackOptions:
             raise TorchconicError(f"temporal must be a finite weight >= 0, got {self.temporal}")
         if not (math.isfinite(self.interpenetration) and self.interpenetration >= 0):
             raise TorchconicError(f"interpenetration must be a finite weight >= 0, got {self.interpenetration}")
+        if self.forearm not in FOREARMS:
+            raise TorchconicError(f"forearm must be one of {', '.join(FOREARMS)}, got {self.forearm!r}")
         if self.motion not in MOTIONS:
             raise TorchconicError(f"motion must be one of {', '.join(MOTIONS)}, got {self.motion!r}")
         if self.placement not in PLACEMENTS:
@@ -360,6 +372,8 @@ class Tracker:
 
     def __init__(self, hand, cameras: Cameras, options: TrackOptions, binary: bool = True, device="cpu"):
         self.options, self.binary = options, binary
+        # A hand with its own forearm explains the arm; the 26-DOF hand gets it erased from the data.
+        self.erases_forearm = options.forearm == "erase" and not any(b in hand.bone_names for b in FOREARM_BONES)
         self.dtype = getattr(torch, options.dtype)
         self.device = torch.device(device)
         # nn.Module.to moves in place: a copy keeps the caller's hand (and its buffers) untouched.
@@ -467,13 +481,16 @@ class Tracker:
         """Per camera, IoU of the model's silhouette (alpha > 0) at ``state`` (1, D) and the data's
         (binary silhouettes: > 0.5; field images: > 0).
 
-        One render (the C kernel on the CPU). Returns a C-tuple; a camera where both are empty gets 1.
+        On binary silhouettes, pixels of undecided value (within 0.25 of 1/2: the band the forearm's
+        erasing leaves) count for neither. One render (the C kernel on the CPU). Returns a C-tuple;
+        a camera where both are empty gets 1.
         """
         with torch.no_grad():
             model = self._outline(state.to(self.device, self.dtype))[0] > 0
         data = target[0] > (0.5 if self.binary else 0.0)  # a field image's silhouette is where it is > 0
+        decided = (target[0] - 0.5).abs() > 0.25 if self.binary else torch.ones_like(data)
         inter = (model & data).flatten(1).sum(-1)
-        union = (model | data).flatten(1).sum(-1)
+        union = ((model | data) & decided).flatten(1).sum(-1)
         ratio = torch.where(union > 0, inter.double() / union.clamp_min(1).double(), torch.ones_like(union).double())
         return tuple(ratio.tolist())
 
@@ -814,6 +831,8 @@ def track_sequence(tracker: Tracker, targets: Iterable[Union[np.ndarray, torch.T
     o = tracker.options
     h = TrackHistory(o.suspect_window) if history is None else history
     for silhouettes in targets:
+        if tracker.erases_forearm:
+            silhouettes = _erased(tracker, silhouettes, h, init)
         target = tracker.target(silhouettes)
         seen = target[0].flatten(1).any(-1).tolist()  # one device sync for all cameras
         empty = tuple(c for c, any_pixel in enumerate(seen) if not any_pixel)
@@ -829,11 +848,36 @@ def track_sequence(tracker: Tracker, targets: Iterable[Union[np.ndarray, torch.T
                 fit = tracker.fit(target, init, first=True)
             elif o.placement == "search":
                 fit = tracker.search(target)
+                if tracker.erases_forearm:  # found with the forearm in the data: refitted without it
+                    erased = tracker.target(erase_forearm(silhouettes, tracker.cameras, tracker.hand, fit.state,
+                                                          min_seen=MIN_SEEN))
+                    if not torch.equal(erased, target):
+                        refit = tracker.fit(erased, fit.state, first=True)
+                        fit = dataclasses.replace(refit, starts=fit.starts + 1)
             else:
                 fit = tracker.fit(target, tracker.place(target), first=True)
             fit.suspect = tracker.suspect(fit, h.recent_costs, h.recent_ious)
         h.update(fit)
         yield fit
+
+
+def _erased(tracker: Tracker, silhouettes, h: TrackHistory, init: Optional[torch.Tensor]):
+    """``silhouettes`` with the forearm erased at the hand's expected pose (before any frame: ``init``;
+    none known, or the last frame not tracked well: unchanged). The pose is the motion prediction
+    where the velocity is known, and the margin grows by the wrist's last motion: hand pixels must
+    never be cut because the hand moved."""
+    if h.state is None:
+        return silhouettes if init is None else erase_forearm(silhouettes, tracker.cameras, tracker.hand, init,
+                                                              min_seen=MIN_SEEN)
+    if not h.last_good:  # after a gap or a suspect frame the pose is not known well enough to cut by
+        return silhouettes
+    pose, margin = h.state, MARGIN_MM
+    if h.previous is not None:
+        if tracker.options.motion == "velocity":
+            pose = tracker.predict(h.state, h.previous)
+        wrists = tracker.hand.joints(torch.cat([h.state, h.previous]).double())[:, 0]
+        margin += float((wrists[0] - wrists[1]).norm())
+    return erase_forearm(silhouettes, tracker.cameras, tracker.hand, pose, margin_mm=margin, min_seen=MIN_SEEN)
 
 
 def _track_frame(tracker: Tracker, target: torch.Tensor, h: TrackHistory) -> FrameFit:
@@ -880,7 +924,7 @@ def run_description(data: str, hand, hand_file: Optional[str], options: TrackOpt
 # sizes do not matter without them, and the loss test's only flag frames (older records have no
 # flag), so any values of those match.
 _ADDED_OPTIONS = {"placement": "hull", "recovery": False, "motion": "none", "interpenetration": 0.0,
-                  "sharp_saturation": None, "temporal": 0.0}
+                  "sharp_saturation": None, "temporal": 0.0, "forearm": "none"}
 _FLAG_OPTIONS = ("suspect_iou", "suspect_cost", "suspect_window", "suspect_iou_drop", "search_rotations", "search_starts",
                  "search_iterations", "recovery_starts", "recovery_keep", "sharp_iterations",
                  "reacquire_after")

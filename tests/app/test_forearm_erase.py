@@ -1,0 +1,153 @@
+"""torchconic.app.forearm: erasing the forearm from silhouettes, and tracking with it erased."""
+import numpy as np
+import pytest
+import torch
+
+from torchconic import Cameras, HandModel, ShapeError, SilhouetteRenderer, TorchconicError
+from torchconic.app.forearm import erase_forearm, forearm_lines
+from torchconic.app.synth import random_trajectory
+from torchconic.app.tracking import TrackOptions, Tracker, track_sequence
+from torchconic.cameras import demo_cameras
+from torchconic.forearm import with_forearm
+
+SIZE = (120, 160)
+
+
+@pytest.fixture(scope="module")
+def hand():
+    return HandModel.default()
+
+
+@pytest.fixture(scope="module")
+def arm(hand):
+    return with_forearm(hand)
+
+
+def _masks(model, cameras, x):
+    with torch.no_grad():
+        return (SilhouetteRenderer(model, cameras)(x) > 0).float()
+
+
+def _poses(hand, arm):
+    """(F, 28) turned, moving hands with the wrist flexed against the forearm."""
+    x = random_trajectory(hand, 30, 5.0, seed=3)[::6]
+    return torch.cat([x, torch.tensor([[0.25, 0.1]], dtype=x.dtype).expand(x.shape[0], 2)], 1)
+
+
+@pytest.mark.parametrize("margin", [0.0, 10.0])
+def test_keeps_every_hand_pixel(hand, arm, margin):
+    """The cut lies beyond the hand's own silhouette's extreme (exact support of its ellipses), so no
+    pixel of the hand in the given pose is erased, however it is turned; band=1 keeps them as they are."""
+    cameras = demo_cameras(3, SIZE)
+    for x in _poses(hand, arm):
+        data = _masks(arm, cameras, x[None])[0]
+        plain = _masks(hand, cameras, x[None, :26])[0] > 0
+        state = x[None, :26].float()
+        assert (erase_forearm(data, cameras, hand, state, margin_mm=margin)[plain] > 0).all()
+        assert (erase_forearm(data, cameras, hand, state, margin_mm=margin, band=1.0)[plain] == 1).all()
+
+
+def test_removes_the_forearm(hand, arm):
+    """Forearm pixels (the arm's masks less the hand's) beyond the hand's extreme along the axis by more
+    than the margin (f * margin / depth of the wrist, in pixels) are zero, and those nearer are halved:
+    the hand's extreme is taken from the hand's own rendered pixels (its ellipses' support lies at most
+    a pixel beyond them). Forearm pixels beside the hand, before the band, are kept."""
+    cameras = demo_cameras(3, SIZE)
+    margin = 10.0
+    u = torch.arange(SIZE[1], dtype=torch.float64)
+    v = torch.arange(SIZE[0], dtype=torch.float64)[:, None]
+    upright = arm.rest_state(1, dtype=torch.float64)
+    upright[0, -2:] = torch.tensor([0.25, 0.1])
+    for i, x in enumerate(torch.cat([upright, _poses(hand, arm)])):
+        data = _masks(arm, cameras, x[None])[0]
+        plain = _masks(hand, cameras, x[None, :26])[0] > 0
+        forearm = (data > 0) & ~plain
+        out = erase_forearm(data, cameras, hand, x[None, :26], margin_mm=margin)
+        direction, _, _, active = forearm_lines(cameras, hand, x[None, :26], margin_mm=margin)
+        wrist = hand.joints(x[None, :26].double())[0, 0]
+        depth = (cameras.R @ wrist + cameras.t)[:, 2]
+        pixels = margin * 0.5 * (cameras.K[:, 0, 0] + cameras.K[:, 1, 1]) / depth
+        for c in range(3):
+            along = direction[c, 0] * u + direction[c, 1] * v
+            extreme = along[plain[c]].max()
+            if not active[c]:
+                assert torch.equal(out[c], data[c])
+                continue
+            far = forearm[c] & (along > extreme + pixels[c] + 1.0)
+            if i == 0:  # upright, seen from the side: the 10 mm band is a small part of the visible forearm
+                assert far.sum() > 0.5 * forearm[c].sum()
+            assert (out[c][far] == 0).all()
+            # kept whole only before the band (beside the hand), which starts at most 1 px before extreme - margin
+            kept = forearm[c] & (out[c] == 1)
+            assert (along[kept] <= extreme + 1.0 - pixels[c]).all()
+            assert ((out[c] == 0) | (out[c] == 0.5) | (out[c] == 1)).all()
+
+
+def test_nothing_for_an_edge_on_axis(hand):
+    """A camera looking along the forearm at the wrist: the projected axis is degenerate, nothing is erased."""
+    x = hand.rest_state(1)
+    wrist = hand.joints(x.double())[0, 0]
+    eye = wrist - torch.tensor([0.0, 500.0, 0.0], dtype=torch.float64)  # below the wrist, on the axis
+    side = demo_cameras(1, SIZE)
+    cameras = Cameras(torch.cat([side.K, side.K]),
+                      torch.cat([Cameras.look_at(eye[None], wrist[None], image_size=SIZE).R, side.R]),
+                      torch.cat([Cameras.look_at(eye[None], wrist[None], image_size=SIZE).t, side.t]), SIZE)
+    data = _masks(hand, cameras, x)[0]
+    assert data[0].sum() > 0
+    out = erase_forearm(data, cameras, hand, x)
+    assert torch.equal(out[0], data[0])
+    assert forearm_lines(cameras, hand, x)[3].tolist() == [False, True]
+
+
+def test_kinds_and_shapes(hand):
+    cameras = demo_cameras(2, SIZE)
+    x = hand.rest_state(1)
+    data = _masks(hand, cameras, x)[0]
+    data[:, -10:] = 1.0  # a band of "forearm" at the image bottom
+    out = erase_forearm(data, cameras, hand, x)
+    assert out.shape == data.shape and out.dtype == data.dtype
+    assert out[:, -10:].sum() == 0
+    torch.testing.assert_close(erase_forearm(data[None], cameras, hand, x), out[None])
+    as_numpy = erase_forearm((255 * data).to(torch.uint8).numpy(), cameras, hand, x)
+    assert isinstance(as_numpy, np.ndarray) and as_numpy.dtype == np.uint8
+    np.testing.assert_array_equal(as_numpy > 0, out.numpy() > 0)
+    assert not torch.equal(data, out)  # a pure function: the input is left as it was
+    assert data[:, -10:].sum() > 0
+
+
+def test_bad_input(hand, arm):
+    cameras = demo_cameras(2, SIZE)
+    data = torch.zeros(2, *SIZE)
+    x = hand.rest_state(1)
+    with pytest.raises(ShapeError):
+        erase_forearm(torch.zeros(3, *SIZE), cameras, hand, x)
+    with pytest.raises(ShapeError):
+        erase_forearm(data, cameras, hand, x[:, :20])
+    with pytest.raises(TorchconicError, match="has a forearm"):
+        erase_forearm(data, cameras, arm, arm.rest_state(1))
+    with pytest.raises(TorchconicError, match="band"):
+        erase_forearm(data, cameras, hand, x, band=2.0)
+    with pytest.raises(TorchconicError, match="margin"):
+        erase_forearm(data, cameras, hand, x, margin_mm=-1.0)
+
+
+def _track(hand, cameras, masks, init, erase):
+    """The tracker's own erasing (``TrackOptions.forearm``), without the recovery: fast, one start a frame."""
+    tracker = Tracker(hand, cameras, TrackOptions(recovery=False, forearm="erase" if erase else "none"))
+    assert tracker.erases_forearm == erase
+    return torch.cat([f.state for f in track_sequence(tracker, masks, init=init.float())]).double()
+
+
+def test_tracks_a_forearm_sequence(hand, arm):
+    """6 frames at 4 degrees of wrist turn per frame with a flexed forearm, 3 cameras 160x120, the paper's
+    tracker's erasing (at the predicted pose): every joint stays within 3.5 mm (the same motion without a
+    forearm: 1.5 mm); not erased, the forearm drags the wrist down the arm and some joint leaves 3.5 mm
+    (6 mm when measured), so the test can fail."""
+    cameras = demo_cameras(3, SIZE)
+    truth = random_trajectory(hand, 6, 4.0, seed=0)
+    masks = _masks(arm, cameras, torch.cat([truth, torch.tensor([[0.2, 0.1]], dtype=truth.dtype).expand(6, 2)], 1))
+    errors = {}
+    for erase in (True, False):
+        states = _track(hand, cameras, masks.numpy(), truth[:1], erase)
+        errors[erase] = (hand.joints(states) - hand.joints(truth)).norm(dim=-1).max().item()
+    assert errors[True] < 3.5 < errors[False], errors

@@ -1,0 +1,177 @@
+"""Erasing the forearm from silhouettes: the data beyond the wrist that the hand model cannot explain.
+
+Real silhouettes hold the forearm (skin-colour masks reach the image border); the 26-DOF hand
+has none, so LM drags the wrist down the arm. :func:`erase_forearm` removes, per camera, the
+silhouette beyond the hand along the forearm's direction, given a pose of the hand (when
+tracking, the previous frame's fit):
+
+1. the hand's backward axis ``b`` in that pose: from the middle knuckle (the far end of bone
+   ``metacarpal_middle``; the root bone's ``-y`` for hands without one) through the wrist (the
+   root joint), and its image direction ``a`` at the projected wrist (the image motion of the
+   wrist moved 1 mm along ``b``, normalised);
+2. the hand's own silhouette's extent ``s`` along ``a``: the maximum over the hand's ellipsoids of
+   the support function of their image ellipses, ``a . m0 + sqrt(a^T Sigma a)`` (the conics of
+   :func:`~torchconic.projection.project_ellipsoids`, exact under perspective), so that no pixel
+   of the model's hand in that pose lies beyond it, however the hand is turned;
+3. with ``m`` = ``margin_mm`` in pixels at the wrist's depth (the room the hand has to move between
+   that pose and the data), every pixel centre ``p`` with ``a . p > s + m`` is set to 0 (the
+   forearm), and every one with ``s - m < a . p <= s + m`` is multiplied by ``band`` (0.5 by
+   default): near the cut the data is the hand's or the forearm's, and a binary value of 1/2 costs
+   the same whether the model covers it or not, so neither the rest of the forearm (a stump that
+   pulls the wrist down the arm) nor a cut through the hand (that pushes it up) biases the fit.
+
+Measured (``scripts/forearm.py``, README; 3 sequences, 4 cameras, 5 deg/frame): a hard cut at
+``s + 10 mm`` (``band=1``) leaves a stump that pulls the wrist down the arm (95.8% of frames within
+10 mm, fingertips 19 mm at worst); with the band, 100% and 7.6 mm, as without a forearm.
+
+A camera that sees the axis within ``asin(min_sin)`` of its viewing ray (the hand turned edge-on:
+``a`` is then ill-defined and the forearm lies behind the hand in the image anyway) or for which an
+ellipsoid does not project to an ellipse keeps its silhouette as it is. Half-plane alone, no
+connected components: step 2 already spares every pixel the hand can explain at that pose.
+"""
+from __future__ import annotations
+
+from typing import Union
+
+import numpy as np
+import torch
+
+from ..cameras import Cameras
+from ..check import check_shape
+from ..errors import TorchconicError
+from ..forearm import FOREARM_BONES
+from ..projection import project_ellipsoids
+
+__all__ = ["BAND", "MARGIN_MM", "MIN_SEEN", "MIN_SIN", "erase_forearm", "forearm_lines"]
+
+MARGIN_MM = 10.0  # see scripts/forearm.py: the README's measurements per margin
+BAND = 0.5  # the data's factor near the cut: undecided between hand and forearm
+MIN_SIN = 0.2  # the axis within 11.5 degrees of a camera's viewing ray: that camera is left alone
+# The tracker cuts a view only where the data beyond the cut is at least this share of the rest: a
+# forearm in view (the tracker's measurement, scripts/forearm.py); not a hand that moved briskly.
+MIN_SEEN = 0.05
+KNUCKLE_BONE = "metacarpal_middle"
+
+
+def _backward_axis(hand, x: torch.Tensor):
+    """The wrist (3,) and the unit axis (3,) from the middle knuckle through it, at state ``x`` (1, D)."""
+    joints = hand.joints(x)[0]
+    if KNUCKLE_BONE in hand.bone_names:
+        axis = joints[0] - joints[hand.bone_names.index(KNUCKLE_BONE) + 1]
+    else:
+        axis = -hand.bone_poses(x).rotations[0, 0, :, 1]
+    return joints[0], axis / axis.norm().clamp_min(1e-9)
+
+
+@torch.no_grad()
+def forearm_lines(cameras: Cameras, hand, state: torch.Tensor, margin_mm: float = MARGIN_MM,
+                  min_sin: float = MIN_SIN):
+    """Per camera, the line beyond which :func:`erase_forearm` erases (see the module docstring).
+
+    Args:
+        cameras: C cameras.
+        hand: the :class:`~torchconic.hand.HandModel` tracked (without a forearm), D state entries.
+        state: (1, D) its pose.
+        margin_mm, min_sin: as for :func:`erase_forearm`.
+
+    Returns:
+        direction (C, 2) float64: unit image direction ``a`` (u, v) of the backward axis;
+        support (C,) float64: the hand's silhouette's extreme ``s`` along ``a`` (pixels);
+        offset (C,) float64: ``s + m``: pixels with ``a . (u, v) > offset`` are erased, those within
+        ``offset - s`` of ``s`` on either side scaled by ``band``;
+        active (C,) bool: False for a camera that is left alone (edge-on axis, or an ellipsoid that
+        does not project to an ellipse).
+    """
+    check_shape(state, ["1", str(hand.num_dof)], "state")
+    if any(name in hand.bone_names for name in FOREARM_BONES):
+        raise TorchconicError("erase_forearm: the hand has a forearm; give the hand without one "
+                              "(the forearm's own ellipsoid would keep every forearm pixel)")
+    if not (margin_mm >= 0 and 0 <= min_sin < 1):
+        raise TorchconicError(f"erase_forearm: need margin_mm >= 0 and 0 <= min_sin < 1, got {margin_mm}, {min_sin}")
+    f64 = torch.float64
+    x = state.to(device=hand.lengths.device, dtype=f64)
+    K, R, t = (v.to(device=x.device, dtype=f64) for v in (cameras.K, cameras.R, cameras.t))
+    wrist, axis = _backward_axis(hand, x)
+    cam = R @ wrist + t  # (C, 3) the wrist in camera coordinates
+    ray = cam / cam.norm(dim=-1, keepdim=True)
+    along = R @ axis  # (C, 3)
+    sine = (along - (along * ray).sum(-1, keepdim=True) * ray).norm(dim=-1)  # sin(axis, viewing ray)
+
+    def project(points):  # (C, 3) camera coordinates -> (C, 2) pixels
+        hom = (K @ points[..., None])[..., 0]
+        return hom[:, :2] / hom[:, 2:]
+
+    direction = project(cam + along) - project(cam)  # the wrist moved 1 mm along the axis
+    direction = direction / direction.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+    centers, shapes = hand.ellipsoids(x)
+    conics = project_ellipsoids(centers, shapes, K, R, t)  # (1, C, E, ...)
+    m0, cov = conics.center[0], conics.covariance[0]  # (C, E, 2), (C, E, 2, 2)
+    spread = torch.einsum("ci,ceij,cj->ce", direction, cov, direction).clamp_min(0).sqrt()
+    support = ((m0 * direction[:, None]).sum(-1) + spread).amax(-1)  # (C,) the hand's extreme along a
+    focal = 0.5 * (K[:, 0, 0] + K[:, 1, 1])
+    offset = support + margin_mm * focal / cam[:, 2]
+    active = (sine >= min_sin) & conics.valid[0].all(-1) & (cam[:, 2] > 0)
+    return direction, support, offset, active
+
+
+def erase_forearm(silhouettes: Union[torch.Tensor, np.ndarray], cameras: Cameras, hand, state: torch.Tensor,
+                  margin_mm: float = MARGIN_MM, min_sin: float = MIN_SIN,
+                  band: float = BAND, min_seen: float = 0.0) -> Union[torch.Tensor, np.ndarray]:
+    """The silhouettes with the pixels beyond the hand along the forearm's direction set to 0, and those
+    near the hand's end scaled by ``band``.
+
+    A pure function (see the module docstring): nothing is changed in place.
+
+    Args:
+        silhouettes: (C, H, W) or (1, C, H, W), tensor or numpy array, any dtype (masks or fields),
+            in the cameras' order and image size.
+        cameras: the C cameras.
+        hand: the hand tracked, **without** a forearm (e.g. ``HandModel.default()``), D state entries.
+        state: (1, D) a pose of the hand near the data's (when tracking: the previous frame's fit).
+        margin_mm: half-width of the band around the hand's own silhouette's extreme, in mm at the
+            wrist's depth: room for the hand's motion between ``state`` and the data.
+        min_sin: a camera whose viewing ray is within ``asin(min_sin)`` of the backward axis keeps its
+            silhouette.
+        band: the factor of the data within the band (0.5: undecided; 1: a hard cut at ``s + m``).
+        min_seen: a camera is left as it is unless the data beyond the cut is at least this share of
+            the data before it (0: always cut). With a forearm in view that share is large (an arm
+            reaching the image border); without one, only a hand that moved further than the
+            margin puts data there, and cutting it would remove the hand's own pixels.
+
+    Returns:
+        the same shape, dtype, device and kind (tensor or numpy) as ``silhouettes``.
+
+    Raises:
+        TorchconicError: bad shapes (:class:`~torchconic.errors.ShapeError`), a hand with a forearm,
+            a negative margin or a band outside [0, 1].
+
+    Example (in a tracking loop, ``state`` the last fit):
+        >>> clean = erase_forearm(masks, tracker.cameras, tracker.hand, state)
+    """
+    if not 0 <= band <= 1:
+        raise TorchconicError(f"erase_forearm: band must be in [0, 1], got {band}")
+    as_numpy = isinstance(silhouettes, np.ndarray)
+    data = torch.from_numpy(silhouettes) if as_numpy else silhouettes
+    H, W = cameras.image_size
+    if data.dim() == 4:
+        check_shape(data, ["1", str(cameras.num_cameras), str(H), str(W)], "silhouettes")
+    else:
+        check_shape(data, [str(cameras.num_cameras), str(H), str(W)], "silhouettes")
+    direction, support, offset, active = (v.to(data.device)
+                                          for v in forearm_lines(cameras, hand, state, margin_mm, min_sin))
+    # a . p over the pixel centres p = (column, row) (the cameras' convention), per camera: (C, H, W);
+    # float32 is exact enough (|a . p| < 1e4 px, 1e-3 px of rounding). A camera left alone gets lines at +inf.
+    inf = torch.tensor(float("inf"), dtype=torch.float64, device=data.device)
+    far = torch.where(active, offset, inf).float()[:, None, None]
+    near = torch.where(active, 2 * support - offset, inf).float()[:, None, None]
+    u = torch.arange(W, dtype=torch.float32, device=data.device)
+    v = torch.arange(H, dtype=torch.float32, device=data.device)
+    along = direction[:, 0, None, None].float() * u + direction[:, 1, None, None].float() * v[:, None]
+    scale = torch.where(along > far, 0.0, torch.where(along > near, band, 1.0))
+    if min_seen > 0:
+        frame = data.reshape(scale.shape).float()
+        beyond, before = (frame * (scale == 0)).flatten(1).sum(-1), (frame * (scale > 0)).flatten(1).sum(-1)
+        seen = beyond >= min_seen * before  # (C,): a forearm in this view
+        scale = torch.where(seen[:, None, None], scale, torch.ones_like(scale))
+    out = (data * scale).to(data.dtype)  # integer masks (0 / 255) get 127 in the band
+    return out.numpy() if as_numpy else out
