@@ -33,7 +33,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import sys
 import time
 from typing import Dict, List
@@ -50,6 +49,8 @@ from torchconic.app.synth import random_trajectory
 from torchconic.app.tracking import PAPER_TRACKER, TrackOptions, Tracker, track_sequence
 from torchconic.cameras import demo_cameras
 
+from measure_tracking import _cpu  # the machine line of the other measurements (scripts/ is on sys.path)
+
 # Each tracker adds one part to the one before it; "robust" is TrackOptions() (the default).
 PAPER = PAPER_TRACKER
 TRACKERS = {
@@ -62,15 +63,6 @@ TRACKERS = {
     "robust": {},
 }
 WITHIN_MM = 10.0
-
-
-def _cpu() -> str:
-    try:
-        with open("/proc/cpuinfo") as f:
-            names = [line.split(":", 1)[1].strip() for line in f if line.startswith("model name")]
-        return f"{names[0]}, {len(names)} cores" if names else platform.processor()
-    except OSError:
-        return platform.processor() or platform.machine()
 
 
 def render_masks(hand, cameras, states: torch.Tensor, speckle: float, seed: int) -> np.ndarray:
@@ -147,24 +139,35 @@ def markdown(table: List[Dict], header: str) -> str:
 
 
 def plot(table: List[Dict], path: str) -> None:
-    figure = new_figure((420, 720))
-    axes = figure.add_subplot()
-    styles = {"paper": "--", "motion": ":", "temporal": "-.", "sharp": (0, (1, 3)), "recovery": (0, (5, 1)),
-              "robust": "-"}
-    for cams in sorted({r["cameras"] for r in table if r["sequence"] == "random"}):
-        for name in styles:
+    """Success against speed: one panel per camera count, a line per tracker."""
+    styles = {"paper": ("--", "0.45"), "motion": (":", "C1"), "temporal": ("-.", "C2"), "sharp": ((0, (1, 3)), "C4"),
+              "recovery": ((0, (5, 1)), "C0"), "robust": ("-", "C3")}
+    counts = sorted({r["cameras"] for r in table if r["sequence"] == "random"})
+    figure = new_figure((360, 320 * max(1, len(counts))))
+    for k, cams in enumerate(counts):
+        axes = figure.add_subplot(1, len(counts), k + 1)
+        for name, (style, colour) in styles.items():
             rs = sorted((r for r in table if r["sequence"] == "random" and r["cameras"] == cams and
                          r["tracker"] == name), key=lambda r: r["speed"])
             if rs:
-                axes.plot([r["speed"] for r in rs], [100 * r["within"] for r in rs], linestyle=styles[name],
-                          marker="o", color=f"C{cams}", label=f"{name}, {cams} cameras")
-    axes.set_xlabel("wrist turn (degrees per frame)")
-    axes.set_ylabel("frames with every joint within 10 mm (%)")
-    axes.set_ylim(0, 101)
-    axes.grid(alpha=0.3)
-    axes.legend(fontsize=7, ncol=2)
+                axes.plot([r["speed"] for r in rs], [100 * r["within"] for r in rs], linestyle=style, marker="o",
+                          color=colour, label=name)
+        axes.set_title(f"{cams} cameras", fontsize=9)
+        axes.set_xlabel("wrist turn (degrees per frame)", fontsize=8)
+        if k == 0:
+            axes.set_ylabel("frames with every joint within 10 mm (%)", fontsize=8)
+            axes.legend(fontsize=7)
+        axes.set_ylim(0, 102)
+        axes.grid(alpha=0.3)
+        axes.tick_params(labelsize=7)
     figure.tight_layout()
     write_image(path, figure_to_bgr(figure))
+
+
+def replot(out: str) -> None:
+    """``--replot``: redraw ``out/robustness.png`` from ``out/robustness.json``."""
+    with open(os.path.join(out, "robustness.json"), encoding="utf-8") as f:
+        plot(json.load(f)["table"], os.path.join(out, "robustness.png"))
 
 
 def main() -> int:
@@ -180,7 +183,11 @@ def main() -> int:
     parser.add_argument("--trackers", nargs="+", choices=list(TRACKERS), default=list(TRACKERS))
     parser.add_argument("--size", default="320x240")
     parser.add_argument("--out", default="robustness")
+    parser.add_argument("--replot", action="store_true", help="only redraw OUT/robustness.png from OUT/robustness.json")
     args = parser.parse_args()
+    if args.replot:
+        replot(args.out)
+        return 0
     torch.set_num_threads(1)  # as torchconic fit
     W, H = (int(v) for v in args.size.split("x"))
     hand = tc.HandModel.default()

@@ -151,3 +151,28 @@ def test_tracks_a_forearm_sequence(hand, arm):
         states = _track(hand, cameras, masks.numpy(), truth[:1], erase)
         errors[erase] = (hand.joints(states) - hand.joints(truth)).norm(dim=-1).max().item()
     assert errors[True] < 3.5 < errors[False], errors
+
+
+def test_at_border_cuts_only_the_views_where_the_data_beyond_leaves_the_image(hand, arm):
+    """A forearm reaches the image border; the same hand moved beyond the cut (no forearm) does not:
+    with ``at_border`` only the first view is cut, the second is returned as it is."""
+    cameras = demo_cameras(3, SIZE)
+    x = arm.rest_state(1)
+    x[0, -2:] = torch.tensor([0.25, 0.1])
+    with_arm = _masks(arm, cameras, x)[0]
+    assert with_arm[:, [0, -1]].any() or with_arm[:, :, [0, -1]].any()  # the arm leaves some view
+    moved = hand.rest_state(1)
+    moved[0, 1] -= 30.0  # the hand 30 mm down its own axis from the pose the cut is placed at
+    no_arm = _masks(hand, cameras, moved)[0]
+    state = hand.rest_state(1)
+    for data in (with_arm, no_arm):
+        cut = erase_forearm(data, cameras, hand, state)
+        kept = erase_forearm(data, cameras, hand, state, at_border=True)
+        for c in range(cameras.num_cameras):
+            beyond = (cut[c] == 0) & (data[c] > 0)
+            leaves = bool(beyond[[0, -1]].any() or beyond[:, [0, -1]].any())
+            torch.testing.assert_close(kept[c], cut[c] if leaves else data[c])
+    assert not torch.equal(erase_forearm(with_arm, cameras, hand, state, at_border=True), with_arm)  # the arm is cut
+    cut = erase_forearm(no_arm, cameras, hand, state)
+    assert ((cut == 0) & (no_arm > 0)).any()  # without at_border, the moved hand itself would be cut
+    torch.testing.assert_close(erase_forearm(no_arm, cameras, hand, state, at_border=True), no_arm)

@@ -42,14 +42,11 @@ from ..errors import TorchconicError
 from ..forearm import FOREARM_BONES
 from ..projection import project_ellipsoids
 
-__all__ = ["BAND", "MARGIN_MM", "MIN_SEEN", "MIN_SIN", "erase_forearm", "forearm_lines"]
+__all__ = ["BAND", "MARGIN_MM", "MIN_SIN", "erase_forearm", "forearm_lines"]
 
 MARGIN_MM = 10.0  # see scripts/forearm.py: the README's measurements per margin
 BAND = 0.5  # the data's factor near the cut: undecided between hand and forearm
 MIN_SIN = 0.2  # the axis within 11.5 degrees of a camera's viewing ray: that camera is left alone
-# The tracker cuts a view only where the data beyond the cut is at least this share of the rest: a
-# forearm in view (the tracker's measurement, scripts/forearm.py); not a hand that moved briskly.
-MIN_SEEN = 0.05
 KNUCKLE_BONE = "metacarpal_middle"
 
 
@@ -116,7 +113,7 @@ def forearm_lines(cameras: Cameras, hand, state: torch.Tensor, margin_mm: float 
 
 def erase_forearm(silhouettes: Union[torch.Tensor, np.ndarray], cameras: Cameras, hand, state: torch.Tensor,
                   margin_mm: float = MARGIN_MM, min_sin: float = MIN_SIN,
-                  band: float = BAND, min_seen: float = 0.0) -> Union[torch.Tensor, np.ndarray]:
+                  band: float = BAND, at_border: bool = False) -> Union[torch.Tensor, np.ndarray]:
     """The silhouettes with the pixels beyond the hand along the forearm's direction set to 0, and those
     near the hand's end scaled by ``band``.
 
@@ -133,10 +130,11 @@ def erase_forearm(silhouettes: Union[torch.Tensor, np.ndarray], cameras: Cameras
         min_sin: a camera whose viewing ray is within ``asin(min_sin)`` of the backward axis keeps its
             silhouette.
         band: the factor of the data within the band (0.5: undecided; 1: a hard cut at ``s + m``).
-        min_seen: a camera is left as it is unless the data beyond the cut is at least this share of
-            the data before it (0: always cut). With a forearm in view that share is large (an arm
-            reaching the image border); without one, only a hand that moved further than the
-            margin puts data there, and cutting it would remove the hand's own pixels.
+        at_border: cut only the views where the data beyond the cut reaches the image border (a
+            forearm leaves the image; a hand that moved more than the margin does not), and leave
+            the others as they are (the tracker's setting). Measured: requiring 2% of the border
+            instead of any pixel (against speckle there) left real arms in some views (77.5% of
+            frames within 10 mm instead of 100%, ``scripts/forearm.py``).
 
     Returns:
         the same shape, dtype, device and kind (tensor or numpy) as ``silhouettes``.
@@ -168,10 +166,12 @@ def erase_forearm(silhouettes: Union[torch.Tensor, np.ndarray], cameras: Cameras
     v = torch.arange(H, dtype=torch.float32, device=data.device)
     along = direction[:, 0, None, None].float() * u + direction[:, 1, None, None].float() * v[:, None]
     scale = torch.where(along > far, 0.0, torch.where(along > near, band, 1.0))
-    if min_seen > 0:
-        frame = data.reshape(scale.shape).float()
-        beyond, before = (frame * (scale == 0)).flatten(1).sum(-1), (frame * (scale > 0)).flatten(1).sum(-1)
-        seen = beyond >= min_seen * before  # (C,): a forearm in this view
-        scale = torch.where(seen[:, None, None], scale, torch.ones_like(scale))
+    if at_border:
+        beyond = (data.reshape(scale.shape) > 0) & (scale == 0)
+        edge = torch.zeros(H, W, dtype=torch.bool, device=data.device)
+        edge[[0, -1], :] = True
+        edge[:, [0, -1]] = True
+        leaves = (beyond & edge).flatten(1).any(-1)  # (C,): the data beyond the cut leaves the image
+        scale = torch.where(leaves[:, None, None], scale, torch.ones_like(scale))
     out = (data * scale).to(data.dtype)  # integer masks (0 / 255) get 127 in the band
     return out.numpy() if as_numpy else out

@@ -86,7 +86,7 @@ from ..multistart import StartSpread, fit_multistart
 from ..priors import Interpenetration, PenalizedModel, TemporalPrior
 from ..solvers import fit_staged
 from .dataset import DataError, Dataset
-from .forearm import MARGIN_MM, MIN_SEEN, erase_forearm
+from .forearm import MARGIN_MM, erase_forearm
 from .gestures import gesture_states
 from .poses import POSE_KEYS, append_record, read_records
 
@@ -159,9 +159,9 @@ class TrackOptions:
             frames in a row or a frame that was not tracked (the hand left the view), also gets
             the first frame's global search (with ``placement="search"``): re-acquisition.
         forearm: ``"erase"``: before each frame is fitted, the silhouettes beyond the hand along
-            its forearm direction at the previous pose are erased (:func:`~torchconic.app.forearm.erase_forearm`:
-            real silhouettes hold the arm; a first frame found by the search is refitted once
-            erased at its pose); nothing is erased for a hand with its own forearm
+            its forearm direction at the expected pose are erased in every view where they reach
+            the image border (:func:`~torchconic.app.forearm.erase_forearm`: real silhouettes hold
+            the arm; a first frame found by the search is refitted once erased at its pose); nothing is erased for a hand with its own forearm
             (:func:`~torchconic.forearm.with_forearm`). ``"none"``: the data as it is.
         motion: where a frame's LM starts: ``"none"``, the previous frame's pose (the paper's
             rule), or ``"velocity"``, the constant-velocity prediction from the last two frames
@@ -850,7 +850,7 @@ def track_sequence(tracker: Tracker, targets: Iterable[Union[np.ndarray, torch.T
                 fit = tracker.search(target)
                 if tracker.erases_forearm:  # found with the forearm in the data: refitted without it
                     erased = tracker.target(erase_forearm(silhouettes, tracker.cameras, tracker.hand, fit.state,
-                                                          min_seen=MIN_SEEN))
+                                                          at_border=True))
                     if not torch.equal(erased, target):
                         refit = tracker.fit(erased, fit.state, first=True)
                         fit = dataclasses.replace(refit, starts=fit.starts + 1)
@@ -863,21 +863,22 @@ def track_sequence(tracker: Tracker, targets: Iterable[Union[np.ndarray, torch.T
 
 def _erased(tracker: Tracker, silhouettes, h: TrackHistory, init: Optional[torch.Tensor]):
     """``silhouettes`` with the forearm erased at the hand's expected pose (before any frame: ``init``;
-    none known, or the last frame not tracked well: unchanged). The pose is the motion prediction
-    where the velocity is known, and the margin grows by the wrist's last motion: hand pixels must
-    never be cut because the hand moved."""
+    none known, or after an untracked frame: unchanged). The pose is the motion prediction where
+    the velocity is known (after a good frame), else the last pose, and the margin grows by the
+    wrist's last motion: hand pixels must never be cut because the hand moved. A suspect last
+    frame still cuts: an arm left in the data keeps the next frames suspect too."""
     if h.state is None:
         return silhouettes if init is None else erase_forearm(silhouettes, tracker.cameras, tracker.hand, init,
-                                                              min_seen=MIN_SEEN)
-    if not h.last_good:  # after a gap or a suspect frame the pose is not known well enough to cut by
+                                                              at_border=True)
+    if not h.last_tracked:  # after a gap the hand may be anywhere: nothing to cut by
         return silhouettes
     pose, margin = h.state, MARGIN_MM
-    if h.previous is not None:
+    if h.previous is not None and h.last_good:
         if tracker.options.motion == "velocity":
             pose = tracker.predict(h.state, h.previous)
         wrists = tracker.hand.joints(torch.cat([h.state, h.previous]).double())[:, 0]
         margin += float((wrists[0] - wrists[1]).norm())
-    return erase_forearm(silhouettes, tracker.cameras, tracker.hand, pose, margin_mm=margin, min_seen=MIN_SEEN)
+    return erase_forearm(silhouettes, tracker.cameras, tracker.hand, pose, margin_mm=margin, at_border=True)
 
 
 def _track_frame(tracker: Tracker, target: torch.Tensor, h: TrackHistory) -> FrameFit:
