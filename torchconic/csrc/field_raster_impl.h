@@ -54,9 +54,8 @@ static void SUFFIX(field_image)(const void *arg, int64_t i) {
             real *restrict img = image + q.base + v * W;
             if (tau == (real)0) { /* the first conic reaching the max keeps it (strictly greater) */
                 for (int64_t u = u_lo; u <= u_hi; ++u) {
-                    real du = (real)u - q.cu;
-                    real adu = q.a * du + q.b * dv, adv = q.b * du + q.c * dv;
-                    real s = (real)1 - (du * adu + dv * adv);
+                    real du;
+                    const real s = SUFFIX(pixel_s)(&q, u, dv, &du);
                     real slope;
                     real alpha = SUFFIX(profile)(s, edge, sat, &slope);
                     if (alpha > img[u]) img[u] = alpha;
@@ -65,9 +64,8 @@ static void SUFFIX(field_image)(const void *arg, int64_t i) {
             }
             real *restrict tp = top + q.base + v * W, *restrict dn = den + q.base + v * W;
             for (int64_t u = u_lo; u <= u_hi; ++u) {
-                real du = (real)u - q.cu;
-                real adu = q.a * du + q.b * dv, adv = q.b * du + q.c * dv;
-                real s = (real)1 - (du * adu + dv * adv);
+                real du;
+                const real s = SUFFIX(pixel_s)(&q, u, dv, &du);
                 real slope;
                 real alpha = SUFFIX(profile)(s, edge, sat, &slope);
                 if (!(alpha > (real)0)) continue; /* weight a^2 exp(..) = 0 */
@@ -149,9 +147,8 @@ static void SUFFIX(vjp_image)(const void *arg, int64_t i) {
                 uint8_t *restrict own = claimed + (row - first);
                 for (int64_t u = u_lo; u <= u_hi; ++u) {
                     if (own[u] || !(img[u] > (real)0)) continue;
-                    real du = (real)u - q.cu;
-                    real adu = q.a * du + q.b * dv, adv = q.b * du + q.c * dv;
-                    real s = (real)1 - (du * adu + dv * adv);
+                    real du;
+                    const real s = SUFFIX(pixel_s)(&q, u, dv, &du);
                     real slope;
                     real alpha = SUFFIX(profile)(s, edge, sat, &slope);
                     if (alpha != img[u]) continue; /* not this pixel's max: the slope of another */
@@ -164,9 +161,8 @@ static void SUFFIX(vjp_image)(const void *arg, int64_t i) {
             } else {
                 const real *tp = top + row, *dn = den + row;
                 for (int64_t u = u_lo; u <= u_hi; ++u) {
-                    real du = (real)u - q.cu;
-                    real adu = q.a * du + q.b * dv, adv = q.b * du + q.c * dv;
-                    real s = (real)1 - (du * adu + dv * adv);
+                    real du;
+                    const real s = SUFFIX(pixel_s)(&q, u, dv, &du);
                     real slope;
                     real alpha = SUFFIX(profile)(s, edge, sat, &slope);
                     const real m = tp[u];

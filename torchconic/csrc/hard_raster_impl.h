@@ -85,6 +85,15 @@ static void SUFFIX(row_span)(const SUFFIX(conic) *q, int64_t v, int64_t W, int64
     SUFFIX(span)(mid - half_u, mid + half_u, W, u_lo, u_hi);
 }
 
+/* s = 1 - d^T A d at pixel (u, v) of conic q (eq. 18; dv = v - q.cv from row_span), and du = u - q.cu:
+ * every kernel evaluates a pixel with these same operations, so that a pixel's alpha recomputed
+ * later (the hard VJP finding its winner again) is bitwise the one the render wrote. */
+static real SUFFIX(pixel_s)(const SUFFIX(conic) *q, int64_t u, real dv, real *du) {
+    *du = (real)u - q->cu;
+    const real adu = q->a * *du + q->b * dv, adv = q->b * *du + q->c * dv;
+    return (real)1 - (*du * adu + dv * adv);
+}
+
 /* Render: image = per-pixel max of the conics' alpha, winner = first conic reaching it.
  * With target != NULL also: sums (K, num_sums) of the winners' moments, sum j being
  * layout[j] = {weight, a, b, factor}: factor * sum over conic k's winning pixels of
@@ -110,9 +119,8 @@ int SUFFIX(hard_raster)(int64_t num_images, int64_t E, int64_t H, int64_t W, con
             SUFFIX(row_span)(&q, v, W, &u_lo, &u_hi, &dv);
             const int64_t row = q.base + v * W;
             for (int64_t u = u_lo; u <= u_hi; ++u) {
-                real du = (real)u - q.cu;
-                real adu = q.a * du + q.b * dv, adv = q.b * du + q.c * dv;
-                real s = (real)1 - (du * adu + dv * adv);
+                real du;
+                const real s = SUFFIX(pixel_s)(&q, u, dv, &du);
                 real slope;
                 real alpha = SUFFIX(profile)(s, w, sat, &slope);
                 if (alpha > image[row + u]) {
@@ -139,9 +147,8 @@ int SUFFIX(hard_raster)(int64_t num_images, int64_t E, int64_t H, int64_t W, con
             double s0 = 0, s1 = 0, s2 = 0, s3 = 0, s4 = 0, r0 = 0, r1 = 0, r2 = 0, r3 = 0, r4 = 0;
             for (int64_t u = u_lo; u <= u_hi; ++u) {
                 if (winner[row + u] != k) continue;
-                real du = (real)u - q.cu;
-                real adu = q.a * du + q.b * dv, adv = q.b * du + q.c * dv;
-                real s = (real)1 - (du * adu + dv * adv);
+                real du;
+                const real s = SUFFIX(pixel_s)(&q, u, dv, &du);
                 real slope;
                 SUFFIX(profile)(s, w, sat, &slope);
                 const double c = slope, c2 = c * c, cr = c * (double)(target[row + u] - image[row + u]);
