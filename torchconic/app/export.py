@@ -67,7 +67,7 @@ from ..cameras import Cameras
 from ..errors import TorchconicError
 from ..hand import HandModel
 from ..rotations import rotvec_to_quat
-from .poses import POSE_KEYS, read_records
+from .poses import read_fit_poses
 from .smoothing import SMOOTHERS, run_hand, smooth_records
 from .tracking import read_run
 
@@ -390,12 +390,8 @@ def _write_text(path: str, text: str) -> None:
 # ------------------------------------------------------------------------------------ entry
 def _read_poses(out: str, hand: HandModel, smooth: Optional[str], fps: float,
                 smooth_params: Optional[Dict[str, Any]]) -> _Poses:
+    records = read_fit_poses(out, ExportError, "export")
     poses_path = os.path.join(out, "poses.jsonl")
-    if not os.path.isfile(poses_path):
-        raise ExportError(f"{poses_path}: no such file (run torchconic fit first)")
-    records, _ = read_records(poses_path, POSE_KEYS, drop_partial=True)
-    if not records:
-        raise ExportError(f"{poses_path}: no poses to export")
     if any(len(r["state"]) != hand.num_dof or len(r["joints"]) != hand.num_joints for r in records):
         raise ExportError(f"{poses_path}: states / joints do not match the hand ({hand.num_dof} DOF, "
                           f"{hand.num_joints} joints); export with the run's hand")

@@ -26,7 +26,7 @@ from ..errors import InputFileError
 from ..jsonfile import is_number, numbers, parse_json, read_text, shown
 
 __all__ = ["JOINT_TRUTH_KEYS", "OPTIONAL_POSE_KEYS", "POSE_KEYS", "PoseFileError", "TRUTH_KEYS", "append_record",
-           "read_records"]
+           "read_fit_poses", "read_records", "write_records"]
 
 POSE_KEYS = ("frame", "state", "joints", "cost", "iterations", "converged", "tracked")
 OPTIONAL_POSE_KEYS = ("starts", "iou", "suspect")
@@ -49,6 +49,28 @@ _FIT_FIELDS: Dict[str, Tuple[Callable[[Any], bool], str]] = {
             "a list of numbers in [0, 1]"),
     "suspect": (lambda v: type(v) is bool, "true or false"),
 }
+
+
+def write_records(path: str, records: Sequence[Dict[str, Any]]) -> None:
+    """Atomically replace ``path`` with exactly these records, one line each (a reader never sees half a file)."""
+    tmp = path + ".tmp"
+    with open(tmp, "w", encoding="utf-8") as f:
+        for record in records:
+            f.write(json.dumps(record, allow_nan=False) + "\n")
+    os.replace(tmp, path)
+
+
+def read_fit_poses(out: str, error: Callable[[str], Exception], purpose: str) -> List[Dict[str, Any]]:
+    """The records of a fit's ``OUT/poses.jsonl`` (a partial last line left out), for a command that
+    needs some: raises ``error`` with one line when the file is missing or holds none (``purpose``:
+    what they are for, e.g. ``"export"``); a malformed file raises :class:`PoseFileError`."""
+    path = os.path.join(out, "poses.jsonl")
+    if not os.path.isfile(path):
+        raise error(f"{path}: no such file (run torchconic fit first)")
+    records, _ = read_records(path, POSE_KEYS, drop_partial=True)
+    if not records:
+        raise error(f"{path}: no poses to {purpose}")
+    return records
 
 
 def append_record(f: IO[str], record: Dict[str, Any]) -> None:

@@ -49,7 +49,6 @@ savgol's the lowest (0.47 of the noise's). Real tracker noise is not Gaussian: t
 from __future__ import annotations
 
 import copy
-import json
 import math
 import os
 from typing import Any, Dict, List, Sequence, Union
@@ -59,7 +58,7 @@ import torch
 
 from ..errors import TorchconicError
 from ..hand import HandModel
-from .poses import POSE_KEYS, read_records
+from .poses import read_fit_poses, write_records
 from .tracking import read_run
 
 __all__ = ["SMOOTHERS", "SMOOTHER_DEFAULTS", "SmoothingError", "one_euro", "run_hand", "savitzky_golay",
@@ -287,17 +286,8 @@ def write_smoothed_poses(out: str, method: str, hand: HandModel | None = None, *
         PoseFileError: a malformed ``poses.jsonl`` (a partial last line is left out).
     """
     _params(method, params)  # fail on a bad method before reading anything
-    poses = os.path.join(out, "poses.jsonl")
-    if not os.path.isfile(poses):
-        raise SmoothingError(f"{poses}: no such file (run torchconic fit first)")
-    records, _ = read_records(poses, POSE_KEYS, drop_partial=True)
-    if not records:
-        raise SmoothingError(f"{poses}: no poses to smooth")
+    records = read_fit_poses(out, SmoothingError, "smooth")
     smoothed = smooth_records(records, method, run_hand(out) if hand is None else hand, **params)
     path = smoothed_poses_path(out, method)
-    tmp = path + ".tmp"
-    with open(tmp, "w", encoding="utf-8") as f:
-        for record in smoothed:
-            f.write(json.dumps(record, allow_nan=False) + "\n")
-    os.replace(tmp, path)
+    write_records(path, smoothed)
     return path

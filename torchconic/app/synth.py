@@ -196,7 +196,6 @@ def random_trajectory(hand, num_frames: int, wrist_deg: float = 5.0, seed: int =
     if num_frames < 1 or not wrist_deg >= 0:
         raise TorchconicError(f"need num_frames >= 1 and wrist_deg >= 0, got {num_frames} and {wrist_deg}")
     rng = np.random.default_rng(seed)
-    D = hand.num_dof
     root = hand.root_mask().numpy()
     lower, upper = (v.numpy() for v in hand.joint_limits(torch.float64, "cpu"))
     x = np.repeat(hand.rest_state(1, dtype=torch.float64).numpy(), num_frames, 0)

@@ -88,7 +88,7 @@ from ..solvers import fit_staged
 from .dataset import DataError, Dataset
 from .forearm import MARGIN_MM, erase_forearm
 from .gestures import gesture_states
-from .poses import POSE_KEYS, append_record, read_records
+from .poses import POSE_KEYS, append_record, read_records, write_records
 
 __all__ = ["FrameFit", "PAPER_TRACKER", "RunError", "TrackHistory", "TrackOptions", "Tracker", "hull_centres", "prepare_run", "read_run",
            "rotation_candidates", "run_description", "track_folder", "track_sequence", "visual_hull_centre"]
@@ -998,15 +998,6 @@ def prepare_run(out: str, description: Dict[str, Any], frames: List[str], resume
     return records
 
 
-def _rewrite(path: str, records: List[Dict[str, Any]]) -> None:
-    """Atomically replace ``path`` with exactly these records (drops a partial last line)."""
-    tmp = path + ".tmp"
-    with open(tmp, "w", encoding="utf-8") as f:
-        for record in records:
-            f.write(json.dumps(record, allow_nan=False) + "\n")
-    os.replace(tmp, path)
-
-
 def track_folder(data: str, out: str, hand, options: TrackOptions = TrackOptions(), hand_file: Optional[str] = None,
                  device="cpu", resume: bool = False, overwrite: bool = False,
                  progress: Optional[Callable[[int, int], None]] = None,
@@ -1044,7 +1035,7 @@ def track_folder(data: str, out: str, hand, options: TrackOptions = TrackOptions
              tracker.saturation, f"; resuming after {len(done)} frames" if done else "")
     os.makedirs(out, exist_ok=True)
     poses_path = os.path.join(out, "poses.jsonl")
-    _rewrite(poses_path, done)
+    write_records(poses_path, done)  # exactly the frames kept (drops a partial last line)
     with open(os.path.join(out, "run.json"), "w", encoding="utf-8") as f:
         json.dump({**description, "silhouettes": dict(zip(dataset.cameras.names, methods)),
                    "device": str(device)}, f, indent=1)
