@@ -113,16 +113,15 @@ class Interpenetration:
         keep = (parts[a] != parts[b]) & ~adjacent
         self.pairs = torch.stack([a[keep], b[keep]], -1)
         rest = hand.rest_state(1, dtype=f64).to(hand.parents.device)
-        self.allowed = torch.zeros(len(self.pairs), dtype=f64)
         # 1e-6 mm of slack: the rest pose's own overlaps, recomputed, must not round into a penalty.
         overlap = self._overlap(self._centres(rest).cpu())[0]
         self.allowed = torch.where(overlap > 0, overlap + 1e-6, torch.zeros_like(overlap))
 
     # ------------------------------------------------------------------ geometry
-    def _local(self, like: Tensor) -> Tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
+    def _local(self, like: Tensor) -> Tuple[Tensor, Tensor, Tensor, Tensor]:
         dev, dt = like.device, like.dtype
         return (self.sphere_bone.to(dev), self.sphere_offset.to(dev, dt), self.sphere_radius.to(dev, dt),
-                self.pairs.to(dev), self.allowed.to(dev, dt))
+                self.pairs.to(dev))
 
     def _centres(self, x: Tensor) -> Tensor:
         """(B, S, 3) world sphere centres of states ``x`` (B, D)."""
@@ -132,20 +131,21 @@ class Interpenetration:
 
     def _overlap(self, centres: Tensor) -> Tensor:
         """(B, P) ``rho_a + rho_b - |c_a - c_b|`` of every pair (before the allowance)."""
-        _, _, radius, pairs, _ = self._local(centres)
+        _, _, radius, pairs = self._local(centres)
         gap = (centres[:, pairs[:, 0]] - centres[:, pairs[:, 1]]).norm(dim=-1)
         return radius[pairs].sum(-1) - gap
 
     def residuals(self, x: Tensor) -> Tensor:
         """(B, P) penalty residuals ``p >= 0`` of states ``x`` (B, D), in weighted mm."""
         check_shape(x, ["B", str(self.hand.num_dof)], "state")
-        allowed = self._local(x)[4]
+        allowed = self.allowed.to(x)
         return self.weight * (self._overlap(self._centres(x)) - allowed).clamp_min(0)
 
     def residuals_and_jacobian(self, x: Tensor) -> Tuple[Tensor, Tensor]:
         """``p`` (B, P) and its exact Jacobian ``dp/dx`` (B, P, D) (see the module docstring)."""
         check_shape(x, ["B", str(self.hand.num_dof)], "state")
-        bone, offset, radius, pairs, allowed = self._local(x)
+        bone, offset, radius, pairs = self._local(x)
+        allowed = self.allowed.to(x)
         poses, d_poses = self.hand.bone_pose_tangents(x)
         centres = poses.centers[:, bone] + (poses.rotations[:, bone] @ offset[..., None])[..., 0]  # (B, S, 3)
         # eq. (30) for a point fixed in its bone: d_c = d_(bone centre) + d_R @ offset.
