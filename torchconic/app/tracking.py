@@ -876,8 +876,8 @@ def _erased(tracker: Tracker, silhouettes, h: TrackHistory, init: Optional[torch
     if h.previous is not None and h.last_good:
         if tracker.options.motion == "velocity":
             pose = tracker.predict(h.state, h.previous)
-        wrists = tracker.hand.joints(torch.cat([h.state, h.previous]).double())[:, 0]
-        margin += float((wrists[0] - wrists[1]).norm())
+        # The wrist is the root joint, the state's first three entries (HandModel.joints[:, 0]).
+        margin += float((h.state[0, :3].double() - h.previous[0, :3].double()).norm())
     return erase_forearm(silhouettes, tracker.cameras, tracker.hand, pose, margin_mm=margin, at_border=True)
 
 
