@@ -56,11 +56,11 @@ from .allocator import keep_freed_memory
 from .dataset import METHODS, Dataset, write_image
 from .export import EXPORT_FORMATS
 from .gestures import gesture_names
-from .poses import POSE_KEYS, read_records
+from .poses import POSE_KEYS, read_fit_poses, read_records
 from .progress import ProgressBar
 from .smoothing import SMOOTHERS
 from .synth import synthesize
-from .tracking import TRACKERS, TrackOptions, read_run, track_folder
+from .tracking import TRACKERS, TrackOptions, read_run, run_hand, track_folder
 
 __all__ = ["CommandError", "build_parser", "console", "main", "parse_size"]
 
@@ -268,15 +268,12 @@ def cmd_evaluate(args: argparse.Namespace) -> None:
 def _overlay(data: str, out: str, hand_file: Optional[str], fps: float) -> Dict[str, List[str]]:
     from .overlay import write_overlays
 
-    if hand_file is None:
-        hand_file = read_run(out).get("hand")
-    records, _ = read_records(os.path.join(out, "poses.jsonl"), POSE_KEYS, drop_partial=True)
-    if not records:
-        raise CommandError(f"{os.path.join(out, 'poses.jsonl')}: no poses to draw")
+    hand = run_hand(out) if hand_file is None else _load_hand(hand_file)
+    records = read_fit_poses(out, CommandError, "draw")
     dataset = Dataset.open(data)
     bar = ProgressBar("overlay")
     try:
-        written = write_overlays(dataset, records, _load_hand(hand_file), out, fps=fps, progress=bar)
+        written = write_overlays(dataset, records, hand, out, fps=fps, progress=bar)
     finally:
         bar.close()
     print(f"wrote {len(written['png'])} PNGs and {len(written['mp4'])} MP4s to {os.path.join(out, 'overlay')}: "

@@ -68,8 +68,8 @@ from ..errors import TorchconicError
 from ..hand import HandModel
 from ..rotations import rotvec_to_quat
 from .poses import read_fit_poses
-from .smoothing import SMOOTHERS, run_hand, smooth_records
-from .tracking import read_run
+from .smoothing import SMOOTHERS, smooth_records
+from .tracking import read_run, run_hand
 
 __all__ = ["EXPORT_FORMATS", "ExportError", "export_run", "joint_names", "read_bvh_joints"]
 

@@ -59,9 +59,9 @@ import torch
 from ..errors import TorchconicError
 from ..hand import HandModel
 from .poses import read_fit_poses, write_records
-from .tracking import read_run
+from .tracking import run_hand
 
-__all__ = ["SMOOTHERS", "SMOOTHER_DEFAULTS", "SmoothingError", "one_euro", "run_hand", "savitzky_golay",
+__all__ = ["SMOOTHERS", "SMOOTHER_DEFAULTS", "SmoothingError", "one_euro", "savitzky_golay",
            "smooth_records", "smoothed_poses_path", "write_smoothed_poses"]
 
 SMOOTHERS = ("one-euro", "savgol")
@@ -256,12 +256,6 @@ def smooth_records(records: Sequence[Dict[str, Any]], method: str, hand: HandMod
         if tracked[i]:
             record["state"], record["joints"] = smoothed[i].tolist(), joints[i].tolist()
     return out
-
-
-def run_hand(out: str) -> HandModel:
-    """The hand of the run in ``out`` (``run.json``'s ``hand`` file; the default hand when none is recorded)."""
-    hand_file = read_run(out).get("hand")
-    return HandModel.default() if hand_file is None else HandModel.from_file(hand_file)
 
 
 def smoothed_poses_path(out: str, method: str) -> str:

@@ -81,6 +81,7 @@ from ..errors import TorchconicError
 from ..jsonfile import read_json
 from ..renderer import SilhouetteRenderer
 from ..forearm import FOREARM_BONES
+from ..hand import HandModel
 from ..rotations import rotvec_to_quat
 from ..multistart import StartSpread, fit_multistart
 from ..priors import Interpenetration, PenalizedModel, TemporalPrior
@@ -91,7 +92,7 @@ from .gestures import gesture_states
 from .poses import POSE_KEYS, append_record, read_records, write_records
 
 __all__ = ["FrameFit", "PAPER_TRACKER", "RunError", "TrackHistory", "TrackOptions", "Tracker", "hull_centres", "prepare_run", "read_run",
-           "rotation_candidates", "run_description", "track_folder", "track_sequence", "visual_hull_centre"]
+           "rotation_candidates", "run_description", "run_hand", "track_folder", "track_sequence", "visual_hull_centre"]
 
 log = logging.getLogger(__name__)
 
@@ -962,6 +963,13 @@ def read_run(out: str) -> Dict[str, Any]:
     if not isinstance(run, dict):
         raise RunError(f"{path}: expected a JSON object; use --overwrite to replace the run")
     return run
+
+
+def run_hand(out: str):
+    """The :class:`~torchconic.hand.HandModel` of the run in ``out`` (``run.json``'s ``hand`` file; the
+    default hand when none is recorded)."""
+    hand_file = read_run(out).get("hand")
+    return HandModel.default() if hand_file is None else HandModel.from_file(hand_file)
 
 
 def prepare_run(out: str, description: Dict[str, Any], frames: List[str], resume: bool,
