@@ -51,6 +51,8 @@ from torchconic.app.tracking import TrackOptions, Tracker, track_sequence
 from torchconic.cameras import demo_cameras
 from torchconic.forearm import with_forearm
 
+from robustness import render_masks  # the same masks as the robustness measurements (scripts/ is on sys.path)
+
 WITHIN_MM = 10.0
 TIPS = ("distal_thumb", "distal_index", "distal_middle", "distal_ring", "distal_little")
 
@@ -65,13 +67,6 @@ def wrist_motion(frames: int, flexion_deg: float, seed: int) -> torch.Tensor:
     flex = half * np.sin(2 * math.pi * t + phase[0])
     dev = 0.5 * half * np.sin(2 * math.pi * 0.7 * t + phase[1])
     return torch.as_tensor(np.stack([flex, dev], 1))
-
-
-def render_masks(hand, cameras, states: torch.Tensor) -> np.ndarray:
-    """(F, C, H, W) float32 binary masks (alpha > 0) of ``states`` (F, D)."""
-    renderer = tc.SilhouetteRenderer(hand, cameras)
-    with torch.no_grad():
-        return torch.cat([renderer(x) > 0 for x in states.split(8)]).numpy().astype(np.float32)
 
 
 def border_share(arm_masks: np.ndarray, hand_masks: np.ndarray) -> float:
@@ -178,7 +173,7 @@ def main() -> int:
     for seed in args.seeds:
         truth = random_trajectory(hand, args.frames, args.speed, seed=seed)
         truth_arm = torch.cat([truth, wrist_motion(args.frames, args.flexion, seed)], 1)
-        plain, masks = render_masks(hand, cameras, truth), render_masks(arm, cameras, truth_arm)
+        plain, masks = render_masks(hand, cameras, truth, 0.0, 0), render_masks(arm, cameras, truth_arm, 0.0, 0)
         borders.append(border_share(masks, plain))
         runs = []
         if "plain" in args.ways:
