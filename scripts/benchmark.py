@@ -4,6 +4,7 @@
     python scripts/benchmark.py --quick         # headline table only, fewer repeats
     python scripts/benchmark.py --device cuda --batch 1024   # on a GPU: also batch 1024 (poses/s)
     python scripts/benchmark.py --learning      # the learning section only (renderer under autograd)
+    python scripts/benchmark.py --tracking      # the tracking rate only: default and paper's tracker, same run
 
 Every figure is the median over repeats of wall time, measured in this run. The
 reference paths (dense rasteriser with a dense Jacobian from torch.func.jvp, and
@@ -130,8 +131,9 @@ def headline(args, dtype, device):
     return rows
 
 
-def tracking_fps(dtype, device, frames: int = 50, num_cameras: int = 3, size=(240, 320)):
-    """Frames/s of the tracker (default options, hull placement) on a binary fist-closing sequence, in memory."""
+def tracking_fps(dtype, device, frames: int = 50, num_cameras: int = 3, size=(240, 320), paper: bool = False):
+    """Frames/s of the tracker (default options, or the paper's with ``paper``; hull placement) on a binary
+    fist-closing sequence, in memory, and its mean joint error."""
     from torchconic.app.gestures import gesture_states
     from torchconic.app.tracking import TrackOptions, Tracker, track_sequence
 
@@ -142,7 +144,8 @@ def tracking_fps(dtype, device, frames: int = 50, num_cameras: int = 3, size=(24
         targets = (tc.SilhouetteRenderer(hand, cams)(truth) > 0).double()
     # placement="hull": the steady tracking rate; the first-frame search (about 0.7 s once per
     # sequence, scripts/placement.py) would dominate a 50-frame sequence.
-    options = TrackOptions(dtype=str(dtype).split(".")[-1], placement="hull")
+    settings = dict(dtype=str(dtype).split(".")[-1], placement="hull")
+    options = TrackOptions.paper(**settings) if paper else TrackOptions(**settings)
     tracker = Tracker(hand, cams, options, binary=True, device=device)
     t0 = time.perf_counter()
     states = [fit.state.double().cpu() for fit in track_sequence(tracker, targets.numpy())]
@@ -346,6 +349,8 @@ def main(argv=None):
     parser.add_argument("--batch", type=int, action="append", default=[],
                         help="extra batch size for the sweep (repeatable), e.g. --device cuda --batch 1024")
     parser.add_argument("--learning", action="store_true", help="the learning section only")
+    parser.add_argument("--tracking", action="store_true",
+                        help="the tracking rate only: the default tracker and the paper's in the same run, best of 3")
     parser.add_argument("--learning-threads", type=int, default=0,
                         help="torch CPU threads for the learning section (default: all cores)")
     args = parser.parse_args(argv)
@@ -360,6 +365,8 @@ def main(argv=None):
     print(f"torchconic benchmark on {machine}")
     if args.learning:
         return _learning_only(args, dtype, device)
+    if args.tracking:
+        return _tracking_only(dtype, device)
     print("Headline: default hand, 3 cameras 320x240, batch 1")
     rows = headline(args, dtype, device)
     for key, value in rows.items():
@@ -411,6 +418,20 @@ def _learning_section(args, dtype, device):
     result = learning(args, dtype, device)
     print_learning(result["summary"])
     return result
+
+
+def _tracking_only(dtype, device, repeats: int = 3) -> int:
+    """``--tracking``: the default tracker against the paper's (``TrackOptions.paper``), alternating, best of ``repeats``."""
+    best = {}
+    for _ in range(repeats):
+        for name, paper in (("default", False), ("paper", True)):
+            fps, error = tracking_fps(dtype, device, paper=paper)
+            if fps > best.get(name, (0.0, 0.0))[0]:
+                best[name] = (fps, error)
+    for name, (fps, error) in best.items():
+        print(f"  tracking_fps, {name:8s} tracker {fps:8.2f}   (target >= {TARGETS['tracking_fps']} frames/s; "
+              f"50-frame binary fist, 3 cameras 320x240, mean joint error {error:.2f} mm)")
+    return 0
 
 
 def _learning_only(args, dtype, device):
