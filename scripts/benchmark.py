@@ -131,9 +131,23 @@ def headline(args, dtype, device):
     return rows
 
 
-def tracking_fps(dtype, device, frames: int = 50, num_cameras: int = 3, size=(240, 320), paper: bool = False):
+def tracking_fps(dtype, device, frames: int = 50, num_cameras: int = 3, size=(240, 320), paper: bool = False,
+                 kernel_threads=None):
     """Frames/s of the tracker (default options, or the paper's with ``paper``; hull placement) on a binary
-    fist-closing sequence, in memory, and its mean joint error."""
+    fist-closing sequence, in memory, and its mean joint error; the C kernel on ``kernel_threads`` threads
+    (None: as ``torchconic fit`` gives it, the idle cores up to ``KERNEL_THREADS``)."""
+    from torchconic import cpu_kernel
+    from torchconic.app.tracking import KERNEL_THREADS, idle_threads
+
+    saved = cpu_kernel.threads_setting()
+    cpu_kernel.set_threads(idle_threads(KERNEL_THREADS) if kernel_threads is None else kernel_threads)
+    try:
+        return _tracking_fps(dtype, device, frames, num_cameras, size, paper)
+    finally:
+        cpu_kernel.set_threads(saved)
+
+
+def _tracking_fps(dtype, device, frames, num_cameras, size, paper):
     from torchconic.app.gestures import gesture_states
     from torchconic.app.tracking import TrackOptions, Tracker, track_sequence
 
@@ -345,6 +359,8 @@ def main(argv=None):
     parser.add_argument("--dtype", choices=["float32", "float64"], default="float32")
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--threads", type=int, default=1, help="torch CPU threads (default 1, as torchconic fit)")
+    parser.add_argument("--kernel-threads", type=int, default=None,
+                        help="the C kernel's threads while tracking (default: as torchconic fit, the idle cores up to 2)")
     parser.add_argument("--out", default="benchmark_results")
     parser.add_argument("--batch", type=int, action="append", default=[],
                         help="extra batch size for the sweep (repeatable), e.g. --device cuda --batch 1024")
@@ -366,7 +382,7 @@ def main(argv=None):
     if args.learning:
         return _learning_only(args, dtype, device)
     if args.tracking:
-        return _tracking_only(dtype, device)
+        return _tracking_only(dtype, device, args.kernel_threads)
     print("Headline: default hand, 3 cameras 320x240, batch 1")
     rows = headline(args, dtype, device)
     for key, value in rows.items():
@@ -378,7 +394,7 @@ def main(argv=None):
         unit = "x" if key.startswith("speedup") else ""
         print(f"  {key:24s} {value:10.2f}{unit}{target}")
     if not args.quick:
-        fps, error = tracking_fps(dtype, device)
+        fps, error = tracking_fps(dtype, device, kernel_threads=args.kernel_threads)
         rows["tracking_fps"], rows["tracking_mean_joint_error_mm"] = fps, error
         print(f"  {'tracking_fps':24s} {fps:10.2f}   (target >= {TARGETS['tracking_fps']} frames/s; "
               f"50-frame binary fist, mean joint error {error:.2f} mm)")
@@ -420,17 +436,26 @@ def _learning_section(args, dtype, device):
     return result
 
 
-def _tracking_only(dtype, device, repeats: int = 3) -> int:
-    """``--tracking``: the default tracker against the paper's (``TrackOptions.paper``), alternating, best of ``repeats``."""
+def _tracking_only(dtype, device, kernel_threads=None, repeats: int = 3) -> int:
+    """``--tracking``: the default tracker against the paper's (``TrackOptions.paper``), and the default
+    tracker with its C kernel on one thread (as before the kernel split its tiles), alternating, best of
+    ``repeats``."""
+    from torchconic.app.tracking import KERNEL_THREADS, idle_threads
+
+    threads = idle_threads(KERNEL_THREADS) if kernel_threads is None else kernel_threads
+    runs = {"default": dict(kernel_threads=threads), "default, 1 kernel thread": dict(kernel_threads=1),
+            "paper": dict(paper=True, kernel_threads=threads)}
     best = {}
     for _ in range(repeats):
-        for name, paper in (("default", False), ("paper", True)):
-            fps, error = tracking_fps(dtype, device, paper=paper)
+        for name, settings in runs.items():
+            fps, error = tracking_fps(dtype, device, **settings)
             if fps > best.get(name, (0.0, 0.0))[0]:
                 best[name] = (fps, error)
     for name, (fps, error) in best.items():
-        print(f"  tracking_fps, {name:8s} tracker {fps:8.2f}   (target >= {TARGETS['tracking_fps']} frames/s; "
+        print(f"  tracking_fps, {name + ' tracker':32s} {fps:8.2f}   (target >= {TARGETS['tracking_fps']} frames/s; "
               f"50-frame binary fist, 3 cameras 320x240, mean joint error {error:.2f} mm)")
+    print(f"  (kernel threads: {threads}; the default tracker on them against one: "
+          f"{best['default'][0] / best['default, 1 kernel thread'][0]:.2f}x)")
     return 0
 
 

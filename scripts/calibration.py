@@ -50,7 +50,7 @@ from torchconic.app.overlay import _as_bgr, _draw_model, _label
 from torchconic.app.evaluation import joint_errors
 from torchconic.app.gestures import gesture_states
 from torchconic.app.poses import POSE_KEYS, append_record, read_records
-from torchconic.app.tracking import TrackOptions, track_folder
+from torchconic.app.tracking import TrackOptions, track_folder, use_fit_threads
 from torchconic.calibration import CalibrationOptions
 from torchconic.cameras import demo_cameras
 
@@ -178,7 +178,7 @@ def main() -> int:
     parser.add_argument("--threads", type=int, default=1, help="torch CPU threads (1, as torchconic fit)")
     parser.add_argument("--out", help="work folder (default: a new temporary folder)")
     args = parser.parse_args()
-    torch.set_num_threads(args.threads)
+    use_fit_threads(args.threads)  # as torchconic fit (the C kernel on the idle cores)
     W, H = (int(v) for v in args.size.split("x"))
     out = args.out or tempfile.mkdtemp(prefix="torchconic-calibration-")
     cameras = demo_cameras(args.cameras, (H, W))

@@ -47,7 +47,7 @@ import torchconic as tc
 from torchconic.app.allocator import keep_freed_memory
 from torchconic.app.forearm import erase_forearm
 from torchconic.app.synth import random_trajectory
-from torchconic.app.tracking import TrackOptions, Tracker, track_sequence
+from torchconic.app.tracking import TrackOptions, Tracker, track_sequence, use_fit_threads
 from torchconic.cameras import demo_cameras
 from torchconic.forearm import with_forearm
 
@@ -163,7 +163,7 @@ def main() -> int:
                         default=["plain", "plain-erase", "arm", "erase", "model"])
     parser.add_argument("--out", default="forearm")
     args = parser.parse_args()
-    torch.set_num_threads(1)  # as torchconic fit
+    use_fit_threads()  # as torchconic fit: torch's ops on one thread, the C kernel on the idle cores
     W, H = (int(v) for v in args.size.split("x"))
     hand = tc.HandModel.default()
     arm = with_forearm(hand, args.length)

@@ -26,7 +26,7 @@ from torchconic.app.cli import parse_size
 from torchconic.app.evaluation import joint_errors
 from torchconic.app.poses import POSE_KEYS, read_records
 from torchconic.app.synth import synthesize
-from torchconic.app.tracking import TrackOptions, track_folder
+from torchconic.app.tracking import TrackOptions, track_folder, use_fit_threads
 
 
 def _cpu() -> str:
@@ -50,7 +50,7 @@ def main() -> int:
     parser.add_argument("--dtype", default=TrackOptions.dtype, choices=["float32", "float64"])
     parser.add_argument("--device", default="cpu", choices=["cpu", "cuda"])
     args = parser.parse_args()
-    torch.set_num_threads(args.threads)
+    use_fit_threads(args.threads)  # as torchconic fit (the C kernel on the idle cores)
     out = args.out or tempfile.mkdtemp(prefix="torchconic-measure-")
     hand = tc.HandModel.default()
     H, W = args.size

@@ -22,9 +22,10 @@ import numpy as np
 import torch
 
 import torchconic as tc
+from torchconic import cpu_kernel
 from torchconic.app.gestures import gesture_states
 from torchconic.app.synth import demo_cameras
-from torchconic.app.tracking import TrackOptions, Tracker, track_sequence
+from torchconic.app.tracking import TrackOptions, Tracker, track_sequence, use_fit_threads
 
 PLACED_MM = 5.0
 
@@ -67,13 +68,13 @@ def main() -> int:
     parser.add_argument("--cameras", type=int, nargs="+", default=[3, 4], help="camera counts (default 3 4)")
     parser.add_argument("--size", default="320x240", help="image size WxH (default 320x240)")
     parser.add_argument("--seed", type=int, default=2026, help="seed of the hands (default 2026)")
-    parser.add_argument("--threads", type=int, default=2, help="torch threads (default 2)")
+    parser.add_argument("--threads", type=int, default=1, help="torch threads (default 1, as torchconic fit)")
     args = parser.parse_args()
-    torch.set_num_threads(args.threads)
+    use_fit_threads(args.threads)  # as torchconic fit (the C kernel on the idle cores)
     width, height = (int(v) for v in args.size.lower().split("x"))
     hand = tc.HandModel.default()
     truth = turned_hands(hand, args.hands, args.seed)
-    print(f"machine: {_cpu()}, torch {torch.__version__}, {args.threads} threads; "
+    print(f"machine: {_cpu()}, torch {torch.__version__}, {args.threads} torch / {cpu_kernel.get_threads()} kernel threads; "
           f"command: python scripts/{' '.join(['placement.py'] + sys.argv[1:])}\n")
     print("| cameras | placement | placed (every joint <= 5 mm) | median max joint error (mm) | s per first frame (mean / max) |")
     print("|---|---|---|---|---|")

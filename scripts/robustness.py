@@ -47,7 +47,7 @@ from torchconic.app.dataset import write_image
 from torchconic.app.evaluation import figure_to_bgr, new_figure
 from torchconic.app.gestures import gesture_states
 from torchconic.app.synth import random_trajectory
-from torchconic.app.tracking import PAPER_TRACKER, TrackOptions, Tracker, track_sequence
+from torchconic.app.tracking import PAPER_TRACKER, TrackOptions, Tracker, track_sequence, use_fit_threads
 from torchconic.cameras import demo_cameras
 
 from measure_tracking import _cpu  # the machine line of the other measurements (scripts/ is on sys.path)
@@ -192,7 +192,7 @@ def main() -> int:
     if args.replot:
         replot(args.out)
         return 0
-    torch.set_num_threads(1)  # as torchconic fit
+    use_fit_threads()  # as torchconic fit: torch's ops on one thread, the C kernel on the idle cores
     W, H = (int(v) for v in args.size.split("x"))
     hand = tc.HandModel.default()
     os.makedirs(args.out, exist_ok=True)

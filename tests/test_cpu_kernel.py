@@ -139,7 +139,8 @@ def test_raster_and_moments_agree_with_the_torch_path(hand, dtype, edge, sat):
     settings = RenderSettings(edge_width=edge, saturation=sat)
     image, sums, cost = cpu_kernel.hard_moments(conics.center, conics.precision, conics.valid, (H, W), settings,
                                                 target)
-    _, c_winner, _, _ = cpu_kernel._raster(conics.center, conics.precision, conics.valid, (H, W), settings, None)
+    _, c_winner, _, _ = cpu_kernel._moments(conics.center, conics.precision, conics.valid, (H, W), settings, target,
+                                            None)
     assert torch.equal(image, cpu_kernel.hard_raster(conics.center, conics.precision, conics.valid, (H, W),
                                                      settings))  # one kernel: the same image either way
     pairs, ref, coeff, d = _torch_render(conics.center, conics.precision, conics.valid, settings)
@@ -451,6 +452,50 @@ def test_threads_give_the_same_results(hand):
                 assert (a is None and b is None) or torch.equal(a, b)
             assert torch.equal(cpu_kernel.field_vjp(*low, (H, W), settings, one, grad, threads=1),
                                cpu_kernel.field_vjp(*low, (H, W), settings, many, grad, threads=threads))
+
+
+def test_moment_threads_give_the_same_results(hand):
+    """hard_moments splits its images into tiles of rows and adds each conic's tile sums in row order:
+    any thread count gives the same bits, and so does any batch around an image (a state's result is
+    its own, as the tracker's search relies on)."""
+    low, _ = _learning_conics(hand, torch.float64, batch=3, seed=6)
+    target = (torch.rand(3, 3, H, W, generator=torch.Generator().manual_seed(8)) > 0.5).double()
+    settings = RenderSettings(saturation=0.5, edge_width=0.2)
+    one = cpu_kernel.hard_moments(*low, (H, W), settings, target, threads=1)
+    assert H > 32  # several tiles per image: the split is exercised
+    for threads in (2, 3, 7):
+        many = cpu_kernel.hard_moments(*low, (H, W), settings, target, threads=threads)
+        for a, b in zip(one, many):
+            assert torch.equal(a, b)
+    alone = cpu_kernel.hard_moments(*(t[1:2] for t in low), (H, W), settings, target[1:2], threads=2)
+    E = low[0].shape[2]
+    assert torch.equal(alone.image, one.image[1:2]) and torch.equal(alone.cost, one.cost[1:2])
+    assert torch.equal(alone.sums, one.sums.view(3, -1, one.sums.shape[-1])[1].view_as(alone.sums))
+    assert E * 3 == alone.sums.shape[0]
+
+
+def test_kernel_threads_are_set_and_checked(monkeypatch):
+    monkeypatch.setattr(torch, "get_num_threads", lambda: 3)
+    try:
+        assert cpu_kernel.get_threads() == 3 and cpu_kernel.moment_threads(3) == 3
+        assert cpu_kernel.threads_setting() is None
+        cpu_kernel.set_threads(2)
+        assert cpu_kernel.threads_setting() == 2
+        assert cpu_kernel.get_threads() == 2 and cpu_kernel.moment_threads(1) == 2
+        assert cpu_kernel.render_threads(48) == 2
+        with cpu_kernel.one_thread():  # this thread's share of a batch others work on: one thread
+            assert cpu_kernel.moment_threads(3) == 1 and cpu_kernel.render_threads(48) == 1
+            with cpu_kernel.one_thread():
+                pass
+            assert cpu_kernel.moment_threads(3) == 1  # nested: restored to the outer's
+        assert cpu_kernel.moment_threads(3) == 2
+        for bad in (0, -1, 1.5, True, "2"):
+            with pytest.raises(TorchconicError, match="threads"):
+                cpu_kernel.set_threads(bad)
+        assert cpu_kernel.get_threads() == 2
+    finally:
+        cpu_kernel.set_threads(None)
+    assert cpu_kernel.get_threads() == 3
 
 
 def test_render_threads_follow_torch_and_stay_single_off_the_main_thread(monkeypatch):

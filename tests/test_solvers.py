@@ -294,3 +294,59 @@ def test_fit_staged_reuses_the_equations_where_the_last_stage_stopped():
     separate_calls = model.calls["normal_equations"] - staged_calls
     assert torch.equal(staged.state, second.state) and torch.equal(staged.cost, second.cost)
     assert staged_calls == separate_calls - 1  # the second stage's first evaluation is the last one of the first
+
+
+def _step_cases(dtype, B=6, n=9):
+    """Normal equations of B problems (SPD, one singular, one not finite), free masks, dampings."""
+    gen = torch.Generator().manual_seed(11)
+    J = torch.randn(B, 3 * n, n, generator=gen, dtype=torch.float64)
+    JtJ = J.transpose(1, 2) @ J
+    JtJ[1, :, 4] = JtJ[1, 4, :] = 0.0  # a parameter the data cannot see: only the damping holds it
+    JtJ[2, 0, 0] = float("nan")
+    Jtr = torch.randn(B, n, generator=gen, dtype=torch.float64)
+    free = torch.rand(B, n, generator=gen) > 0.3
+    lam = torch.tensor([1e-3, 1e-2, 1.0, 1e-6, 10.0, 1e-3], dtype=torch.float64)[:B]
+    return JtJ.to(dtype), Jtr.to(dtype), free, lam.to(dtype)
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+@pytest.mark.parametrize("masked", [False, True])
+def test_the_kernel_lm_step_is_the_torch_step(dtype, masked):
+    """The C kernel's LM step (in double) against the solver's torch ops (its reference), free
+    masks, an unseen parameter and a non-finite system included: the same ok flags, zeros where
+    fixed, and steps equal to the rounding of the dtype times the systems' conditioning."""
+    from torchconic import backend, cpu_kernel
+    from torchconic.solvers import _METHODS
+
+    if not cpu_kernel.available():
+        pytest.skip("no C kernel")
+    JtJ, Jtr, free, lam = _step_cases(dtype)
+    free = free if masked else None
+    opts = FitOptions()
+    got, ok = cpu_kernel.lm_step(JtJ, Jtr, free, lam, opts.diag_floor)
+    with backend.torch_only():
+        want, want_ok = _METHODS["lm"].step(JtJ, Jtr, free, lam, opts)
+    assert torch.equal(ok, want_ok) and not bool(ok[2]) and bool(ok[[0, 1, 3, 4, 5]].all())
+    if free is not None:
+        assert bool((got[~free] == 0).all())
+    assert bool((got[2] == 0).all())
+    # The damped systems' condition numbers, times the dtype's rounding: the bound on either solve's error.
+    A = JtJ.double() + torch.diag_embed(lam.double()[:, None] * JtJ.double().diagonal(dim1=-2, dim2=-1).clamp_min(1e-6))
+    rows = [0, 1, 3, 4, 5]
+    cond = torch.linalg.cond(A[rows])
+    scale = want[rows].double().abs().amax(-1)
+    bound = 50 * torch.finfo(dtype).eps * cond * scale
+    assert bool(((got[rows].double() - want[rows].double()).abs().amax(-1) <= bound).all())
+
+
+def test_the_kernel_step_leaves_fits_where_the_torch_step_takes_them():
+    """A whole LM fit with the kernel's step and with the torch step: the same solution to rounding."""
+    from torchconic import backend
+
+    model, target, _, init = curve_problem()
+    lower = torch.full((init.shape[1],), -5.0, dtype=init.dtype)
+    a = fit(model, target, init, method="lm", lower=lower, max_iters=60)
+    with backend.torch_only():
+        b = fit(model, target, init, method="lm", lower=lower, max_iters=60)
+    assert torch.equal(a.status, b.status)
+    torch.testing.assert_close(a.state, b.state, rtol=1e-9, atol=1e-9)

@@ -9,6 +9,11 @@ winners' 5x5 moments and the cost. It follows the torch arithmetic, so it finds 
 pixels and winners up to rounding; it is tested against the torch path
 (``tests/test_cpu_kernel.py``, by tolerances), which stays the reference and the path for
 CUDA, forward-mode AD and ``torch.func``. Which path runs is decided in :mod:`torchconic.backend` only.
+:func:`hard_moments` splits each image into tiles of 32 rows over :func:`moment_threads` threads
+(a conic's sums are its tiles' sums added in row order, so the result does not depend on the
+count): a tracker's 3-camera frame is too few images to split by image. Measured on a 2-core AMD
+EPYC (3 cameras 320x240, float32, median of 1000 alternating calls): 0.89 ms on one thread,
+0.63 ms on two.
 
 **The learning path** (``csrc/field_raster_impl.h``): :func:`field_raster` renders the hard
 or the soft field (the soft-min blend in one pass per pair, with the weights below
@@ -18,8 +23,9 @@ with the same row spans (per-conic sums from which any tangents give the gradien
 quadrics. The renderer's and the rasteriser's autograd Functions use them on the CPU
 (:func:`~torchconic.backend.kernel_differentiates` decides), so ``loss.backward()`` runs no
 torch ops over pixel pairs. Both field kernels split the batch and cameras by image over
-:func:`render_threads` threads (``torch.get_num_threads()``; POSIX threads started per call,
-none spinning between calls; the result does not depend on the count).
+:func:`render_threads` threads (:func:`get_threads`: ``torch.get_num_threads()`` unless
+:func:`set_threads` says otherwise; POSIX threads started per call, none spinning between
+calls; the result does not depend on the count).
 
 **Entry points.** :func:`hard_raster`, :func:`hard_moments`, :func:`project_twists`,
 :func:`hand_twists`, :func:`field_raster`, :func:`field_vjp` and :func:`tangent_vjp`. Each checks
@@ -53,6 +59,7 @@ disables the kernel on purpose: that is logged at info level, without a warning.
 """
 from __future__ import annotations
 
+import contextlib
 import ctypes
 import hashlib
 import logging
@@ -67,7 +74,7 @@ import threading
 import warnings
 import weakref
 from importlib import resources
-from typing import TYPE_CHECKING, Dict, List, NamedTuple, Optional, Sequence, Tuple
+from typing import TYPE_CHECKING, Dict, Iterator, List, NamedTuple, Optional, Sequence, Tuple
 
 import torch
 
@@ -79,12 +86,13 @@ if TYPE_CHECKING:  # raster imports this module: no import cycle at run time
     from .raster import RenderSettings
 
 __all__ = ["FieldRaster", "HandTwists", "HardMoments", "ProjectedTwists", "available", "field_raster", "field_vjp",
-           "hand_twists", "hard_moments", "hard_raster", "project_twists", "render_threads", "soft_margin",
-           "sum_layout", "tangent_vjp"]
+           "get_threads", "hand_twists", "hard_moments", "hard_raster", "lm_step", "moment_equations", "moment_threads",
+           "one_thread", "project_twists", "render_threads", "set_threads", "soft_margin", "sum_layout",
+           "tangent_vjp", "threads_setting"]
 
 log = logging.getLogger(__name__)
 
-_SOURCES = ("hard_raster.c", "hard_raster_impl.h", "field_raster_impl.h")  # the .c includes the rest; all hashed
+_SOURCES = ("hard_raster.c", "hard_raster_impl.h", "field_raster_impl.h", "lm_step_impl.h")  # the .c includes the rest; all hashed
 _FLAGS = ["-O3", "-fPIC", "-shared", "-ffp-contract=off", "-fno-fast-math", "-std=c99", "-pthread"]
 _library: Optional[ctypes.CDLL] = None
 _failed: Optional[str] = None
@@ -216,12 +224,14 @@ def _declare(lib: ctypes.CDLL) -> ctypes.CDLL:
     """ctypes signatures of the C entry points (see hard_raster_impl.h for their documentation)."""
     i64, ptr, f64, i32 = ctypes.c_int64, ctypes.c_void_p, ctypes.c_double, ctypes.c_int
     signatures = {
-        "hard_raster": [i64] * 4 + [ptr] * 3 + [f64] * 3 + [ptr] * 3 + [i64] + [ptr] * 3,
+        "hard_raster": [i64] * 4 + [ptr] * 3 + [f64] * 3 + [ptr] * 3 + [i64] + [ptr] * 3 + [i64],
         "project_twists": [i64] * 3 + [ptr] * 5 + [f64] + [ptr] * 4,
         "hand_twists": [i64] * 4 + [ptr] * 9 + [f64, ptr, i64] + [ptr] * 4 + [i64],
         "field_raster": [i64] * 4 + [ptr] * 3 + [f64] * 5 + [i64] + [ptr] * 3,
         "field_vjp": [i64] * 4 + [ptr] * 3 + [f64] * 5 + [i64] + [ptr] * 5,
         "tangent_vjp": [i64] * 5 + [ptr] * 5,
+        "moment_equations": [i64] * 6 + [ptr] * 8,
+        "lm_step": [i64] * 2 + [ptr] * 4 + [f64] + [ptr] * 3,
     }
     for name, args in signatures.items():
         for suffix in ("_f32", "_f64"):
@@ -291,8 +301,8 @@ class _Operands:
 
     def take(self, t: torch.Tensor, shape: Sequence[str], name: str, dtype: Optional[torch.dtype] = None) \
             -> torch.Tensor:
-        pattern = [str(self.dims[d]) if d in self.dims else d for d in shape]
-        self.dims.update(check_shape(t, pattern, name))
+        if not self._bind(t, shape):  # check_shape says why, in its words
+            check_shape(t, [str(self.dims[d]) if d in self.dims else d for d in shape], name)
         if t.device.type != "cpu":
             raise TorchconicError(f"{name}: the torchconic CPU kernel takes CPU tensors, got one on {t.device}")
         if dtype is None:
@@ -306,7 +316,27 @@ class _Operands:
             dtype = self.real
         if t.dtype != dtype:
             raise TorchconicError(f"{name}: expected dtype {dtype}, got {t.dtype}")
-        return t.detach().contiguous()
+        # The C reads the memory: a dense tensor is handed on as it is (these run every solver iteration).
+        return t if not t.requires_grad and t.is_contiguous() else t.detach().contiguous()
+
+    def _bind(self, t, shape: Sequence[str]) -> bool:
+        """Whether ``t`` (a tensor) has ``shape`` (sizes as digits, or names bound here or by it), binding
+        its new names: :func:`~torchconic.check.check_shape`'s rule without building its strings."""
+        if not isinstance(t, torch.Tensor) or t.dim() != len(shape):
+            return False
+        new: Dict[str, int] = {}
+        for want, got in zip(shape, t.shape):
+            if want.isdigit():
+                if int(want) != got:
+                    return False
+                continue
+            have = self.dims.get(want, new.get(want))
+            if have is None:
+                new[want] = got
+            elif have != got:
+                return False
+        self.dims.update(new)
+        return True
 
 
 def _image_size(image_size: Tuple[int, int]) -> Tuple[int, int]:
@@ -374,14 +404,10 @@ def _layout() -> torch.Tensor:
 
 # ------------------------------------------------------------------------------ rendering
 
-def _raster(center, precision, valid, image_size, settings, target) -> Tuple[Optional[torch.Tensor], ...]:
-    """The shared body of :func:`hard_raster` and :func:`hard_moments` (``target`` None: render only).
-
-    Returns:
-        image (B, C, H, W); winner (B * C * H * W) int32, the index of each pixel's winning conic
-        in the flattened (B * C * E) conics, -1 where none covers it (first reaching the max, as
-        the torch path); sums (B * C * E, 17) and cost (B * C,) float64, None without ``target``.
-    """
+def _moments(center, precision, valid, image_size, settings, target, threads) -> Tuple[torch.Tensor, ...]:
+    """The body of :func:`hard_moments`: image (B, C, H, W); winner (B * C * H * W) int32, the index of each
+    pixel's winning conic in the flattened (B * C * E) conics, -1 where none covers it (the first to reach
+    the max, as the torch path); sums (B * C * E, 17) and cost (B * C,) float64."""
     _lib()
     settings = _hard_settings(settings)
     H, W = _image_size(image_size)
@@ -389,19 +415,19 @@ def _raster(center, precision, valid, image_size, settings, target) -> Tuple[Opt
     c = ops.take(center, ["B", "C", "E", "2"], "center")
     A = ops.take(precision, ["B", "C", "E", "2", "2"], "precision")
     ok = ops.take(valid, ["B", "C", "E"], "valid", torch.bool)
-    t = None if target is None else ops.take(target, ["B", "C", "H", "W"], "target")
+    t = ops.take(target, ["B", "C", "H", "W"], "target")
     B, C, E = (ops.dims[d] for d in "BCE")
     if B * C * E >= 2 ** 31:
         raise TorchconicError(f"center: too many conics for the CPU kernel ({B * C * E})")
     image = torch.empty(B, C, H, W, dtype=c.dtype)
-    winner = torch.empty(B * C * H * W, dtype=torch.int32)
+    winner = torch.empty(B * C * H * W, dtype=torch.int32)  # each pixel's winning conic: the kernel's work space
     layout = _layout()
-    sums = torch.empty(B * C * E, layout.shape[0], dtype=torch.float64) if t is not None else None
-    cost = torch.empty(B * C, dtype=torch.float64) if t is not None else None
-    ptr = (lambda x: None if x is None else x.data_ptr())
+    sums = torch.empty(B * C * E, layout.shape[0], dtype=torch.float64)
+    cost = torch.empty(B * C, dtype=torch.float64)
     _call("hard_raster", c.dtype, B * C, E, H, W, c.data_ptr(), A.data_ptr(), ok.data_ptr(),
-          1.0 + settings.edge_width, settings.edge_width, settings.saturation, ptr(t), image.data_ptr(),
-          winner.data_ptr(), layout.shape[0], layout.data_ptr(), ptr(sums), ptr(cost))
+          1.0 + settings.edge_width, settings.edge_width, settings.saturation, t.data_ptr(), image.data_ptr(),
+          winner.data_ptr(), layout.shape[0], layout.data_ptr(), sums.data_ptr(), cost.data_ptr(),
+          moment_threads(B * C) if threads is None else max(1, int(threads)))
     return image, winner, sums, cost
 
 
@@ -427,12 +453,14 @@ def hard_raster(center: torch.Tensor, precision: torch.Tensor, valid: torch.Tens
 
 
 def hard_moments(center: torch.Tensor, precision: torch.Tensor, valid: torch.Tensor, image_size: Tuple[int, int],
-                 settings: "RenderSettings", target: torch.Tensor) -> HardMoments:
+                 settings: "RenderSettings", target: torch.Tensor, threads: Optional[int] = None) -> HardMoments:
     """Hard-min render, the winners' moment sums and the cost against ``target``.
 
     Args:
         center, precision, valid, image_size, settings: as :func:`hard_raster`.
         target: (B, C, H, W) in the inputs' dtype.
+        threads: None: :func:`moment_threads`. The work is split by tiles of rows, and every sum
+            is its tiles' sums added in a fixed order: the result does not depend on the count.
 
     Returns:
         :class:`HardMoments` ``(image (B, C, H, W), sums (B * C * E, 17) float64, cost (B,) float64)``.
@@ -442,8 +470,88 @@ def hard_moments(center: torch.Tensor, precision: torch.Tensor, valid: torch.Ten
     """
     if target is None:
         raise TorchconicError("target: expected a tensor, got None (hard_raster renders without one)")
-    image, _, sums, cost = _raster(center, precision, valid, image_size, settings, target)
+    image, _, sums, cost = _moments(center, precision, valid, image_size, settings, target, threads)
     return HardMoments(image, sums, cost.view(image.shape[0], -1).sum(1))
+
+
+_MAP: Optional[torch.Tensor] = None
+
+
+def _moment_map() -> torch.Tensor:
+    """(12, 25) float64: the first 12 moment sums -> the flattened 5x5 moments (jacobian._MOMENT_MAP)."""
+    global _MAP
+    if _MAP is None:
+        from .jacobian import _MOMENT_MAP  # jacobian imports this module: no cycle at import time
+
+        if _layout().shape[0] != 17:
+            raise RuntimeError("moment_equations: the moment layout is not the 12 + 5 sums moments_from_sums reads")
+        _MAP = torch.tensor(_MOMENT_MAP, dtype=torch.float64)
+    return _MAP
+
+
+def moment_equations(sums: torch.Tensor, tangents: torch.Tensor, directions: torch.Tensor
+                     ) -> Tuple[torch.Tensor, torch.Tensor]:
+    """``J^T J`` and ``J^T r`` from :func:`hard_moments`' sums, as loops in double.
+
+    The same values (to rounding; in double instead of the tangents' dtype) as
+    :func:`~torchconic.jacobian.moments_from_sums` followed by
+    :func:`~torchconic.jacobian.reduced_normal_equations`, for a tenth of the time at batch 1 (the
+    torch ops' fixed cost: a 3-camera hand's 138 tiny matrix products per call). Only the
+    directions' columns that are not all zero enter each ellipsoid's sum, and ``J^T J`` is
+    exactly symmetric.
+
+    Args:
+        sums: (B * C * E, 17) float64 from :func:`hard_moments`.
+        tangents: (B, C, E, T, 5) field tangents (:func:`project_twists`), float32 or float64.
+        directions: (B, E, T, D) in the tangents' dtype: each parameter's derivative in the T
+            directions (the hand's twists).
+
+    Returns:
+        JtJ (B, D, D) and Jtr (B, D), float64.
+    """
+    _lib()
+    ops = _Operands()
+    W = ops.take(tangents, ["B", "C", "E", "T", "5"], "tangents")
+    V = ops.take(directions, ["B", "E", "T", "D"], "directions")
+    B, C, E, T, D = (ops.dims[d] for d in "BCETD")
+    S = ops.take(sums, [str(B * C * E), "17"], "sums", torch.float64)
+    JtJ = torch.empty(B, D, D, dtype=torch.float64)
+    Jtr = torch.empty(B, D, dtype=torch.float64)
+    work = torch.empty(E * T * (T + 1) + T * D, dtype=torch.float64)
+    columns = torch.empty(max(D, 1), dtype=torch.int64)
+    _call("moment_equations", W.dtype, B, C, E, T, D, 17, S.data_ptr(), _moment_map().data_ptr(), W.data_ptr(),
+          V.data_ptr(), JtJ.data_ptr(), Jtr.data_ptr(), work.data_ptr(), columns.data_ptr())
+    return JtJ, Jtr
+
+
+def lm_step(JtJ: torch.Tensor, Jtr: torch.Tensor, free: Optional[torch.Tensor], lam: torch.Tensor,
+            diag_floor: float) -> Tuple[torch.Tensor, torch.Tensor]:
+    """The solver's Levenberg-Marquardt step (:mod:`torchconic.solvers`: ``_Method.step`` with its
+    ``_lm_shift``) as loops, in double: the same step to the rounding of the inputs' dtype, for a
+    tenth of the time at batch 1 (the torch version is some twenty small ops).
+
+    Args:
+        JtJ: (B, n, n) float32 or float64; Jtr: (B, n), lam: (B,), same dtype.
+        free: (B, n) bool, the parameters that may move; None: all.
+        diag_floor: the damping's floor relative to the largest diagonal entry.
+
+    Returns:
+        delta (B, n) in the inputs' dtype (0 outside ``free`` and where the factorisation failed)
+        and ok (B,) bool (the factorisation succeeded and the step is finite).
+    """
+    _lib()
+    ops = _Operands()
+    A = ops.take(JtJ, ["B", "n", "n"], "JtJ")
+    g = ops.take(Jtr, ["B", "n"], "Jtr")
+    f = None if free is None else ops.take(free, ["B", "n"], "free", torch.bool)
+    lam = ops.take(lam, ["B"], "lam")
+    B, n = ops.dims["B"], ops.dims["n"]
+    delta = torch.empty(B, n, dtype=A.dtype)
+    ok = torch.empty(B, dtype=torch.bool)
+    work = torch.empty(n * n + n, dtype=torch.float64)
+    _call("lm_step", A.dtype, B, n, A.data_ptr(), g.data_ptr(), None if f is None else f.data_ptr(), lam.data_ptr(),
+          float(diag_floor), delta.data_ptr(), ok.data_ptr(), work.data_ptr())
+    return delta, ok
 
 
 # ------------------------------------------------------------------- the learning path
@@ -471,16 +579,72 @@ _MIN_IMAGES_PER_THREAD = 2  # fewer images per thread: the thread start costs mo
 def render_threads(num_images: int) -> int:
     """Threads the field kernels use for ``num_images`` (= B * C) images.
 
-    ``torch.get_num_threads()`` (the process's CPU budget, as torch's own ops use it), at most
-    one per ``_MIN_IMAGES_PER_THREAD`` images (a single small render stays on one thread: a
-    thread start costs about what a quarter of a 320x240 camera image does), and 1 off the main
-    thread (a caller that already splits a batch over threads, as ``tc.fit_multistart``'s
-    workers, has spent the budget). Results do not depend on it (each image is one thread's).
+    :func:`get_threads` (by default ``torch.get_num_threads()``, the process's CPU budget, as
+    torch's own ops use it), at most one per ``_MIN_IMAGES_PER_THREAD`` images (a single small
+    render stays on one thread: a thread start costs about what a quarter of a 320x240 camera
+    image does), and 1 off the main thread (a caller that already splits a batch over threads,
+    as ``tc.fit_multistart``'s workers, has spent the budget). Results do not depend on it
+    (each image is one thread's).
     """
-    if threading.current_thread() is not threading.main_thread():
+    if _budget_spent():
         return 1
-    return max(1, min(torch.get_num_threads(), num_images // _MIN_IMAGES_PER_THREAD,
-                      int(_lib().threads_supported())))
+    return max(1, min(get_threads(), num_images // _MIN_IMAGES_PER_THREAD, int(_lib().threads_supported())))
+
+
+def moment_threads(num_images: int) -> int:
+    """Threads :func:`hard_moments` uses for ``num_images`` (= B * C) images: :func:`get_threads`, and 1 off
+    the main thread or within :func:`one_thread` (as :func:`render_threads`). Its work is split by tiles of rows, so even one
+    3-camera frame (the tracker's normal equations) shares out over two threads; results do not
+    depend on the count."""
+    if _budget_spent():
+        return 1
+    return max(1, min(get_threads(), int(_lib().threads_supported())))
+
+
+_threads: Optional[int] = None  # set_threads(); None: torch.get_num_threads()
+_local = threading.local()  # .single: this thread's share of a batch another thread also works on
+
+
+def _budget_spent() -> bool:
+    """Whether this thread's kernel calls stay on one thread: off the main thread, or within :func:`one_thread`."""
+    return threading.current_thread() is not threading.main_thread() or getattr(_local, "single", False)
+
+
+@contextlib.contextmanager
+def one_thread() -> Iterator[None]:
+    """Within it, this thread's kernel calls use one thread (as off the main thread): for a caller that
+    works on one share of a batch itself while other threads work on the others."""
+    saved = getattr(_local, "single", False)
+    _local.single = True
+    try:
+        yield
+    finally:
+        _local.single = saved
+
+
+def set_threads(count: Optional[int]) -> None:
+    """The C kernels' thread budget for this process (:func:`render_threads`, :func:`moment_threads`):
+    ``count`` >= 1 threads, or None to follow ``torch.get_num_threads()`` (the default).
+
+    The kernels start their threads per call and join them before returning (none spin between
+    calls), so unlike torch's own pool a budget of two costs nothing while the kernels are idle:
+    ``torchconic fit`` runs torch's small tensor ops on one thread and gives the kernels the
+    machine's idle cores (``--kernel-threads``).
+    """
+    global _threads
+    if count is not None and (isinstance(count, bool) or not isinstance(count, int) or count < 1):
+        raise TorchconicError(f"threads: expected a count >= 1 or None, got {count!r}")
+    _threads = count
+
+
+def threads_setting() -> Optional[int]:
+    """:func:`set_threads`'s count as set (None: following ``torch.get_num_threads()``), to restore it later."""
+    return _threads
+
+
+def get_threads() -> int:
+    """The C kernels' thread budget: :func:`set_threads`'s count, else ``torch.get_num_threads()``."""
+    return torch.get_num_threads() if _threads is None else _threads
 
 
 def soft_margin(tau: float, dtype: torch.dtype) -> float:

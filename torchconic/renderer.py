@@ -386,11 +386,12 @@ class SilhouetteRenderer(nn.Module):
             kernel = self._kernel_projection(x) if self.settings.hard else None  # soft: covered-pixel rows
         if kernel is None:
             return _jac.normal_equations(self.linearize(x), target, self.settings)
-        # The CPU fast path: pixels and moments in C, equal to the torch path (tests/test_cpu_kernel.py).
+        # The CPU fast path: pixels, moments and their reduction in C, equal to the torch path to
+        # rounding (tests/test_cpu_kernel.py; the reduction in double instead of x's dtype).
         twists, (center, precision, valid, w) = kernel
         _, sums, cost = cpu_kernel.hard_moments(center, precision, valid, self.image_size, self.settings, target)
-        moments, g = _jac.moments_from_sums(sums.to(x.dtype))
-        return (*_jac.reduced_normal_equations(w.flatten(0, 2), twists, moments, g), cost.to(x.dtype))
+        JtJ, Jtr = cpu_kernel.moment_equations(sums, w, twists)
+        return JtJ.to(x.dtype), Jtr.to(x.dtype), cost.to(x.dtype)
 
     @outside_autocast
     @torch.no_grad()

@@ -33,6 +33,7 @@ from typing import Callable, Optional, Protocol, Sequence, Tuple
 import torch
 from torch import Tensor
 
+from . import backend, cpu_kernel
 from .check import check_shape
 from .errors import TorchconicError
 
@@ -188,17 +189,19 @@ def _gn_shift(A: Tensor, lam: Tensor, opts: FitOptions) -> Tensor:
     return torch.where(ridge > 0, ridge, torch.ones_like(ridge)).expand(A.shape[:-1])
 
 
-def _cholesky_step(A: Tensor, g: Tensor, free: Tensor, shift: Tensor) -> Tuple[Tensor, Tensor]:
-    """Solve (A + diag(shift)) delta = g for free entries; fixed entries get delta = 0.
+def _cholesky_step(A: Tensor, g: Tensor, free: Optional[Tensor], shift: Tensor) -> Tuple[Tensor, Tensor]:
+    """Solve (A + diag(shift)) delta = g for free entries; fixed entries get delta = 0 (``free`` None:
+    all are free, the same result without the masking ops).
 
     Returns ``delta`` (B,n), zero where the factorisation failed, and ``ok`` (B,) bool.
     """
     # Fixed parameters get a unit diagonal: their decoupled equation is 1 * delta = 0.
-    A = A + torch.diag_embed(torch.where(free, shift, torch.ones_like(shift)))
+    A = A + torch.diag_embed(shift if free is None else torch.where(free, shift, torch.ones_like(shift)))
     L, info = torch.linalg.cholesky_ex(A)
     delta = torch.cholesky_solve(g.unsqueeze(-1), L).squeeze(-1)
     ok = (info == 0) & torch.isfinite(delta).all(-1)
-    return torch.where(ok.unsqueeze(-1) & free, delta, torch.zeros_like(delta)), ok
+    keep = ok.unsqueeze(-1) if free is None else ok.unsqueeze(-1) & free
+    return torch.where(keep, delta, torch.zeros_like(delta)), ok
 
 
 def _outward(x: Tensor, direction: Tensor, lower: Tensor, upper: Tensor) -> Tensor:
@@ -213,9 +216,15 @@ class _Method:
     shift: Callable[[Tensor, Tensor, FitOptions], Tensor]
     damped: bool
 
-    def step(self, JtJ: Tensor, Jtr: Tensor, free: Tensor, lam: Tensor, opts: FitOptions) -> Tuple[Tensor, Tensor]:
-        """Step (B,n) moving only ``free`` parameters, and ``ok`` (B,) (factorisation succeeded)."""
-        A, g = _restrict(JtJ, Jtr, free)
+    def step(self, JtJ: Tensor, Jtr: Tensor, free: Optional[Tensor], lam: Tensor, opts: FitOptions) -> Tuple[Tensor, Tensor]:
+        """Step (B,n) moving only ``free`` parameters (None: all), and ``ok`` (B,) (factorisation succeeded).
+
+        The LM step on the CPU is the C kernel's loop form of the same (:func:`~torchconic.cpu_kernel.lm_step`,
+        in double) where :func:`~torchconic.backend.kernel_applies`; these ops are its reference.
+        """
+        if self.shift is _lm_shift and backend.kernel_applies(JtJ, Jtr, lam):
+            return cpu_kernel.lm_step(JtJ, Jtr, free, lam, opts.diag_floor)
+        A, g = (JtJ, Jtr) if free is None else _restrict(JtJ, Jtr, free)
         return _cholesky_step(A, g, free, self.shift(A, lam, opts))
 
 
@@ -319,19 +328,23 @@ def fit(
     x, mask, lower, upper = _prepare(init, mask, lower, upper)
     B = x.shape[0]
     idx = dict(dtype=torch.long, device=x.device)
+    # Python-level knowledge that skips ops without changing a value: whether every parameter may move
+    # (no masking of the equations), and below, whether every problem took its step.
+    all_free = bool(mask.all())
 
     JtJ, Jtr, cost = _normal_equations(model, x, target)
-    status = torch.where(_finite(JtJ, Jtr, cost), FitStatus.RUNNING, FitStatus.FAILED).to(**idx)
+    # Each problem is running, converged or failed (disjoint masks; the status codes at the end).
+    running = _finite(JtJ, Jtr, cost)
+    failed, converged = ~running, torch.zeros_like(running)
     lam = torch.full((B,), opts.lambda_init if step_rule.damped else 0.0, dtype=x.dtype, device=x.device)
     iterations = torch.zeros(B, **idx)
     history = [cost]
 
-    n_loops = opts.max_iters if bool((status == FitStatus.RUNNING).any()) else 0
+    n_loops = opts.max_iters if bool(running.any()) else 0
     for _ in range(n_loops):
         # LM can accept a state whose normal equations turn out non-finite; no damping fixes that.
-        running = status == FitStatus.RUNNING
-        status = torch.where(running & ~_finite(JtJ, Jtr, cost), FitStatus.FAILED, status)
-        running = status == FitStatus.RUNNING
+        bad = running & ~_finite(JtJ, Jtr, cost)
+        failed, running = failed | bad, running & ~bad
         iterations += running
 
         if bounded and bool(((x <= lower) | (x >= upper)).any()):
@@ -342,7 +355,7 @@ def fit(
             delta, _ = step_rule.step(JtJ, Jtr, free, lam, opts)
             free = free & ~_outward(x, delta, lower, upper)
         else:
-            free = mask
+            free = None if all_free else mask
         delta, ok = step_rule.step(JtJ, Jtr, free, lam, opts)
         ok = ok & running
         x_trial = torch.where(ok.unsqueeze(-1), torch.clamp(x + delta, lower, upper), x)
@@ -370,32 +383,41 @@ def fit(
                 torch.where(accepted, lam * opts.lambda_down, lam * opts.lambda_up).clamp(opts.lambda_min, opts.lambda_max),
                 lam,
             )
-            failed = torch.zeros_like(done)
+            stopped = running & done
+            converged, running = converged | stopped, running & ~stopped
         else:
-            failed = running & ~accepted
-        new_status = torch.where(done, FitStatus.CONVERGED, FitStatus.RUNNING).to(**idx)
-        new_status = torch.where(failed, FitStatus.FAILED, new_status)
-        status = torch.where(running, new_status, status)
+            rejected = running & ~accepted  # GN takes every finite step: one it cannot take fails
+            converged = converged | (running & done & ~rejected)
+            failed, running = failed | rejected, running & ~(done | rejected)
 
-        x = torch.where(accepted.unsqueeze(-1), x_trial, x)
-        cost = torch.where(accepted, cost_trial, cost)
+        # One host sync: whether to go on, and whether some / every problem took its step.
+        any_running, any_accepted, all_accepted = torch.stack(
+            [running.any(), accepted.any(), accepted.all()]).tolist()
+        if all_accepted:
+            x, cost = x_trial, cost_trial
+        elif any_accepted:
+            x = torch.where(accepted.unsqueeze(-1), x_trial, x)
+            cost = torch.where(accepted, cost_trial, cost)
         history.append(cost)
 
-        any_running, any_accepted = torch.stack([(status == FitStatus.RUNNING).any(), accepted.any()]).tolist()
         if not any_running:
             break
         if any_accepted:
             if trial is None:
                 trial = _normal_equations(model, x, target)
-            JtJ = torch.where(accepted[:, None, None], trial[0], JtJ)
-            Jtr = torch.where(accepted.unsqueeze(-1), trial[1], Jtr)
+            if all_accepted:
+                JtJ, Jtr = trial[0], trial[1]
+            else:
+                JtJ = torch.where(accepted[:, None, None], trial[0], JtJ)
+                Jtr = torch.where(accepted.unsqueeze(-1), trial[1], Jtr)
 
-    status = torch.where(status == FitStatus.RUNNING, FitStatus.MAX_ITERATIONS, status).to(**idx)
+    status = torch.where(failed, FitStatus.FAILED, torch.where(converged, FitStatus.CONVERGED,
+                                                               FitStatus.MAX_ITERATIONS)).to(**idx)
     return FitResult(
         state=x,
         cost=cost,
         iterations=iterations,
-        converged=status == FitStatus.CONVERGED,
+        converged=converged,
         status=status,
         history=torch.stack(history),
         lambda_=lam,

@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 import torch
 
-from torchconic import HandModel
-from torchconic.app import cli
+from torchconic import HandModel, cpu_kernel
+from torchconic.app import cli, tracking
 from torchconic.app.poses import POSE_KEYS, read_records
 from torchconic.cameras import Cameras, demo_cameras
 from torchconic.app.progress import ProgressBar
@@ -322,6 +322,27 @@ def test_an_internal_bug_keeps_its_traceback(sequence, tmp_path, capsys, monkeyp
             cli.main([str(a) for a in argv])
         assert "torchconic: error" not in capsys.readouterr().err
         assert not cli.log.handlers and torch.get_num_threads() == threads  # main still restores the process
+        assert cpu_kernel.threads_setting() is None
+
+
+@pytest.mark.parametrize("argv,idle,expected", [([], 2, 2), ([], 1, 1), (["--kernel-threads", "3"], 2, 3)])
+def test_fit_gives_the_kernel_the_idle_cores_or_kernel_threads(sequence, tmp_path, monkeypatch, argv, idle, expected):
+    """fit's C kernel runs on --kernel-threads threads, by default the idle cores (idle_threads, at most
+    KERNEL_THREADS), while torch keeps --threads; both are restored when main returns."""
+    seen = []
+
+    def spy(*args, **kwargs):
+        seen.append((cpu_kernel.get_threads(), torch.get_num_threads()))
+        raise cli.CommandError("seen")  # stops the command here, as bad input would
+
+    monkeypatch.setattr(cli, "track_folder", spy)
+    monkeypatch.setattr(tracking, "idle_threads", lambda limit: min(idle, limit))
+    threads = torch.get_num_threads()
+    assert cli.main([str(a) for a in ["fit", sequence[0], tmp_path / "fit", *argv]]) == 2
+    assert seen == [(expected, 1)]
+    assert cpu_kernel.threads_setting() is None and torch.get_num_threads() == threads
+    with pytest.raises(SystemExit):
+        cli.main(["fit", str(sequence[0]), str(tmp_path / "bad"), "--kernel-threads", "0"])
 
 
 def test_ctrl_c_prints_one_line(sequence, tmp_path, capsys, monkeypatch):

@@ -176,3 +176,22 @@ def test_at_border_cuts_only_the_views_where_the_data_beyond_leaves_the_image(ha
     cut = erase_forearm(no_arm, cameras, hand, state)
     assert ((cut == 0) & (no_arm > 0)).any()  # without at_border, the moved hand itself would be cut
     torch.testing.assert_close(erase_forearm(no_arm, cameras, hand, state, at_border=True), no_arm)
+
+
+def test_at_border_without_border_pixels_returns_a_copy_and_still_checks(hand, arm):
+    """No view's data touches the border: ``at_border`` returns the data unchanged, as a new array (the
+    input is never shared), without projecting the hand, and bad arguments are still refused."""
+    cameras = demo_cameras(2, SIZE)
+    x = hand.rest_state(1)
+    data = _masks(hand, cameras, x)[0]
+    assert not (data[:, [0, -1]].any() or data[:, :, [0, -1]].any())
+    for kind in (data, data.numpy()):
+        out = erase_forearm(kind, cameras, hand, x, at_border=True)
+        assert type(out) is type(kind) and out is not kind
+        np.testing.assert_array_equal(np.asarray(out), np.asarray(kind))
+    with pytest.raises(TorchconicError, match="has a forearm"):
+        erase_forearm(data, cameras, arm, arm.rest_state(1), at_border=True)
+    with pytest.raises(TorchconicError, match="margin"):
+        erase_forearm(data, cameras, hand, x, margin_mm=-1.0, at_border=True)
+    with pytest.raises(ShapeError):
+        erase_forearm(data, cameras, hand, x[:, :20], at_border=True)

@@ -38,6 +38,21 @@ def test_a_drop_in_iou_below_the_recent_frames_is_suspect(hand, cameras):
     assert not tracker.suspect(fit, [], [])  # no history: the absolute threshold only (0.8)
 
 
+def test_iou_follows_its_target_when_remembered_data_is_stale(hand, cameras):
+    """iou remembers the last target's silhouette: asked again it gives the same values, and a new
+    target, or the same tensor written in place, gets its own."""
+    tracker = Tracker(hand, cameras, TrackOptions())
+    x = hand.rest_state(1).float()
+    target = tracker.target(_masks(hand, cameras, x)[0])
+    first = tracker.iou(target, x)
+    assert first == tracker.iou(target, x) and min(first) > 0.99
+    target[0, 1] = 0.0  # written in place: camera 1 now sees nothing
+    changed = tracker.iou(target, x)
+    assert changed[1] == 0.0 and changed[0] == first[0]
+    other = tracker.target(_masks(hand, cameras, x)[0])
+    assert tracker.iou(other, x) == first
+
+
 def test_recovery_refinds_a_finger_that_plain_lm_loses(hand, cameras):
     names = hand.dof_names
     truth = hand.rest_state(1)

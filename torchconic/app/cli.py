@@ -48,6 +48,7 @@ from typing import Any, Dict, Iterator, List, Optional, Tuple
 import numpy as np
 import torch
 
+from .. import cpu_kernel
 from ..cameras import demo_cameras
 from ..errors import TorchconicError
 from ..hand import HandModel
@@ -60,11 +61,14 @@ from .poses import POSE_KEYS, read_fit_poses, read_records
 from .progress import ProgressBar
 from .smoothing import SMOOTHERS
 from .synth import synthesize
-from .tracking import TRACKERS, TrackOptions, read_run, run_hand, track_folder
+from .tracking import TRACKERS, TrackOptions, read_run, run_hand, track_folder, use_fit_threads
 
 __all__ = ["CommandError", "build_parser", "console", "main", "parse_size"]
 
 log = logging.getLogger("torchconic")
+
+KERNEL_THREADS_HELP = ("threads of the C kernel (default: the idle cores, at most 2; its threads do not "
+                       "spin between calls, unlike torch's)")
 
 
 class CommandError(TorchconicError):
@@ -127,9 +131,10 @@ def _device(name: str) -> str:
     return name
 
 
-def _threads(count: int) -> None:
-    """``--threads N``: torch's CPU threads for the fit (see the README on why one is the default)."""
-    torch.set_num_threads(count)
+def _threads(count: int, kernel: Optional[int] = None) -> None:
+    """``--threads N``: torch's CPU threads for the fit (see the README on why one is the default);
+    ``--kernel-threads N``: the C kernel's (:func:`~torchconic.app.tracking.use_fit_threads`)."""
+    use_fit_threads(count, kernel)
 
 
 # ------------------------------------------------------------------------ commands
@@ -207,7 +212,7 @@ def _track_options(args: argparse.Namespace) -> TrackOptions:
 def cmd_fit(args: argparse.Namespace) -> None:
     options = _track_options(args)
     frames = _frame_selection(args.start, args.stop, args.step)
-    _threads(args.threads)
+    _threads(args.threads, args.kernel_threads)
     try:
         _fit(args.data, args.out, args.hand, options, _device(args.device), args.resume, args.overwrite, frames)
     except KeyboardInterrupt:
@@ -332,7 +337,7 @@ def cmd_calibrate(args: argparse.Namespace) -> None:
 
 def cmd_demo(args: argparse.Namespace) -> None:
     data, fit = os.path.join(args.out, "data"), os.path.join(args.out, "fit")
-    _threads(args.threads)
+    _threads(args.threads, args.kernel_threads)
     print(f"1/4 synthesising a {args.frames}-frame binary {args.gesture!r} sequence from {args.cameras} cameras")
     _report_synth(data, synthesize(data, HandModel.default(), args.gesture, args.cameras, args.frames, args.size,
                                    binary=True, overwrite=True))
@@ -467,6 +472,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_fit_options(fit, resume="continue the run in OUT where it stopped", overwrite="replace the run in OUT")
     fit.add_argument("--threads", type=_positive_int, default=1,
                      help="torch CPU threads (default 1: fastest for small images, and on a busy machine)")
+    fit.add_argument("--kernel-threads", type=_positive_int, default=None, metavar="N", help=KERNEL_THREADS_HELP)
     fit.add_argument("--start", type=int, default=None, metavar="N",
                      help="first frame to track, a position in the data's frame order (default 0)")
     fit.add_argument("--stop", type=int, default=None, metavar="N",
@@ -543,6 +549,7 @@ def build_parser() -> argparse.ArgumentParser:
     demo.add_argument("--device", choices=["cpu", "cuda"], default="cpu", help="where to fit (default cpu)")
     demo.add_argument("--threads", type=_positive_int, default=1,
                       help="torch CPU threads (default 1: fastest for small images, and on a busy machine)")
+    demo.add_argument("--kernel-threads", type=_positive_int, default=None, metavar="N", help=KERNEL_THREADS_HELP)
     demo.set_defaults(run=cmd_demo)
     return parser
 
@@ -574,9 +581,11 @@ def main(argv: Optional[List[str]] = None) -> int:
     """Run the ``torchconic`` command ``argv`` (default ``sys.argv[1:]``) in this process; returns the exit status.
 
     Bad input prints one line and returns 2, Ctrl-C one line and 130; argparse's errors exit with 2;
-    anything else propagates. The logging setup and torch's thread count are restored on return."""
+    anything else propagates. The logging setup and torch's and the C kernel's thread counts are restored
+    on return."""
     args = build_parser().parse_args(argv)
     threads = torch.get_num_threads()  # --threads is undone on return, for in-process callers
+    kernel_threads = cpu_kernel.threads_setting()  # and --kernel-threads
     handler = _Handler()
     level, propagate = log.level, log.propagate  # restored on return too
     log.addHandler(handler)
@@ -596,6 +605,7 @@ def main(argv: Optional[List[str]] = None) -> int:
         log.setLevel(level)
         log.propagate = propagate
         torch.set_num_threads(threads)
+        cpu_kernel.set_threads(kernel_threads)
     return 0
 
 

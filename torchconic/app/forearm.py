@@ -50,6 +50,16 @@ MIN_SIN = 0.2  # the axis within 11.5 degrees of a camera's viewing ray: that ca
 KNUCKLE_BONE = "metacarpal_middle"
 
 
+def _check_arguments(hand, state: torch.Tensor, margin_mm: float, min_sin: float) -> None:
+    """The checks of :func:`forearm_lines` (also made where :func:`erase_forearm` needs no lines)."""
+    check_shape(state, ["1", str(hand.num_dof)], "state")
+    if any(name in hand.bone_names for name in FOREARM_BONES):
+        raise TorchconicError("erase_forearm: the hand has a forearm; give the hand without one "
+                              "(the forearm's own ellipsoid would keep every forearm pixel)")
+    if not (margin_mm >= 0 and 0 <= min_sin < 1):
+        raise TorchconicError(f"erase_forearm: need margin_mm >= 0 and 0 <= min_sin < 1, got {margin_mm}, {min_sin}")
+
+
 def _backward_axis(hand, x: torch.Tensor):
     """The wrist (3,) and the unit axis (3,) from the middle knuckle through it, at state ``x`` (1, D)."""
     joints = hand.joints(x)[0]
@@ -79,12 +89,7 @@ def forearm_lines(cameras: Cameras, hand, state: torch.Tensor, margin_mm: float 
         active (C,) bool: False for a camera that is left alone (edge-on axis, or an ellipsoid that
         does not project to an ellipse).
     """
-    check_shape(state, ["1", str(hand.num_dof)], "state")
-    if any(name in hand.bone_names for name in FOREARM_BONES):
-        raise TorchconicError("erase_forearm: the hand has a forearm; give the hand without one "
-                              "(the forearm's own ellipsoid would keep every forearm pixel)")
-    if not (margin_mm >= 0 and 0 <= min_sin < 1):
-        raise TorchconicError(f"erase_forearm: need margin_mm >= 0 and 0 <= min_sin < 1, got {margin_mm}, {min_sin}")
+    _check_arguments(hand, state, margin_mm, min_sin)
     f64 = torch.float64
     x = state.to(device=hand.lengths.device, dtype=f64)
     K, R, t = (v.to(device=x.device, dtype=f64) for v in (cameras.K, cameras.R, cameras.t))
@@ -155,6 +160,11 @@ def erase_forearm(silhouettes: Union[torch.Tensor, np.ndarray], cameras: Cameras
         check_shape(data, ["1", str(cameras.num_cameras), str(H), str(W)], "silhouettes")
     else:
         check_shape(data, [str(cameras.num_cameras), str(H), str(W)], "silhouettes")
+    if at_border and not _touches_border(data):
+        _check_arguments(hand, state, margin_mm, min_sin)
+        # No view's data reaches the border, so none has a forearm to cut: the lines (a pose's
+        # projection, 4-6 ms a frame) are not needed. The same values as below, a new array.
+        return silhouettes.copy() if as_numpy else silhouettes.clone()
     direction, support, offset, active = (v.to(data.device)
                                           for v in forearm_lines(cameras, hand, state, margin_mm, min_sin))
     # a . p over the pixel centres p = (column, row) (the cameras' convention), per camera: (C, H, W);
@@ -175,3 +185,9 @@ def erase_forearm(silhouettes: Union[torch.Tensor, np.ndarray], cameras: Cameras
         scale = torch.where(leaves[:, None, None], scale, torch.ones_like(scale))
     out = (data * scale).to(data.dtype)  # integer masks (0 / 255) get 127 in the band
     return out.numpy() if as_numpy else out
+
+
+def _touches_border(data: torch.Tensor) -> bool:
+    """Whether any view of ``data`` (..., H, W) has a pixel > 0 on the image border (its outer rows and columns)."""
+    rows, columns = data[..., [0, -1], :], data[..., :, [0, -1]]
+    return bool((rows > 0).any() or (columns > 0).any())

@@ -78,6 +78,7 @@ from typing import Any, Callable, Deque, Dict, Iterable, Iterator, List, Optiona
 import numpy as np
 import torch
 
+from .. import cpu_kernel
 from ..cameras import Cameras
 from ..errors import TorchconicError
 from ..jsonfile import read_json
@@ -93,7 +94,8 @@ from .forearm import MARGIN_MM, erase_forearm
 from .gestures import gesture_states
 from .poses import POSE_KEYS, append_record, read_records, write_records
 
-__all__ = ["FrameFit", "PAPER_TRACKER", "RunError", "TrackHistory", "TrackOptions", "Tracker", "hull_centres", "prepare_run", "read_run",
+__all__ = ["FrameFit", "PAPER_TRACKER", "RunError", "TrackHistory", "TrackOptions", "Tracker", "hull_centres", "idle_threads",
+           "KERNEL_THREADS", "prepare_run", "read_run",
            "rotation_candidates", "run_description", "run_hand", "track_folder", "track_sequence", "visual_hull_centre"]
 
 log = logging.getLogger(__name__)
@@ -421,6 +423,7 @@ class Tracker:
                                             device=self.device)
         self._temporal_weights[:3] /= 50.0
         self._outline = SilhouetteRenderer(self.hand, self.cameras)  # model silhouettes (alpha > 0)
+        self._iou_cache: Optional[Tuple[Any, torch.Tensor, torch.Tensor, torch.Tensor]] = None  # see _iou_data
         self.root_mask = self.hand.root_mask()
         self._scales: Dict[int, Tuple[Cameras, SilhouetteRenderer]] = {}  # the search's, made when needed
         self.lower, self.upper = (self.hand.joint_limits(self.dtype, self.device) if options.limits
@@ -518,12 +521,22 @@ class Tracker:
         """
         with torch.no_grad():
             model = self._outline(state.to(self.device, self.dtype))[0] > 0
-        data = target[0] > (0.5 if self.binary else 0.0)  # a field image's silhouette is where it is > 0
-        decided = (target[0] - 0.5).abs() > 0.25 if self.binary else torch.ones_like(data)
+        data, decided = self._iou_data(target)
         inter = (model & data).flatten(1).sum(-1)
         union = ((model | data) & decided).flatten(1).sum(-1)
         ratio = torch.where(union > 0, inter.double() / union.clamp_min(1).double(), torch.ones_like(union).double())
         return tuple(ratio.tolist())
+
+    def _iou_data(self, target: torch.Tensor) -> Tuple[torch.Tensor, torch.Tensor]:
+        """:meth:`iou`'s data silhouette and decided pixels of ``target`` (1, C, H, W), both (C, H, W) bool;
+        remembered for the last target (a frame's fit, its recovery and its record ask for the same one;
+        a tensor written in place since counts as another)."""
+        key = (id(target), target._version, target.data_ptr())
+        if self._iou_cache is None or self._iou_cache[0] != key or self._iou_cache[1] is not target:
+            data = target[0] > (0.5 if self.binary else 0.0)  # a field image's silhouette is where it is > 0
+            decided = (target[0] - 0.5).abs() > 0.25 if self.binary else torch.ones_like(data)
+            self._iou_cache = (key, target, data, decided)
+        return self._iou_cache[2], self._iou_cache[3]
 
     def suspect(self, fit: FrameFit, recent_costs: Sequence[float], recent_ious: Sequence[float] = ()) -> bool:
         """The loss test: is a tracked frame likely lost?
@@ -808,17 +821,10 @@ class Tracker:
                 "starts": fit.starts, "iou": list(fit.iou), "suspect": fit.suspect}
 
 
-def _search_threads() -> int:
-    """Threads for the search's batches: this one plus the cores left idle (the process's cores less
-    the 1-minute load average, which counts this process too, rounded), at most :data:`SEARCH_THREADS`
-    and the cores.
-
-    Measured on a 2-core machine whose cores were both busy with other work (3 cameras, 320x240, one
-    torch thread): split in two, the search's LM took 1.27-1.76 s against 1.01-1.44 s unsplit (two
-    batches' Python and setup: about 1.2 times the work of one), so a busy machine gets no split.
-    The gain on a free core was not measured (no idle machine at hand); at best it halves the
-    split parts.
-    """
+def idle_threads(limit: int) -> int:
+    """This thread plus the cores left idle (the process's cores less the 1-minute load average, which
+    counts this process too, rounded), at most ``limit`` and the cores: what a second thread may take
+    without taking another process's core (:func:`_search_threads`, ``torchconic fit``'s kernel threads)."""
     try:
         cores = len(os.sched_getaffinity(0))
     except (AttributeError, OSError):
@@ -827,7 +833,34 @@ def _search_threads() -> int:
         idle = cores - os.getloadavg()[0]
     except (AttributeError, OSError):  # no load average (Windows): assume a free core
         idle = cores - 1.0
-    return max(1, min(SEARCH_THREADS, cores, 1 + int(math.floor(idle + 0.5))))
+    return max(1, min(limit, cores, 1 + int(math.floor(idle + 0.5))))
+
+
+# The most threads `torchconic fit` gives the C kernel by default (--kernel-threads): its normal
+# equations split a 3-camera 320x240 frame into tiles of rows; measured on a 2-core AMD EPYC: 0.89 ms
+# on one thread, 0.63 ms on two (cpu_kernel.py). More were not measured (no larger machine at hand).
+KERNEL_THREADS = 2
+
+
+def use_fit_threads(threads: int = 1, kernel_threads: Optional[int] = None) -> None:
+    """Set this process's threads as ``torchconic fit`` does: torch's ops on ``threads`` (its default 1:
+    fastest for these small tensors, and on a busy machine), the C kernel on ``kernel_threads``
+    (:func:`~torchconic.cpu_kernel.set_threads`; None: :func:`idle_threads` up to :data:`KERNEL_THREADS`).
+    The measurement scripts call it to time what ``fit`` runs."""
+    torch.set_num_threads(threads)
+    cpu_kernel.set_threads(idle_threads(KERNEL_THREADS) if kernel_threads is None else kernel_threads)
+
+
+def _search_threads() -> int:
+    """Threads for the search's batches: :func:`idle_threads` up to :data:`SEARCH_THREADS`.
+
+    Measured on a 2-core machine whose cores were both busy with other work (3 cameras, 320x240, one
+    torch thread): split in two, the search's LM took 1.27-1.76 s against 1.01-1.44 s unsplit (two
+    batches' Python and setup: about 1.2 times the work of one), so a busy machine gets no split.
+    The gain on a free core was not measured (no idle machine at hand); at best it halves the
+    split parts.
+    """
+    return idle_threads(SEARCH_THREADS)
 
 
 def _in_threads(work: Callable[[torch.Tensor], Any], x: torch.Tensor, threads: Optional[int] = None) -> List[Any]:
@@ -847,8 +880,8 @@ def _in_threads(work: Callable[[torch.Tensor], Any], x: torch.Tensor, threads: O
     grad = torch.is_grad_enabled()  # grad mode is per thread: the caller's, in every share
 
     def run(k: int) -> None:
-        try:
-            with torch.set_grad_enabled(grad):
+        try:  # this thread's own share too: its kernel calls stay on one thread (the others are busy)
+            with torch.set_grad_enabled(grad), cpu_kernel.one_thread():
                 results[k] = work(parts[k])
         except BaseException as err:  # raised in the caller's thread below
             errors[k] = err

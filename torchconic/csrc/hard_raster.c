@@ -20,8 +20,9 @@
  * H x W, row-major, consecutive. Pixel (u, v) of conic k is inside its support when
  * d^T A d <= reach (d = (u, v) - m0, reach = 1 + edge_width).
  *
- * The kernels are written once, in hard_raster_impl.h (tracking: render, moments, geometry) and
- * field_raster_impl.h (learning: the hard or soft field and its VJP, threaded over images), and
+ * The kernels are written once, in hard_raster_impl.h (tracking: render, moments, geometry),
+ * field_raster_impl.h (learning: the hard or soft field and its VJP, threaded over images) and
+ * lm_step_impl.h (the solver's damped step), and
  * included below once per real type: `real` is the element type, EXP its exp, SUFFIX(name)
  * pastes the type's suffix onto a name.
  */
@@ -37,6 +38,10 @@
 
 /* The highest power of du or dv a moment sum may ask for (the accumulators' size). */
 #define SUM_MAX_POWER 4
+/* hard_raster's tiles: rows per tile (the unit its threads share out), and tiles per round (the
+ * size of the buffer of their sums: TILE_GROUP * E * num_sums doubles, about 1.6 MB for a hand). */
+#define BAND_ROWS 32
+#define TILE_GROUP 256
 
 int64_t sum_layout_max_power(void) { return SUM_MAX_POWER; }
 
@@ -75,7 +80,8 @@ int64_t hand_twists_work_size(int64_t NB, int64_t D) { return twist_work_layout(
  * The field kernels (field_raster, field_vjp) split their work by image: image i of the
  * num_images = B * C reads only its own E conics and writes only its own pixels and its
  * conics' sums, so threads share nothing but a counter and the result does not depend on
- * the number of threads (each image is computed by one thread, in the same order). The
+ * the number of threads (each image is computed by one thread, in the same order);
+ * hard_raster splits it by tiles of rows the same way (see there). The
  * caller picks the count (torch.get_num_threads(), see cpu_kernel.py); threads are started
  * per call and joined before it returns (nothing spins between calls, where torch's own
  * pool runs), and a thread that cannot be started leaves its share to the others. */
@@ -99,7 +105,8 @@ static void *image_worker(void *arg) {
     }
 }
 
-/* fn(job, i) for every image i in [0, count), on up to `threads` threads (the caller's included). */
+/* fn(job, i) for every item i in [0, count) (an image, or one of hard_raster's tiles), on up to
+ * `threads` threads (the caller's included). */
 static void for_each_image(int64_t count, int64_t threads, image_fn fn, const void *job) {
     int64_t next = 0;
     image_queue queue = {fn, job, count, &next};
@@ -131,6 +138,7 @@ int64_t threads_supported(void) {
 #define SUFFIX(name) name##_f32
 #include "hard_raster_impl.h"
 #include "field_raster_impl.h"
+#include "lm_step_impl.h"
 #undef real
 #undef EXP
 #undef SUFFIX
@@ -140,6 +148,7 @@ int64_t threads_supported(void) {
 #define SUFFIX(name) name##_f64
 #include "hard_raster_impl.h"
 #include "field_raster_impl.h"
+#include "lm_step_impl.h"
 #undef real
 #undef EXP
 #undef SUFFIX

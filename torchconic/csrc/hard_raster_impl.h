@@ -94,26 +94,42 @@ static real SUFFIX(pixel_s)(const SUFFIX(conic) *q, int64_t u, real dv, real *du
     return (real)1 - (*du * adu + dv * adv);
 }
 
-/* Render: image = per-pixel max of the conics' alpha, winner = first conic reaching it.
- * With target != NULL also: sums (K, num_sums) of the winners' moments, sum j being
- * layout[j] = {weight, a, b, factor}: factor * sum over conic k's winning pixels of
- * (c^2 if weight == 0 else c r) du^a dv^b (c the profile slope, r = target - image), and
- * cost (num_images) = sum (target - image)^2 per image.
- * center (K, 2), prec (K, 2, 2), valid (K), image and target (num_images, H, W),
- * winner (num_images * H * W) with K = num_images * E. Returns 0, or 1 for a layout that
- * asks for a weight other than 0 and 1 or a power above SUM_MAX_POWER (nothing written). */
-int SUFFIX(hard_raster)(int64_t num_images, int64_t E, int64_t H, int64_t W, const real *center,
-                        const real *prec, const uint8_t *valid, double reach_d, double edge_d,
-                        double sat_d, const real *target, real *image, int32_t *winner,
-                        int64_t num_sums, const int64_t *layout, double *sums, double *cost) {
-    const real reach = (real)reach_d, w = (real)edge_d, sat = (real)sat_d;
-    const int64_t K = num_images * E, P = num_images * H * W;
-    if (target != 0 && !sum_layout_ok(num_sums, layout)) return 1;
-    memset(image, 0, sizeof(real) * P);
-    for (int64_t p = 0; p < P; ++p) winner[p] = -1;
-    for (int64_t k = 0; k < K; ++k) {
-        SUFFIX(conic) q = SUFFIX(setup)(center, prec, valid, k, E, H, W, reach);
-        for (int64_t v = q.v_lo; v <= q.v_hi; ++v) {
+/* One tile of hard_raster: rows [b * BAND_ROWS, (b + 1) * BAND_ROWS) of one image. */
+typedef struct {
+    int64_t E, H, W, bands, first_image, num_sums;
+    const real *center, *prec;
+    const uint8_t *valid;
+    real reach, edge, sat;
+    const real *target;
+    real *image;
+    int32_t *winner;
+    const int64_t *layout;
+    double *partial;   /* (tiles of the group, E, num_sums): each tile's own moment sums */
+    double *tile_cost; /* (tiles of the group) */
+} SUFFIX(moment_job);
+
+/* Tile t of the job's group: image first_image + t / bands, band t % bands. The render (per-pixel
+ * max and first winner, conics in order) and the winners' moments of the band's rows only: a
+ * pixel's winner is decided by the conics covering it, all of which the tile visits, so tiles
+ * share nothing. */
+static void SUFFIX(moment_tile)(const void *arg, int64_t t) {
+    const SUFFIX(moment_job) *J = (const SUFFIX(moment_job) *)arg;
+    const int64_t E = J->E, H = J->H, W = J->W, num_sums = J->num_sums;
+    const int64_t i = J->first_image + t / J->bands, band = t % J->bands;
+    const int64_t r0 = band * BAND_ROWS, r1 = r0 + BAND_ROWS < H ? r0 + BAND_ROWS : H; /* rows [r0, r1) */
+    const real reach = J->reach, w = J->edge, sat = J->sat;
+    const real *center = J->center, *prec = J->prec, *target = J->target;
+    const uint8_t *valid = J->valid;
+    const int64_t *layout = J->layout;
+    real *restrict image = J->image;
+    int32_t *restrict winner = J->winner;
+    const int64_t first = i * H * W + r0 * W, count = (r1 - r0) * W;
+    memset(image + first, 0, sizeof(real) * count);
+    for (int64_t p = first; p < first + count; ++p) winner[p] = -1;
+    for (int64_t k = i * E; k < (i + 1) * E; ++k) {
+        const SUFFIX(conic) q = SUFFIX(setup)(center, prec, valid, k, E, H, W, reach);
+        const int64_t v_lo = q.v_lo > r0 ? q.v_lo : r0, v_hi = q.v_hi < r1 - 1 ? q.v_hi : r1 - 1;
+        for (int64_t v = v_lo; v <= v_hi; ++v) {
             int64_t u_lo, u_hi;
             real dv;
             SUFFIX(row_span)(&q, v, W, &u_lo, &u_hi, &dv);
@@ -130,12 +146,13 @@ int SUFFIX(hard_raster)(int64_t num_images, int64_t E, int64_t H, int64_t W, con
             }
         }
     }
-    if (target == 0) return 0;
-    memset(sums, 0, sizeof(double) * K * num_sums);
-    for (int64_t k = 0; k < K; ++k) {
-        SUFFIX(conic) q = SUFFIX(setup)(center, prec, valid, k, E, H, W, reach);
-        double *out = sums + k * num_sums;
-        for (int64_t v = q.v_lo; v <= q.v_hi; ++v) {
+    double *tile_sums = J->partial + t * E * num_sums;
+    memset(tile_sums, 0, sizeof(double) * E * num_sums);
+    for (int64_t k = i * E; k < (i + 1) * E; ++k) {
+        const SUFFIX(conic) q = SUFFIX(setup)(center, prec, valid, k, E, H, W, reach);
+        const int64_t v_lo = q.v_lo > r0 ? q.v_lo : r0, v_hi = q.v_hi < r1 - 1 ? q.v_hi : r1 - 1;
+        double *out = tile_sums + (k - i * E) * num_sums;
+        for (int64_t v = v_lo; v <= v_hi; ++v) {
             int64_t u_lo, u_hi;
             real dv;
             SUFFIX(row_span)(&q, v, W, &u_lo, &u_hi, &dv);
@@ -144,7 +161,7 @@ int SUFFIX(hard_raster)(int64_t num_images, int64_t E, int64_t H, int64_t W, con
              * combine them with the powers of dv. In scalars while the row runs (an array indexed
              * by the layout below would live in memory and serialise the adds), c^2 du^a in s_a
              * and c r du^a in r_a, a = 0..SUM_MAX_POWER. */
-            double s0 = 0, s1 = 0, s2 = 0, s3 = 0, s4 = 0, r0 = 0, r1 = 0, r2 = 0, r3 = 0, r4 = 0;
+            double s0 = 0, s1 = 0, s2 = 0, s3 = 0, s4 = 0, r0_ = 0, r1_ = 0, r2 = 0, r3 = 0, r4 = 0;
             for (int64_t u = u_lo; u <= u_hi; ++u) {
                 if (winner[row + u] != k) continue;
                 real du;
@@ -154,9 +171,9 @@ int SUFFIX(hard_raster)(int64_t num_images, int64_t E, int64_t H, int64_t W, con
                 const double c = slope, c2 = c * c, cr = c * (double)(target[row + u] - image[row + u]);
                 const double x = du, x2 = x * x, x3 = x2 * x, x4 = x2 * x2;
                 s0 += c2; s1 += c2 * x; s2 += c2 * x2; s3 += c2 * x3; s4 += c2 * x4;
-                r0 += cr; r1 += cr * x; r2 += cr * x2; r3 += cr * x3; r4 += cr * x4;
+                r0_ += cr; r1_ += cr * x; r2 += cr * x2; r3 += cr * x3; r4 += cr * x4;
             }
-            const double acc[2][SUM_MAX_POWER + 1] = {{s0, s1, s2, s3, s4}, {r0, r1, r2, r3, r4}};
+            const double acc[2][SUM_MAX_POWER + 1] = {{s0, s1, s2, s3, s4}, {r0_, r1_, r2, r3, r4}};
             double yb[SUM_MAX_POWER + 1] = {1}; /* dv^b */
             for (int b = 1; b <= SUM_MAX_POWER; ++b) yb[b] = yb[b - 1] * (double)dv;
             for (int64_t j = 0; j < num_sums; ++j) {
@@ -165,21 +182,154 @@ int SUFFIX(hard_raster)(int64_t num_images, int64_t E, int64_t H, int64_t W, con
             }
         }
     }
-    for (int64_t i = 0; i < num_images; ++i) {
-        /* Four partial sums: a single accumulator would serialise on the add latency. */
-        double part[4] = {0, 0, 0, 0};
-        const real *ti = target + i * H * W, *ai = image + i * H * W;
-        int64_t p = 0;
-        for (; p + 4 <= H * W; p += 4)
-            for (int j = 0; j < 4; ++j) {
-                double r = (double)ti[p + j] - (double)ai[p + j];
-                part[j] += r * r;
-            }
-        for (; p < H * W; ++p) {
-            double r = (double)ti[p] - (double)ai[p];
-            part[0] += r * r;
+    /* Four partial sums: a single accumulator would serialise on the add latency. */
+    double part[4] = {0, 0, 0, 0};
+    const real *ti = target + first, *ai = image + first;
+    int64_t p = 0;
+    for (; p + 4 <= count; p += 4)
+        for (int j = 0; j < 4; ++j) {
+            double r = (double)ti[p + j] - (double)ai[p + j];
+            part[j] += r * r;
         }
-        cost[i] = (part[0] + part[1]) + (part[2] + part[3]);
+    for (; p < count; ++p) {
+        double r = (double)ti[p] - (double)ai[p];
+        part[0] += r * r;
+    }
+    J->tile_cost[t] = (part[0] + part[1]) + (part[2] + part[3]);
+}
+
+/* Render: image = per-pixel max of the conics' alpha, winner = first conic reaching it;
+ * sums (K, num_sums) of the winners' moments, sum j being layout[j] = {weight, a, b, factor}:
+ * factor * sum over conic k's winning pixels of (c^2 if weight == 0 else c r) du^a dv^b (c the
+ * profile slope, r = target - image), and cost (num_images) = sum (target - image)^2 per image.
+ * center (K, 2), prec (K, 2, 2), valid (K), image and target (num_images, H, W),
+ * winner (num_images * H * W) with K = num_images * E. threads >= 1.
+ *
+ * Threaded over tiles of BAND_ROWS rows (a 3-camera frame is a few images, too few to split by
+ * image): each tile sums its own rows, and a conic's sum (and an image's cost) is its tiles' sums
+ * added in row order, so the result does not depend on the number of threads, nor on the images
+ * around it in the batch. Tiles are done TILE_GROUP at a time (their sums' buffer stays small
+ * for a batch of thousands of images). Returns 0; 1 for a layout that asks for a weight other
+ * than 0 and 1 or a power above SUM_MAX_POWER, 2 where the work buffer could not be allocated
+ * (nothing written in either case). */
+int SUFFIX(hard_raster)(int64_t num_images, int64_t E, int64_t H, int64_t W, const real *center,
+                        const real *prec, const uint8_t *valid, double reach_d, double edge_d,
+                        double sat_d, const real *target, real *image, int32_t *winner,
+                        int64_t num_sums, const int64_t *layout, double *sums, double *cost,
+                        int64_t threads) {
+    if (!sum_layout_ok(num_sums, layout)) return 1;
+    const int64_t bands = H > 0 ? (H + BAND_ROWS - 1) / BAND_ROWS : 1;
+    const int64_t group = TILE_GROUP / bands > 0 ? TILE_GROUP / bands : 1; /* images per group */
+    const int64_t tiles = (group < num_images ? group : num_images) * bands;
+    double *partial = (double *)malloc(sizeof(double) * (size_t)((tiles > 0 ? tiles : 1) * (E > 0 ? E : 1) * num_sums + 1));
+    double *tile_cost = (double *)malloc(sizeof(double) * (size_t)(tiles > 0 ? tiles : 1));
+    if (partial == 0 || tile_cost == 0) {
+        free(partial);
+        free(tile_cost);
+        return 2;
+    }
+    SUFFIX(moment_job) job = {E, H, W, bands, 0, num_sums, center, prec, valid, (real)reach_d, (real)edge_d,
+                              (real)sat_d, target, image, winner, layout, partial, tile_cost};
+    for (int64_t g = 0; g < num_images; g += group) {
+        const int64_t n = group < num_images - g ? group : num_images - g;
+        job.first_image = g;
+        for_each_image(n * bands, threads, SUFFIX(moment_tile), &job);
+        for (int64_t i = 0; i < n; ++i) {
+            double *out = sums + (g + i) * E * num_sums;
+            memset(out, 0, sizeof(double) * E * num_sums);
+            double total = 0;
+            for (int64_t b = 0; b < bands; ++b) {
+                const double *tile_sums = partial + (i * bands + b) * E * num_sums;
+                for (int64_t j = 0; j < E * num_sums; ++j) out[j] += tile_sums[j];
+                total += tile_cost[i * bands + b];
+            }
+            cost[g + i] = total;
+        }
+    }
+    free(partial);
+    free(tile_cost);
+    return 0;
+}
+
+
+/* The normal equations from hard_raster's moment sums, through the field tangents and the
+ * directions (the torch reference: torchconic.jacobian.moments_from_sums followed by
+ * reduced_normal_equations): per conic k the moments M_k (5 x 5) = sum_m sums[k, m] map[m] over
+ * the first 12 sums and g_k = sums[k, 12:17]; per ellipsoid e of batch item b,
+ *     m_e = sum_c W_ce M_ce W_ce^T (T x T),  gt_e = sum_c W_ce g_ce (T),
+ * and JtJ_b = sum_e V_e^T m_e V_e, Jtr_b = sum_e V_e^T gt_e with V_e = directions[b, e] (T x D),
+ * over the columns of V_e that are not all zero only (a finger's ellipsoid moves with the root
+ * and its own joints: about 11 of 26). In double; JtJ's upper triangle is computed and
+ * mirrored (exactly symmetric). sums (K, num_sums) with K = B * C * E, map (12, 25), tangents
+ * (K, T, 5), directions (B, E, T, D); JtJ (B, D, D), Jtr (B, D); work: E * T * (T + 1) + T * D
+ * doubles and D int64. Returns 0. */
+int SUFFIX(moment_equations)(int64_t B, int64_t C, int64_t E, int64_t T, int64_t D, int64_t num_sums,
+                             const double *sums, const double *map, const real *tangents,
+                             const real *directions, double *JtJ, double *Jtr, double *work, int64_t *columns) {
+    double *m = work, *gt = work + E * T * T, *mv = gt + E * T; /* (E, T, T), (E, T), (T, D) */
+    for (int64_t b = 0; b < B; ++b) {
+        memset(m, 0, sizeof(double) * E * T * (T + 1));
+        for (int64_t c = 0; c < C; ++c)
+            for (int64_t e = 0; e < E; ++e) {
+                const int64_t k = (b * C + c) * E + e;
+                const double *sk = sums + k * num_sums;
+                double M[25], wm[5];
+                for (int j = 0; j < 25; ++j) {
+                    double acc = 0;
+                    for (int q = 0; q < 12; ++q) acc += sk[q] * map[q * 25 + j];
+                    M[j] = acc;
+                }
+                const real *Wk = tangents + k * T * 5;
+                double *me = m + e * T * T, *ge = gt + e * T;
+                for (int64_t t = 0; t < T; ++t) {
+                    const real *w = Wk + 5 * t;
+                    for (int j = 0; j < 5; ++j)
+                        wm[j] = (double)w[0] * M[j] + (double)w[1] * M[5 + j] + (double)w[2] * M[10 + j] +
+                                (double)w[3] * M[15 + j] + (double)w[4] * M[20 + j];
+                    for (int64_t s = t; s < T; ++s) { /* upper triangle; m_e is symmetric */
+                        const real *v = Wk + 5 * s;
+                        me[t * T + s] += wm[0] * v[0] + wm[1] * v[1] + wm[2] * v[2] + wm[3] * v[3] + wm[4] * v[4];
+                    }
+                    ge[t] += (double)w[0] * sk[12] + (double)w[1] * sk[13] + (double)w[2] * sk[14] +
+                             (double)w[3] * sk[15] + (double)w[4] * sk[16];
+                }
+            }
+        double *A = JtJ + b * D * D, *r = Jtr + b * D;
+        memset(A, 0, sizeof(double) * D * D);
+        memset(r, 0, sizeof(double) * D);
+        for (int64_t e = 0; e < E; ++e) {
+            const real *V = directions + (b * E + e) * T * D;
+            const double *me = m + e * T * T, *ge = gt + e * T;
+            int64_t n = 0;
+            for (int64_t d = 0; d < D; ++d) {
+                int moving = 0;
+                for (int64_t t = 0; t < T && !moving; ++t) moving = V[t * D + d] != (real)0;
+                if (moving) columns[n++] = d;
+            }
+            /* mv = m_e V_e on the moving columns (m_e from its upper triangle) */
+            for (int64_t t = 0; t < T; ++t)
+                for (int64_t i = 0; i < n; ++i) {
+                    const int64_t d = columns[i];
+                    double acc = 0;
+                    for (int64_t s = 0; s < T; ++s)
+                        acc += (s >= t ? me[t * T + s] : me[s * T + t]) * (double)V[s * D + d];
+                    mv[t * D + d] = acc;
+                }
+            for (int64_t i = 0; i < n; ++i) {
+                const int64_t di = columns[i];
+                double acc = 0;
+                for (int64_t t = 0; t < T; ++t) acc += (double)V[t * D + di] * ge[t];
+                r[di] += acc;
+                for (int64_t j = i; j < n; ++j) {
+                    const int64_t dj = columns[j];
+                    double q = 0;
+                    for (int64_t t = 0; t < T; ++t) q += (double)V[t * D + di] * mv[t * D + dj];
+                    A[di * D + dj] += q;
+                }
+            }
+        }
+        for (int64_t i = 0; i < D; ++i) /* columns ascend: every sum is in the upper triangle */
+            for (int64_t j = i + 1; j < D; ++j) A[j * D + i] = A[i * D + j];
     }
     return 0;
 }
