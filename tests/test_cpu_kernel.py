@@ -876,3 +876,30 @@ def test_the_work_buffer_size_comes_from_the_c(hand):
     z = x.data_ptr()  # any readable pointer: a too-small buffer is refused before anything is read
     assert fn(1, hand.num_bones, hand.num_dof, hand.num_ellipsoids, *([z] * 9), 0.0, series.data_ptr(), 1,
               *(t.data_ptr() for t in out), work.data_ptr(), work.numel()) == 1
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_moment_equations_are_the_torch_reduction(hand, dtype):
+    """The normal equations from hard_moments' sums, in C (double), against moments_from_sums and
+    reduced_normal_equations (the torch reference) computed in float64 from the same inputs: equal to
+    double rounding, exactly symmetric; an ellipsoid that no parameter moves adds nothing."""
+    cams, x, target = _scene(hand, dtype)
+    renderer = tc.SilhouetteRenderer(hand, cams, saturation=0.5)
+    twists, (center, precision, valid, w) = renderer._kernel_projection(x)
+    _, sums, _ = cpu_kernel.hard_moments(center, precision, valid, (H, W), renderer.settings, target)
+    JtJ, Jtr = cpu_kernel.moment_equations(sums, w, twists)
+    moments, g = _jac.moments_from_sums(sums)
+    ref_JtJ, ref_Jtr = _jac.reduced_normal_equations(w.flatten(0, 2).double(), twists.double(), moments, g)
+    assert JtJ.dtype == Jtr.dtype == torch.float64 and JtJ.shape == (2, 26, 26) and Jtr.shape == (2, 26)
+    assert ref_JtJ.abs().max() > 0 and ref_Jtr.abs().max() > 0
+    assert (JtJ - ref_JtJ).abs().max() <= 1e-12 * ref_JtJ.abs().max()
+    assert (Jtr - ref_Jtr).abs().max() <= 1e-12 * ref_Jtr.abs().max()
+    assert torch.equal(JtJ, JtJ.transpose(1, 2))
+    still = twists.clone()
+    still[:, 0] = 0  # ellipsoid 0 moved by nothing: its moments drop out of both
+    JtJ0, Jtr0 = cpu_kernel.moment_equations(sums, w, still)
+    ref0, ref_r0 = _jac.reduced_normal_equations(w.flatten(0, 2).double(), still.double(), moments, g)
+    assert (JtJ0 - ref0).abs().max() <= 1e-12 * ref0.abs().max() and not torch.equal(JtJ0, JtJ)
+    assert (Jtr0 - ref_r0).abs().max() <= 1e-12 * ref_r0.abs().max()
+    with pytest.raises(ShapeError, match="sums"):
+        cpu_kernel.moment_equations(sums[:-1], w, twists)
