@@ -42,6 +42,7 @@ import numpy as np
 import torch
 
 import torchconic as tc
+from torchconic import cpu_kernel
 from torchconic.app.allocator import keep_freed_memory
 from torchconic.app.dataset import write_image
 from torchconic.app.evaluation import figure_to_bgr, new_figure
@@ -211,7 +212,8 @@ def main() -> int:
     table = summarise(rows, args.trackers)
     header = (f"Binary masks with {100 * args.speckle:g}% speckle, {W}x{H}, float32, {args.frames}-frame random "
               f"sequences (seeds {', '.join(map(str, args.seeds))}) and the {args.fist_frames}-frame fist; {_cpu()}; "
-              f"torch {torch.__version__}, 1 thread.\ncommand: python scripts/robustness.py {' '.join(sys.argv[1:])}")
+              f"torch {torch.__version__}, 1 torch thread, {cpu_kernel.get_threads()} kernel threads.\n"
+              f"command: python scripts/robustness.py {' '.join(sys.argv[1:])}")
     text = markdown(table, header)
     with open(os.path.join(args.out, "robustness.md"), "w", encoding="utf-8") as f:
         f.write(text)

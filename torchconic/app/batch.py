@@ -53,6 +53,7 @@ from typing import Any, Callable, Dict, Iterator, List, Optional, Tuple
 
 import torch
 
+from .. import cpu_kernel
 from ..errors import TorchconicError
 from ..hand import HandModel
 from .allocator import keep_freed_memory
@@ -116,9 +117,11 @@ _worker_ready = False
 
 
 def _setup_worker() -> None:
-    """Once per worker process: one torch thread, the command's allocator setting, warnings to stderr."""
+    """Once per worker process: one torch thread and one C kernel thread, the command's allocator setting,
+    warnings to stderr."""
     global _worker_ready
     torch.set_num_threads(1)  # every task has one core; more threads would fight over it
+    cpu_kernel.set_threads(1)
     if _worker_ready:
         return
     _worker_ready = True
