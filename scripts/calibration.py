@@ -46,7 +46,7 @@ import torch
 import torchconic as tc
 from torchconic.app.calibrate import calibrate_folder
 from torchconic.app.dataset import Dataset, write_image
-from torchconic.app.overlay import _as_bgr, _draw_model, _label
+from torchconic.app.overlay import as_bgr, draw_label, draw_model
 from torchconic.app.evaluation import joint_errors
 from torchconic.app.gestures import gesture_states
 from torchconic.app.poses import POSE_KEYS, append_record, read_records
@@ -132,10 +132,10 @@ def overlay_panel(dataset: Dataset, frame: int, hand, state, label: str) -> np.n
         conics = renderer.conics(x)
     tiles = []
     for c, name in enumerate(cameras.names):
-        tile = _as_bgr(dataset.image(c, frame), 1)
-        _draw_model(tile, (conics.center[0, c].numpy(), conics.covariance[0, c].numpy(), conics.valid[0, c].numpy()),
+        tile = as_bgr(dataset.image(c, frame))
+        draw_model(tile, (conics.center[0, c].numpy(), conics.covariance[0, c].numpy(), conics.valid[0, c].numpy()),
                     outline[c], True)
-        _label(tile, f"{label}, {name}")
+        draw_label(tile, f"{label}, {name}")
         tiles.append(tile)
     if len(tiles) % 2:
         tiles.append(np.zeros_like(tiles[0]))

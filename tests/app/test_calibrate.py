@@ -207,3 +207,15 @@ def test_overlay_panels(folder, tmp_path):
     assert panel[:H, :W].std() > 0 and not panel[H:, W:].any()
     green = (panel[..., 1] > 150) & (panel[..., 0] < 100) & (panel[..., 2] < 100)  # the outline
     assert green[:H, :W].sum() > 20
+
+
+def test_select_frames_names_its_source_when_nothing_was_tracked():
+    """No tracked frame at all (calibrate_sequence on empty silhouettes, calibrate_folder): one line naming
+    the source; some but too few: how many."""
+    x = tc.HandModel.default().rest_state(1)
+    untracked = [FrameFit(x, 0.0, 0, False, False, empty=(0,), starts=0)] * 6
+    with pytest.raises(CalibrationError, match="^my data: every frame has an empty silhouette"):
+        select_frames(untracked, 4, "my data")
+    some = untracked[:4] + [FrameFit(x, 1.0, 3, True, True, iou=(0.9, 0.9))] * 2
+    with pytest.raises(CalibrationError, match="^the sequence: only 2 frames"):
+        select_frames(some, 4)

@@ -7,7 +7,7 @@ import torch
 
 import torchconic as tc
 from torchconic.app.dataset import Dataset
-from torchconic.app.overlay import ellipsoid_colours, raycast, write_overlays
+from torchconic.app.overlay import as_bgr, draw_label, draw_model, ellipsoid_colours, raycast, write_overlays
 from torchconic.app.poses import read_records
 from torchconic.app.synth import demo_cameras, synthesize
 
@@ -60,3 +60,32 @@ def test_write_overlays_pngs_and_videos(hand, tmp_path):
         assert video.isOpened() and int(video.get(cv2.CAP_PROP_FRAME_COUNT)) == 3
         assert int(video.get(cv2.CAP_PROP_FRAME_WIDTH)) == 640
         video.release()
+
+
+def test_the_drawing_helpers(hand):
+    """as_bgr makes any input image BGR uint8 at an integer scale; draw_model draws the outline in green
+    (red when not tracked) and the ellipses on it, in place; draw_label writes in the top left corner."""
+    grey = np.linspace(0, 1, 12 * 16).reshape(12, 16)
+    bgr = as_bgr(grey, 2)
+    assert bgr.shape == (24, 32, 3) and bgr.dtype == np.uint8 and bgr[0, 0, 0] == 0 and bgr[-1, -1, 2] == 255
+    assert as_bgr(np.dstack([grey] * 3)).shape == (12, 16, 3)
+    cameras = demo_cameras(1, (120, 160))
+    renderer = tc.SilhouetteRenderer(hand, cameras)
+    x = hand.rest_state(1, dtype=torch.float64)
+    with torch.no_grad():
+        outline = (renderer(x)[0, 0] > 0).numpy()
+        conics = renderer.conics(x)
+    one = (conics.center[0, 0].numpy(), conics.covariance[0, 0].numpy(), conics.valid[0, 0].numpy())
+    for tracked, colour in ((True, (0, 220, 0)), (False, (0, 0, 230))):
+        image = np.zeros((120, 160, 3), np.uint8)
+        draw_model(image, one, outline, tracked)
+        assert (image == colour).all(-1).sum() > 50  # the outline
+        assert (image == (200, 200, 0)).all(-1).any()  # an ellipse
+        assert not image[~_dilated(outline)].any()  # nothing far from the model
+    image = np.zeros((40, 120, 3), np.uint8)
+    draw_label(image, "camera 0")
+    assert image[:20, :80].any() and not image[25:].any()
+
+
+def _dilated(mask):
+    return cv2.dilate(mask.astype(np.uint8), np.ones((7, 7), np.uint8)) > 0

@@ -132,9 +132,12 @@ def select_frames(fits: Sequence[FrameFit], count: int, source: str = "the seque
         source: named in the error message.
 
     Raises:
-        CalibrationError: fewer than :data:`MIN_FRAMES` frames were tracked (a silhouette in every camera).
+        CalibrationError: no frame, or fewer than :data:`MIN_FRAMES` frames, were tracked (a silhouette
+            in every camera).
     """
     tracked = [k for k, fit in enumerate(fits) if fit.tracked]
+    if not tracked:
+        raise CalibrationError(f"{source}: every frame has an empty silhouette in some camera; nothing to calibrate")
     by_fit = sorted(tracked, key=lambda k: -min(fits[k].iou))
     pool = sorted(by_fit[:max(count, sum(min(fits[k].iou) >= MIN_IOU for k in tracked))])
     if len(pool) < MIN_FRAMES:
@@ -178,8 +181,6 @@ def calibrate_sequence(base: HandModel, cameras, targets: Sequence, frames: int 
     tracker = Tracker(base, cameras, TrackOptions(), binary=binary)
     fits = list(track_sequence(tracker, targets, init=init))
     tracking_seconds = time.perf_counter() - start
-    if not any(fit.tracked for fit in fits):
-        raise CalibrationError("every frame has an empty silhouette in some camera; nothing to calibrate")
     chosen = select_frames(fits, frames)
     stack = torch.stack([torch.as_tensor(targets[k], dtype=torch.float64) for k in chosen])
     states = torch.cat([fits[k].state.double().cpu() for k in chosen])
@@ -236,10 +237,7 @@ def calibrate_folder(data: str, out: str, base_hand_file: Optional[str] = None, 
         if progress:
             progress(index + 1, total)
     tracking_seconds = time.perf_counter() - start
-    tracked = [k for k, fit in enumerate(fits) if fit.tracked]
     if isinstance(request, int):
-        if not tracked:
-            raise CalibrationError(f"{data}: every frame has an empty silhouette in some camera; nothing to calibrate")
         chosen = select_frames(fits, request, data)
     else:
         named = [dataset.frames.index(f) for f in request]

@@ -23,7 +23,7 @@ from ..ellipsoids import dual_quadric_to_ellipsoid
 from ..renderer import SilhouetteRenderer
 from .dataset import DataError, Dataset, write_image
 
-__all__ = ["ellipsoid_colours", "raycast", "write_overlays"]
+__all__ = ["as_bgr", "draw_label", "draw_model", "ellipsoid_colours", "raycast", "write_overlays"]
 
 # BGR colours per finger, the palm and wrist grey.
 _PALETTE = {"thumb": (80, 80, 230), "index": (60, 170, 240), "middle": (60, 220, 220), "ring": (90, 200, 90),
@@ -96,7 +96,8 @@ def raycast(dual_quadrics: torch.Tensor, cameras: Cameras, colours: torch.Tensor
     return np.stack(images)
 
 
-def _as_bgr(image: np.ndarray, scale: int) -> np.ndarray:
+def as_bgr(image: np.ndarray, scale: int = 1) -> np.ndarray:
+    """An input image (H, W) or (H, W, 3) in [0, 1] as (H * scale, W * scale, 3) uint8 BGR (nearest-neighbour upscaling)."""
     image = np.clip(np.rint(image * 255), 0, 255).astype(np.uint8)
     if image.ndim == 2:
         image = cv2.cvtColor(image, cv2.COLOR_GRAY2BGR)
@@ -105,8 +106,16 @@ def _as_bgr(image: np.ndarray, scale: int) -> np.ndarray:
     return image
 
 
-def _draw_model(image: np.ndarray, conics, outline: np.ndarray, tracked: bool) -> None:
-    """Each projected ellipse (thin) and the silhouette outline on ``image`` (in place)."""
+def draw_model(image: np.ndarray, conics, outline: np.ndarray, tracked: bool = True) -> None:
+    """Each projected ellipse (thin cyan) and the silhouette's outline (green; red when not ``tracked``) on
+    ``image`` (H, W, 3) uint8 BGR, in place.
+
+    Args:
+        conics: one camera's ``(centers (E, 2), covariances (E, 2, 2), valid (E,))`` numpy arrays, in
+            ``image``'s pixels (e.g. :meth:`~torchconic.renderer.SilhouetteRenderer.conics` of a renderer
+            for cameras at its size).
+        outline: (H, W) bool, the model's silhouette in that camera.
+    """
     shift = 4  # cv2 sub-pixel drawing: coordinates times 2^shift
     centers, covs, valid = conics
     for m, cov, ok in zip(centers, covs, valid):
@@ -122,7 +131,8 @@ def _draw_model(image: np.ndarray, conics, outline: np.ndarray, tracked: bool) -
     cv2.drawContours(image, contours, -1, (0, 220, 0) if tracked else (0, 0, 230), 2, cv2.LINE_AA)
 
 
-def _label(image: np.ndarray, text: str, colour=(255, 255, 255)) -> None:
+def draw_label(image: np.ndarray, text: str, colour=(255, 255, 255)) -> None:
+    """``text`` in the top left corner of ``image`` (BGR, in place), outlined in black to read on any background."""
     cv2.putText(image, text, (5, 16), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 0), 3, cv2.LINE_AA)
     cv2.putText(image, text, (5, 16), cv2.FONT_HERSHEY_SIMPLEX, 0.45, colour, 1, cv2.LINE_AA)
 
@@ -172,14 +182,14 @@ def write_overlays(dataset: Dataset, records: Sequence[Dict], hand, out: str, fp
                 conics = renderer.conics(x)
             shaded = raycast(hand.dual_quadrics(x)[0], big, colours, outline)
             for c, name in enumerate(cameras.names):
-                left = _as_bgr(dataset.image(c, f), scale)
-                _draw_model(left, (conics.center[0, c].numpy(), conics.covariance[0, c].numpy(),
+                left = as_bgr(dataset.image(c, f), scale)
+                draw_model(left, (conics.center[0, c].numpy(), conics.covariance[0, c].numpy(),
                                    conics.valid[0, c].numpy()), outline[c], record.get("tracked", True))
                 right = shaded[c].copy()
                 tracked = record.get("tracked", True)
-                _label(left, f"{name} {record['frame']}" + ("" if tracked else " not tracked"),
+                draw_label(left, f"{name} {record['frame']}" + ("" if tracked else " not tracked"),
                        (255, 255, 255) if tracked else (80, 80, 255))
-                _label(right, "model")
+                draw_label(right, "model")
                 panel = np.concatenate([left, right], axis=1)
                 path = os.path.join(folder, name, f"{record['frame']}.png")
                 write_image(path, panel)
