@@ -195,6 +195,10 @@ class TrackOptions:
         temporal: weight of the temporal prior (:class:`~torchconic.priors.TemporalPrior`) towards
             the frame's start (the prediction, or the previous pose), per half-angle radian of a
             rotation entry and per 50 mm of root position, on binary silhouettes; 0 leaves it out.
+            Measured and not taken: 60 holds the closing fist's hidden fingertip better (3 cameras:
+            worst joint 12.6 -> 11.4 mm with ``scripts/robustness.py``'s masks, 14.4 -> 8.6 mm with
+            other speckle) but loses fast motion (10 deg/frame, 4 cameras: 96% -> 61% of frames
+            within 10 mm; 2 deg/frame, 4 cameras: 100% -> 96%); 120 loses brisk 2-camera sequences.
     """
 
     iterations: int = 30
