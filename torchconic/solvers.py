@@ -19,6 +19,11 @@ frozen while the others go on. Per iteration there is one host sync (the
 (``normal_equations`` at the new state) and, for LM, ``cost`` at the trial
 state plus ``normal_equations`` only when some step was accepted.
 
+On the CPU the LM step itself (damping, the masked system, Cholesky and the two solves) is the
+C kernel's loop form (:func:`torchconic.cpu_kernel.lm_step`, in double; a few torch ops cost
+more than it for these 26 x 26 systems); the torch ops below are its reference, tested against
+it, and the path on CUDA and under autograd.
+
 Example:
     >>> result = fit(model, target, init, method="lm", max_iters=30)
     >>> result.state, result.status
