@@ -5,6 +5,8 @@
     python scripts/benchmark.py --device cuda --batch 1024   # on a GPU: also batch 1024 (poses/s)
     python scripts/benchmark.py --learning      # the learning section only (renderer under autograd)
     python scripts/benchmark.py --tracking      # the tracking rate only: default and paper's tracker, same run
+                                                # (also the default on one kernel thread, and with its
+                                                # reduction and LM step as the torch references)
 
 Every figure is the median over repeats of wall time, measured in this run. The
 reference paths (dense rasteriser with a dense Jacobian from torch.func.jvp, and
@@ -31,6 +33,7 @@ own Jacobians.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import platform
@@ -366,7 +369,8 @@ def main(argv=None):
                         help="extra batch size for the sweep (repeatable), e.g. --device cuda --batch 1024")
     parser.add_argument("--learning", action="store_true", help="the learning section only")
     parser.add_argument("--tracking", action="store_true",
-                        help="the tracking rate only: the default tracker and the paper's in the same run, best of 3")
+                        help="the tracking rate only: the default tracker (also on one kernel thread, and with the "
+                             "torch reduction and LM step) and the paper's in the same run, best of 3")
     parser.add_argument("--learning-threads", type=int, default=0,
                         help="torch CPU threads for the learning section (default: all cores)")
     args = parser.parse_args(argv)
@@ -444,19 +448,51 @@ def _tracking_only(dtype, device, kernel_threads=None, repeats: int = 3) -> int:
 
     threads = idle_threads(KERNEL_THREADS) if kernel_threads is None else kernel_threads
     runs = {"default": dict(kernel_threads=threads), "default, 1 kernel thread": dict(kernel_threads=1),
+            "default, torch reduction + step": dict(kernel_threads=threads, torch_tail=True),
             "paper": dict(paper=True, kernel_threads=threads)}
     best = {}
     for _ in range(repeats):
         for name, settings in runs.items():
-            fps, error = tracking_fps(dtype, device, **settings)
+            options = {k: v for k, v in settings.items() if k != "torch_tail"}
+            with _torch_tail(settings.get("torch_tail", False)):
+                fps, error = tracking_fps(dtype, device, **options)
             if fps > best.get(name, (0.0, 0.0))[0]:
                 best[name] = (fps, error)
     for name, (fps, error) in best.items():
         print(f"  tracking_fps, {name + ' tracker':32s} {fps:8.2f}   (target >= {TARGETS['tracking_fps']} frames/s; "
               f"50-frame binary fist, 3 cameras 320x240, mean joint error {error:.2f} mm)")
     print(f"  (kernel threads: {threads}; the default tracker on them against one: "
-          f"{best['default'][0] / best['default, 1 kernel thread'][0]:.2f}x)")
+          f"{best['default'][0] / best['default, 1 kernel thread'][0]:.2f}x; against the normal equations' "
+          f"reduction and the LM step in torch ops: {best['default'][0] / best['default, torch reduction + step'][0]:.2f}x)")
     return 0
+
+
+@contextlib.contextmanager
+def _torch_tail(active: bool):
+    """With ``active``, the tracker's normal-equation reduction and LM step run as their torch references
+    (``jacobian.moments_from_sums`` + ``reduced_normal_equations``; the solver's own ops) instead of the C
+    kernel's ``moment_equations`` and ``lm_step``: the naive path of those two, timed in the same run."""
+    if not active:
+        yield
+        return
+    from torchconic import cpu_kernel, jacobian, solvers
+
+    saved = cpu_kernel.moment_equations, cpu_kernel.lm_step
+
+    def reduction(sums, tangents, directions):
+        moments, g = jacobian.moments_from_sums(sums.to(tangents.dtype))
+        return jacobian.reduced_normal_equations(tangents.flatten(0, 2), directions, moments, g)
+
+    def step(JtJ, Jtr, free, lam, diag_floor):
+        A, g = (JtJ, Jtr) if free is None else solvers._restrict(JtJ, Jtr, free)
+        opts = solvers.FitOptions(diag_floor=diag_floor)
+        return solvers._cholesky_step(A, g, free, solvers._lm_shift(A, lam, opts))
+
+    cpu_kernel.moment_equations, cpu_kernel.lm_step = reduction, step
+    try:
+        yield
+    finally:
+        cpu_kernel.moment_equations, cpu_kernel.lm_step = saved
 
 
 def _learning_only(args, dtype, device):
