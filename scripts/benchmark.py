@@ -461,9 +461,10 @@ def _tracking_only(dtype, device, kernel_threads=None, repeats: int = 3) -> int:
     for name, (fps, error) in best.items():
         print(f"  tracking_fps, {name + ' tracker':32s} {fps:8.2f}   (target >= {TARGETS['tracking_fps']} frames/s; "
               f"50-frame binary fist, 3 cameras 320x240, mean joint error {error:.2f} mm)")
+    fastest = best["default"][0]
     print(f"  (kernel threads: {threads}; the default tracker on them against one: "
-          f"{best['default'][0] / best['default, 1 kernel thread'][0]:.2f}x; against the normal equations' "
-          f"reduction and the LM step in torch ops: {best['default'][0] / best['default, torch reduction + step'][0]:.2f}x)")
+          f"{fastest / best['default, 1 kernel thread'][0]:.2f}x; against the normal equations' reduction and "
+          f"the LM step in torch ops: {fastest / best['default, torch reduction + step'][0]:.2f}x)")
     return 0
 
 

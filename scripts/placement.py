@@ -74,7 +74,8 @@ def main() -> int:
     width, height = (int(v) for v in args.size.lower().split("x"))
     hand = tc.HandModel.default()
     truth = turned_hands(hand, args.hands, args.seed)
-    print(f"machine: {_cpu()}, torch {torch.__version__}, {args.threads} torch / {cpu_kernel.get_threads()} kernel threads; "
+    print(f"machine: {_cpu()}, torch {torch.__version__}, {args.threads} torch / {cpu_kernel.get_threads()} kernel "
+          f"threads; "
           f"command: python scripts/{' '.join(['placement.py'] + sys.argv[1:])}\n")
     print("| cameras | placement | placed (every joint <= 5 mm) | median max joint error (mm) | s per first frame (mean / max) |")
     print("|---|---|---|---|---|")

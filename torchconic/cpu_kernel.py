@@ -593,9 +593,9 @@ def render_threads(num_images: int) -> int:
 
 def moment_threads(num_images: int) -> int:
     """Threads :func:`hard_moments` uses for ``num_images`` (= B * C) images: :func:`get_threads`, and 1 off
-    the main thread or within :func:`one_thread` (as :func:`render_threads`). Its work is split by tiles of rows, so even one
-    3-camera frame (the tracker's normal equations) shares out over two threads; results do not
-    depend on the count."""
+    the main thread or within :func:`one_thread` (as :func:`render_threads`). Its work is split by
+    tiles of rows, so even one 3-camera frame (the tracker's normal equations) shares out over two
+    threads; results do not depend on the count."""
     if _budget_spent():
         return 1
     return max(1, min(get_threads(), int(_lib().threads_supported())))

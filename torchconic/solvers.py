@@ -221,7 +221,8 @@ class _Method:
     shift: Callable[[Tensor, Tensor, FitOptions], Tensor]
     damped: bool
 
-    def step(self, JtJ: Tensor, Jtr: Tensor, free: Optional[Tensor], lam: Tensor, opts: FitOptions) -> Tuple[Tensor, Tensor]:
+    def step(self, JtJ: Tensor, Jtr: Tensor, free: Optional[Tensor], lam: Tensor,
+             opts: FitOptions) -> Tuple[Tensor, Tensor]:
         """Step (B,n) moving only ``free`` parameters (None: all), and ``ok`` (B,) (factorisation succeeded).
 
         The LM step on the CPU is the C kernel's loop form of the same (:func:`~torchconic.cpu_kernel.lm_step`,

@@ -97,7 +97,8 @@ def raycast(dual_quadrics: torch.Tensor, cameras: Cameras, colours: torch.Tensor
 
 
 def as_bgr(image: np.ndarray, scale: int = 1) -> np.ndarray:
-    """An input image (H, W) or (H, W, 3) in [0, 1] as (H * scale, W * scale, 3) uint8 BGR (nearest-neighbour upscaling)."""
+    """An input image (H, W) or (H, W, 3) in [0, 1] as (H * scale, W * scale, 3) uint8 BGR
+    (nearest-neighbour upscaling)."""
     image = np.clip(np.rint(image * 255), 0, 255).astype(np.uint8)
     if image.ndim == 2:
         image = cv2.cvtColor(image, cv2.COLOR_GRAY2BGR)

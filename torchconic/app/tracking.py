@@ -94,8 +94,8 @@ from .forearm import MARGIN_MM, erase_forearm
 from .gestures import gesture_states
 from .poses import POSE_KEYS, append_record, read_records, write_records
 
-__all__ = ["FrameFit", "PAPER_TRACKER", "RunError", "TrackHistory", "TrackOptions", "Tracker", "hull_centres", "idle_threads",
-           "KERNEL_THREADS", "prepare_run", "read_run",
+__all__ = ["FrameFit", "KERNEL_THREADS", "PAPER_TRACKER", "RunError", "TrackHistory", "TrackOptions", "Tracker",
+           "hull_centres", "idle_threads", "prepare_run", "read_run",
            "rotation_candidates", "run_description", "run_hand", "track_folder", "track_sequence", "visual_hull_centre"]
 
 log = logging.getLogger(__name__)

@@ -221,7 +221,8 @@ int SUFFIX(hard_raster)(int64_t num_images, int64_t E, int64_t H, int64_t W, con
     const int64_t bands = H > 0 ? (H + BAND_ROWS - 1) / BAND_ROWS : 1;
     const int64_t group = TILE_GROUP / bands > 0 ? TILE_GROUP / bands : 1; /* images per group */
     const int64_t tiles = (group < num_images ? group : num_images) * bands;
-    double *partial = (double *)malloc(sizeof(double) * (size_t)((tiles > 0 ? tiles : 1) * (E > 0 ? E : 1) * num_sums + 1));
+    const int64_t partial_size = (tiles > 0 ? tiles : 1) * (E > 0 ? E : 1) * num_sums + 1;
+    double *partial = (double *)malloc(sizeof(double) * (size_t)partial_size);
     double *tile_cost = (double *)malloc(sizeof(double) * (size_t)(tiles > 0 ? tiles : 1));
     if (partial == 0 || tile_cost == 0) {
         free(partial);
