@@ -350,3 +350,18 @@ def test_the_kernel_step_leaves_fits_where_the_torch_step_takes_them():
         b = fit(model, target, init, method="lm", lower=lower, max_iters=60)
     assert torch.equal(a.status, b.status)
     torch.testing.assert_close(a.state, b.state, rtol=1e-9, atol=1e-9)
+
+
+def test_finite_is_per_problem_and_exact():
+    """_finite's quick sum gives the per-entry answer: a NaN or inf marks only its problem, and finite
+    entries whose sum overflows (float64 near its max) are still finite."""
+    from torchconic.solvers import _finite
+
+    JtJ, Jtr, cost = torch.zeros(3, 4, 4, dtype=torch.float64), torch.zeros(3, 4, dtype=torch.float64), \
+        torch.ones(3, dtype=torch.float64)
+    assert _finite(JtJ, Jtr, cost).tolist() == [True, True, True]
+    JtJ[1, 2, 3], Jtr[2, 0] = float("nan"), float("-inf")
+    assert _finite(JtJ, Jtr, cost).tolist() == [True, False, False]
+    big = torch.full((2, 4, 4), 1.5e308, dtype=torch.float64)
+    assert _finite(big, torch.zeros(2, 4, dtype=torch.float64), torch.ones(2, dtype=torch.float64)).all()
+    assert _finite(JtJ.float(), Jtr.float(), cost.float()).tolist() == [True, False, False]

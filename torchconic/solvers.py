@@ -31,6 +31,7 @@ Example:
 from __future__ import annotations
 
 import dataclasses
+import math
 from dataclasses import dataclass
 from enum import IntEnum
 from typing import Callable, Optional, Protocol, Sequence, Tuple
@@ -255,7 +256,16 @@ def _cost(model, x: Tensor, target) -> Tensor:
 
 
 def _finite(JtJ: Tensor, Jtr: Tensor, cost: Tensor) -> Tensor:
-    """(B,) bool: the normal equations and cost of each problem are finite."""
+    """(B,) bool: the normal equations and cost of each problem are finite.
+
+    On the CPU first one sum of everything, in double: a non-finite entry makes it non-finite, and
+    a finite sum proves every entry finite (a float32 sum cannot overflow in double), so the
+    per-entry test (a few times dearer, every iteration) runs only when the sum is not finite.
+    """
+    if JtJ.device.type == "cpu":
+        total = JtJ.sum(dtype=torch.float64) + Jtr.sum(dtype=torch.float64) + cost.sum(dtype=torch.float64)
+        if math.isfinite(total.item()):
+            return torch.ones(cost.shape, dtype=torch.bool)
     return torch.isfinite(JtJ).all(-1).all(-1) & torch.isfinite(Jtr).all(-1) & torch.isfinite(cost)
 
 
