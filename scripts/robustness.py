@@ -21,7 +21,9 @@ wide profile alone), ``motion`` (the constant-velocity prediction as the start),
 (the temporal prior towards it), ``sharp`` (the annealed sharp profile, saturation 0.2), ``fine``
 (a last stage on the sharper still 0.05 profile, which then judges the frames), ``recovery`` (suspect
 frames refitted from many starts, re-acquisition) and ``robust`` (the default: all of them and
-the forearm's erasing, which should cost nothing here: these masks have no forearm).
+the forearm's erasing, which should cost nothing here: these masks have no forearm); and
+``robust-border``, the default with the previous erasing (only views whose data beyond the cut
+reach the image border: ``forearm="erase-border"``).
 
 Per setting and tracker: the share of frames with every joint within 10 mm, the mean and worst
 joint error, the longest loss (consecutive frames with some joint beyond 10 mm), the frames
@@ -65,6 +67,8 @@ TRACKERS = {
              "sharp_saturation": TrackOptions.sharp_saturation, "fine_saturation": TrackOptions.fine_saturation},
     "recovery": {"forearm": "none"},
     "robust": {},
+    # The default before the forearm's erasing cut every view after a good frame: the same run's comparison.
+    "robust-border": {"forearm": "erase-border"},
 }
 WITHIN_MM = 10.0
 
@@ -146,7 +150,7 @@ def plot(table: List[Dict], path: str) -> None:
     """Success against speed: one panel per camera count, a line per tracker."""
     styles = {"paper": ("--", "0.45"), "motion": (":", "C1"), "temporal": ("-.", "C2"), "sharp": ((0, (1, 3)), "C4"),
               "fine": ((0, (3, 1, 1, 1)), "C5"),
-              "recovery": ((0, (5, 1)), "C0"), "robust": ("-", "C3")}
+              "recovery": ((0, (5, 1)), "C0"), "robust": ("-", "C3"), "robust-border": ("--", "C6")}
     counts = sorted({r["cameras"] for r in table if r["sequence"] == "random"})
     figure = new_figure((360, 320 * max(1, len(counts))))
     for k, cams in enumerate(counts):

@@ -1,4 +1,6 @@
 """torchconic.app.forearm: erasing the forearm from silhouettes, and tracking with it erased."""
+import dataclasses
+
 import numpy as np
 import pytest
 import torch
@@ -195,3 +197,61 @@ def test_at_border_without_border_pixels_returns_a_copy_and_still_checks(hand, a
         erase_forearm(data, cameras, hand, x, margin_mm=-1.0, at_border=True)
     with pytest.raises(ShapeError):
         erase_forearm(data, cameras, hand, x[:, :20], at_border=True)
+
+
+@pytest.mark.parametrize("forearm, after_good", [("erase", False), ("erase-border", True)])
+def test_every_view_is_cut_after_a_good_frame(hand, monkeypatch, forearm, after_good):
+    """forearm="erase" cuts every view once a frame was good (the pose is then trusted) and some view's
+    data touch the image border (an arm leaves the image somewhere), the border rule before that,
+    after a suspect frame and on data that touch no border; "erase-border" keeps the border rule always."""
+    from torchconic.app import tracking
+
+    seen = []
+    real = tracking.erase_forearm
+
+    def spy(*args, **kwargs):
+        seen.append(kwargs.get("at_border"))
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(tracking, "erase_forearm", spy)
+    cameras = demo_cameras(2, SIZE)
+    truth = random_trajectory(hand, 4, 2.0, seed=1)
+    inside = _masks(hand, cameras, truth).numpy()
+    assert not (inside[..., [0, -1], :].any() or inside[..., :, [0, -1]].any())
+    touching = inside.copy()
+    touching[:, 1, 0, 0] = 1.0  # one border pixel in one view (speckle, or an arm's end)
+    tracker = Tracker(hand, cameras, TrackOptions(recovery=False, forearm=forearm))
+    fits = list(track_sequence(tracker, touching, init=truth[:1].float()))
+    assert not any(f.suspect for f in fits)
+    assert seen == [True] + [after_good] * 3  # the first frame: only the given start is known
+    seen.clear()
+    list(track_sequence(Tracker(hand, cameras, TrackOptions(recovery=False, forearm=forearm)), inside,
+                        init=truth[:1].float()))
+    assert seen == [True] * 4  # nothing reaches the border: no view is cut
+    seen.clear()
+    history = tracking.TrackHistory()
+    history.update(dataclasses.replace(fits[-1], suspect=True))
+    history.update(dataclasses.replace(fits[-1], suspect=True))  # tracked, but suspect: border rule
+    list(track_sequence(tracker, touching[:1], history=history))
+    assert seen == [True]
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64, torch.uint8])
+@pytest.mark.parametrize("at_border", [False, True])
+def test_the_sparse_pixel_work_is_the_dense_reference(dtype, at_border):
+    """_scaled (nonzero pixels only) equals _scaled_dense (every pixel) bit for bit: masks with speckle,
+    grey levels, a camera left alone (lines at +inf), integer masks, and the border rule."""
+    from torchconic.app.forearm import _scaled, _scaled_dense
+
+    gen = torch.Generator().manual_seed(4)
+    data = (torch.rand(3, 40, 50, generator=gen) > 0.6).to(torch.float64) * torch.rand(3, 40, 50, generator=gen)
+    data[0, :, -3:] = 1.0  # data beyond the cut that reaches the border in camera 0
+    data = (255 * (data > 0)).to(dtype) if dtype == torch.uint8 else data.to(dtype)
+    direction = torch.tensor([[1.0, 0.0], [0.6, 0.8], [0.0, -1.0]])
+    far = torch.tensor([35.0, 40.0, float("inf")])
+    near = torch.tensor([25.0, 30.0, float("inf")])
+    for x in (data, data[None]):
+        got = _scaled(x, direction, far, near, 0.5, at_border)
+        want = _scaled_dense(x, direction, far, near, 0.5, at_border)
+        assert got.dtype == want.dtype == x.dtype and got.shape == x.shape and torch.equal(got, want)
+    assert not torch.equal(_scaled(data, direction, far, near, 0.5, at_border), data)  # something was cut

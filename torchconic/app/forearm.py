@@ -42,7 +42,7 @@ from ..errors import TorchconicError
 from ..forearm import FOREARM_BONES
 from ..projection import project_ellipsoids
 
-__all__ = ["BAND", "MARGIN_MM", "MIN_SIN", "erase_forearm", "forearm_lines"]
+__all__ = ["BAND", "MARGIN_MM", "MIN_SIN", "erase_forearm", "forearm_lines", "touches_border"]
 
 MARGIN_MM = 10.0  # see scripts/forearm.py: the README's measurements per margin
 BAND = 0.5  # the data's factor near the cut: undecided between hand and forearm
@@ -160,22 +160,55 @@ def erase_forearm(silhouettes: Union[torch.Tensor, np.ndarray], cameras: Cameras
         check_shape(data, ["1", str(cameras.num_cameras), str(H), str(W)], "silhouettes")
     else:
         check_shape(data, [str(cameras.num_cameras), str(H), str(W)], "silhouettes")
-    if at_border and not _touches_border(data):
+    if at_border and not touches_border(data):
         _check_arguments(hand, state, margin_mm, min_sin)
         # No view's data reaches the border, so none has a forearm to cut: the lines (a pose's
         # projection, 4-6 ms a frame) are not needed. The same values as below, a new array.
         return silhouettes.copy() if as_numpy else silhouettes.clone()
     direction, support, offset, active = (v.to(data.device)
                                           for v in forearm_lines(cameras, hand, state, margin_mm, min_sin))
-    # a . p over the pixel centres p = (column, row) (the cameras' convention), per camera: (C, H, W);
-    # float32 is exact enough (|a . p| < 1e4 px, 1e-3 px of rounding). A camera left alone gets lines at +inf.
+    # A camera left alone gets lines at +inf.
     inf = torch.tensor(float("inf"), dtype=torch.float64, device=data.device)
-    far = torch.where(active, offset, inf).float()[:, None, None]
-    near = torch.where(active, 2 * support - offset, inf).float()[:, None, None]
+    far = torch.where(active, offset, inf).float()
+    near = torch.where(active, 2 * support - offset, inf).float()
+    out = _scaled(data, direction.float(), far, near, band, at_border)
+    return out.numpy() if as_numpy else out
+
+
+def _scaled(data: torch.Tensor, direction: torch.Tensor, far: torch.Tensor, near: torch.Tensor, band: float,
+            at_border: bool) -> torch.Tensor:
+    """:func:`erase_forearm`'s pixel work on the nonzero pixels of ``data`` only (a zero stays zero):
+    the same values as :func:`_scaled_dense`, its reference (tested), for a tenth of the time on
+    masks (a hand covers a few percent of a view).
+
+    ``data`` (C, H, W) or (1, C, H, W); ``direction`` (C, 2), ``far``, ``near`` (C,) float32.
+    """
+    C, H, W = data.shape[-3:]
+    flat = data.reshape(C, H * W)
+    cam, pixel = (flat != 0).nonzero(as_tuple=True)
+    rows, cols = pixel // W, pixel % W
+    # a . p at the pixel centres p = (column, row), in float32 as the dense form (|a . p| < 1e4 px).
+    along = direction[cam, 0] * cols.float() + direction[cam, 1] * rows.float()
+    scale = torch.where(along > far[cam], 0.0, torch.where(along > near[cam], band, 1.0))
+    values = flat[cam, pixel]
+    if at_border:
+        edge = (rows == 0) | (rows == H - 1) | (cols == 0) | (cols == W - 1)
+        beyond = (values > 0) & (scale == 0) & edge
+        leaves = torch.zeros(C, dtype=torch.bool, device=data.device).index_put_((cam,), beyond, accumulate=True)
+        scale = torch.where(leaves[cam], scale, torch.ones_like(scale))
+    out = flat.clone()
+    out[cam, pixel] = (values * scale).to(data.dtype)  # integer masks (0 / 255) get 127 in the band
+    return out.reshape(data.shape)
+
+
+def _scaled_dense(data: torch.Tensor, direction: torch.Tensor, far: torch.Tensor, near: torch.Tensor, band: float,
+                  at_border: bool) -> torch.Tensor:
+    """The reference form of :func:`_scaled`: every pixel of every view (C, H, W)."""
+    H, W = data.shape[-2:]
     u = torch.arange(W, dtype=torch.float32, device=data.device)
     v = torch.arange(H, dtype=torch.float32, device=data.device)
-    along = direction[:, 0, None, None].float() * u + direction[:, 1, None, None].float() * v[:, None]
-    scale = torch.where(along > far, 0.0, torch.where(along > near, band, 1.0))
+    along = direction[:, 0, None, None] * u + direction[:, 1, None, None] * v[:, None]
+    scale = torch.where(along > far[:, None, None], 0.0, torch.where(along > near[:, None, None], band, 1.0))
     if at_border:
         beyond = (data.reshape(scale.shape) > 0) & (scale == 0)
         edge = torch.zeros(H, W, dtype=torch.bool, device=data.device)
@@ -183,11 +216,10 @@ def erase_forearm(silhouettes: Union[torch.Tensor, np.ndarray], cameras: Cameras
         edge[:, [0, -1]] = True
         leaves = (beyond & edge).flatten(1).any(-1)  # (C,): the data beyond the cut leaves the image
         scale = torch.where(leaves[:, None, None], scale, torch.ones_like(scale))
-    out = (data * scale).to(data.dtype)  # integer masks (0 / 255) get 127 in the band
-    return out.numpy() if as_numpy else out
+    return (data * scale).to(data.dtype)
 
 
-def _touches_border(data: torch.Tensor) -> bool:
+def touches_border(data: torch.Tensor) -> bool:
     """Whether any view of ``data`` (..., H, W) has a pixel > 0 on the image border (its outer rows and columns)."""
     rows, columns = data[..., [0, -1], :], data[..., :, [0, -1]]
     return bool((rows > 0).any() or (columns > 0).any())

@@ -90,7 +90,7 @@ from ..multistart import StartSpread, fit_multistart
 from ..priors import Interpenetration, PenalizedModel, TemporalPrior
 from ..solvers import fit_staged
 from .dataset import PREFETCH_FRAMES, DataError, Dataset
-from .forearm import MARGIN_MM, erase_forearm
+from .forearm import MARGIN_MM, erase_forearm, touches_border
 from .gestures import gesture_states
 from .poses import POSE_KEYS, append_record, read_records, write_records
 
@@ -103,7 +103,7 @@ log = logging.getLogger(__name__)
 BINARY_SATURATION = 0.5  # measured in tests/test_recovery.py: fits binary silhouettes better than 1.0
 PLACEMENTS = ("search", "hull")
 MOTIONS = ("none", "velocity")
-FOREARMS = ("erase", "none")
+FOREARMS = ("erase", "erase-border", "none")
 # The fields that make TrackOptions the paper's single-start tracker (TrackOptions.paper).
 PAPER_TRACKER = dict(recovery=False, motion="none", temporal=0.0, sharp_saturation=None, fine_saturation=None,
                      interpenetration=0.0, forearm="none")
@@ -169,10 +169,14 @@ class TrackOptions:
             frames in a row or a frame that was not tracked (the hand left the view), also gets
             the first frame's global search (with ``placement="search"``): re-acquisition.
         forearm: ``"erase"``: before each frame is fitted, the silhouettes beyond the hand along
-            its forearm direction at the expected pose are erased in every view where they reach
-            the image border (:func:`~torchconic.app.forearm.erase_forearm`: real silhouettes hold
-            the arm; a first frame found by the search is refitted once erased at its pose); nothing is erased for a hand with its own forearm
-            (:func:`~torchconic.forearm.with_forearm`). ``"none"``: the data as it is.
+            its forearm direction at the expected pose are erased (:func:`~torchconic.app.forearm.erase_forearm`:
+            real silhouettes hold the arm): on binary silhouettes after a good frame, when some
+            view's data reach the image border, in every view, else (before any good frame, after
+            a suspect one, field images) only in the views where they reach the image border;
+            a first frame found by the search is refitted once erased at its pose. Nothing is
+            erased for a hand with its own forearm (:func:`~torchconic.forearm.with_forearm`).
+            ``"erase-border"``: the border rule always (the default until the every-view cut was
+            measured better: ``scripts/forearm.py``, README). ``"none"``: the data as it is.
         motion: where a frame's LM starts: ``"none"``, the previous frame's pose (the paper's
             rule), or ``"velocity"``, the constant-velocity prediction from the last two frames
             (within the joint limits), whichever of the two has the lower cost (one render), and
@@ -398,7 +402,7 @@ class Tracker:
     def __init__(self, hand, cameras: Cameras, options: TrackOptions, binary: bool = True, device="cpu"):
         self.options, self.binary = options, binary
         # A hand with its own forearm explains the arm; the 26-DOF hand gets it erased from the data.
-        self.erases_forearm = options.forearm == "erase" and not any(b in hand.bone_names for b in FOREARM_BONES)
+        self.erases_forearm = options.forearm != "none" and not any(b in hand.bone_names for b in FOREARM_BONES)
         self.dtype = getattr(torch, options.dtype)
         self.device = torch.device(device)
         # nn.Module.to moves in place: a copy keeps the caller's hand (and its buffers) untouched.
@@ -1026,7 +1030,11 @@ def _erased(tracker: Tracker, silhouettes, h: TrackHistory, init: Optional[torch
     none known, or after an untracked frame: unchanged). The pose is the motion prediction where
     the velocity is known (after a good frame), else the last pose, and the margin grows by the
     wrist's last motion: hand pixels must never be cut because the hand moved. A suspect last
-    frame still cuts: an arm left in the data keeps the next frames suspect too."""
+    frame still cuts: an arm left in the data keeps the next frames suspect too. After a good frame
+    (``forearm="erase"``, binary silhouettes), when some view's data reach the image border, every
+    view is cut; otherwise (before any good frame, after a suspect one, or
+    always with ``forearm="erase-border"``) only the views whose data beyond the cut reach the image
+    border: where the pose is uncertain a hand that moved past the cut must not be cut."""
     if h.state is None:
         return silhouettes if init is None else erase_forearm(silhouettes, tracker.cameras, tracker.hand, init,
                                                               at_border=True)
@@ -1038,7 +1046,12 @@ def _erased(tracker: Tracker, silhouettes, h: TrackHistory, init: Optional[torch
             pose = tracker.predict(h.state, h.previous)
         # The wrist is the root joint, the state's first three entries (HandModel.joints[:, 0]).
         margin += float((h.state[0, :3].double() - h.previous[0, :3].double()).norm())
-    return erase_forearm(silhouettes, tracker.cameras, tracker.hand, pose, margin_mm=margin, at_border=True)
+    # Every view once the pose is trusted and some view's data reach the image border (an arm leaves
+    # the image somewhere; the views where it does not are then cut too). Field images (the model's
+    # own renders) are exact: the band would only bias them.
+    every_view = (tracker.options.forearm == "erase" and h.last_good and tracker.binary
+                  and touches_border(torch.as_tensor(silhouettes)))
+    return erase_forearm(silhouettes, tracker.cameras, tracker.hand, pose, margin_mm=margin, at_border=not every_view)
 
 
 def _track_frame(tracker: Tracker, target: torch.Tensor, h: TrackHistory) -> FrameFit:
