@@ -485,9 +485,7 @@ def _torch_tail(active: bool):
         return jacobian.reduced_normal_equations(tangents.flatten(0, 2), directions, moments, g)
 
     def step(JtJ, Jtr, free, lam, diag_floor):
-        A, g = (JtJ, Jtr) if free is None else solvers._restrict(JtJ, Jtr, free)
-        opts = solvers.FitOptions(diag_floor=diag_floor)
-        return solvers._cholesky_step(A, g, free, solvers._lm_shift(A, lam, opts))
+        return solvers._METHODS["lm"].torch_step(JtJ, Jtr, free, lam, solvers.FitOptions(diag_floor=diag_floor))
 
     cpu_kernel.moment_equations, cpu_kernel.lm_step = reduction, step
     try:

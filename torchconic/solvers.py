@@ -231,6 +231,11 @@ class _Method:
         """
         if self.shift is _lm_shift and backend.kernel_applies(JtJ, Jtr, lam):
             return cpu_kernel.lm_step(JtJ, Jtr, free, lam, opts.diag_floor)
+        return self.torch_step(JtJ, Jtr, free, lam, opts)
+
+    def torch_step(self, JtJ: Tensor, Jtr: Tensor, free: Optional[Tensor], lam: Tensor,
+                   opts: FitOptions) -> Tuple[Tensor, Tensor]:
+        """:meth:`step` in torch ops: the reference of the kernel's step, and the path off the CPU."""
         A, g = (JtJ, Jtr) if free is None else _restrict(JtJ, Jtr, free)
         return _cholesky_step(A, g, free, self.shift(A, lam, opts))
 

@@ -431,7 +431,7 @@ class Tracker:
                                             device=self.device)
         self._temporal_weights[:3] /= 50.0
         self._outline = SilhouetteRenderer(self.hand, self.cameras)  # model silhouettes (alpha > 0)
-        self._iou_cache: Optional[Tuple[Any, torch.Tensor, torch.Tensor, torch.Tensor]] = None  # see _iou_data
+        self._iou_cache: Optional[Tuple[torch.Tensor, int, torch.Tensor, torch.Tensor]] = None  # see _iou_data
         self.root_mask = self.hand.root_mask()
         self._scales: Dict[int, Tuple[Cameras, SilhouetteRenderer]] = {}  # the search's, made when needed
         self.lower, self.upper = (self.hand.joint_limits(self.dtype, self.device) if options.limits
@@ -539,12 +539,12 @@ class Tracker:
         """:meth:`iou`'s data silhouette and decided pixels of ``target`` (1, C, H, W), both (C, H, W) bool;
         remembered for the last target (a frame's fit, its recovery and its record ask for the same one;
         a tensor written in place since counts as another)."""
-        key = (id(target), target._version, target.data_ptr())
-        if self._iou_cache is None or self._iou_cache[0] != key or self._iou_cache[1] is not target:
+        cache = self._iou_cache
+        if cache is None or cache[0] is not target or cache[1] != target._version:
             data = target[0] > (0.5 if self.binary else 0.0)  # a field image's silhouette is where it is > 0
             decided = (target[0] - 0.5).abs() > 0.25 if self.binary else torch.ones_like(data)
-            self._iou_cache = (key, target, data, decided)
-        return self._iou_cache[2], self._iou_cache[3]
+            self._iou_cache = cache = (target, target._version, data, decided)
+        return cache[2], cache[3]
 
     def suspect(self, fit: FrameFit, recent_costs: Sequence[float], recent_ious: Sequence[float] = ()) -> bool:
         """The loss test: is a tracked frame likely lost?
