@@ -119,9 +119,10 @@ def test_temporal_prior_pulls_towards_the_prediction():
     torch.testing.assert_close(A, jac.transpose(-1, -2) @ jac)
     torch.testing.assert_close(g, -(jac.transpose(-1, -2) @ p[..., None])[..., 0])
     torch.testing.assert_close(c, torch.full((4,), 1.0 + 36.0, dtype=F64))
-    # A Gauss-Newton step lands on the prediction where the weight is not 0.
-    step = torch.linalg.lstsq(A[0], g[0]).solution
-    torch.testing.assert_close(step[:2], prediction[0, :2])
+    # A Gauss-Newton step lands on the prediction where the weight is not 0 (solved on those entries:
+    # least squares on the whole singular system failed once in six full-suite runs, a rank decision).
+    step = torch.linalg.solve(A[0, :2, :2], g[0, :2])
+    torch.testing.assert_close(step, prediction[0, :2])
 
 
 def test_bad_weights_are_refused(hand):
