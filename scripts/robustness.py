@@ -23,7 +23,8 @@ wide profile alone), ``motion`` (the constant-velocity prediction as the start),
 frames refitted from many starts, re-acquisition) and ``robust`` (the default: all of them and
 the forearm's erasing, which should cost nothing here: these masks have no forearm); and
 ``robust-border``, the default with the previous erasing (only views whose data beyond the cut
-reach the image border: ``forearm="erase-border"``).
+reach the image border: ``forearm="erase-border"``); and ``robust-nosweep``, the default without the
+recovery's finger sweep (``finger_sweep=False``).
 
 Per setting and tracker: the share of frames with every joint within 10 mm, the mean and worst
 joint error, the longest loss (consecutive frames with some joint beyond 10 mm), the frames
@@ -69,6 +70,8 @@ TRACKERS = {
     "robust": {},
     # The default before the forearm's erasing cut every view after a good frame: the same run's comparison.
     "robust-border": {"forearm": "erase-border"},
+    # The default before the recovery's finger sweep: the same run's comparison.
+    "robust-nosweep": {"finger_sweep": False},
 }
 WITHIN_MM = 10.0
 
@@ -150,7 +153,8 @@ def plot(table: List[Dict], path: str) -> None:
     """Success against speed: one panel per camera count, a line per tracker."""
     styles = {"paper": ("--", "0.45"), "motion": (":", "C1"), "temporal": ("-.", "C2"), "sharp": ((0, (1, 3)), "C4"),
               "fine": ((0, (3, 1, 1, 1)), "C5"),
-              "recovery": ((0, (5, 1)), "C0"), "robust": ("-", "C3"), "robust-border": ("--", "C6")}
+              "recovery": ((0, (5, 1)), "C0"), "robust": ("-", "C3"), "robust-border": ("--", "C6"),
+              "robust-nosweep": ("-.", "C7")}
     counts = sorted({r["cameras"] for r in table if r["sequence"] == "random"})
     figure = new_figure((360, 320 * max(1, len(counts))))
     for k, cams in enumerate(counts):

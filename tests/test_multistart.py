@@ -8,7 +8,8 @@ import torchconic as tc
 from torchconic.app.synth import recovery_trials
 from torchconic.cameras import demo_cameras
 from torchconic.errors import TorchconicError
-from torchconic.multistart import MultistartResult, StartSpread, finger_groups, fit_multistart, make_starts
+from torchconic.multistart import (MultistartResult, StartSpread, finger_groups, fit_multistart, make_starts,
+                                   sweep_fingers)
 from torchconic.solvers import FitResult
 
 D = torch.float64
@@ -235,3 +236,109 @@ def test_bad_arguments_raise(renderer, hand, bad, match):
 def test_bad_spread_raises(bad):
     with pytest.raises(TorchconicError, match="StartSpread"):
         StartSpread(**bad)
+
+
+def _with_fingers(hand, x, values):
+    """``x`` (B, D) with the named entries set."""
+    x = x.clone()
+    for name, value in values.items():
+        x[:, hand.dof_names.index(name)] = value
+    return x
+
+
+@pytest.fixture(scope="module")
+def mixed(hand, renderer):
+    """A truth with every finger bent, and two sources that each have two fingers wrong (elsewhere right)."""
+    bent = {f"{p}_{f}.rx": 0.35 for f in ("thumb", "index", "middle", "ring", "little")
+            for p in ("proximal", "intermediate", "distal") if f"{p}_{f}.rx" in hand.dof_names}
+    truth = _with_fingers(hand, hand.rest_state(2, dtype=D), bent)
+    truth[1, :3] += torch.tensor([5.0, -3.0, 2.0], dtype=D)
+    wrong = lambda fingers: {k: 0.0 for k in bent if k.split(".")[0].split("_")[1] in fingers}  # noqa: E731
+    sources = torch.stack([_with_fingers(hand, truth, wrong(("index", "middle"))),
+                           _with_fingers(hand, truth, wrong(("thumb", "ring")))])
+    with torch.no_grad():
+        target = renderer(truth)
+    return truth, sources, target
+
+
+def test_sweep_mixes_the_sources_finger_by_finger(renderer, mixed):
+    truth, sources, target = mixed
+    state, cost = sweep_fingers(renderer, target, sources, levels=())
+    with torch.no_grad():
+        source_cost = renderer.cost(sources.flatten(0, 1), target.repeat(2, 1, 1, 1)).view(2, 2)
+    assert bool((source_cost.min(0).values > 1.0).all())  # neither source is right, so the test can fail
+    # Each finger's right values are in one of the sources: the greedy mix is the truth itself.
+    assert torch.equal(state, truth)
+    assert torch.allclose(cost, renderer.cost(truth, target)) and bool((cost < 1e-9).all())
+    # Begun at either source (not only the cheaper one), the same mix.
+    for begin in (0, 1):
+        assert torch.equal(sweep_fingers(renderer, target, sources, levels=(), begin=begin)[0], truth)
+
+
+def test_sweep_levels_re_seed_a_finger_and_never_cost_more(hand, renderer, mixed):
+    truth, sources, target = mixed
+    lower, upper = hand.joint_limits(dtype=D)
+    index = [hand.dof_names.index(f"{p}_index.rx") for p in ("proximal", "intermediate", "distal")]
+    half = _with_fingers(hand, truth, {hand.dof_names[i]: float(lower[i] + 0.5 * (upper[i] - lower[i]))
+                                       for i in index})
+    with torch.no_grad():
+        target = renderer(half)
+    only = _with_fingers(hand, half, {hand.dof_names[i]: 0.0 for i in index})[None]  # the index straight
+    state, cost = sweep_fingers(renderer, target, only, levels=(0.0, 0.5, 1.0), lower=lower, upper=upper)
+    assert torch.allclose(state, half, atol=1e-12) and bool((cost < 1e-9).all())
+    # Never above the best source, whatever the levels: a source stays unless a candidate costs less.
+    state, cost = sweep_fingers(renderer, mixed[2], sources, levels=(1.0,), passes=2)
+    with torch.no_grad():
+        source_cost = renderer.cost(sources.flatten(0, 1), mixed[2].repeat(2, 1, 1, 1)).view(2, 2)
+    assert bool((cost <= source_cost.min(0).values).all())
+    assert torch.allclose(cost, renderer.cost(state, mixed[2]))
+
+
+def test_sweep_entries_set_one_joint_of_a_finger(hand, renderer, mixed):
+    """One wrong joint in an otherwise right finger: the finger's levels move all its joints, its
+    single entries at each level reach that one alone."""
+    truth = mixed[0]
+    lower, upper = hand.joint_limits(dtype=D)
+    distal = hand.dof_names.index("distal_middle.rx")
+    bent = _with_fingers(hand, truth, {"distal_middle.rx": float(lower[distal] + 0.75 * (upper[distal] - lower[distal]))})
+    with torch.no_grad():
+        target = renderer(bent)
+    source = truth[None]  # the distal joint at 0.35 instead
+    levels = (0.0, 0.25, 0.5, 0.75, 1.0)
+    whole, whole_cost = sweep_fingers(renderer, target, source, levels=levels, lower=lower, upper=upper)
+    single, single_cost = sweep_fingers(renderer, target, source, levels=levels, lower=lower, upper=upper,
+                                        entries=True)
+    assert bool((whole_cost > 1e-3).all())  # the test can fail
+    assert torch.allclose(single, bent, atol=1e-12) and bool((single_cost < 1e-9).all())
+
+
+def test_sweep_batch_equals_one_by_one_and_ignores_workers(renderer, mixed):
+    truth, sources, target = mixed
+    both, cost = sweep_fingers(renderer, target, sources + 0.05, passes=2)
+    split, _ = sweep_fingers(renderer, target, sources + 0.05, passes=2, workers=2)
+    assert torch.equal(both, split)
+    for b in range(2):
+        one, one_cost = sweep_fingers(renderer, target[b:b + 1], sources[:, b:b + 1] + 0.05, passes=2)
+        assert torch.allclose(one, both[b:b + 1], atol=1e-12) and torch.allclose(one_cost, cost[b:b + 1])
+
+
+@pytest.mark.parametrize("bad, match", [
+    (dict(model="wavy"), "no hand"),
+    (dict(sources_shape=(2, 26)), "sources"),
+    (dict(sources_shape=(2, 2, 25)), "sources"),
+    (dict(target_rows=1), "target"),
+    (dict(levels=(1.5,)), "levels"),
+    (dict(passes=0), "passes"),
+    (dict(workers=0), "workers"),
+    (dict(lower=torch.zeros(3)), "lower"),
+    (dict(begin=2), "begin"),
+])
+def test_sweep_bad_arguments_raise(renderer, mixed, bad, match):
+    truth, sources, target = mixed
+    model = Wavy() if bad.pop("model", None) else renderer
+    if "sources_shape" in bad:
+        sources = torch.zeros(bad.pop("sources_shape"), dtype=D)
+    if "target_rows" in bad:
+        target = target[:bad.pop("target_rows")]
+    with pytest.raises(TorchconicError, match=match):
+        sweep_fingers(model, target, sources, **bad)

@@ -4,7 +4,7 @@ The library, in the order the data flows: state -> :mod:`~torchconic.skeleton` -
 :mod:`~torchconic.hand` (ellipsoids) -> :mod:`~torchconic.projection` (conics, eqs 15-17) ->
 :mod:`~torchconic.raster` (fields, eqs 18-19) -> :mod:`~torchconic.renderer` ->
 :mod:`~torchconic.jacobian` (eqs 21-39) -> :mod:`~torchconic.solvers` (GN / LM, eq. 3) ->
-:mod:`~torchconic.multistart` (the best of several starts); :mod:`~torchconic.priors` adds
+:mod:`~torchconic.multistart` (the best of several starts, the finger sweep); :mod:`~torchconic.priors` adds
 residuals to any model (interpenetration, a temporal pull), :mod:`~torchconic.calibration` fits
 the hand's shape to many frames at once, :mod:`~torchconic.forearm` adds a forearm to a hand.
 The tracking application (data folders, the tracker, the ``torchconic`` command) is
@@ -17,7 +17,7 @@ from .errors import ShapeError, TorchconicError
 from .forearm import with_forearm
 from .hand import HandModel
 from .hand_file import HandFileError
-from .multistart import StartSpread, fit_multistart
+from .multistart import StartSpread, fit_multistart, sweep_fingers
 from .projection import Conics, dual_quadric_to_conic, project_ellipsoids
 from .renderer import RenderSettings, SilhouetteRenderer, render_conics, render_dual_quadrics, render_ellipsoids
 from .rotations import quat_to_rotmat, rotvec_to_quat, rotvec_to_rotmat
@@ -30,5 +30,5 @@ __all__ = [
     "RenderSettings", "ShapeError", "SilhouetteRenderer", "TorchconicError", "dual_quadric_to_conic",
     "ellipsoid_dual_quadric", "fit", "fit_staged", "project_ellipsoids", "quat_to_rotmat", "render_conics",
     "render_dual_quadrics", "render_ellipsoids", "rotvec_to_quat", "rotvec_to_rotmat", "StartSpread",
-    "fit_multistart", "CalibrationOptions", "CalibrationResult", "calibrate", "with_forearm",
+    "fit_multistart", "sweep_fingers", "CalibrationOptions", "CalibrationResult", "calibrate", "with_forearm",
 ]

@@ -49,7 +49,8 @@ from .check import check_shape
 from .errors import TorchconicError
 from .solvers import FitResult, fit_staged
 
-__all__ = ["MultistartResult", "StartSpread", "finger_groups", "fit_multistart", "make_starts"]
+__all__ = ["MultistartResult", "SWEEP_LEVELS", "StartSpread", "finger_groups", "fit_multistart", "make_starts",
+           "sweep_fingers"]
 
 # Screening renders at most this many pixels (all starts, cameras) per model call, so that
 # expanding the target to (starts, C, H, W) stays within ~128 MB in float64.
@@ -193,6 +194,18 @@ def _uniform(lower: Tensor, upper: Tensor, u: Tensor, fallback: Tensor) -> Tenso
     return torch.where(finite, value, fallback)
 
 
+def _limits(hand, lower: Optional[Tensor], upper: Optional[Tensor], n: int) -> Tuple[Tensor, Tensor, Tensor, Tensor]:
+    """(n,) float64 CPU ``lower``, ``upper`` (infinite where None) and the limits re-seeds use: those
+    bounds where finite, else the hand's ``joint_limits()`` (no hand: the bounds)."""
+    f64 = torch.float64
+    lo = torch.full((n,), -math.inf, dtype=f64) if lower is None else torch.as_tensor(lower, dtype=f64).cpu()
+    hi = torch.full((n,), math.inf, dtype=f64) if upper is None else torch.as_tensor(upper, dtype=f64).cpu()
+    if hand is None:
+        return lo, hi, lo, hi
+    hand_lo, hand_hi = hand.joint_limits(dtype=f64, device="cpu")
+    return lo, hi, torch.where(torch.isfinite(lo), lo, hand_lo), torch.where(torch.isfinite(hi), hi, hand_hi)
+
+
 def make_starts(model: Any, init: Tensor, hypotheses: int, seed: int = 0, spread: Optional[StartSpread] = None,
                 lower: Optional[Tensor] = None, upper: Optional[Tensor] = None) -> Tensor:
     """The starts :func:`fit_multistart` screens (see :class:`StartSpread` for the policy).
@@ -215,13 +228,7 @@ def make_starts(model: Any, init: Tensor, hypotheses: int, seed: int = 0, spread
     gen = torch.Generator().manual_seed(seed)
     f64 = torch.float64
     hand = _hand_of(model)
-    lo = torch.full((n,), -math.inf, dtype=f64) if lower is None else torch.as_tensor(lower, dtype=f64).cpu()
-    hi = torch.full((n,), math.inf, dtype=f64) if upper is None else torch.as_tensor(upper, dtype=f64).cpu()
-    if hand is not None:
-        hand_lo, hand_hi = hand.joint_limits(dtype=f64, device="cpu")
-        limit_lo, limit_hi = torch.where(torch.isfinite(lo), lo, hand_lo), torch.where(torch.isfinite(hi), hi, hand_hi)
-    else:
-        limit_lo, limit_hi = lo, hi
+    lo, hi, limit_lo, limit_hi = _limits(hand, lower, upper, n)
 
     num_finger = round(spread.finger_share * (S - 1))
     num_uniform = round(spread.uniform_share * (S - 1))
@@ -475,3 +482,108 @@ def fit_multistart(
         start_cost=start_cost,
         refined=refined,
     )
+
+
+# Flexion levels the finger sweep tries besides its sources (fractions of the joint range,
+# 0 open, 1 closed): quarter steps, so that a finger's start is within an eighth of its range
+# (10-15 degrees per joint for the default hand) of any flexion.
+SWEEP_LEVELS = (0.0, 0.25, 0.5, 0.75, 1.0)
+
+
+def sweep_fingers(model: Any, target: Tensor, sources: Tensor, levels: Sequence[float] = SWEEP_LEVELS,
+                  lower: Optional[Tensor] = None, upper: Optional[Tensor] = None, passes: int = 1,
+                  workers: int = 1, begin: Optional[int] = None, entries: bool = False) -> Tuple[Tensor, Tensor]:
+    """Per problem, the pose that mixes its sources finger by finger at the lowest cost (greedy, screened).
+
+    A hand whose fingers all moved fast (a fist closing in a few frames) leaves every single
+    start wrong somewhere: the previous pose in some fingers, the prediction or the fit in
+    others. A finger's ellipsoids move with the root's and that finger's entries only
+    (docs/model.md section 6) and fingers overlap little in the image, so with the root held
+    the cost is close to a sum of per-finger terms, and a coordinate search over the fingers
+    finds the best mix with a few renders per finger instead of one per combination:
+
+    1. start from each problem's source of lowest cost (or the ``begin`` source);
+    2. for each finger (:func:`finger_groups`, state order) in turn, screen the current pose
+       with that finger's entries taken from every source, and with its flexion entries set to
+       every ``level`` of their joint range (as :class:`StartSpread`'s re-seeds); with
+       ``entries``, also with each of the finger's bounded entries alone set to every level (one
+       wrong joint, or a wrong spread, in an otherwise right finger); keep the lowest cost
+       (ties: the current pose);
+    3. repeat step 2 ``passes`` times.
+
+    Only renders (``model.cost``), no derivatives: ``passes * fingers * (S + L)`` poses per
+    problem, plus ``L`` per bounded entry of each finger with ``entries`` (4 for the default
+    hand's fingers: ``S + 5 L``). The result is a start for LM (e.g. one of
+    :func:`fit_multistart`'s ``extra_starts``), never costlier than the best source.
+
+    Args:
+        model: a model with ``cost(x, target)`` and a hand (``model.hand``, as a
+            :class:`~torchconic.renderer.SilhouetteRenderer`'s).
+        target: (B, C, H, W) the problems' targets.
+        sources: (S, B, n) S >= 1 poses per problem (e.g. the fit, the prediction, earlier poses).
+        levels: L flexion fractions in [0, 1] (may be empty: sources only).
+        lower, upper: optional (n,) bounds; candidates are clamped into them, and the levels
+            are fractions of them where finite (else of the hand's joint limits).
+        passes: rounds over the fingers (>= 1).
+        workers: threads the screening renders are split over (the result does not depend on it).
+        begin: the source (row of ``sources``) every problem begins at (None: each problem's
+            source of lowest cost).
+        entries: also set each bounded entry of a finger alone to every level (see step 2).
+
+    Returns:
+        ``(state, cost)``: (B, n) the mixed poses, in ``sources``' dtype and device, and (B,)
+        their costs.
+
+    Raises:
+        TorchconicError: a model without a hand, bad shapes, levels or counts.
+    """
+    hand = _hand_of(model)
+    if hand is None:
+        raise TorchconicError("sweep_fingers: the model has no hand (model.hand) to take fingers from")
+    if not isinstance(sources, Tensor) or sources.dim() != 3 or not sources.is_floating_point():
+        raise TorchconicError(f"sources: expected a floating point tensor of shape [S, B, n], got "
+                              f"{list(sources.shape) if isinstance(sources, Tensor) else type(sources).__name__}")
+    S, B, n = sources.shape
+    if S < 1 or n != hand.num_dof:
+        raise TorchconicError(f"sources: expected shape [S >= 1, B, {hand.num_dof}], got {list(sources.shape)}")
+    if not isinstance(target, Tensor) or target.dim() < 1 or target.shape[0] != B:
+        shape = list(target.shape) if isinstance(target, Tensor) else type(target).__name__
+        raise TorchconicError(f"target: expected a tensor with batch size {B} (the sources'), got {shape}")
+    levels = tuple(float(v) for v in levels)
+    if not all(0 <= v <= 1 for v in levels):
+        raise TorchconicError(f"levels: expected fractions in [0, 1], got {levels}")
+    _check_int(passes, "passes", 1)
+    _check_int(workers, "workers", 1)
+    if begin is not None:
+        _check_int(begin, "begin", 0, S - 1)
+    lower, upper = _bound(lower, n, "lower", sources), _bound(upper, n, "upper", sources)
+    _, _, limit_lo, limit_hi = _limits(hand, lower, upper, n)
+    if lower is not None or upper is not None:
+        sources = torch.clamp(sources, lower, upper)
+    columns = torch.arange(B, device=sources.device)
+    cost = _screen(model, target, sources, workers)  # (S, B)
+    pick = torch.nan_to_num(cost, nan=math.inf).argmin(0) if begin is None else torch.full_like(columns, begin)
+    state, best = sources[pick, columns].clone(), cost[pick, columns]
+    groups = list(finger_groups(hand).values())
+    bounded = torch.isfinite(limit_lo) & torch.isfinite(limit_hi)
+    for _ in range(passes):
+        for group in groups:
+            flexion = _flexion(hand, group) & bounded
+            group, flexion = group.to(sources.device), flexion.to(sources.device)
+            singles = (group & bounded).nonzero().flatten().tolist() if entries else []
+            L = len(levels)
+            candidates = state.expand(S + L * (1 + len(singles)), B, n).clone()
+            candidates[:S, :, group] = sources[:, :, group]
+            for k, level in enumerate(levels):
+                value = (limit_lo + level * (limit_hi - limit_lo)).to(sources)
+                candidates[S + k, :, flexion] = value[flexion]
+                for j, entry in enumerate(singles):  # rows S + L (1 + j) + k
+                    candidates[S + L * (1 + j) + k, :, entry] = value[entry]
+            if lower is not None or upper is not None:
+                candidates = torch.clamp(candidates, lower, upper)
+            c = torch.nan_to_num(_screen(model, target, candidates, workers), nan=math.inf)
+            k = c.argmin(0)
+            better = c[k, columns] < torch.nan_to_num(best, nan=math.inf)
+            state = torch.where(better[:, None], candidates[k, columns], state)
+            best = torch.where(better, c[k, columns], best)
+    return state, best

@@ -56,11 +56,34 @@ def test_search_finds_turned_hands_the_hull_placement_does_not(hand):
         fits = [next(track_sequence(tracker, [targets[k]])) for k in range(len(truth))]
         errors[name] = torch.stack([(hand.joints(f.state.double()) - hand.joints(truth[k:k + 1])).norm(dim=-1).max()
                                     for k, f in enumerate(fits)])
-        if name == "search":  # the search's starts, then the recovery's around the found pose
-            o = TrackOptions()
-            assert all(f.starts == o.search_starts + o.recovery_keep and min(f.iou) > 0.9 for f in fits)
+        if name == "search":  # the search's starts, then the finger sweep's around the found pose
+            assert all(f.starts == TrackOptions().search_starts + 1 and min(f.iou) > 0.9 for f in fits)
     assert float(errors["search"].max()) < 5.0, errors
     assert float(errors["hull"].max()) > 20.0, errors
+
+
+def test_the_search_ends_with_the_finger_sweep_or_else_the_recovery(hand):
+    """The search's last step: the sweep of single entries fixes one wrong joint of a found pose
+    (resweep); without finger_sweep the recovery's starts run there instead."""
+    cams = demo_cameras(3, (120, 160))
+    truth = placement_script.turned_hands(hand, 1, seed=5)
+    target = (tc.SilhouetteRenderer(hand, cams)(truth) > 0).float()
+    tracker = Tracker(hand, cams, TrackOptions())
+    lower, _ = hand.joint_limits()
+    wrong = truth.float().clone()
+    s = hand.dof_names.index("proximal_middle.rz")
+    wrong[0, s] = lower[s]  # the middle finger spread to its limit: LM keeps it on that branch
+    found = tracker.fit(target, wrong)
+    error = lambda x: float((hand.joints(x.double()) - hand.joints(truth)).norm(dim=-1).max())  # noqa: E731
+    assert error(found.state) > 5.0  # one joint on a wrong branch: the test can fail
+    fixed = tracker.resweep(target, found)
+    assert error(fixed.state) < 2.0 and fixed.cost < found.cost and fixed.starts == found.starts + 1
+    # Nothing cheaper: the found pose stays.
+    again = tracker.resweep(target, fixed)
+    assert torch.equal(again.state, fixed.state) or again.cost < fixed.cost
+    without = Tracker(hand, cams, TrackOptions(finger_sweep=False))
+    fit = next(track_sequence(without, [target[0]]))
+    assert fit.starts == TrackOptions().search_starts + TrackOptions().recovery_keep
 
 
 def test_search_handles_a_root_with_fewer_axes(hand):
@@ -140,7 +163,7 @@ def test_resume_of_a_run_written_without_the_new_keys(sequence, hand, tmp_path):
     track_folder(sequence, full, hand)
     records = read_records(os.path.join(full, "poses.jsonl"), POSE_KEYS)[0]
     assert all({"starts", "iou", "suspect"} <= set(r) for r in records)
-    assert records[0]["starts"] == TrackOptions().search_starts + TrackOptions().recovery_keep and records[1]["starts"] == 1
+    assert records[0]["starts"] == TrackOptions().search_starts + 1 and records[1]["starts"] == 1
     old = str(tmp_path / "old")
     shutil.copytree(full, old)
     with open(os.path.join(old, "run.json")) as f:
@@ -263,7 +286,7 @@ def test_the_search_lm_fits_each_distinct_state_once_and_finds_what_one_batch_do
 
 
 def test_the_search_ends_with_the_recovery_around_its_pose(hand, monkeypatch):
-    """With recovery on, the searched pose goes through Tracker.recover (the per-finger re-seeds: the
+    """With recovery on and no finger sweep, the searched pose goes through Tracker.recover (the per-finger re-seeds: the
     search's usual miss is one finger on a wrong branch) from that pose; with it off, not at all."""
     cams = demo_cameras(3, (60, 80))
     truth = placement_script.turned_hands(hand, 1, seed=5)
@@ -277,9 +300,11 @@ def test_the_search_ends_with_the_recovery_around_its_pose(hand, monkeypatch):
         return original(self, target, fit, start, *args, **kwargs)
 
     monkeypatch.setattr(Tracker, "recover", recover)
-    fit = Tracker(hand, cams, TrackOptions()).search(target)
+    options = TrackOptions(finger_sweep=False)  # with it, Tracker.resweep (tested above) instead
+    fit = Tracker(hand, cams, options).search(target)
     assert len(calls) == 1 and torch.equal(calls[0][0], calls[0][1])  # around the searched pose itself
-    assert fit.cost <= float(Tracker(hand, cams, TrackOptions()).judge.cost(calls[0][0], target)[0]) + 1e-3
+    assert fit.cost <= float(Tracker(hand, cams, options).judge.cost(calls[0][0], target)[0]) + 1e-3
     calls.clear()
+    Tracker(hand, cams, TrackOptions()).search(target)
     Tracker(hand, cams, TrackOptions(recovery=False)).search(target)
     assert calls == []

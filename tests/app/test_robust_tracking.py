@@ -64,9 +64,30 @@ def test_recovery_refinds_a_finger_that_plain_lm_loses(hand, cameras):
     fit = tracker.fit(target, start)
     assert _error(hand, fit.state, truth) > 30.0  # lost, so the test can fail
     recovered = tracker.recover(target, fit, start)
-    assert recovered.cost < fit.cost and recovered.starts == 1 + TrackOptions().recovery_keep
+    swept = tracker.sweep(target, torch.cat([start, fit.state]))  # the finger sweep's starts (1 or 2)
+    assert recovered.cost < fit.cost and recovered.starts == 1 + TrackOptions().recovery_keep + len(swept)
     assert _error(hand, recovered.state, truth) < 15.0
     assert min(recovered.iou) > min(fit.iou)
+
+
+def test_the_finger_sweep_refinds_a_hand_whose_fingers_all_moved(hand, cameras):
+    """A fist half closed in one frame (every finger moved): the recovery's generated starts re-seed
+    one finger each, so each leaves the other fingers wrong; the finger sweep's mix gets them all."""
+    lower, upper = hand.joint_limits()
+    truth = hand.rest_state(1)
+    for s, name in enumerate(hand.dof_names):
+        if name.endswith(".rx") and not name.startswith("wrist"):
+            truth[0, s] = lower[s] + 0.55 * (upper[s] - lower[s])  # between sweep levels
+    target = _masks(hand, cameras, truth)
+    start = hand.rest_state(1).float()
+    errors = {}
+    for sweep in (False, True):
+        tracker = Tracker(hand, cameras, TrackOptions(finger_sweep=sweep))
+        fit = tracker.fit(target, start)
+        recovered = tracker.recover(target, fit, start)
+        errors[sweep] = (_error(hand, fit.state, truth), _error(hand, recovered.state, truth))
+    assert errors[True][0] > 30.0 and errors[False][1] > 15.0  # lost without the sweep: the test can fail
+    assert errors[True][1] < 5.0
 
 
 def test_recovery_keeps_the_fit_when_nothing_is_cheaper(hand, cameras):

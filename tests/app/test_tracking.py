@@ -169,6 +169,26 @@ def test_output_folder_checks(full_run, sequence, hand, tmp_path):
     assert prepare_run(str(tmp_path / "new"), same, frames, resume=True, overwrite=False) == []
 
 
+def test_a_run_json_from_before_the_finger_sweep(full_run, sequence, hand, tmp_path):
+    """An older run.json has no finger_sweep: it meant none, so a robust run there is another run
+    (its poses would differ), while the paper's tracker (no recovery, no sweep) resumes."""
+    out, _, records = full_run
+    frames = [r["frame"] for r in records]
+    for options, differs in ((TrackOptions(), True), (TrackOptions.paper(), False)):
+        old = run_description(sequence, hand, None, options)
+        del old["options"]["finger_sweep"]
+        folder = tmp_path / ("robust" if differs else "paper")
+        folder.mkdir()
+        (folder / "run.json").write_text(json.dumps(old))
+        (folder / "poses.jsonl").write_text("")
+        new = run_description(sequence, hand, None, options)
+        if differs:
+            with pytest.raises(RunError, match=r"holds a different run \(finger_sweep False vs True\)"):
+                prepare_run(str(folder), new, frames, resume=True, overwrite=False)
+        else:
+            assert prepare_run(str(folder), new, frames, resume=True, overwrite=False) == []
+
+
 def test_options_are_checked():
     with pytest.raises(TorchconicError, match="saturation"):
         TrackOptions(saturation=0.0)

@@ -86,7 +86,7 @@ from ..renderer import SilhouetteRenderer
 from ..forearm import FOREARM_BONES
 from ..hand import HandModel
 from ..rotations import rotvec_to_quat
-from ..multistart import StartSpread, fit_multistart
+from ..multistart import StartSpread, fit_multistart, sweep_fingers
 from ..priors import Interpenetration, PenalizedModel, TemporalPrior
 from ..solvers import fit_staged
 from .dataset import PREFETCH_FRAMES, DataError, Dataset
@@ -106,7 +106,7 @@ MOTIONS = ("none", "velocity")
 FOREARMS = ("erase", "erase-border", "none")
 # The fields that make TrackOptions the paper's single-start tracker (TrackOptions.paper).
 PAPER_TRACKER = dict(recovery=False, motion="none", temporal=0.0, sharp_saturation=None, fine_saturation=None,
-                     interpenetration=0.0, forearm="none")
+                     interpenetration=0.0, forearm="none", finger_sweep=False)
 TRACKERS = ("robust", "paper")
 RECOVERY_MEMORY = 3  # earlier good poses the recovery also starts from
 # The recovery's generated starts: root turns and shifts of the size of a brisk frame's motion,
@@ -165,6 +165,14 @@ class TrackOptions:
             paper's tracker, one start per frame (with ``motion="none"``).
         recovery_starts, recovery_keep: the recovery's screened starts (besides the previous
             and earlier good poses and the prediction) and how many of them LM refines.
+        finger_sweep: the recovery also fits the finger sweep's mixes of its starts
+            (:meth:`Tracker.sweep`, :func:`~torchconic.multistart.sweep_fingers`: each finger in turn
+            from the start, the fit, the earlier good poses, or its flexion at a quarter step of its
+            range, the rest held). Measured on 41-frame sequences of fast gestures (a fist in 5
+            frames, up to 28 deg/frame per joint: ``scripts/calibration.py``'s motion, 4 cameras, the
+            data hand itself): mean joint error 1.75 / 2.63 / 3.21 -> 0.35 / 0.55 / 0.64 mm (seeds
+            10-12, where it was chosen); the README has the other figures. False: the recovery
+            without it.
         reacquire_after: a frame still suspect after its recovery, following this many suspect
             frames in a row or a frame that was not tracked (the hand left the view), also gets
             the first frame's global search (with ``placement="search"``): re-acquisition.
@@ -225,6 +233,7 @@ class TrackOptions:
     recovery: bool = True
     recovery_starts: int = 32
     recovery_keep: int = 4
+    finger_sweep: bool = True
     motion: str = "velocity"
     interpenetration: float = 0.0
     sharp_saturation: Optional[float] = 0.2
@@ -595,9 +604,12 @@ class Tracker:
         re-seeded open / half / closed), the frame's fit and the ``earlier`` (1, D) poses (the last
         good ones) are screened by cost; LM refines ``start`` and the best ``recovery_keep - 1``
         others (the same stages as :meth:`fit`, on the first sharp profile: a wider basin than the
-        fine one's), and the best of them goes on through the remaining sharp stages. The lower
-        cost of the result and ``fit`` on the judging profile is kept; ``starts`` counts every start
-        LM refined for the frame.
+        fine one's), and the best of them goes on through the remaining sharp stages. With
+        ``finger_sweep``, the finger sweep's mixes of the start, the fit and the earlier poses
+        (:meth:`sweep`) are also fitted as a frame is (:meth:`fit`: the wide profile's basin, which
+        the mixes need: a sweep's flexion levels are an eighth of a joint's range apart). The
+        lowest cost of these results and ``fit`` on the judging profile is kept; ``starts`` counts
+        every start LM refined for the frame.
         The spread is around the start, not the fit: a lost finger usually drags the fit's root
         off too, while the start's root is a frame's motion from the truth.
         """
@@ -614,12 +626,60 @@ class Tracker:
         if len(self.sharp) > 1:  # the fine stages, on the winner only
             result = self._sharpen(target, result.state[:1], anchor, first=1)
             steps += int(result.iterations[0])
-        cost = float(result.cost[0])  # on the judging profile, with the prior as fit's
-        if not cost < fit.cost:
+        best = FrameFit(result.state[:1], float(result.cost[0]), fit.iterations + steps, bool(result.converged[0]),
+                        True)  # cost on the judging profile, with the prior as fit's
+        if o.finger_sweep:
+            swept = self.sweep(target, torch.cat([start.to(fit.state), fit.state, *[x.to(fit.state) for x in earlier]]))
+            again = self.fit(target, swept, anchor=anchor)
+            refined += swept.shape[0]
+            if again.cost < best.cost:
+                best = dataclasses.replace(again, iterations=best.iterations + again.iterations)
+            else:
+                best.iterations += again.iterations
+        if not best.cost < fit.cost:
             return dataclasses.replace(fit, starts=refined)
-        state = result.state[:1]
-        return FrameFit(state, cost, fit.iterations + steps, bool(result.converged[0]), True, starts=refined,
-                        iou=self.iou(target, state))
+        return dataclasses.replace(best, starts=refined, iou=self.iou(target, best.state))
+
+    def resweep(self, target: torch.Tensor, fit: FrameFit) -> FrameFit:
+        """The first frame's search's last step (with ``finger_sweep``): the finger sweep of the found
+        pose with single entries too, screened at the search's finest scale (:meth:`sweep`,
+        :meth:`search_factors`), then fitted as a frame is (:meth:`fit`); kept where it costs less.
+
+        The search's usual miss is the right orientation with one finger on a wrong branch: one
+        wrong joint or a wrong spread, which the whole-finger levels cannot set alone. Measured
+        (``scripts/placement.py``, README): it places the 4 finger misses of seed 4242 (24-35 mm)
+        within 0.5 mm, and it replaced :meth:`recover` there (the same hands placed on seeds 4242
+        and 777, 0.3-0.4 s less per first frame on average at 4 cameras, at most 1.5-1.7 s instead
+        of 1.8-2.6 s); the sweep screened at full resolution took 0.25 s a frame, at 1/2 0.06 s.
+        """
+        swept = self.sweep(target, fit.state, entries=True, factor=self.search_factors()[2])
+        again = self.fit(target, swept)
+        starts = fit.starts + swept.shape[0]
+        if not again.cost < fit.cost:
+            return dataclasses.replace(fit, starts=starts, iterations=fit.iterations + again.iterations)
+        return dataclasses.replace(again, starts=starts, iterations=fit.iterations + again.iterations)
+
+    @torch.no_grad()
+    def sweep(self, target: torch.Tensor, sources: torch.Tensor, entries: bool = False,
+              factor: int = 1) -> torch.Tensor:
+        """The finger sweep's starts (:func:`~torchconic.multistart.sweep_fingers` on the first sharp
+        profile, without the temporal prior) from ``sources`` (S, D), row 0 the frame's start: one
+        sweep that begins at the start and one at the source of lowest cost ((1 or 2, D), one when
+        they agree). The start's root is a frame's motion from the truth, while the lowest-cost
+        source (the fit) often has its root dragged off by the lost fingers; the prior would pull
+        every finger back to the start, which is what a fast motion left behind. ``entries``: each
+        finger entry alone at each level too (the sweep's ``entries``; five times the renders).
+        ``factor``: screen at ``1/factor`` resolution on the wide profile (the search's
+        :meth:`screen` renderer) instead.
+        """
+        if factor > 1:
+            model, target = self._scale(factor)[1], torch.nn.functional.avg_pool2d(target, factor)
+        else:
+            model = self.sharp[0][0] if self.sharp else self.model
+        cost = model.cost(sources, target.expand(sources.shape[0], *target.shape[1:]))
+        best = int(torch.nan_to_num(cost, nan=math.inf).argmin())
+        return torch.cat([sweep_fingers(model, target, sources[:, None], lower=self.lower, upper=self.upper, begin=b,
+                                        entries=entries)[0] for b in sorted({0, best})])
 
     # ------------------------------------------------------------------ first-frame search
     def _root_rotations(self, count: int) -> torch.Tensor:
@@ -767,8 +827,9 @@ class Tracker:
            iterations) at 1/fine (:meth:`_search_lm`);
         4. the ``search_starts`` lowest costs are fitted by LM at full resolution (:meth:`fit`,
            ``first_root_iterations``, then ``search_iterations``); the lowest cost wins;
-        5. with ``recovery``, :meth:`recover` from that pose (per-finger re-seeds and small root
-           turns around it) replaces it where it costs less.
+        5. with ``recovery``, :meth:`resweep` (with ``finger_sweep``: the finger sweep of single
+           entries and whole fingers) or else :meth:`recover` from that pose (per-finger re-seeds
+           and small root turns around it) replaces it where it costs less.
 
         Falls back to :meth:`place` (the rest pose at the visual-hull centre) when the silhouettes
         give no centre (one camera). Returns the frame's :class:`FrameFit` (``starts``: search_starts).
@@ -801,9 +862,9 @@ class Tracker:
         fit = self.fit(target, x, first=True, iterations=self.options.search_iterations)
         if self.options.recovery:
             # The right orientation with one finger on a wrong branch is the search's usual miss
-            # (scripts/placement.py: 30-35 mm): the recovery's per-finger re-seeds around the found
-            # pose fix it, and its result is kept only where it costs less.
-            fit = self.recover(target, fit, fit.state)
+            # (scripts/placement.py: 24-35 mm): the sweep (or the recovery's per-finger re-seeds)
+            # around the found pose fixes it, and its result is kept only where it costs less.
+            fit = self.resweep(target, fit) if self.options.finger_sweep else self.recover(target, fit, fit.state)
         return fit
 
     def _search_lm(self, target: torch.Tensor, x: torch.Tensor, factor: int) -> torch.Tensor:
@@ -1098,7 +1159,8 @@ def run_description(data: str, hand, hand_file: Optional[str], options: TrackOpt
 # sizes do not matter without them, and the loss test's only flag frames (older records have no
 # flag), so any values of those match.
 _ADDED_OPTIONS = {"placement": "hull", "recovery": False, "motion": "none", "interpenetration": 0.0,
-                  "sharp_saturation": None, "fine_saturation": None, "temporal": 0.0, "forearm": "none"}
+                  "sharp_saturation": None, "fine_saturation": None, "temporal": 0.0, "forearm": "none",
+                  "finger_sweep": False}
 _FLAG_OPTIONS = ("suspect_iou", "suspect_cost", "suspect_window", "suspect_iou_drop", "search_rotations", "search_starts",
                  "search_iterations", "recovery_starts", "recovery_keep", "sharp_iterations", "fine_iterations",
                  "reacquire_after")
