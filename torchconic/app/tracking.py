@@ -296,7 +296,8 @@ class FrameFit:
         tracked: False for a frame not fitted because some camera's silhouette is empty.
         empty: the cameras (indices) whose silhouette is empty.
         starts: how many starts LM refined for the frame (1 from the previous pose, ``search_starts``
-            for a searched first frame, 0 when not tracked).
+            plus the finger sweep's (or the recovery's) for a searched first frame, more after a
+            recovery, 0 when not tracked).
         iou: per camera (C,), intersection over union of the model's silhouette (alpha > 0) at
             ``state`` and the data's (> 0.5); 1 where both are empty.
         suspect: the loss test (:meth:`Tracker.suspect`) flags the frame; False when not tracked.
