@@ -564,18 +564,19 @@ def sweep_fingers(model: Any, target: Tensor, sources: Tensor, levels: Sequence[
     cost = _screen(model, target, sources, workers)  # (S, B)
     pick = torch.nan_to_num(cost, nan=math.inf).argmin(0) if begin is None else torch.full_like(columns, begin)
     state, best = sources[pick, columns].clone(), cost[pick, columns]
-    groups = list(finger_groups(hand).values())
     bounded = torch.isfinite(limit_lo) & torch.isfinite(limit_hi)
+    # Per finger, once: its entries, its flexion entries, and its bounded entries (with ``entries``),
+    # the masks on the sources' device.
+    fingers = [(group.to(sources.device), (_flexion(hand, group) & bounded).to(sources.device),
+                (group & bounded).nonzero().flatten().tolist() if entries else [])
+               for group in finger_groups(hand).values()]
+    L = len(levels)
+    values = [(limit_lo + level * (limit_hi - limit_lo)).to(sources) for level in levels]
     for _ in range(passes):
-        for group in groups:
-            flexion = _flexion(hand, group) & bounded
-            group, flexion = group.to(sources.device), flexion.to(sources.device)
-            singles = (group & bounded).nonzero().flatten().tolist() if entries else []
-            L = len(levels)
+        for group, flexion, singles in fingers:
             candidates = state.expand(S + L * (1 + len(singles)), B, n).clone()
             candidates[:S, :, group] = sources[:, :, group]
-            for k, level in enumerate(levels):
-                value = (limit_lo + level * (limit_hi - limit_lo)).to(sources)
+            for k, value in enumerate(values):
                 candidates[S + k, :, flexion] = value[flexion]
                 for j, entry in enumerate(singles):  # rows S + L (1 + j) + k
                     candidates[S + L * (1 + j) + k, :, entry] = value[entry]

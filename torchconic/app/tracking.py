@@ -615,7 +615,8 @@ class Tracker:
         off too, while the start's root is a frame's motion from the truth.
         """
         o = self.options
-        extra = torch.cat([fit.state, *[x.to(fit.state) for x in earlier]])[:, None]
+        poses = [fit.state, *[x.to(fit.state) for x in earlier]]  # besides the start
+        extra = torch.cat(poses)[:, None]
         searched = self.sharp[0][0] if self.sharp else self.model
         result = fit_multistart(self.anchored(searched, anchor), target, start.to(fit.state),
                                 hypotheses=o.recovery_starts, seed=0, spread=RECOVERY_SPREAD, keep=o.recovery_keep,
@@ -630,16 +631,15 @@ class Tracker:
         best = FrameFit(result.state[:1], float(result.cost[0]), fit.iterations + steps, bool(result.converged[0]),
                         True)  # cost on the judging profile, with the prior as fit's
         if o.finger_sweep:
-            swept = self.sweep(target, torch.cat([start.to(fit.state), fit.state, *[x.to(fit.state) for x in earlier]]))
+            swept = self.sweep(target, torch.cat([start.to(fit.state), *poses]))
             again = self.fit(target, swept, anchor=anchor)
             refined += swept.shape[0]
-            if again.cost < best.cost:
-                best = dataclasses.replace(again, iterations=best.iterations + again.iterations)
-            else:
-                best.iterations += again.iterations
+            best = dataclasses.replace(again if again.cost < best.cost else best,
+                                       iterations=best.iterations + again.iterations)
         if not best.cost < fit.cost:
             return dataclasses.replace(fit, starts=refined)
-        return dataclasses.replace(best, starts=refined, iou=self.iou(target, best.state))
+        # The sweep's fit has its IoU already (Tracker.fit), the multistart's result not.
+        return dataclasses.replace(best, starts=refined, iou=best.iou or self.iou(target, best.state))
 
     def resweep(self, target: torch.Tensor, fit: FrameFit) -> FrameFit:
         """The first frame's search's last step (with ``finger_sweep``): the finger sweep of the found
@@ -655,10 +655,8 @@ class Tracker:
         """
         swept = self.sweep(target, fit.state, entries=True, factor=self.search_factors()[2])
         again = self.fit(target, swept)
-        starts = fit.starts + swept.shape[0]
-        if not again.cost < fit.cost:
-            return dataclasses.replace(fit, starts=starts, iterations=fit.iterations + again.iterations)
-        return dataclasses.replace(again, starts=starts, iterations=fit.iterations + again.iterations)
+        return dataclasses.replace(again if again.cost < fit.cost else fit, starts=fit.starts + swept.shape[0],
+                                   iterations=fit.iterations + again.iterations)
 
     @torch.no_grad()
     def sweep(self, target: torch.Tensor, sources: torch.Tensor, entries: bool = False,
