@@ -19,8 +19,12 @@ true first pose (``forearm`` as said):
 * ``arm``: with the forearm, tracked with the plain 26-DOF hand, ``forearm="none"``: no handling;
 * ``erase``: with the forearm, the tracker's own erasing (``forearm="erase"``, the default:
   :func:`torchconic.app.forearm.erase_forearm` at the expected pose, in every view after a good
-  frame, else in the views where the data beyond the cut reach the border);
-* ``erase-border``: the same with the border rule always (``forearm="erase-border"``, the previous default);
+  frame, else in the views where the data beyond the cut reach the border; the arm beside the hand
+  too, and a suspect frame refitted once cut at its own fit);
+* ``erase-plane``: the same with the half-plane cut alone and no refit (``forearm="erase-plane"``,
+  the previous default);
+* ``erase-border``: the half-plane with the border rule always (``forearm="erase-border"``, the
+  default before that);
 * ``cut`` (not in the default): every frame erased by the script at the previous fit with
   ``band=1``, a hard cut at each ``--margins`` value (no undecided band);
 * ``model``: with the forearm, tracked with the forearm hand itself (28 DOF, the forearm's two
@@ -162,8 +166,8 @@ def main() -> int:
     parser.add_argument("--size", default="320x240")
     parser.add_argument("--margins", type=float, nargs="+", default=[10.0])
     parser.add_argument("--ways", nargs="+",
-                        choices=["plain", "plain-erase", "arm", "erase", "erase-border", "cut", "model"],
-                        default=["plain", "plain-erase", "arm", "erase", "erase-border", "model"])
+                        choices=["plain", "plain-erase", "arm", "erase", "erase-plane", "erase-border", "cut", "model"],
+                        default=["plain", "plain-erase", "arm", "erase", "erase-plane", "erase-border", "model"])
     parser.add_argument("--out", default="forearm")
     args = parser.parse_args()
     use_fit_threads()  # as torchconic fit: torch's ops on one thread, the C kernel on the idle cores
@@ -187,6 +191,8 @@ def main() -> int:
             runs.append(("arm, no handling", hand, masks, truth[:1], "none", None, 0.0, 0.5))
         if "erase" in args.ways:
             runs.append(("arm, erased (default)", hand, masks, truth[:1], "erase", None, 0.0, 0.5))
+        if "erase-plane" in args.ways:
+            runs.append(("arm, erased by the half-plane alone", hand, masks, truth[:1], "erase-plane", None, 0.0, 0.5))
         if "erase-border" in args.ways:
             runs.append(("arm, erased at the border only", hand, masks, truth[:1], "erase-border", None, 0.0, 0.5))
         if "cut" in args.ways:

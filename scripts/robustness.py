@@ -22,8 +22,9 @@ wide profile alone), ``motion`` (the constant-velocity prediction as the start),
 (a last stage on the sharper still 0.05 profile, which then judges the frames), ``recovery`` (suspect
 frames refitted from many starts, re-acquisition) and ``robust`` (the default: all of them and
 the forearm's erasing, which should cost nothing here: these masks have no forearm); and
-``robust-border``, the default with the previous erasing (only views whose data beyond the cut
-reach the image border: ``forearm="erase-border"``); and ``robust-nosweep``, the default without the
+``robust-border``, the default with an earlier erasing (only views whose data beyond the cut
+reach the image border: ``forearm="erase-border"``); ``robust-plane``, the default with the previous
+erasing (the half-plane cut alone, no refit at the fit: ``forearm="erase-plane"``); and ``robust-nosweep``, the default without the
 recovery's finger sweep (``finger_sweep=False``).
 
 Per setting and tracker: the share of frames with every joint within 10 mm, the mean and worst
@@ -70,6 +71,8 @@ TRACKERS = {
     "robust": {},
     # The default before the forearm's erasing cut every view after a good frame: the same run's comparison.
     "robust-border": {"forearm": "erase-border"},
+    # The default before the forearm's cut beside the hand and refit at the fit: the same run's comparison.
+    "robust-plane": {"forearm": "erase-plane"},
     # The default before the recovery's finger sweep: the same run's comparison.
     "robust-nosweep": {"finger_sweep": False},
 }

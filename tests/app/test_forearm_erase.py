@@ -8,7 +8,7 @@ import torch
 from torchconic import Cameras, HandModel, ShapeError, SilhouetteRenderer, TorchconicError
 from torchconic.app.forearm import erase_forearm, forearm_lines
 from torchconic.app.synth import random_trajectory
-from torchconic.app.tracking import TrackOptions, Tracker, track_sequence
+from torchconic.app.tracking import TrackHistory, TrackOptions, Tracker, track_sequence
 from torchconic.cameras import demo_cameras
 from torchconic.forearm import with_forearm
 
@@ -83,6 +83,51 @@ def test_removes_the_forearm(hand, arm):
             kept = forearm[c] & (out[c] == 1)
             assert (along[kept] <= extreme + 1.0 - pixels[c]).all()
             assert ((out[c] == 0) | (out[c] == 0.5) | (out[c] == 1)).all()
+
+
+def test_cuts_the_forearm_beside_the_hand(hand, arm):
+    """With the wrist flexed and deviated the forearm leaves the hand at an angle, so part of it lies
+    beside the hand, before the half-plane's cut. ``beside`` zeroes the forearm pixels beyond the wrist
+    line that lie farther from the hand's silhouette than the grown ellipses reach (at most twice the
+    margin at the nearest ellipsoid's depth, plus a pixel for the pixel grid), keeps no forearm
+    pixel beyond the wrist line whole
+    (those within the margin get the band), and keeps every hand pixel; ``beside=False`` leaves
+    those pixels as they were."""
+    import cv2
+
+    cameras = demo_cameras(3, SIZE)
+    margin = 10.0
+    u = torch.arange(SIZE[1], dtype=torch.float64)
+    v = torch.arange(SIZE[0], dtype=torch.float64)[:, None]
+    erased_beside = 0
+    for x in _poses(hand, arm):
+        data = _masks(arm, cameras, x[None])[0]
+        plain = _masks(hand, cameras, x[None, :26])[0] > 0
+        forearm = (data > 0) & ~plain
+        state = x[None, :26]
+        out = erase_forearm(data, cameras, hand, state, margin_mm=margin)
+        half_plane = erase_forearm(data, cameras, hand, state, margin_mm=margin, beside=False)
+        assert (out[plain] > 0).all()
+        direction, _, offset, active = forearm_lines(cameras, hand, state, margin_mm=margin)
+        wrist = hand.joints(state.double())[0, 0]
+        cam = cameras.R.double() @ wrist + cameras.t.double()  # (3, 3) the wrist in camera coordinates
+        image = (cameras.K.double() @ cam[..., None])[..., 0]
+        image = image[:, :2] / image[:, 2:]
+        centers = hand.ellipsoids(state.double())[0][0]  # (E, 3)
+        nearest = (torch.einsum("cij,ej->ce", cameras.R.double(), centers) + cameras.t.double()[:, None, 2]).amin(-1)
+        pixels = margin * 0.5 * (cameras.K[:, 0, 0] + cameras.K[:, 1, 1]) / nearest
+        for c in range(3):
+            if not active[c]:
+                continue
+            along = direction[c, 0] * u + direction[c, 1] * v
+            behind = forearm[c] & (along > (direction[c] * image[c]).sum() + 1e-3) & (along <= offset[c] - 1e-3)
+            distance = torch.from_numpy(cv2.distanceTransform((~plain[c]).numpy().astype(np.uint8), cv2.DIST_L2, 5))
+            far = behind & (distance > 2 * pixels[c] + 1.5)
+            assert (out[c][far] == 0).all()
+            assert (out[c][behind] < 1).all()
+            assert (out[c][behind] <= half_plane[c][behind]).all()
+            erased_beside += int(((out[c] == 0) & (half_plane[c] > 0) & behind).sum())
+    assert erased_beside > 100  # the poses do flex the forearm beside the hand
 
 
 def test_nothing_for_an_edge_on_axis(hand):
@@ -199,11 +244,13 @@ def test_at_border_without_border_pixels_returns_a_copy_and_still_checks(hand, a
         erase_forearm(data, cameras, hand, x[:, :20], at_border=True)
 
 
-@pytest.mark.parametrize("forearm, after_good", [("erase", False), ("erase-border", True)])
-def test_every_view_is_cut_after_a_good_frame(hand, monkeypatch, forearm, after_good):
-    """forearm="erase" cuts every view once a frame was good (the pose is then trusted) and some view's
-    data touch the image border (an arm leaves the image somewhere), the border rule before that,
-    after a suspect frame and on data that touch no border; "erase-border" keeps the border rule always."""
+@pytest.mark.parametrize("forearm, after_good, beside", [("erase", False, True), ("erase-plane", False, False),
+                                                          ("erase-border", True, False)])
+def test_every_view_is_cut_after_a_good_frame(hand, monkeypatch, forearm, after_good, beside):
+    """forearm="erase" and "erase-plane" cut every view once a frame was good (the pose is then trusted)
+    and some view's data touch the image border (an arm leaves the image somewhere), the border rule
+    before that, after a suspect frame and on data that touch no border; "erase-border" keeps the
+    border rule always. Only "erase" also cuts beside the hand."""
     from torchconic.app import tracking
 
     seen = []
@@ -211,6 +258,7 @@ def test_every_view_is_cut_after_a_good_frame(hand, monkeypatch, forearm, after_
 
     def spy(*args, **kwargs):
         seen.append(kwargs.get("at_border"))
+        assert kwargs.get("beside") == beside
         return real(*args, **kwargs)
 
     monkeypatch.setattr(tracking, "erase_forearm", spy)
@@ -240,8 +288,9 @@ def test_every_view_is_cut_after_a_good_frame(hand, monkeypatch, forearm, after_
 @pytest.mark.parametrize("at_border", [False, True])
 def test_the_sparse_pixel_work_is_the_dense_reference(dtype, at_border):
     """_scaled (nonzero pixels only) equals _scaled_dense (every pixel) bit for bit: masks with speckle,
-    grey levels, a camera left alone (lines at +inf), integer masks, and the border rule."""
-    from torchconic.app.forearm import _scaled, _scaled_dense
+    grey levels, a camera left alone (lines at +inf), integer masks, the border rule, with and without
+    the cut beside the hand."""
+    from torchconic.app.forearm import _Beside, _scaled, _scaled_dense
 
     gen = torch.Generator().manual_seed(4)
     data = (torch.rand(3, 40, 50, generator=gen) > 0.6).to(torch.float64) * torch.rand(3, 40, 50, generator=gen)
@@ -250,8 +299,51 @@ def test_the_sparse_pixel_work_is_the_dense_reference(dtype, at_border):
     direction = torch.tensor([[1.0, 0.0], [0.6, 0.8], [0.0, -1.0]])
     far = torch.tensor([35.0, 40.0, float("inf")])
     near = torch.tensor([25.0, 30.0, float("inf")])
-    for x in (data, data[None]):
-        got = _scaled(x, direction, far, near, 0.5, at_border)
-        want = _scaled_dense(x, direction, far, near, 0.5, at_border)
-        assert got.dtype == want.dtype == x.dtype and got.shape == x.shape and torch.equal(got, want)
-    assert not torch.equal(_scaled(data, direction, far, near, 0.5, at_border), data)  # something was cut
+    # The cut beside the hand: two ellipses per camera, grown by 3 px; camera 2 left alone (+inf).
+    axes = torch.tensor([[6.0, 3.0], [4.0, 2.0]], dtype=torch.float64)
+    turn = torch.tensor([[[1.0, 0.0], [0.0, 1.0]], [[0.8, -0.6], [0.6, 0.8]]], dtype=torch.float64)
+
+    def inverse(extra):
+        return (turn / (axes + extra).square()[:, None, :]) @ turn.transpose(-1, -2)
+
+    centers = torch.tensor([[20.0, 15.0], [28.0, 22.0]], dtype=torch.float64).expand(3, 2, 2)
+    beside = _Beside(torch.tensor([18.0, 20.0, float("inf")], dtype=torch.float64), centers,
+                     inverse(0.0).expand(3, 2, 2, 2), inverse(3.0).expand(3, 2, 2, 2))
+    for ellipses in (None, beside):
+        for x in (data, data[None]):
+            got = _scaled(x, direction, far, near, 0.5, at_border, ellipses)
+            want = _scaled_dense(x, direction, far, near, 0.5, at_border, ellipses)
+            assert got.dtype == want.dtype == x.dtype and got.shape == x.shape and torch.equal(got, want)
+        assert not torch.equal(_scaled(data, direction, far, near, 0.5, at_border, ellipses), data)  # something was cut
+    plain = _scaled_dense(data, direction, far, near, 0.5, at_border)
+    assert not torch.equal(_scaled_dense(data, direction, far, near, 0.5, at_border, beside), plain)  # it cut more
+
+
+def test_a_suspect_frame_is_refitted_with_every_view_cut_at_its_fit(hand):
+    """After a suspect frame only the views whose arm reaches the border are cut, so an arm that ends
+    inside a view stays in its data and keeps the frame suspect (its IoU drops). forearm="erase" then
+    cuts every view at the frame's own fit and refits: the frame passes the loss test (two starts:
+    the fit and the refit). "erase-border" keeps the frame as it was fitted: suspect. The hand is
+    held either way (measured 7.6 / 6.0 mm at worst at 160x120; the same frame without an arm 5.1 mm)."""
+    cameras = demo_cameras(3, SIZE)
+    truth = random_trajectory(hand, 3, 2.0, seed=1)
+    arm = with_forearm(hand, 100.0)
+    flexed = torch.cat([truth, torch.tensor([[0.3, 0.2]], dtype=truth.dtype).expand(3, 2)], 1)
+    frame = _masks(arm, cameras, flexed[2:]).numpy()
+    inside = frame[0, 1]
+    assert not (inside[[0, -1]].any() or inside[:, [0, -1]].any())  # the arm ends inside view 1
+    frame[0, 0, 0, 0] = 1.0  # some view's data touch the border (here one pixel of speckle)
+    plain = _masks(hand, cameras, truth[:2]).numpy()
+    fits = {}
+    for forearm in ("erase", "erase-border"):
+        tracker = Tracker(hand, cameras, TrackOptions(recovery=False, forearm=forearm))
+        history = TrackHistory()
+        good = list(track_sequence(tracker, plain, init=truth[:1].float(), history=history))
+        assert not any(f.suspect for f in good)
+        history.update(dataclasses.replace(good[-1], suspect=True))  # the last frame suspect: the border rule
+        fits[forearm] = next(track_sequence(tracker, frame, history=history))
+    error = {k: (hand.joints(f.state.double()) - hand.joints(truth[2:])).norm(dim=-1).max().item()
+             for k, f in fits.items()}
+    assert fits["erase-border"].suspect and min(fits["erase-border"].iou) < 0.95
+    assert not fits["erase"].suspect and fits["erase"].starts == 2 and min(fits["erase"].iou) > 0.95
+    assert max(error.values()) < 12.0, error

@@ -20,18 +20,29 @@ tracking, the previous frame's fit):
    the same whether the model covers it or not, so neither the rest of the forearm (a stump that
    pulls the wrist down the arm) nor a cut through the hand (that pushes it up) biases the fit.
 
+4. with ``beside`` (the default), the forearm beside the hand too: the wrist flexed or deviated
+   against the hand's axis turns the arm away from ``a``, so part of it lies beside the hand,
+   before the cut, where the half-plane keeps it. Of the pixels beyond the wrist's own line
+   (``a . p > a . w``, ``w`` the projected wrist) and before the cut, those outside every
+   ellipse of the hand grown by the margin (at each ellipsoid's depth) are set to 0 and those
+   outside the hand's ellipses but within the grown ones multiplied by ``band``; the hand in a
+   pose within the margin of ``state`` keeps every pixel, as for the half-plane.
+
 Measured (``scripts/forearm.py``, README; 3 sequences, 4 cameras, 5 deg/frame): a hard cut at
 ``s + 10 mm`` (``band=1``) leaves a stump that pulls the wrist down the arm (95.8% of frames within
 10 mm, fingertips 19 mm at worst); with the band, 100% and 7.6 mm, as without a forearm.
 
 A camera that sees the axis within ``asin(min_sin)`` of its viewing ray (the hand turned edge-on:
 ``a`` is then ill-defined and the forearm lies behind the hand in the image anyway) or for which an
-ellipsoid does not project to an ellipse keeps its silhouette as it is. Half-plane alone, no
-connected components: step 2 already spares every pixel the hand can explain at that pose.
+ellipsoid does not project to an ellipse keeps its silhouette as it is. No connected components:
+steps 2 and 4 already spare every pixel the hand can explain at that pose (tried for step 4, the
+arm beside the hand cut only where it joins the data beyond the cut: as good on 9 sequences
+overall, better on two, worse on one; not kept).
 """
 from __future__ import annotations
 
-from typing import Union
+import math
+from typing import NamedTuple, Optional, Union
 
 import numpy as np
 import torch
@@ -70,6 +81,20 @@ def _backward_axis(hand, x: torch.Tensor):
     return joints[0], axis / axis.norm().clamp_min(1e-9)
 
 
+class _Beside(NamedTuple):
+    """Per camera, what the cut beside the hand needs (:func:`_beside_scale`): ``wrist`` (C,) ``a . w``
+    at the projected wrist (+inf for a camera left alone), the hand's image ellipses' ``centers``
+    (C, E, 2) and inverse covariances ``inverse`` (C, E, 2, 2), and ``grown`` (C, E, 2, 2) those of
+    the ellipses with both semi-axes longer by the margin in pixels at the ellipsoid's depth (an
+    ellipse with semi-axes ``p + m``, ``q + m`` holds every point within ``m`` of the one with
+    ``p``, ``q``), all float64."""
+
+    wrist: torch.Tensor
+    centers: torch.Tensor
+    inverse: torch.Tensor
+    grown: torch.Tensor
+
+
 @torch.no_grad()
 def forearm_lines(cameras: Cameras, hand, state: torch.Tensor, margin_mm: float = MARGIN_MM,
                   min_sin: float = MIN_SIN):
@@ -89,6 +114,12 @@ def forearm_lines(cameras: Cameras, hand, state: torch.Tensor, margin_mm: float 
         active (C,) bool: False for a camera that is left alone (edge-on axis, or an ellipsoid that
         does not project to an ellipse).
     """
+    return _lines(cameras, hand, state, margin_mm, min_sin)[:4]
+
+
+@torch.no_grad()
+def _lines(cameras: Cameras, hand, state: torch.Tensor, margin_mm: float, min_sin: float):
+    """:func:`forearm_lines`'s four values and the :class:`_Beside` of the same pose."""
     _check_arguments(hand, state, margin_mm, min_sin)
     f64 = torch.float64
     x = state.to(device=hand.lengths.device, dtype=f64)
@@ -111,14 +142,27 @@ def forearm_lines(cameras: Cameras, hand, state: torch.Tensor, margin_mm: float 
     spread = torch.einsum("ci,ceij,cj->ce", direction, cov, direction).clamp_min(0).sqrt()
     support = ((m0 * direction[:, None]).sum(-1) + spread).amax(-1)  # (C,) the hand's extreme along a
     focal = 0.5 * (K[:, 0, 0] + K[:, 1, 1])
-    offset = support + margin_mm * focal / cam[:, 2]
+    pixels = margin_mm * focal / cam[:, 2]  # (C,) the margin in pixels at the wrist's depth
+    offset = support + pixels
     active = (sine >= min_sin) & conics.valid[0].all(-1) & (cam[:, 2] > 0)
-    return direction, support, offset, active
+    wrist = torch.where(active, (direction * project(cam)).sum(-1), torch.full_like(offset, math.inf))
+    # The inverse covariances of each ellipse and of the one grown by the margin, by the eigen form
+    # cov = V diag(l) V^T: semi-axes sqrt(l), grown to sqrt(l) + m. A camera left alone (no ellipse)
+    # never reaches them: its wrist line is at +inf.
+    values, vectors = torch.linalg.eigh(torch.where(active[:, None, None, None], cov, torch.eye(2, dtype=f64)))
+    values = values.clamp_min(1e-12)
+    inverse = (vectors / values[..., None, :]) @ vectors.transpose(-1, -2)
+    # The margin in pixels at each ellipsoid's own depth: a finger nearer the camera than the wrist
+    # moves more pixels for the same millimetres.
+    depth = torch.einsum("cij,ej->ce", R, centers[0]) + t[:, None, 2]  # (C, E)
+    grown_by = margin_mm * focal[:, None] / depth.clamp_min(1e-6)
+    grown = (vectors / (values.sqrt() + grown_by[..., None]).square()[..., None, :]) @ vectors.transpose(-1, -2)
+    return direction, support, offset, active, _Beside(wrist, m0, inverse, grown)
 
 
 def erase_forearm(silhouettes: Union[torch.Tensor, np.ndarray], cameras: Cameras, hand, state: torch.Tensor,
                   margin_mm: float = MARGIN_MM, min_sin: float = MIN_SIN,
-                  band: float = BAND, at_border: bool = False) -> Union[torch.Tensor, np.ndarray]:
+                  band: float = BAND, at_border: bool = False, beside: bool = True) -> Union[torch.Tensor, np.ndarray]:
     """The silhouettes with the pixels beyond the hand along the forearm's direction set to 0, and those
     near the hand's end scaled by ``band``.
 
@@ -140,6 +184,12 @@ def erase_forearm(silhouettes: Union[torch.Tensor, np.ndarray], cameras: Cameras
             the others as they are (the tracker's setting). Measured: requiring 2% of the border
             instead of any pixel (against speckle there) left real arms in some views (77.5% of
             frames within 10 mm instead of 100%, ``scripts/forearm.py``).
+        beside: also cut beside the hand: of the pixels beyond the wrist along ``a`` and before the
+            cut, those farther than the margin from every ellipse of the hand's silhouette at
+            ``state`` are set to 0, and those outside it but within the margin scaled by ``band``
+            (the forearm leaves the hand at the wrist flexed and deviated against the hand's axis,
+            so part of it lies beside the hand, not beyond it; the hand in a pose within the margin
+            of ``state`` keeps every pixel). False: the half-plane alone.
 
     Returns:
         the same shape, dtype, device and kind (tensor or numpy) as ``silhouettes``.
@@ -165,23 +215,44 @@ def erase_forearm(silhouettes: Union[torch.Tensor, np.ndarray], cameras: Cameras
         # No view's data reaches the border, so none has a forearm to cut: the lines (a pose's
         # projection, 4-6 ms a frame) are not needed. The same values as below, a new array.
         return silhouettes.copy() if as_numpy else silhouettes.clone()
-    direction, support, offset, active = (v.to(data.device)
-                                          for v in forearm_lines(cameras, hand, state, margin_mm, min_sin))
+    direction, support, offset, active, ellipses = _lines(cameras, hand, state, margin_mm, min_sin)
+    direction, support, offset, active = (v.to(data.device) for v in (direction, support, offset, active))
+    ellipses = _Beside(*(v.to(data.device) for v in ellipses)) if beside else None
     # A camera left alone gets lines at +inf.
     inf = torch.tensor(float("inf"), dtype=torch.float64, device=data.device)
     far = torch.where(active, offset, inf).float()
     near = torch.where(active, 2 * support - offset, inf).float()
-    out = _scaled(data, direction.float(), far, near, band, at_border)
+    out = _scaled(data, direction.float(), far, near, band, at_border, ellipses)
     return out.numpy() if as_numpy else out
 
 
+def _beside_scale(beside: _Beside, cam: torch.Tensor, cols: torch.Tensor, rows: torch.Tensor,
+                  along: torch.Tensor, band: float) -> torch.Tensor:
+    """The factor of the cut beside the hand (``erase_forearm(beside=True)``) at the pixels (N,) of
+    cameras ``cam``, columns ``cols`` and rows ``rows``, ``along`` their ``a . p``: beyond the wrist
+    line, 1 within the hand's ellipses, ``band`` within the grown ones, else 0; 1 elsewhere."""
+    scale = torch.ones_like(along)
+    behind = (along > beside.wrist[cam].float()).nonzero(as_tuple=True)[0]
+    if behind.numel():
+        c = cam[behind]
+        offset = torch.stack([cols[behind], rows[behind]], -1).double()[:, None] - beside.centers[c]  # (n, E, 2)
+
+        def inside(inverse):  # (n,) whether the pixel lies in some ellipse
+            return (torch.einsum("nei,neij,nej->ne", offset, inverse[c], offset) <= 1).any(-1)
+
+        factor = torch.where(inside(beside.inverse), 1.0, torch.where(inside(beside.grown), band, 0.0))
+        scale[behind] = factor.to(scale.dtype)
+    return scale
+
+
 def _scaled(data: torch.Tensor, direction: torch.Tensor, far: torch.Tensor, near: torch.Tensor, band: float,
-            at_border: bool) -> torch.Tensor:
+            at_border: bool, beside: Optional[_Beside] = None) -> torch.Tensor:
     """:func:`erase_forearm`'s pixel work on the nonzero pixels of ``data`` only (a zero stays zero):
     the same values as :func:`_scaled_dense`, its reference (tested), for a tenth of the time on
     masks (a hand covers a few percent of a view).
 
-    ``data`` (C, H, W) or (1, C, H, W); ``direction`` (C, 2), ``far``, ``near`` (C,) float32.
+    ``data`` (C, H, W) or (1, C, H, W); ``direction`` (C, 2), ``far``, ``near`` (C,) float32;
+    ``beside``: the cut beside the hand (:func:`_beside_scale`), None: none.
     """
     C, H, W = data.shape[-3:]
     flat = data.reshape(C, H * W)
@@ -190,6 +261,8 @@ def _scaled(data: torch.Tensor, direction: torch.Tensor, far: torch.Tensor, near
     # a . p at the pixel centres p = (column, row), in float32 as the dense form (|a . p| < 1e4 px).
     along = direction[cam, 0] * cols.float() + direction[cam, 1] * rows.float()
     scale = torch.where(along > far[cam], 0.0, torch.where(along > near[cam], band, 1.0))
+    if beside is not None:
+        scale = torch.minimum(scale, _beside_scale(beside, cam, cols, rows, along, band))
     values = flat[cam, pixel]
     if at_border:
         edge = (rows == 0) | (rows == H - 1) | (cols == 0) | (cols == W - 1)
@@ -202,13 +275,19 @@ def _scaled(data: torch.Tensor, direction: torch.Tensor, far: torch.Tensor, near
 
 
 def _scaled_dense(data: torch.Tensor, direction: torch.Tensor, far: torch.Tensor, near: torch.Tensor, band: float,
-                  at_border: bool) -> torch.Tensor:
+                  at_border: bool, beside: Optional[_Beside] = None) -> torch.Tensor:
     """The reference form of :func:`_scaled`: every pixel of every view (C, H, W)."""
-    H, W = data.shape[-2:]
+    C, H, W = data.shape[-3:]
     u = torch.arange(W, dtype=torch.float32, device=data.device)
     v = torch.arange(H, dtype=torch.float32, device=data.device)
     along = direction[:, 0, None, None] * u + direction[:, 1, None, None] * v[:, None]
     scale = torch.where(along > far[:, None, None], 0.0, torch.where(along > near[:, None, None], band, 1.0))
+    if beside is not None:
+        cam = torch.arange(C, device=data.device)[:, None, None].expand(C, H, W).reshape(-1)
+        cols = torch.arange(W, device=data.device).expand(C, H, W).reshape(-1)
+        rows = torch.arange(H, device=data.device)[:, None].expand(C, H, W).reshape(-1)
+        lateral = _beside_scale(beside, cam, cols, rows, along.reshape(-1), band)
+        scale = torch.minimum(scale, lateral.reshape(C, H, W))
     if at_border:
         beyond = (data.reshape(scale.shape) > 0) & (scale == 0)
         edge = torch.zeros(H, W, dtype=torch.bool, device=data.device)

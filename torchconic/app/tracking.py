@@ -103,7 +103,7 @@ log = logging.getLogger(__name__)
 BINARY_SATURATION = 0.5  # measured in tests/test_recovery.py: fits binary silhouettes better than 1.0
 PLACEMENTS = ("search", "hull")
 MOTIONS = ("none", "velocity")
-FOREARMS = ("erase", "erase-border", "none")
+FOREARMS = ("erase", "erase-plane", "erase-border", "none")
 # The fields that make TrackOptions the paper's single-start tracker (TrackOptions.paper).
 PAPER_TRACKER = dict(recovery=False, motion="none", temporal=0.0, sharp_saturation=None, fine_saturation=None,
                      interpenetration=0.0, forearm="none", finger_sweep=False)
@@ -181,10 +181,14 @@ class TrackOptions:
             real silhouettes hold the arm): on binary silhouettes after a good frame, when some
             view's data reach the image border, in every view, else (before any good frame, after
             a suspect one, field images) only in the views where they reach the image border;
-            a first frame found by the search is refitted once erased at its pose. Nothing is
-            erased for a hand with its own forearm (:func:`~torchconic.forearm.with_forearm`).
-            ``"erase-border"``: the border rule always (the default until the every-view cut was
-            measured better: ``scripts/forearm.py``, README). ``"none"``: the data as it is.
+            a first frame found by the search is refitted once erased at its pose. Each cut also
+            takes the arm beside the hand beyond the wrist (``erase_forearm(beside=True)``), and a
+            suspect frame is refitted once with every view cut at its own fit (kept when it then
+            passes the loss test). Nothing is erased for a hand with its own forearm
+            (:func:`~torchconic.forearm.with_forearm`). ``"erase-plane"``: the half-plane cut alone
+            and no refit at the fit (the default until both were measured better:
+            ``scripts/forearm.py``, README). ``"erase-border"``: the half-plane and the border rule
+            always (the default before that). ``"none"``: the data as it is.
         motion: where a frame's LM starts: ``"none"``, the previous frame's pose (the paper's
             rule), or ``"velocity"``, the constant-velocity prediction from the last two frames
             (within the joint limits), whichever of the two has the lower cost (one render), and
@@ -1066,7 +1070,7 @@ def track_sequence(tracker: Tracker, targets: Iterable[Union[np.ndarray, torch.T
                 state = init if init is not None else tracker.hand.rest_state(1, dtype=tracker.dtype)
             fit = tracker.carry(target, state, empty)
         elif h.any_tracked:
-            fit = _track_frame(tracker, target, h)
+            fit = _track_frame(tracker, target, h, silhouettes)
         else:
             if init is not None:
                 fit = tracker.fit(target, init, first=True)
@@ -1074,7 +1078,7 @@ def track_sequence(tracker: Tracker, targets: Iterable[Union[np.ndarray, torch.T
                 fit = tracker.search(target)
                 if tracker.erases_forearm:  # found with the forearm in the data: refitted without it
                     erased = tracker.target(erase_forearm(silhouettes, tracker.cameras, tracker.hand, fit.state,
-                                                          at_border=True))
+                                                          at_border=True, beside=_beside(tracker)))
                     if not torch.equal(erased, target):
                         refit = tracker.fit(erased, fit.state, first=True)
                         fit = dataclasses.replace(refit, starts=fit.starts + 1)
@@ -1091,13 +1095,14 @@ def _erased(tracker: Tracker, silhouettes, h: TrackHistory, init: Optional[torch
     the velocity is known (after a good frame), else the last pose, and the margin grows by the
     wrist's last motion: hand pixels must never be cut because the hand moved. A suspect last
     frame still cuts: an arm left in the data keeps the next frames suspect too. After a good frame
-    (``forearm="erase"``, binary silhouettes), when some view's data reach the image border, every
-    view is cut; otherwise (before any good frame, after a suspect one, or
+    (``forearm="erase"`` or ``"erase-plane"``, binary silhouettes), when some view's data reach the
+    image border, every view is cut; otherwise (before any good frame, after a suspect one, or
     always with ``forearm="erase-border"``) only the views whose data beyond the cut reach the image
-    border: where the pose is uncertain a hand that moved past the cut must not be cut."""
+    border: where the pose is uncertain a hand that moved past the cut must not be cut. Each cut
+    also takes the arm beside the hand where :func:`_beside` says so."""
     if h.state is None:
         return silhouettes if init is None else erase_forearm(silhouettes, tracker.cameras, tracker.hand, init,
-                                                              at_border=True)
+                                                              at_border=True, beside=_beside(tracker))
     if not h.last_tracked:  # after a gap the hand may be anywhere: nothing to cut by
         return silhouettes
     pose, margin = h.state, MARGIN_MM
@@ -1109,13 +1114,22 @@ def _erased(tracker: Tracker, silhouettes, h: TrackHistory, init: Optional[torch
     # Every view once the pose is trusted and some view's data reach the image border (an arm leaves
     # the image somewhere; the views where it does not are then cut too). Field images (the model's
     # own renders) are exact: the band would only bias them.
-    every_view = (tracker.options.forearm == "erase" and h.last_good and tracker.binary
+    forearm = tracker.options.forearm
+    every_view = (forearm in ("erase", "erase-plane") and h.last_good and tracker.binary
                   and touches_border(torch.as_tensor(silhouettes)))
-    return erase_forearm(silhouettes, tracker.cameras, tracker.hand, pose, margin_mm=margin, at_border=not every_view)
+    return erase_forearm(silhouettes, tracker.cameras, tracker.hand, pose, margin_mm=margin, at_border=not every_view,
+                         beside=_beside(tracker))
 
 
-def _track_frame(tracker: Tracker, target: torch.Tensor, h: TrackHistory) -> FrameFit:
-    """A frame after a tracked one: the start, the fit, the loss test, recovery and re-acquisition."""
+def _beside(tracker: Tracker) -> bool:
+    """Whether the forearm's cuts also take the arm beside the hand (``erase_forearm(beside=True)``):
+    ``forearm="erase"`` on binary silhouettes (field images are the model's own renders, without an arm)."""
+    return tracker.options.forearm == "erase" and tracker.binary
+
+
+def _track_frame(tracker: Tracker, target: torch.Tensor, h: TrackHistory, silhouettes=None) -> FrameFit:
+    """A frame after a tracked one: the start, the fit, the loss test, the forearm's cut at the fit
+    (``silhouettes``: the frame's data before any cut, :func:`_recut`), recovery and re-acquisition."""
     o, state = tracker.options, h.state
     start = state
     # The velocity is known between two tracked frames, and a suspect frame's motion is not extrapolated.
@@ -1123,6 +1137,8 @@ def _track_frame(tracker: Tracker, target: torch.Tensor, h: TrackHistory) -> Fra
         start = tracker.choose_start(target, state, tracker.predict(state, h.previous))
     fit = tracker.fit(target, start, anchor=start)
     fit.suspect = tracker.suspect(fit, h.recent_costs, h.recent_ious)
+    if fit.suspect and silhouettes is not None and tracker.erases_forearm:
+        fit = _recut(tracker, silhouettes, target, fit, start, h)
     if fit.suspect and o.recovery:
         earlier = [state] * (start is not state) + list(h.good_states)
         fit = tracker.recover(target, fit, start, earlier, anchor=start)
@@ -1138,6 +1154,35 @@ def _track_frame(tracker: Tracker, target: torch.Tensor, h: TrackHistory) -> Fra
             found.suspect = tracker.suspect(found, h.recent_costs, h.recent_ious)
             fit = found
     return fit
+
+
+def _recut(tracker: Tracker, silhouettes, target: torch.Tensor, fit: FrameFit, anchor: torch.Tensor,
+           h: TrackHistory) -> FrameFit:
+    """A suspect frame's fit refitted on its data cut in every view at the fit itself, with the arm
+    beside the hand (:func:`_beside`: ``forearm="erase"``, binary silhouettes; and some view's data
+    at the image border); kept when the loss test then passes, else ``fit`` as it is.
+
+    After a suspect frame only the views whose arm reaches the border are cut (:func:`_erased`), so
+    an arm that ends inside a view stays in its data, lowers its IoU and keeps the later frames
+    suspect, until the re-acquisition's search explains the arm with the hand (measured,
+    ``scripts/forearm.py`` seed 3 before the cut beside the hand: the wrist 160 mm off from frame
+    24). The fit is this frame's pose, not a frame's motion away, so its cut (with the plain margin)
+    spares the hand. Only with earlier good frames known (``h.recent_ious``): the loss test then
+    compares the refit with them, while without them only the absolute IoU bound judges it
+    (measured, seed 0: a refit just after a suspect first frame kept a lost finger, 23 mm off, at
+    IoU 0.9, where the recovery found it).
+    """
+    if not (_beside(tracker) and h.recent_ious and touches_border(torch.as_tensor(silhouettes))):
+        return fit
+    cut = tracker.target(erase_forearm(silhouettes, tracker.cameras, tracker.hand, fit.state))
+    if torch.equal(cut, target):
+        return fit
+    refit = tracker.fit(cut, fit.state, anchor=anchor)
+    refit.suspect = tracker.suspect(refit, h.recent_costs, h.recent_ious)
+    if refit.suspect:
+        return fit
+    refit.starts += fit.starts
+    return refit
 
 
 # --------------------------------------------------------------------------- run folders
