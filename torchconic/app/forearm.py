@@ -114,12 +114,12 @@ def forearm_lines(cameras: Cameras, hand, state: torch.Tensor, margin_mm: float 
         active (C,) bool: False for a camera that is left alone (edge-on axis, or an ellipsoid that
         does not project to an ellipse).
     """
-    return _lines(cameras, hand, state, margin_mm, min_sin)[:4]
+    return _lines(cameras, hand, state, margin_mm, min_sin, beside=False)[:4]
 
 
 @torch.no_grad()
-def _lines(cameras: Cameras, hand, state: torch.Tensor, margin_mm: float, min_sin: float):
-    """:func:`forearm_lines`'s four values and the :class:`_Beside` of the same pose."""
+def _lines(cameras: Cameras, hand, state: torch.Tensor, margin_mm: float, min_sin: float, beside: bool):
+    """:func:`forearm_lines`'s four values and the :class:`_Beside` of the same pose (None unless ``beside``)."""
     _check_arguments(hand, state, margin_mm, min_sin)
     f64 = torch.float64
     x = state.to(device=hand.lengths.device, dtype=f64)
@@ -145,6 +145,8 @@ def _lines(cameras: Cameras, hand, state: torch.Tensor, margin_mm: float, min_si
     pixels = margin_mm * focal / cam[:, 2]  # (C,) the margin in pixels at the wrist's depth
     offset = support + pixels
     active = (sine >= min_sin) & conics.valid[0].all(-1) & (cam[:, 2] > 0)
+    if not beside:
+        return direction, support, offset, active, None
     wrist = torch.where(active, (direction * project(cam)).sum(-1), torch.full_like(offset, math.inf))
     # The inverse covariances of each ellipse and of the one grown by the margin, by the eigen form
     # cov = V diag(l) V^T: semi-axes sqrt(l), grown to sqrt(l) + m. A camera left alone (no ellipse)
@@ -215,7 +217,7 @@ def erase_forearm(silhouettes: Union[torch.Tensor, np.ndarray], cameras: Cameras
         # No view's data reaches the border, so none has a forearm to cut: the lines (a pose's
         # projection, 4-6 ms a frame) are not needed. The same values as below, a new array.
         return silhouettes.copy() if as_numpy else silhouettes.clone()
-    direction, support, offset, active, ellipses = _lines(cameras, hand, state, margin_mm, min_sin)
+    direction, support, offset, active, ellipses = _lines(cameras, hand, state, margin_mm, min_sin, beside)
     direction, support, offset, active = (v.to(data.device) for v in (direction, support, offset, active))
     ellipses = _Beside(*(v.to(data.device) for v in ellipses)) if beside else None
     # A camera left alone gets lines at +inf.

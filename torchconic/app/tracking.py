@@ -1127,7 +1127,7 @@ def _beside(tracker: Tracker) -> bool:
     return tracker.options.forearm == "erase" and tracker.binary
 
 
-def _track_frame(tracker: Tracker, target: torch.Tensor, h: TrackHistory, silhouettes=None) -> FrameFit:
+def _track_frame(tracker: Tracker, target: torch.Tensor, h: TrackHistory, silhouettes) -> FrameFit:
     """A frame after a tracked one: the start, the fit, the loss test, the forearm's cut at the fit
     (``silhouettes``: the frame's data before any cut, :func:`_recut`), recovery and re-acquisition."""
     o, state = tracker.options, h.state
@@ -1137,7 +1137,7 @@ def _track_frame(tracker: Tracker, target: torch.Tensor, h: TrackHistory, silhou
         start = tracker.choose_start(target, state, tracker.predict(state, h.previous))
     fit = tracker.fit(target, start, anchor=start)
     fit.suspect = tracker.suspect(fit, h.recent_costs, h.recent_ious)
-    if fit.suspect and silhouettes is not None and tracker.erases_forearm:
+    if fit.suspect and tracker.erases_forearm:
         fit = _recut(tracker, silhouettes, target, fit, start, h)
     if fit.suspect and o.recovery:
         earlier = [state] * (start is not state) + list(h.good_states)
