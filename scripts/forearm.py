@@ -22,7 +22,7 @@ true first pose (``forearm`` as said):
   frame, else in the views where the data beyond the cut reach the border; the arm beside the hand
   too, and a suspect frame refitted once cut at its own fit);
 * ``erase-plane``: the same with the half-plane cut alone and no refit (``forearm="erase-plane"``,
-  the previous default);
+  the default two sessions ago);
 * ``erase-border``: the half-plane with the border rule always (``forearm="erase-border"``, the
   default before that);
 * ``cut`` (not in the default): every frame erased by the script at the previous fit with

@@ -23,9 +23,9 @@ wide profile alone), ``motion`` (the constant-velocity prediction as the start),
 frames refitted from many starts, re-acquisition) and ``robust`` (the default: all of them and
 the forearm's erasing, which should cost nothing here: these masks have no forearm); and
 ``robust-border``, the default with an earlier erasing (only views whose data beyond the cut
-reach the image border: ``forearm="erase-border"``); ``robust-plane``, the default with the previous
-erasing (the half-plane cut alone, no refit at the fit: ``forearm="erase-plane"``); and ``robust-nosweep``, the default without the
-recovery's finger sweep (``finger_sweep=False``).
+reach the image border: ``forearm="erase-border"``); ``robust-plane``, the default with the erasing
+of two sessions ago (the half-plane cut alone, no refit at the fit: ``forearm="erase-plane"``); and
+``robust-nosweep``, the default without the recovery's finger sweep (``finger_sweep=False``).
 
 Per setting and tracker: the share of frames with every joint within 10 mm, the mean and worst
 joint error, the longest loss (consecutive frames with some joint beyond 10 mm), the frames

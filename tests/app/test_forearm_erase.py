@@ -6,7 +6,7 @@ import pytest
 import torch
 
 from torchconic import Cameras, HandModel, ShapeError, SilhouetteRenderer, TorchconicError
-from torchconic.app.forearm import erase_forearm, forearm_lines
+from torchconic.app.forearm import FINGER, erase_forearm, forearm_lines
 from torchconic.app.synth import random_trajectory
 from torchconic.app.tracking import TrackHistory, TrackOptions, Tracker, track_sequence
 from torchconic.cameras import demo_cameras
@@ -36,6 +36,30 @@ def _poses(hand, arm):
     return torch.cat([x, torch.tensor([[0.25, 0.1]], dtype=x.dtype).expand(x.shape[0], 2)], 1)
 
 
+def _arm_frames(hand, arm, cameras):
+    """Per pose of :func:`_poses`: the pose (28,), the arm's masks (C, H, W), the hand's own pixels
+    and the forearm's (the arm's masks less the hand's), both (C, H, W) bool."""
+    for x in _poses(hand, arm):
+        data = _masks(arm, cameras, x[None])[0]
+        plain = _masks(hand, cameras, x[None, :26])[0] > 0
+        yield x, data, plain, (data > 0) & ~plain
+
+
+def _beside_region(cameras, hand, state, margin, forearm):
+    """The forearm pixels (C, H, W) beyond the wrist line and before the half-plane's cut of
+    :func:`forearm_lines` at ``state``; False in views left alone."""
+    direction, _, offset, active = forearm_lines(cameras, hand, state, margin_mm=margin)
+    wrist = hand.joints(state.double())[0, 0]
+    cam = cameras.R.double() @ wrist + cameras.t.double()  # (C, 3) the wrist in camera coordinates
+    image = (cameras.K.double() @ cam[..., None])[..., 0]
+    image = image[:, :2] / image[:, 2:]
+    u = torch.arange(SIZE[1], dtype=torch.float64)
+    v = torch.arange(SIZE[0], dtype=torch.float64)[:, None]
+    along = direction[:, 0, None, None] * u + direction[:, 1, None, None] * v  # (C, H, W)
+    line = (direction * image).sum(-1)[:, None, None]
+    return forearm & (along > line + 1e-3) & (along <= offset[:, None, None] - 1e-3) & active[:, None, None]
+
+
 @pytest.mark.parametrize("margin", [0.0, 10.0])
 def test_keeps_every_hand_pixel(hand, arm, margin):
     """The cut lies beyond the hand's own silhouette's extreme (exact support of its ellipses), so no
@@ -53,32 +77,39 @@ def test_removes_the_forearm(hand, arm):
     """Forearm pixels (the arm's masks less the hand's) beyond the hand's extreme along the axis by more
     than the margin (f * margin / depth of the wrist, in pixels) are zero, and those nearer are halved:
     the hand's extreme is taken from the hand's own rendered pixels (its ellipses' support lies at most
-    a pixel beyond them). Forearm pixels beside the hand, before the band, are kept."""
+    a pixel beyond them). Forearm pixels beside the hand, before the band, are kept (the half-plane
+    alone, ``beside=False``). With the cut beside the hand (the default) a finger's extreme gets
+    ``FINGER`` times its own margin, so the cut lies at most that far beyond the hand's extreme (the
+    margin at the nearest ellipsoid's depth)."""
     cameras = demo_cameras(3, SIZE)
     margin = 10.0
     u = torch.arange(SIZE[1], dtype=torch.float64)
     v = torch.arange(SIZE[0], dtype=torch.float64)[:, None]
     upright = arm.rest_state(1, dtype=torch.float64)
     upright[0, -2:] = torch.tensor([0.25, 0.1])
+    focal = 0.5 * (cameras.K[:, 0, 0] + cameras.K[:, 1, 1])
     for i, x in enumerate(torch.cat([upright, _poses(hand, arm)])):
         data = _masks(arm, cameras, x[None])[0]
         plain = _masks(hand, cameras, x[None, :26])[0] > 0
         forearm = (data > 0) & ~plain
-        out = erase_forearm(data, cameras, hand, x[None, :26], margin_mm=margin)
+        out = erase_forearm(data, cameras, hand, x[None, :26], margin_mm=margin, beside=False)
+        full = erase_forearm(data, cameras, hand, x[None, :26], margin_mm=margin)
         direction, _, _, active = forearm_lines(cameras, hand, x[None, :26], margin_mm=margin)
         wrist = hand.joints(x[None, :26].double())[0, 0]
-        depth = (cameras.R @ wrist + cameras.t)[:, 2]
-        pixels = margin * 0.5 * (cameras.K[:, 0, 0] + cameras.K[:, 1, 1]) / depth
+        pixels = margin * focal / (cameras.R @ wrist + cameras.t)[:, 2]
+        centers = hand.ellipsoids(x[None, :26].double())[0][0]  # (E, 3)
+        nearest = (torch.einsum("cij,ej->ce", cameras.R.double(), centers) + cameras.t.double()[:, None, 2]).amin(-1)
         for c in range(3):
             along = direction[c, 0] * u + direction[c, 1] * v
             extreme = along[plain[c]].max()
             if not active[c]:
-                assert torch.equal(out[c], data[c])
+                assert torch.equal(out[c], data[c]) and torch.equal(full[c], data[c])
                 continue
             far = forearm[c] & (along > extreme + pixels[c] + 1.0)
             if i == 0:  # upright, seen from the side: the 10 mm band is a small part of the visible forearm
                 assert far.sum() > 0.5 * forearm[c].sum()
             assert (out[c][far] == 0).all()
+            assert (full[c][forearm[c] & (along > extreme + FINGER * margin * focal[c] / nearest[c] + 1.0)] == 0).all()
             # kept whole only before the band (beside the hand), which starts at most 1 px before extreme - margin
             kept = forearm[c] & (out[c] == 1)
             assert (along[kept] <= extreme + 1.0 - pixels[c]).all()
@@ -88,8 +119,9 @@ def test_removes_the_forearm(hand, arm):
 def test_cuts_the_forearm_beside_the_hand(hand, arm):
     """With the wrist flexed and deviated the forearm leaves the hand at an angle, so part of it lies
     beside the hand, before the half-plane's cut. ``beside`` zeroes the forearm pixels beyond the wrist
-    line that lie farther from the hand's silhouette than the grown ellipses reach (at most twice the
-    margin at the nearest ellipsoid's depth, plus a pixel for the pixel grid), keeps no forearm
+    line that lie farther from the hand's silhouette than the grown ellipses reach (at most twice a
+    finger's margin, FINGER times the margin, at the nearest ellipsoid's depth, plus a pixel for the
+    pixel grid), keeps no forearm
     pixel beyond the wrist line whole
     (those within the margin get the band), and keeps every hand pixel; ``beside=False`` leaves
     those pixels as they were."""
@@ -97,37 +129,46 @@ def test_cuts_the_forearm_beside_the_hand(hand, arm):
 
     cameras = demo_cameras(3, SIZE)
     margin = 10.0
-    u = torch.arange(SIZE[1], dtype=torch.float64)
-    v = torch.arange(SIZE[0], dtype=torch.float64)[:, None]
     erased_beside = 0
-    for x in _poses(hand, arm):
-        data = _masks(arm, cameras, x[None])[0]
-        plain = _masks(hand, cameras, x[None, :26])[0] > 0
-        forearm = (data > 0) & ~plain
+    for x, data, plain, forearm in _arm_frames(hand, arm, cameras):
         state = x[None, :26]
         out = erase_forearm(data, cameras, hand, state, margin_mm=margin)
         half_plane = erase_forearm(data, cameras, hand, state, margin_mm=margin, beside=False)
         assert (out[plain] > 0).all()
-        direction, _, offset, active = forearm_lines(cameras, hand, state, margin_mm=margin)
-        wrist = hand.joints(state.double())[0, 0]
-        cam = cameras.R.double() @ wrist + cameras.t.double()  # (3, 3) the wrist in camera coordinates
-        image = (cameras.K.double() @ cam[..., None])[..., 0]
-        image = image[:, :2] / image[:, 2:]
+        behind = _beside_region(cameras, hand, state, margin, forearm)
         centers = hand.ellipsoids(state.double())[0][0]  # (E, 3)
         nearest = (torch.einsum("cij,ej->ce", cameras.R.double(), centers) + cameras.t.double()[:, None, 2]).amin(-1)
         pixels = margin * 0.5 * (cameras.K[:, 0, 0] + cameras.K[:, 1, 1]) / nearest
         for c in range(3):
-            if not active[c]:
-                continue
-            along = direction[c, 0] * u + direction[c, 1] * v
-            behind = forearm[c] & (along > (direction[c] * image[c]).sum() + 1e-3) & (along <= offset[c] - 1e-3)
             distance = torch.from_numpy(cv2.distanceTransform((~plain[c]).numpy().astype(np.uint8), cv2.DIST_L2, 5))
-            far = behind & (distance > 2 * pixels[c] + 1.5)
+            far = behind[c] & (distance > 2 * FINGER * pixels[c] + 1.5)
             assert (out[c][far] == 0).all()
-            assert (out[c][behind] < 1).all()
-            assert (out[c][behind] <= half_plane[c][behind]).all()
-            erased_beside += int(((out[c] == 0) & (half_plane[c] > 0) & behind).sum())
+            assert (out[c][behind[c]] < 1).all()
+            assert (out[c][behind[c]] <= half_plane[c][behind[c]]).all()
+            erased_beside += int(((out[c] == 0) & (half_plane[c] > 0) & behind[c]).sum())
     assert erased_beside > 100  # the poses do flex the forearm beside the hand
+
+
+def test_a_hand_within_the_margin_keeps_its_pixels_and_no_arm_pixel_whole(hand, arm):
+    """The cut at a pose a few mm from the data's (the hand moved between the expected pose and the
+    frame): every hand pixel is kept (nonzero), and no forearm pixel beyond the wrist line and before
+    the half-plane's cut is kept whole. Beside the hand only the ellipses shrunk by half the margin keep
+    data whole, and every point of them lies within the moved hand (its image moves by less than
+    half the margin: 4-4.3 mm here), so the arm left there is halved at most; ellipses of the expected pose itself
+    would keep the arm where the hand was."""
+    cameras = demo_cameras(3, SIZE)
+    margin = 10.0
+    kept_half = 0
+    for x, data, plain, forearm in _arm_frames(hand, arm, cameras):
+        for shift in ([4.0, 0.0, 0.0], [0.0, -4.0, 0.0], [0.0, 3.0, 3.0]):
+            state = x[None, :26].clone()
+            state[0, :3] += torch.tensor(shift, dtype=state.dtype)  # the root's position (mm)
+            out = erase_forearm(data, cameras, hand, state, margin_mm=margin)
+            assert (out[plain] > 0).all()
+            behind = _beside_region(cameras, hand, state, margin, forearm)
+            assert (out[behind] < 1).all()
+            kept_half += int((out[behind] == 0.5).sum())
+    assert kept_half > 50  # the shifted poses' grown ellipses do reach the arm
 
 
 def test_nothing_for_an_edge_on_axis(hand):
@@ -187,9 +228,9 @@ def _track(hand, cameras, masks, init, erase):
 
 def test_tracks_a_forearm_sequence(hand, arm):
     """6 frames at 4 degrees of wrist turn per frame with a flexed forearm, 3 cameras 160x120, the paper's
-    tracker's erasing (at the predicted pose): every joint stays within 2.5 mm (measured 1.4 mm; the same
+    tracker's erasing (at the predicted pose): every joint stays within 2.5 mm (measured 1.2 mm; the same
     motion without a forearm: 1.5 mm); not erased, the forearm drags the wrist down the arm (measured
-    2.5 mm, 1.8 times the erased error), so the test can fail."""
+    3.7 mm, 3 times the erased error), so the test can fail."""
     cameras = demo_cameras(3, SIZE)
     truth = random_trajectory(hand, 6, 4.0, seed=0)
     masks = _masks(arm, cameras, torch.cat([truth, torch.tensor([[0.2, 0.1]], dtype=truth.dtype).expand(6, 2)], 1))
@@ -225,6 +266,35 @@ def test_at_border_cuts_only_the_views_where_the_data_beyond_leaves_the_image(ha
     torch.testing.assert_close(erase_forearm(no_arm, cameras, hand, state, at_border=True), no_arm)
 
 
+def test_cut_share_also_cuts_an_arm_that_ends_inside_the_view(hand, arm):
+    """With ``at_border``, a view whose arm ends inside the image (its cut data touches no border) is
+    left as it is, unless the pixels the cut sets to 0 are at least ``cut_share`` of the image; views
+    whose cut data reach the border are cut either way."""
+    cameras = demo_cameras(3, SIZE)
+    x = arm.rest_state(1)
+    x[0, -2:] = torch.tensor([0.25, 0.1])
+    state = hand.rest_state(1)
+    data = _masks(arm, cameras, x)[0]
+    hand_pixels = _masks(hand, cameras, state)[0] > 0
+    inside = data.clone()
+    inside[:, :12], inside[:, -12:], inside[:, :, :12], inside[:, :, -12:] = 0, 0, 0, 0  # the arm ends inside
+    inside[0, 0, 0] = 1.0  # one speckle pixel on the border (before the cut), so the data touch it
+    full = erase_forearm(inside, cameras, hand, state)
+    zeroed = ((inside > 0) & (full == 0)).flatten(1).sum(-1) / (SIZE[0] * SIZE[1])  # (C,) share of the image
+    share = 0.007  # between the views' shares (0.56-0.82% here): some views are cut, some not
+    assert (zeroed > share).any() and (zeroed < share).any()
+    assert torch.equal(erase_forearm(inside, cameras, hand, state, at_border=True), inside)
+    some = erase_forearm(inside, cameras, hand, state, at_border=True, cut_share=share)
+    for c in range(3):
+        torch.testing.assert_close(some[c], full[c] if zeroed[c] >= share else inside[c])
+    assert (some[hand_pixels] > 0).all()
+    # a view whose cut data reach the border is cut, with or without cut_share
+    torch.testing.assert_close(erase_forearm(data, cameras, hand, state, at_border=True, cut_share=0.01),
+                               erase_forearm(data, cameras, hand, state, at_border=True))
+    with pytest.raises(TorchconicError, match="cut_share"):
+        erase_forearm(data, cameras, hand, state, at_border=True, cut_share=2.0)
+
+
 def test_at_border_without_border_pixels_returns_a_copy_and_still_checks(hand, arm):
     """No view's data touches the border: ``at_border`` returns the data unchanged, as a new array (the
     input is never shared), without projecting the hand, and bad arguments are still refused."""
@@ -249,15 +319,20 @@ def test_at_border_without_border_pixels_returns_a_copy_and_still_checks(hand, a
 def test_every_view_is_cut_after_a_good_frame(hand, monkeypatch, forearm, after_good, beside):
     """forearm="erase" and "erase-plane" cut every view once a frame was good (the pose is then trusted)
     and some view's data touch the image border (an arm leaves the image somewhere), the border rule
-    before that, after a suspect frame and on data that touch no border; "erase-border" keeps the
-    border rule always. Only "erase" also cuts beside the hand."""
+    before that (the first frame, at its given start, too, where "erase" also cuts a view whose cut
+    takes 1% of the image), after a suspect frame and on data that touch no border; "erase-border"
+    keeps the border rule always. Only "erase" also cuts beside the hand. (The values seen are
+    ``at_border``: False cuts every view.)"""
     from torchconic.app import tracking
 
     seen = []
     real = tracking.erase_forearm
 
+    shares = []
+
     def spy(*args, **kwargs):
         seen.append(kwargs.get("at_border"))
+        shares.append(kwargs.get("cut_share", 0.0))
         assert kwargs.get("beside") == beside
         return real(*args, **kwargs)
 
@@ -272,6 +347,8 @@ def test_every_view_is_cut_after_a_good_frame(hand, monkeypatch, forearm, after_
     fits = list(track_sequence(tracker, touching, init=truth[:1].float()))
     assert not any(f.suspect for f in fits)
     assert seen == [True] + [after_good] * 3  # the first frame: only the given start is known
+    # ... though "erase" also cuts a first-frame view where the cut takes 1% of the image
+    assert shares == [tracking.FIRST_CUT_SHARE if beside else 0.0] + [0.0] * 3 and tracking.FIRST_CUT_SHARE == 0.01
     seen.clear()
     list(track_sequence(Tracker(hand, cameras, TrackOptions(recovery=False, forearm=forearm)), inside,
                         init=truth[:1].float()))
@@ -299,24 +376,33 @@ def test_the_sparse_pixel_work_is_the_dense_reference(dtype, at_border):
     direction = torch.tensor([[1.0, 0.0], [0.6, 0.8], [0.0, -1.0]])
     far = torch.tensor([35.0, 40.0, float("inf")])
     near = torch.tensor([25.0, 30.0, float("inf")])
-    # The cut beside the hand: two ellipses per camera, grown by 3 px; camera 2 left alone (+inf).
+    # The cut beside the hand: two ellipses per camera, shrunk and grown by 3 px; camera 2 left alone (+inf).
     axes = torch.tensor([[6.0, 3.0], [4.0, 2.0]], dtype=torch.float64)
     turn = torch.tensor([[[1.0, 0.0], [0.0, 1.0]], [[0.8, -0.6], [0.6, 0.8]]], dtype=torch.float64)
 
     def inverse(extra):
         return (turn / (axes + extra).square()[:, None, :]) @ turn.transpose(-1, -2)
 
-    centers = torch.tensor([[20.0, 15.0], [28.0, 22.0]], dtype=torch.float64).expand(3, 2, 2)
+    centers = torch.tensor([[24.0, 15.0], [28.0, 22.0]], dtype=torch.float64).expand(3, 2, 2)
+    thick = torch.tensor([True, False]).expand(3, 2)  # the second is thinner than its shrinking: no inner ellipse
     beside = _Beside(torch.tensor([18.0, 20.0, float("inf")], dtype=torch.float64), centers,
-                     inverse(0.0).expand(3, 2, 2, 2), inverse(3.0).expand(3, 2, 2, 2))
+                     inverse(-1.5).expand(3, 2, 2, 2), inverse(3.0).expand(3, 2, 2, 2), thick)
     for ellipses in (None, beside):
         for x in (data, data[None]):
-            got = _scaled(x, direction, far, near, 0.5, at_border, ellipses)
-            want = _scaled_dense(x, direction, far, near, 0.5, at_border, ellipses)
-            assert got.dtype == want.dtype == x.dtype and got.shape == x.shape and torch.equal(got, want)
+            for share in (0.0, 0.002, 0.5):  # the share of the image a view's cut takes, that cuts it
+                got = _scaled(x, direction, far, near, 0.5, at_border, ellipses, share)
+                want = _scaled_dense(x, direction, far, near, 0.5, at_border, ellipses, share)
+                assert got.dtype == want.dtype == x.dtype and got.shape == x.shape and torch.equal(got, want)
         assert not torch.equal(_scaled(data, direction, far, near, 0.5, at_border, ellipses), data)  # something was cut
     plain = _scaled_dense(data, direction, far, near, 0.5, at_border)
-    assert not torch.equal(_scaled_dense(data, direction, far, near, 0.5, at_border, beside), plain)  # it cut more
+    cut = _scaled_dense(data, direction, far, near, 0.5, at_border, beside)
+    assert not torch.equal(cut, plain)  # it cut more
+    # ... and kept whole what the inner ellipse holds within the half-plane's band (camera 0)
+    u = torch.arange(50, dtype=torch.float64)
+    offset = torch.stack(torch.broadcast_tensors(u, torch.arange(40, dtype=torch.float64)[:, None]), -1) - centers[0, 0]
+    held = (torch.einsum("hwi,ij,hwj->hw", offset, inverse(-1.5)[0], offset) <= 1) & (u > near[0]) & (u <= far[0])
+    held &= data[0] != 0
+    assert held.any() and torch.equal(cut[0][held], data[0][held]) and (plain[0][held] != data[0][held]).all()
 
 
 def test_a_suspect_frame_is_refitted_with_every_view_cut_at_its_fit(hand):

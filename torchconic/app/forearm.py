@@ -20,13 +20,32 @@ tracking, the previous frame's fit):
    the same whether the model covers it or not, so neither the rest of the forearm (a stump that
    pulls the wrist down the arm) nor a cut through the hand (that pushes it up) biases the fit.
 
-4. with ``beside`` (the default), the forearm beside the hand too: the wrist flexed or deviated
-   against the hand's axis turns the arm away from ``a``, so part of it lies beside the hand,
-   before the cut, where the half-plane keeps it. Of the pixels beyond the wrist's own line
-   (``a . p > a . w``, ``w`` the projected wrist) and before the cut, those outside every
-   ellipse of the hand grown by the margin (at each ellipsoid's depth) are set to 0 and those
-   outside the hand's ellipses but within the grown ones multiplied by ``band``; the hand in a
-   pose within the margin of ``state`` keeps every pixel, as for the half-plane.
+4. with ``beside`` (the default), the arm beside the hand, and room for the fingers:
+
+   - the wrist flexed or deviated against the hand's axis turns the arm away from ``a``, so part
+     of it lies beside the hand, before the cut, where the half-plane keeps it. Of the pixels
+     beyond the wrist's own line (``a . p > a . w``, ``w`` the projected wrist) and before the
+     cut, those outside every ellipse of the hand grown by the margin (at each ellipsoid's depth)
+     are set to 0 and the others get at most ``band``;
+   - before the cut, data within the hand's ellipses shrunk by ``INNER`` times the margin is kept
+     whole, in the half-plane's band too: a hand within that distance of ``state`` still covers
+     it, so it is the hand's; everything else near the hand is undecided. So the arm where a
+     finger was at ``state`` is not kept whole once the finger moved away from it (which pulled
+     the finger back onto the arm), and the thumb and palm near the wrist keep their data;
+   - the fingers' ellipsoids (those moved by a joint other than the root's) get ``FINGER`` times
+     the margin, in the grown ellipses and in the half-plane's cut (``s`` + the margin, or a
+     finger's own extreme + its margin, the farther): a fingertip moves 2-3 times as far as the
+     wrist in a frame (17-25 mm against 8-12 in ``scripts/forearm.py``'s sequences).
+
+   The hand in a pose within the margin of ``state`` keeps every pixel (tested), as for the
+   half-plane alone. Measured on the way (a one-off harness over ``scripts/forearm.py``'s
+   sequences, seeds 0-14, each rule added to the ones before): the inner ellipses got back a
+   little finger pulled onto the arm for ten frames (seed 7: fingertips 1.91 -> 0.55 times the
+   error without a forearm) and a lost thumb (seed 14: 55% -> 85% of frames within 10 mm).
+   Tried and not kept: in a view within 30 degrees of the axis (the arm seen end-on around the
+   fingers), the same cut all around the hand, not only beyond the wrist line: seed 13 62.5% ->
+   95%, but a hand moving 10 degrees a frame without an arm outruns the grown ellipses there
+   (``scripts/robustness.py``, 2 cameras seed 1: 100% -> 37.5%).
 
 Measured (``scripts/forearm.py``, README; 3 sequences, 4 cameras, 5 deg/frame): a hard cut at
 ``s + 10 mm`` (``band=1``) leaves a stump that pulls the wrist down the arm (95.8% of frames within
@@ -37,7 +56,9 @@ A camera that sees the axis within ``asin(min_sin)`` of its viewing ray (the han
 ellipsoid does not project to an ellipse keeps its silhouette as it is. No connected components:
 steps 2 and 4 already spare every pixel the hand can explain at that pose (tried for step 4, the
 arm beside the hand cut only where it joins the data beyond the cut: as good on 9 sequences
-overall, better on two, worse on one; not kept).
+overall, better on two, worse on one; not kept). With ``beside=False`` the cut is the half-plane
+of steps 1-3 alone (``TrackOptions(forearm="erase-plane")``), and :func:`forearm_lines` always
+gives its lines.
 """
 from __future__ import annotations
 
@@ -53,10 +74,13 @@ from ..errors import TorchconicError
 from ..forearm import FOREARM_BONES
 from ..projection import project_ellipsoids
 
-__all__ = ["BAND", "MARGIN_MM", "MIN_SIN", "erase_forearm", "forearm_lines", "touches_border"]
+__all__ = ["BAND", "FINGER", "INNER", "MARGIN_MM", "MIN_SIN", "erase_forearm", "forearm_lines",
+           "touches_border"]
 
 MARGIN_MM = 10.0  # see scripts/forearm.py: the README's measurements per margin
 BAND = 0.5  # the data's factor near the cut: undecided between hand and forearm
+INNER = 0.5  # the hand's ellipses that keep data whole are shrunk by INNER * margin
+FINGER = 2.0  # the fingers' ellipsoids get FINGER * margin
 MIN_SIN = 0.2  # the axis within 11.5 degrees of a camera's viewing ray: that camera is left alone
 KNUCKLE_BONE = "metacarpal_middle"
 
@@ -84,15 +108,19 @@ def _backward_axis(hand, x: torch.Tensor):
 class _Beside(NamedTuple):
     """Per camera, what the cut beside the hand needs (:func:`_beside_scale`): ``wrist`` (C,) ``a . w``
     at the projected wrist (+inf for a camera left alone), the hand's image ellipses' ``centers``
-    (C, E, 2) and inverse covariances ``inverse`` (C, E, 2, 2), and ``grown`` (C, E, 2, 2) those of
-    the ellipses with both semi-axes longer by the margin in pixels at the ellipsoid's depth (an
-    ellipse with semi-axes ``p + m``, ``q + m`` holds every point within ``m`` of the one with
-    ``p``, ``q``), all float64."""
+    (C, E, 2), the inverse covariances (C, E, 2, 2) of those ellipses with both semi-axes shorter by
+    ``INNER`` times the margin (``inner``) and longer by the margin, ``FINGER`` times it for a
+    finger's (``grown``), in pixels at the ellipsoid's depth, all float64; ``thick`` (C, E) bool,
+    False where the shorter semi-axis is not longer than the shrinking (no inner ellipse: a finger
+    thinner than that). An ellipse with semi-axes ``p + m``, ``q + m`` holds every point within
+    ``m`` of the one with ``p``, ``q``; every point of the one with ``p - m``, ``q - m`` lies at
+    least ``m`` inside it."""
 
     wrist: torch.Tensor
     centers: torch.Tensor
-    inverse: torch.Tensor
+    inner: torch.Tensor
     grown: torch.Tensor
+    thick: torch.Tensor
 
 
 @torch.no_grad()
@@ -119,7 +147,9 @@ def forearm_lines(cameras: Cameras, hand, state: torch.Tensor, margin_mm: float 
 
 @torch.no_grad()
 def _lines(cameras: Cameras, hand, state: torch.Tensor, margin_mm: float, min_sin: float, beside: bool):
-    """:func:`forearm_lines`'s four values and the :class:`_Beside` of the same pose (None unless ``beside``)."""
+    """:func:`forearm_lines`'s four values (with ``beside``, the cut ``offset`` also beyond each finger's
+    extreme by its margin), the band's near line ``s - m`` (C,), and the :class:`_Beside` of the same
+    pose (None unless ``beside``)."""
     _check_arguments(hand, state, margin_mm, min_sin)
     f64 = torch.float64
     x = state.to(device=hand.lengths.device, dtype=f64)
@@ -140,31 +170,48 @@ def _lines(cameras: Cameras, hand, state: torch.Tensor, margin_mm: float, min_si
     conics = project_ellipsoids(centers, shapes, K, R, t)  # (1, C, E, ...)
     m0, cov = conics.center[0], conics.covariance[0]  # (C, E, 2), (C, E, 2, 2)
     spread = torch.einsum("ci,ceij,cj->ce", direction, cov, direction).clamp_min(0).sqrt()
-    support = ((m0 * direction[:, None]).sum(-1) + spread).amax(-1)  # (C,) the hand's extreme along a
+    extremes = (m0 * direction[:, None]).sum(-1) + spread  # (C, E) each ellipse's extreme along a
+    support = extremes.amax(-1)  # (C,) the hand's extreme along a
     focal = 0.5 * (K[:, 0, 0] + K[:, 1, 1])
     pixels = margin_mm * focal / cam[:, 2]  # (C,) the margin in pixels at the wrist's depth
     offset = support + pixels
     active = (sine >= min_sin) & conics.valid[0].all(-1) & (cam[:, 2] > 0)
+    near = support - pixels
     if not beside:
-        return direction, support, offset, active, None
+        return direction, support, offset, active, near, None
     wrist = torch.where(active, (direction * project(cam)).sum(-1), torch.full_like(offset, math.inf))
-    # The inverse covariances of each ellipse and of the one grown by the margin, by the eigen form
-    # cov = V diag(l) V^T: semi-axes sqrt(l), grown to sqrt(l) + m. A camera left alone (no ellipse)
-    # never reaches them: its wrist line is at +inf.
-    values, vectors = torch.linalg.eigh(torch.where(active[:, None, None, None], cov, torch.eye(2, dtype=f64)))
-    values = values.clamp_min(1e-12)
-    inverse = (vectors / values[..., None, :]) @ vectors.transpose(-1, -2)
-    # The margin in pixels at each ellipsoid's own depth: a finger nearer the camera than the wrist
-    # moves more pixels for the same millimetres.
+    # The margin in pixels at each ellipsoid's own depth (a finger nearer the camera than the wrist
+    # moves more pixels for the same millimetres), FINGER times it for the fingers' ellipsoids.
     depth = torch.einsum("cij,ej->ce", R, centers[0]) + t[:, None, 2]  # (C, E)
-    grown_by = margin_mm * focal[:, None] / depth.clamp_min(1e-6)
-    grown = (vectors / (values.sqrt() + grown_by[..., None]).square()[..., None, :]) @ vectors.transpose(-1, -2)
-    return direction, support, offset, active, _Beside(wrist, m0, inverse, grown)
+    by = margin_mm * focal[:, None] / depth.clamp_min(1e-6)
+    grown_by = torch.where(_finger_ellipsoids(hand).to(x.device), FINGER * by, by)
+    offset = torch.maximum(offset, (extremes + grown_by).amax(-1))  # a finger's extreme + its margin
+    # The ellipses shrunk by INNER times the margin and grown by theirs, by the eigen form
+    # cov = V diag(l) V^T: semi-axes sqrt(l) - INNER m and sqrt(l) + m. A camera left alone (no
+    # ellipse) never reaches them: its wrist line is at +inf.
+    values, vectors = torch.linalg.eigh(torch.where(active[:, None, None, None], cov, torch.eye(2, dtype=f64)))
+    semi = values.clamp_min(1e-12).sqrt()
+
+    def inverse(axes):  # (C, E, 2) semi-axes along the eigenvectors -> (C, E, 2, 2) inverse covariances
+        return (vectors / axes.square()[..., None, :]) @ vectors.transpose(-1, -2)
+
+    shrink = INNER * by[..., None]
+    thick = (semi > shrink).all(-1)
+    inner = inverse(torch.where(thick[..., None], semi - shrink, semi))  # unused where not thick
+    ellipses = _Beside(wrist, m0, inner, inverse(semi + grown_by[..., None]), thick)
+    return direction, support, offset, active, near, ellipses
+
+
+def _finger_ellipsoids(hand) -> torch.Tensor:
+    """(E,) bool: the ellipsoids moved by a state entry that does not move the root bone (the fingers')."""
+    moves = hand._ellipsoid_moves  # (E, D): which state entries move each ellipsoid
+    return moves[:, ~moves[hand.ellipsoid_bone == 0].any(0)].any(-1)
 
 
 def erase_forearm(silhouettes: Union[torch.Tensor, np.ndarray], cameras: Cameras, hand, state: torch.Tensor,
                   margin_mm: float = MARGIN_MM, min_sin: float = MIN_SIN,
-                  band: float = BAND, at_border: bool = False, beside: bool = True) -> Union[torch.Tensor, np.ndarray]:
+                  band: float = BAND, at_border: bool = False, beside: bool = True,
+                  cut_share: float = 0.0) -> Union[torch.Tensor, np.ndarray]:
     """The silhouettes with the pixels beyond the hand along the forearm's direction set to 0, and those
     near the hand's end scaled by ``band``.
 
@@ -185,13 +232,21 @@ def erase_forearm(silhouettes: Union[torch.Tensor, np.ndarray], cameras: Cameras
             forearm leaves the image; a hand that moved more than the margin does not), and leave
             the others as they are (the tracker's setting). Measured: requiring 2% of the border
             instead of any pixel (against speckle there) left real arms in some views (77.5% of
-            frames within 10 mm instead of 100%, ``scripts/forearm.py``).
-        beside: also cut beside the hand: of the pixels beyond the wrist along ``a`` and before the
-            cut, those farther than the margin from every ellipse of the hand's silhouette at
-            ``state`` are set to 0, and those outside it but within the margin scaled by ``band``
-            (the forearm leaves the hand at the wrist flexed and deviated against the hand's axis,
-            so part of it lies beside the hand, not beyond it; the hand in a pose within the margin
-            of ``state`` keeps every pixel). False: the half-plane alone.
+            frames within 10 mm instead of 100%, ``scripts/forearm.py``). Only when some view's
+            data reach the border: else nothing is cut, whatever ``cut_share``.
+        beside: also cut beside the hand (module docstring, step 4): of the pixels beyond the
+            wrist along ``a`` and before the cut,
+            those farther than the margin (a finger's: ``FINGER`` times it) from every ellipse of
+            the hand's silhouette at ``state`` are set to 0 and the others scaled by ``band``, but
+            data more than ``INNER`` times the margin inside an ellipse is kept whole (in the
+            half-plane's band too); the cut itself also lies beyond each finger's extreme by its
+            margin. The forearm leaves the hand at the wrist flexed and deviated against the hand's
+            axis, so part of it lies beside the hand, not beyond it; the hand in a pose within the
+            margin of ``state`` keeps every pixel. False: the half-plane alone.
+        cut_share: with ``at_border``, also cut a view whose pixels set to 0 would be at least this
+            share of the image's (an arm that ends inside the view, while the hand leaves it: the
+            tracker's first frame at its given start, ``TrackOptions.forearm="erase"``); 0: the
+            border alone.
 
     Returns:
         the same shape, dtype, device and kind (tensor or numpy) as ``silhouettes``.
@@ -205,6 +260,8 @@ def erase_forearm(silhouettes: Union[torch.Tensor, np.ndarray], cameras: Cameras
     """
     if not 0 <= band <= 1:
         raise TorchconicError(f"erase_forearm: band must be in [0, 1], got {band}")
+    if not 0 <= cut_share <= 1:
+        raise TorchconicError(f"erase_forearm: cut_share must be in [0, 1], got {cut_share}")
     as_numpy = isinstance(silhouettes, np.ndarray)
     data = torch.from_numpy(silhouettes) if as_numpy else silhouettes
     H, W = cameras.image_size
@@ -217,44 +274,53 @@ def erase_forearm(silhouettes: Union[torch.Tensor, np.ndarray], cameras: Cameras
         # No view's data reaches the border, so none has a forearm to cut: the lines (a pose's
         # projection, 4-6 ms a frame) are not needed. The same values as below, a new array.
         return silhouettes.copy() if as_numpy else silhouettes.clone()
-    direction, support, offset, active, ellipses = _lines(cameras, hand, state, margin_mm, min_sin, beside)
-    direction, support, offset, active = (v.to(data.device) for v in (direction, support, offset, active))
+    direction, _, offset, active, near, ellipses = _lines(cameras, hand, state, margin_mm, min_sin, beside)
+    direction, offset, active, near = (v.to(data.device) for v in (direction, offset, active, near))
     ellipses = _Beside(*(v.to(data.device) for v in ellipses)) if beside else None
     # A camera left alone gets lines at +inf.
     inf = torch.tensor(float("inf"), dtype=torch.float64, device=data.device)
     far = torch.where(active, offset, inf).float()
-    near = torch.where(active, 2 * support - offset, inf).float()
-    out = _scaled(data, direction.float(), far, near, band, at_border, ellipses)
+    near = torch.where(active, near, inf).float()
+    out = _scaled(data, direction.float(), far, near, band, at_border, ellipses, cut_share)
     return out.numpy() if as_numpy else out
 
 
 def _beside_scale(beside: _Beside, cam: torch.Tensor, cols: torch.Tensor, rows: torch.Tensor,
-                  along: torch.Tensor, band: float) -> torch.Tensor:
-    """The factor of the cut beside the hand (``erase_forearm(beside=True)``) at the pixels (N,) of
-    cameras ``cam``, columns ``cols`` and rows ``rows``, ``along`` their ``a . p``: beyond the wrist
-    line, 1 within the hand's ellipses, ``band`` within the grown ones, else 0; 1 elsewhere."""
-    scale = torch.ones_like(along)
-    behind = (along > beside.wrist[cam].float()).nonzero(as_tuple=True)[0]
-    if behind.numel():
-        c = cam[behind]
-        offset = torch.stack([cols[behind], rows[behind]], -1).double()[:, None] - beside.centers[c]  # (n, E, 2)
+                  along: torch.Tensor, plane: torch.Tensor, near: torch.Tensor, far: torch.Tensor,
+                  band: float) -> torch.Tensor:
+    """The factor of the cut with the arm beside the hand (``erase_forearm(beside=True)``) at the
+    pixels (N,) of cameras ``cam``, columns ``cols`` and rows ``rows``, ``along`` their ``a . p``,
+    ``plane`` (N,) the half-plane's factor there, ``near``, ``far`` (C,) its lines: 0 beyond ``far``;
+    before it, 1 within the hand's ellipses shrunk by ``INNER`` times the margin (the hand's, as long
+    as it moved less than that), else the half-plane's factor and, beyond the wrist line, at most
+    ``band`` within the grown ellipses and 0 outside them."""
+    scale = plane.clone()
+    start = torch.minimum(beside.wrist.float(), near)
+    near_hand = ((along > start[cam]) & (along <= far[cam])).nonzero(as_tuple=True)[0]
+    if near_hand.numel():
+        c = cam[near_hand]
+        offset = torch.stack([cols[near_hand], rows[near_hand]], -1).double()[:, None] - beside.centers[c]  # (n, E, 2)
 
-        def inside(inverse):  # (n,) whether the pixel lies in some ellipse
-            return (torch.einsum("nei,neij,nej->ne", offset, inverse[c], offset) <= 1).any(-1)
+        def within(inverse):  # (n, E) whether the pixel lies in each ellipse
+            return torch.einsum("nei,neij,nej->ne", offset, inverse[c], offset) <= 1
 
-        factor = torch.where(inside(beside.inverse), 1.0, torch.where(inside(beside.grown), band, 0.0))
-        scale[behind] = factor.to(scale.dtype)
+        inside = (within(beside.inner) & beside.thick[c]).any(-1)
+        behind = along[near_hand] > beside.wrist[c].float()
+        # beyond the wrist line: band near the hand, 0 beyond the grown ellipses
+        lateral = torch.where(behind, torch.where(within(beside.grown).any(-1), band, 0.0), 1.0).to(scale.dtype)
+        scale[near_hand] = torch.where(inside, torch.ones_like(lateral), torch.minimum(plane[near_hand], lateral))
     return scale
 
 
 def _scaled(data: torch.Tensor, direction: torch.Tensor, far: torch.Tensor, near: torch.Tensor, band: float,
-            at_border: bool, beside: Optional[_Beside] = None) -> torch.Tensor:
+            at_border: bool, beside: Optional[_Beside] = None, cut_share: float = 0.0) -> torch.Tensor:
     """:func:`erase_forearm`'s pixel work on the nonzero pixels of ``data`` only (a zero stays zero):
     the same values as :func:`_scaled_dense`, its reference (tested), for a tenth of the time on
     masks (a hand covers a few percent of a view).
 
     ``data`` (C, H, W) or (1, C, H, W); ``direction`` (C, 2), ``far``, ``near`` (C,) float32;
-    ``beside``: the cut beside the hand (:func:`_beside_scale`), None: none.
+    ``beside``: the cut beside the hand (:func:`_beside_scale`), None: none; ``cut_share``: as for
+    :func:`erase_forearm`.
     """
     C, H, W = data.shape[-3:]
     flat = data.reshape(C, H * W)
@@ -264,12 +330,16 @@ def _scaled(data: torch.Tensor, direction: torch.Tensor, far: torch.Tensor, near
     along = direction[cam, 0] * cols.float() + direction[cam, 1] * rows.float()
     scale = torch.where(along > far[cam], 0.0, torch.where(along > near[cam], band, 1.0))
     if beside is not None:
-        scale = torch.minimum(scale, _beside_scale(beside, cam, cols, rows, along, band))
+        scale = _beside_scale(beside, cam, cols, rows, along, scale, near, far, band)
     values = flat[cam, pixel]
     if at_border:
         edge = (rows == 0) | (rows == H - 1) | (cols == 0) | (cols == W - 1)
-        beyond = (values > 0) & (scale == 0) & edge
-        leaves = torch.zeros(C, dtype=torch.bool, device=data.device).index_put_((cam,), beyond, accumulate=True)
+        zeroed = (values > 0) & (scale == 0)
+        leaves = torch.zeros(C, dtype=torch.bool, device=data.device).index_put_((cam,), zeroed & edge, accumulate=True)
+        if cut_share > 0:
+            count = torch.zeros(C, dtype=torch.long, device=data.device)
+            count.index_put_((cam,), zeroed.long(), accumulate=True)
+            leaves |= count >= cut_share * H * W
         scale = torch.where(leaves[cam], scale, torch.ones_like(scale))
     out = flat.clone()
     out[cam, pixel] = (values * scale).to(data.dtype)  # integer masks (0 / 255) get 127 in the band
@@ -277,7 +347,7 @@ def _scaled(data: torch.Tensor, direction: torch.Tensor, far: torch.Tensor, near
 
 
 def _scaled_dense(data: torch.Tensor, direction: torch.Tensor, far: torch.Tensor, near: torch.Tensor, band: float,
-                  at_border: bool, beside: Optional[_Beside] = None) -> torch.Tensor:
+                  at_border: bool, beside: Optional[_Beside] = None, cut_share: float = 0.0) -> torch.Tensor:
     """The reference form of :func:`_scaled`: every pixel of every view (C, H, W)."""
     C, H, W = data.shape[-3:]
     u = torch.arange(W, dtype=torch.float32, device=data.device)
@@ -288,14 +358,16 @@ def _scaled_dense(data: torch.Tensor, direction: torch.Tensor, far: torch.Tensor
         cam = torch.arange(C, device=data.device)[:, None, None].expand(C, H, W).reshape(-1)
         cols = torch.arange(W, device=data.device).expand(C, H, W).reshape(-1)
         rows = torch.arange(H, device=data.device)[:, None].expand(C, H, W).reshape(-1)
-        lateral = _beside_scale(beside, cam, cols, rows, along.reshape(-1), band)
-        scale = torch.minimum(scale, lateral.reshape(C, H, W))
+        scale = _beside_scale(beside, cam, cols, rows, along.reshape(-1), scale.reshape(-1), near, far,
+                              band).reshape(C, H, W)
     if at_border:
         beyond = (data.reshape(scale.shape) > 0) & (scale == 0)
         edge = torch.zeros(H, W, dtype=torch.bool, device=data.device)
         edge[[0, -1], :] = True
         edge[:, [0, -1]] = True
         leaves = (beyond & edge).flatten(1).any(-1)  # (C,): the data beyond the cut leaves the image
+        if cut_share > 0:
+            leaves |= beyond.flatten(1).sum(-1) >= cut_share * H * W  # or is a large part of it
         scale = torch.where(leaves[:, None, None], scale, torch.ones_like(scale))
     return (data * scale).to(data.dtype)
 

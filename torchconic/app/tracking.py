@@ -104,6 +104,7 @@ BINARY_SATURATION = 0.5  # measured in tests/test_recovery.py: fits binary silho
 PLACEMENTS = ("search", "hull")
 MOTIONS = ("none", "velocity")
 FOREARMS = ("erase", "erase-plane", "erase-border", "none")
+FIRST_CUT_SHARE = 0.01  # the first frame: a view is also cut where the cut takes 1% of the image (_erased)
 # The fields that make TrackOptions the paper's single-start tracker (TrackOptions.paper).
 PAPER_TRACKER = dict(recovery=False, motion="none", temporal=0.0, sharp_saturation=None, fine_saturation=None,
                      interpenetration=0.0, forearm="none", finger_sweep=False)
@@ -180,11 +181,13 @@ class TrackOptions:
             its forearm direction at the expected pose are erased (:func:`~torchconic.app.forearm.erase_forearm`:
             real silhouettes hold the arm): on binary silhouettes after a good frame, when some
             view's data reach the image border, in every view, else (before any good frame, after
-            a suspect one, field images) only in the views where they reach the image border;
+            a suspect one, field images) only in the views where they reach the image border (on
+            the first frame, at its given start, also where the cut takes 1% of the image);
             a first frame found by the search is refitted once erased at its pose. Each cut also
-            takes the arm beside the hand beyond the wrist (``erase_forearm(beside=True)``), and a
-            suspect frame is refitted once with every view cut at its own fit (kept when it then
-            passes the loss test). Nothing is erased for a hand with its own forearm
+            takes the arm beside the hand beyond the wrist (``erase_forearm(beside=True)``; the
+            fingers get twice the margin), and a suspect frame is refitted once with every view
+            cut at its own fit (kept when it then passes the loss test). Nothing is erased for a
+            hand with its own forearm
             (:func:`~torchconic.forearm.with_forearm`). ``"erase-plane"``: the half-plane cut alone
             and no refit at the fit (the default until both were measured better:
             ``scripts/forearm.py``, README). ``"erase-border"``: the half-plane and the border rule
@@ -1098,11 +1101,20 @@ def _erased(tracker: Tracker, silhouettes, h: TrackHistory, init: Optional[torch
     (``forearm="erase"`` or ``"erase-plane"``, binary silhouettes), when some view's data reach the
     image border, every view is cut; otherwise (before any good frame, after a suspect one, or
     always with ``forearm="erase-border"``) only the views whose data beyond the cut reach the image
-    border: where the pose is uncertain a hand that moved past the cut must not be cut. Each cut
-    also takes the arm beside the hand where :func:`_beside` says so."""
+    border: where the pose is uncertain a hand that moved past the cut must not be cut. On the first
+    frame, at its given start, ``forearm="erase"`` also cuts the views where the cut takes
+    :data:`FIRST_CUT_SHARE` of the image (measured, ``scripts/forearm.py`` seed 9: the hand leaves
+    a view at the border while its arm ends inside it, so the border rule kept the arm and the next
+    16 frames were flagged; cutting every view there instead lost brisk sequences without a forearm,
+    ``scripts/robustness.py`` 5 deg/frame 4 cameras seed 1: 100% -> 97.5% of frames within 10 mm).
+    Each cut also takes the arm beside the hand where :func:`_beside` says so."""
     if h.state is None:
-        return silhouettes if init is None else erase_forearm(silhouettes, tracker.cameras, tracker.hand, init,
-                                                              at_border=True, beside=_beside(tracker))
+        # The first frame's given start is that frame's own pose: with forearm="erase" a view is also
+        # cut where what the cut takes is 1% of the image (an arm that ends inside the view while the
+        # hand leaves it; speckle beyond the cut is far less).
+        return silhouettes if init is None else erase_forearm(
+            silhouettes, tracker.cameras, tracker.hand, init, at_border=True, beside=_beside(tracker),
+            cut_share=FIRST_CUT_SHARE if _beside(tracker) else 0.0)
     if not h.last_tracked:  # after a gap the hand may be anywhere: nothing to cut by
         return silhouettes
     pose, margin = h.state, MARGIN_MM
