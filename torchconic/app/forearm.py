@@ -235,9 +235,9 @@ def erase_forearm(silhouettes: Union[torch.Tensor, np.ndarray], cameras: Cameras
             frames within 10 mm instead of 100%, ``scripts/forearm.py``). Only when some view's
             data reach the border: else nothing is cut, whatever ``cut_share``.
         beside: also cut beside the hand (module docstring, step 4): of the pixels beyond the
-            wrist along ``a`` and before the cut,
-            those farther than the margin (a finger's: ``FINGER`` times it) from every ellipse of
-            the hand's silhouette at ``state`` are set to 0 and the others scaled by ``band``, but
+            wrist along ``a`` and before the cut, those farther than the margin (a finger's:
+            ``FINGER`` times it) from every ellipse of the hand's silhouette at ``state`` are set
+            to 0 and the others scaled by ``band``, but
             data more than ``INNER`` times the margin inside an ellipse is kept whole (in the
             half-plane's band too); the cut itself also lies beyond each finger's extreme by its
             margin. The forearm leaves the hand at the wrist flexed and deviated against the hand's
