@@ -45,6 +45,13 @@ def _arm_frames(hand, arm, cameras):
         yield x, data, plain, (data > 0) & ~plain
 
 
+def _nearest_margin(cameras, hand, state, margin):
+    """(C,) the margin in pixels at the hand's nearest ellipsoid's depth (the most pixels it spans)."""
+    centers = hand.ellipsoids(state.double())[0][0]  # (E, 3)
+    nearest = (torch.einsum("cij,ej->ce", cameras.R.double(), centers) + cameras.t.double()[:, None, 2]).amin(-1)
+    return margin * 0.5 * (cameras.K[:, 0, 0] + cameras.K[:, 1, 1]) / nearest
+
+
 def _beside_region(cameras, hand, state, margin, forearm):
     """The forearm pixels (C, H, W) beyond the wrist line and before the half-plane's cut of
     :func:`forearm_lines` at ``state``; False in views left alone."""
@@ -97,8 +104,7 @@ def test_removes_the_forearm(hand, arm):
         direction, _, _, active = forearm_lines(cameras, hand, x[None, :26], margin_mm=margin)
         wrist = hand.joints(x[None, :26].double())[0, 0]
         pixels = margin * focal / (cameras.R @ wrist + cameras.t)[:, 2]
-        centers = hand.ellipsoids(x[None, :26].double())[0][0]  # (E, 3)
-        nearest = (torch.einsum("cij,ej->ce", cameras.R.double(), centers) + cameras.t.double()[:, None, 2]).amin(-1)
+        nearest = _nearest_margin(cameras, hand, x[None, :26], margin)
         for c in range(3):
             along = direction[c, 0] * u + direction[c, 1] * v
             extreme = along[plain[c]].max()
@@ -109,7 +115,7 @@ def test_removes_the_forearm(hand, arm):
             if i == 0:  # upright, seen from the side: the 10 mm band is a small part of the visible forearm
                 assert far.sum() > 0.5 * forearm[c].sum()
             assert (out[c][far] == 0).all()
-            assert (full[c][forearm[c] & (along > extreme + FINGER * margin * focal[c] / nearest[c] + 1.0)] == 0).all()
+            assert (full[c][forearm[c] & (along > extreme + FINGER * nearest[c] + 1.0)] == 0).all()
             # kept whole only before the band (beside the hand), which starts at most 1 px before extreme - margin
             kept = forearm[c] & (out[c] == 1)
             assert (along[kept] <= extreme + 1.0 - pixels[c]).all()
@@ -121,10 +127,8 @@ def test_cuts_the_forearm_beside_the_hand(hand, arm):
     beside the hand, before the half-plane's cut. ``beside`` zeroes the forearm pixels beyond the wrist
     line that lie farther from the hand's silhouette than the grown ellipses reach (at most twice a
     finger's margin, FINGER times the margin, at the nearest ellipsoid's depth, plus a pixel for the
-    pixel grid), keeps no forearm
-    pixel beyond the wrist line whole
-    (those within the margin get the band), and keeps every hand pixel; ``beside=False`` leaves
-    those pixels as they were."""
+    pixel grid), keeps no forearm pixel beyond the wrist line whole (those within the margin get
+    the band), and keeps every hand pixel; ``beside=False`` leaves those pixels as they were."""
     import cv2
 
     cameras = demo_cameras(3, SIZE)
@@ -136,9 +140,7 @@ def test_cuts_the_forearm_beside_the_hand(hand, arm):
         half_plane = erase_forearm(data, cameras, hand, state, margin_mm=margin, beside=False)
         assert (out[plain] > 0).all()
         behind = _beside_region(cameras, hand, state, margin, forearm)
-        centers = hand.ellipsoids(state.double())[0][0]  # (E, 3)
-        nearest = (torch.einsum("cij,ej->ce", cameras.R.double(), centers) + cameras.t.double()[:, None, 2]).amin(-1)
-        pixels = margin * 0.5 * (cameras.K[:, 0, 0] + cameras.K[:, 1, 1]) / nearest
+        pixels = _nearest_margin(cameras, hand, state, margin)
         for c in range(3):
             distance = torch.from_numpy(cv2.distanceTransform((~plain[c]).numpy().astype(np.uint8), cv2.DIST_L2, 5))
             far = behind[c] & (distance > 2 * FINGER * pixels[c] + 1.5)
@@ -154,8 +156,8 @@ def test_a_hand_within_the_margin_keeps_its_pixels_and_no_arm_pixel_whole(hand, 
     frame): every hand pixel is kept (nonzero), and no forearm pixel beyond the wrist line and before
     the half-plane's cut is kept whole. Beside the hand only the ellipses shrunk by half the margin keep
     data whole, and every point of them lies within the moved hand (its image moves by less than
-    half the margin: 4-4.3 mm here), so the arm left there is halved at most; ellipses of the expected pose itself
-    would keep the arm where the hand was."""
+    half the margin: 4-4.3 mm here), so the arm left there is halved at most; ellipses of the
+    expected pose itself would keep the arm where the hand was."""
     cameras = demo_cameras(3, SIZE)
     margin = 10.0
     kept_half = 0

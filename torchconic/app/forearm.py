@@ -203,9 +203,9 @@ def _lines(cameras: Cameras, hand, state: torch.Tensor, margin_mm: float, min_si
 
 
 def _finger_ellipsoids(hand) -> torch.Tensor:
-    """(E,) bool: the ellipsoids moved by a state entry that does not move the root bone (the fingers')."""
-    moves = hand._ellipsoid_moves  # (E, D): which state entries move each ellipsoid
-    return moves[:, ~moves[hand.ellipsoid_bone == 0].any(0)].any(-1)
+    """(E,) bool: the ellipsoids moved by a state entry other than the root's (the fingers')."""
+    # _ellipsoid_moves (E, D): which state entries move each ellipsoid (the twists' own mask)
+    return hand._ellipsoid_moves[:, ~hand.root_mask()].any(-1)
 
 
 def erase_forearm(silhouettes: Union[torch.Tensor, np.ndarray], cameras: Cameras, hand, state: torch.Tensor,
@@ -237,12 +237,12 @@ def erase_forearm(silhouettes: Union[torch.Tensor, np.ndarray], cameras: Cameras
         beside: also cut beside the hand (module docstring, step 4): of the pixels beyond the
             wrist along ``a`` and before the cut, those farther than the margin (a finger's:
             ``FINGER`` times it) from every ellipse of the hand's silhouette at ``state`` are set
-            to 0 and the others scaled by ``band``, but
-            data more than ``INNER`` times the margin inside an ellipse is kept whole (in the
-            half-plane's band too); the cut itself also lies beyond each finger's extreme by its
-            margin. The forearm leaves the hand at the wrist flexed and deviated against the hand's
-            axis, so part of it lies beside the hand, not beyond it; the hand in a pose within the
-            margin of ``state`` keeps every pixel. False: the half-plane alone.
+            to 0 and the others scaled by ``band``, but data more than ``INNER`` times the margin
+            inside an ellipse is kept whole (in the half-plane's band too); the cut itself also
+            lies beyond each finger's extreme by its margin. The forearm leaves the hand at the
+            wrist flexed and deviated against the hand's axis, so part of it lies beside the hand,
+            not beyond it; the hand in a pose within the margin of ``state`` keeps every pixel.
+            False: the half-plane alone.
         cut_share: with ``at_border``, also cut a view whose pixels set to 0 would be at least this
             share of the image's (an arm that ends inside the view, while the hand leaves it: the
             tracker's first frame at its given start, ``TrackOptions.forearm="erase"``); 0: the

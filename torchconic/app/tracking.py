@@ -187,11 +187,11 @@ class TrackOptions:
             takes the arm beside the hand beyond the wrist (``erase_forearm(beside=True)``; the
             fingers get twice the margin), and a suspect frame is refitted once with every view
             cut at its own fit (kept when it then passes the loss test). Nothing is erased for a
-            hand with its own forearm
-            (:func:`~torchconic.forearm.with_forearm`). ``"erase-plane"``: the half-plane cut alone
-            and no refit at the fit (the default until both were measured better:
-            ``scripts/forearm.py``, README). ``"erase-border"``: the half-plane and the border rule
-            always (the default before that). ``"none"``: the data as it is.
+            hand with its own forearm (:func:`~torchconic.forearm.with_forearm`).
+            ``"erase-plane"``: the half-plane cut alone and no refit at the fit (the default until
+            the cut beside the hand and the refit were measured better: ``scripts/forearm.py``,
+            README). ``"erase-border"``: the half-plane and the border rule always (the default
+            before that). ``"none"``: the data as it is.
         motion: where a frame's LM starts: ``"none"``, the previous frame's pose (the paper's
             rule), or ``"velocity"``, the constant-velocity prediction from the last two frames
             (within the joint limits), whichever of the two has the lower cost (one render), and
@@ -1112,9 +1112,11 @@ def _erased(tracker: Tracker, silhouettes, h: TrackHistory, init: Optional[torch
         # The first frame's given start is that frame's own pose: with forearm="erase" a view is also
         # cut where what the cut takes is 1% of the image (an arm that ends inside the view while the
         # hand leaves it; speckle beyond the cut is far less).
-        return silhouettes if init is None else erase_forearm(
-            silhouettes, tracker.cameras, tracker.hand, init, at_border=True, beside=_beside(tracker),
-            cut_share=FIRST_CUT_SHARE if _beside(tracker) else 0.0)
+        if init is None:
+            return silhouettes
+        beside = _beside(tracker)
+        return erase_forearm(silhouettes, tracker.cameras, tracker.hand, init, at_border=True, beside=beside,
+                             cut_share=FIRST_CUT_SHARE if beside else 0.0)
     if not h.last_tracked:  # after a gap the hand may be anywhere: nothing to cut by
         return silhouettes
     pose, margin = h.state, MARGIN_MM
