@@ -6,7 +6,7 @@ import pytest
 import torch
 
 from torchconic import Cameras, HandModel, ShapeError, SilhouetteRenderer, TorchconicError
-from torchconic.app.forearm import FINGER, erase_forearm, forearm_lines
+from torchconic.app.forearm import BORDER_DEPTH, FINGER, border_pixels, erase_forearm, forearm_lines, touches_border
 from torchconic.app.synth import random_trajectory
 from torchconic.app.tracking import TrackHistory, TrackOptions, Tracker, track_sequence
 from torchconic.cameras import demo_cameras
@@ -280,7 +280,7 @@ def test_cut_share_also_cuts_an_arm_that_ends_inside_the_view(hand, arm):
     hand_pixels = _masks(hand, cameras, state)[0] > 0
     inside = data.clone()
     inside[:, :12], inside[:, -12:], inside[:, :, :12], inside[:, :, -12:] = 0, 0, 0, 0  # the arm ends inside
-    inside[0, 0, 0] = 1.0  # one speckle pixel on the border (before the cut), so the data touch it
+    inside[0, :BORDER_DEPTH, 0] = 1.0  # a run on the border (before the cut), deep enough to count
     full = erase_forearm(inside, cameras, hand, state)
     zeroed = ((inside > 0) & (full == 0)).flatten(1).sum(-1) / (SIZE[0] * SIZE[1])  # (C,) share of the image
     share = 0.007  # between the views' shares (0.56-0.82% here): some views are cut, some not
@@ -316,15 +316,72 @@ def test_at_border_without_border_pixels_returns_a_copy_and_still_checks(hand, a
         erase_forearm(data, cameras, hand, x[:, :20], at_border=True)
 
 
-@pytest.mark.parametrize("forearm, after_good, beside", [("erase", False, True), ("erase-plane", False, False),
-                                                          ("erase-border", True, False)])
+def test_border_pixels_count_data_that_leaves_the_image_not_speckle():
+    """A border pixel counts when it and its inward neighbours, BORDER_DEPTH pixels in all, are > 0
+    (on each of the four sides, a corner either way); one pixel short does not, nor do isolated ones."""
+    d = BORDER_DEPTH
+    # per side: the run's pixels from the border inwards (row, column), on a (20, 30) image
+    runs = [[(k, 9) for k in range(d)], [(19 - k, 9) for k in range(d)], [(7, k) for k in range(d)],
+            [(7, 29 - k) for k in range(d)]]
+    for run in runs:
+        deep = torch.zeros(2, 20, 30)
+        for r, c in run:
+            deep[1, r, c] = 1.0
+        short = deep.clone()
+        short[(1, *run[-1])] = 0.0  # the innermost pixel off: one pixel short
+        mask = border_pixels(deep)
+        assert int(mask.sum()) == 1 and bool(mask[(1, *run[0])]) and touches_border(deep)
+        assert not touches_border(short)
+    corner = torch.zeros(1, 10, 10)
+    corner[0, 0, :d] = 0.5  # along the top border from the corner: deep across the left border only
+    assert bool(border_pixels(corner)[0, 0, 0]) and int(border_pixels(corner).sum()) == 1
+    speckle = (torch.rand(3, 240, 320, generator=torch.Generator().manual_seed(0)) < 0.002).float()
+    assert speckle[:, [0, -1]].any() and not touches_border(speckle)  # speckle on the border does not count
+    tiny = torch.ones(1, 2, 2)  # smaller than BORDER_DEPTH: its whole height and width
+    assert bool(border_pixels(tiny).all())
+
+
+def test_speckle_on_the_border_leaves_the_views_uncut(hand):
+    """Masks of a hand alone with speckle over the whole image: at_border cuts no view (before, any
+    border pixel counted, and the speckle had every view cut)."""
+    cameras = demo_cameras(3, SIZE)
+    state = hand.rest_state(1)
+    data = _masks(hand, cameras, state)[0]
+    flips = torch.rand(data.shape, generator=torch.Generator().manual_seed(1)) < 0.01
+    noisy = (data > 0).logical_xor(flips).float()
+    assert noisy[:, [0, -1]].any() or noisy[:, :, [0, -1]].any()
+    assert torch.equal(erase_forearm(noisy, cameras, hand, state, at_border=True), noisy)
+    assert not torch.equal(erase_forearm(noisy, cameras, hand, state), noisy)  # without at_border: cut
+
+
+def test_the_tracker_cuts_nothing_from_speckled_masks_without_an_arm(hand):
+    """Speckle over the whole image, no arm, the hand inside every view: the default tracker's poses
+    are those of forearm="none" bit for bit (before, the speckle on the border had every view cut
+    after the first frame, and the cut's band took data of the hand)."""
+    cameras = demo_cameras(3, SIZE)
+    truth = random_trajectory(hand, 4, 2.0, seed=1)
+    clean = _masks(hand, cameras, truth) > 0
+    assert not touches_border(clean.float())
+    flips = torch.rand(clean.shape, generator=torch.Generator().manual_seed(2)) < 0.002
+    noisy = clean.logical_xor(flips).float()
+    assert noisy[..., [0, -1], :].any()  # speckle on the border
+    states = {}
+    for forearm in ("erase", "none"):
+        tracker = Tracker(hand, cameras, TrackOptions(recovery=False, forearm=forearm))
+        states[forearm] = torch.cat([f.state for f in track_sequence(tracker, noisy.numpy(), init=truth[:1].float())])
+    assert torch.equal(states["erase"], states["none"])
+
+
+@pytest.mark.parametrize("forearm, after_good, beside", [("erase", (True, True), True),
+                                                          ("erase-plane", (False, False), False),
+                                                          ("erase-border", (True, False), False)])
 def test_every_view_is_cut_after_a_good_frame(hand, monkeypatch, forearm, after_good, beside):
-    """forearm="erase" and "erase-plane" cut every view once a frame was good (the pose is then trusted)
-    and some view's data touch the image border (an arm leaves the image somewhere), the border rule
-    before that (the first frame, at its given start, too, where "erase" also cuts a view whose cut
-    takes 1% of the image), after a suspect frame and on data that touch no border; "erase-border"
-    keeps the border rule always. Only "erase" also cuts beside the hand. (The values seen are
-    ``at_border``: False cuts every view.)"""
+    """Once a frame was good (the pose is then trusted), forearm="erase" cuts every view as soon as
+    some view's data beyond the cut leave the image (``all_views``), and "erase-plane" as soon as any
+    data touch the border; the border rule before that (the first frame, at its given start, too,
+    where "erase" also cuts a view whose cut takes 1% of the image), after a suspect frame and on
+    data that touch no border; "erase-border" keeps the border rule always. Only "erase" also cuts
+    beside the hand. (The values seen are ``at_border, all_views``: at_border False cuts every view.)"""
     from torchconic.app import tracking
 
     seen = []
@@ -333,7 +390,7 @@ def test_every_view_is_cut_after_a_good_frame(hand, monkeypatch, forearm, after_
     shares = []
 
     def spy(*args, **kwargs):
-        seen.append(kwargs.get("at_border"))
+        seen.append((kwargs.get("at_border"), kwargs.get("all_views", False)))
         shares.append(kwargs.get("cut_share", 0.0))
         assert kwargs.get("beside") == beside
         return real(*args, **kwargs)
@@ -344,31 +401,60 @@ def test_every_view_is_cut_after_a_good_frame(hand, monkeypatch, forearm, after_
     inside = _masks(hand, cameras, truth).numpy()
     assert not (inside[..., [0, -1], :].any() or inside[..., :, [0, -1]].any())
     touching = inside.copy()
-    touching[:, 1, 0, 0] = 1.0  # one border pixel in one view (speckle, or an arm's end)
+    touching[:, 1, :BORDER_DEPTH, 0] = 1.0  # a run on the border of one view, deep enough to count (an arm's end)
     tracker = Tracker(hand, cameras, TrackOptions(recovery=False, forearm=forearm))
     fits = list(track_sequence(tracker, touching, init=truth[:1].float()))
     assert not any(f.suspect for f in fits)
-    assert seen == [True] + [after_good] * 3  # the first frame: only the given start is known
+    assert seen == [(True, False)] + [after_good] * 3  # the first frame: only the given start is known
     # ... though "erase" also cuts a first-frame view where the cut takes 1% of the image
     assert shares == [tracking.FIRST_CUT_SHARE if beside else 0.0] + [0.0] * 3 and tracking.FIRST_CUT_SHARE == 0.01
     seen.clear()
     list(track_sequence(Tracker(hand, cameras, TrackOptions(recovery=False, forearm=forearm)), inside,
                         init=truth[:1].float()))
-    assert seen == [True] * 4  # nothing reaches the border: no view is cut
+    assert seen == [(True, False)] + [after_good if forearm == "erase" else (True, False)] * 3  # nothing is cut
     seen.clear()
     history = tracking.TrackHistory()
     history.update(dataclasses.replace(fits[-1], suspect=True))
     history.update(dataclasses.replace(fits[-1], suspect=True))  # tracked, but suspect: border rule
     list(track_sequence(tracker, touching[:1], history=history))
-    assert seen == [True]
+    assert seen == [(True, False)]
+
+
+def test_all_views_cuts_every_view_once_an_arm_leaves_one_and_nothing_for_a_hand_at_the_border(hand, arm):
+    """``all_views`` (with ``at_border``): an arm that leaves the image in one view and ends inside the
+    others gets every view cut, as without ``at_border``; the hand alone leaving the image (its
+    fingers on the border, nothing beyond the cut) gets none."""
+    cameras = demo_cameras(3, SIZE)
+    x = arm.rest_state(1)
+    x[0, -2:] = torch.tensor([0.25, 0.1])
+    state = hand.rest_state(1)
+    data = _masks(arm, cameras, x)[0]
+    inside = data.clone()
+    inside[1:, :12], inside[1:, -12:], inside[1:, :, :12], inside[1:, :, -12:] = 0, 0, 0, 0  # ends inside 1, 2
+    assert touches_border(inside[:1]) and not touches_border(inside[1:])
+    full = erase_forearm(inside, cameras, hand, state)
+    some = erase_forearm(inside, cameras, hand, state, at_border=True)
+    assert torch.equal(some[1:], inside[1:]) and not torch.equal(full[1:], inside[1:])  # the border rule alone
+    torch.testing.assert_close(erase_forearm(inside, cameras, hand, state, at_border=True, all_views=True), full)
+    # the hand alone, shifted along its fingers until they leave the image in some view
+    for shift in range(0, 200, 10):
+        moved = state.clone()
+        moved[0, 1] += shift
+        alone = _masks(hand, cameras, moved)[0]
+        if touches_border(alone):
+            break
+    assert touches_border(alone) and not (erase_forearm(alone, cameras, hand, moved) == alone).all()
+    assert torch.equal(erase_forearm(alone, cameras, hand, moved, at_border=True, all_views=True), alone)
+    with pytest.raises(TorchconicError, match="all_views"):
+        erase_forearm(inside, cameras, hand, state, all_views=True)  # without at_border
 
 
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64, torch.uint8])
 @pytest.mark.parametrize("at_border", [False, True])
 def test_the_sparse_pixel_work_is_the_dense_reference(dtype, at_border):
     """_scaled (nonzero pixels only) equals _scaled_dense (every pixel) bit for bit: masks with speckle,
-    grey levels, a camera left alone (lines at +inf), integer masks, the border rule, with and without
-    the cut beside the hand."""
+    grey levels, a camera left alone (lines at +inf), integer masks, the border rule (and every view
+    cut once the arm leaves one), with and without the cut beside the hand."""
     from torchconic.app.forearm import _Beside, _scaled, _scaled_dense
 
     gen = torch.Generator().manual_seed(4)
@@ -392,9 +478,12 @@ def test_the_sparse_pixel_work_is_the_dense_reference(dtype, at_border):
     for ellipses in (None, beside):
         for x in (data, data[None]):
             for share in (0.0, 0.002, 0.5):  # the share of the image a view's cut takes, that cuts it
-                got = _scaled(x, direction, far, near, 0.5, at_border, ellipses, share)
-                want = _scaled_dense(x, direction, far, near, 0.5, at_border, ellipses, share)
-                assert got.dtype == want.dtype == x.dtype and got.shape == x.shape and torch.equal(got, want)
+                for every in (False, True) if at_border and ellipses is not None else (False,):
+                    got = _scaled(x, direction, far, near, 0.5, at_border, ellipses, share, every)
+                    want = _scaled_dense(x, direction, far, near, 0.5, at_border, ellipses, share, every)
+                    assert got.dtype == want.dtype == x.dtype and got.shape == x.shape and torch.equal(got, want)
+                    if every:  # data on the border outside the ellipses: every view is cut
+                        assert torch.equal(got, _scaled(x, direction, far, near, 0.5, False, ellipses))
         assert not torch.equal(_scaled(data, direction, far, near, 0.5, at_border, ellipses), data)  # something was cut
     plain = _scaled_dense(data, direction, far, near, 0.5, at_border)
     cut = _scaled_dense(data, direction, far, near, 0.5, at_border, beside)
@@ -420,7 +509,7 @@ def test_a_suspect_frame_is_refitted_with_every_view_cut_at_its_fit(hand):
     frame = _masks(arm, cameras, flexed[2:]).numpy()
     inside = frame[0, 1]
     assert not (inside[[0, -1]].any() or inside[:, [0, -1]].any())  # the arm ends inside view 1
-    frame[0, 0, 0, 0] = 1.0  # some view's data touch the border (here one pixel of speckle)
+    frame[0, 0, :BORDER_DEPTH, 0] = 1.0  # some view's data leave the image (a run on the border, not speckle)
     plain = _masks(hand, cameras, truth[:2]).numpy()
     fits = {}
     for forearm in ("erase", "erase-border"):

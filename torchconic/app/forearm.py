@@ -47,6 +47,18 @@ tracking, the previous frame's fit):
    95%, but a hand moving 10 degrees a frame without an arm outruns the grown ellipses there
    (``scripts/robustness.py``, 2 cameras seed 1: 100% -> 37.5%).
 
+5. the image border (``at_border``, the tracker's setting): a view is cut only where its data
+   beyond the cut leave the image (an arm does; a hand that moved past the cut does not), and with
+   ``all_views`` every view as soon as some view's data leave the image outside every grown
+   ellipse of the hand (data the hand cannot explain: an arm; the hand's own fingers leaving the
+   image are not one). A border pixel counts when it and its inward neighbours, ``BORDER_DEPTH``
+   pixels in all, are data (:func:`border_pixels`), so speckle on the border is not an arm.
+   Measured (``scripts/robustness.py``, README): before these two rules the speckle of its masks
+   (no arm) had every view cut on every frame, and so did a hand whose fingers left a view; the
+   cut's band then took data of the hand (a fingertip curled towards the wrist lies at the hand's
+   extreme along ``a``, in the band), and over seeds 0-7 the default tracker held fewer frames than
+   the same tracker without any erasing.
+
 Measured (``scripts/forearm.py``, README; 3 sequences, 4 cameras, 5 deg/frame): a hard cut at
 ``s + 10 mm`` (``band=1``) leaves a stump that pulls the wrist down the arm (95.8% of frames within
 10 mm, fingertips 19 mm at worst); with the band, 100% and 7.6 mm, as without a forearm.
@@ -74,8 +86,8 @@ from ..errors import TorchconicError
 from ..forearm import FOREARM_BONES
 from ..projection import project_ellipsoids
 
-__all__ = ["BAND", "FINGER", "INNER", "MARGIN_MM", "MIN_SIN", "erase_forearm", "forearm_lines",
-           "touches_border"]
+__all__ = ["BAND", "BORDER_DEPTH", "FINGER", "INNER", "MARGIN_MM", "MIN_SIN", "border_pixels", "erase_forearm",
+           "forearm_lines", "touches_border"]
 
 MARGIN_MM = 10.0  # see scripts/forearm.py: the README's measurements per margin
 BAND = 0.5  # the data's factor near the cut: undecided between hand and forearm
@@ -83,6 +95,11 @@ INNER = 0.5  # the hand's ellipses that keep data whole are shrunk by INNER * ma
 FINGER = 2.0  # the fingers' ellipsoids get FINGER * margin
 MIN_SIN = 0.2  # the axis within 11.5 degrees of a camera's viewing ray: that camera is left alone
 KNUCKLE_BONE = "metacarpal_middle"
+# A border pixel counts as data leaving the image when it and its BORDER_DEPTH - 1 inward neighbours
+# are all > 0 (border_pixels): isolated speckle (0.2% of the pixels in scripts/robustness.py) is
+# that deep with probability 0.002 ** 3 = 8e-9 per border pixel, an arm leaving the image is many
+# pixels deep. Measured: any border pixel let speckle cut every view of masks without an arm.
+BORDER_DEPTH = 3
 
 
 def _check_arguments(hand, state: torch.Tensor, margin_mm: float, min_sin: float) -> None:
@@ -211,7 +228,7 @@ def _finger_ellipsoids(hand) -> torch.Tensor:
 def erase_forearm(silhouettes: Union[torch.Tensor, np.ndarray], cameras: Cameras, hand, state: torch.Tensor,
                   margin_mm: float = MARGIN_MM, min_sin: float = MIN_SIN,
                   band: float = BAND, at_border: bool = False, beside: bool = True,
-                  cut_share: float = 0.0) -> Union[torch.Tensor, np.ndarray]:
+                  cut_share: float = 0.0, all_views: bool = False) -> Union[torch.Tensor, np.ndarray]:
     """The silhouettes with the pixels beyond the hand along the forearm's direction set to 0, and those
     near the hand's end scaled by ``band``.
 
@@ -247,6 +264,12 @@ def erase_forearm(silhouettes: Union[torch.Tensor, np.ndarray], cameras: Cameras
             share of the image's (an arm that ends inside the view, while the hand leaves it: the
             tracker's first frame at its given start, ``TrackOptions.forearm="erase"``); 0: the
             border alone.
+        all_views: with ``at_border`` and ``beside``, cut every view as soon as some view's data
+            leave the image outside every grown ellipse of the hand (data the hand within its margin
+            cannot explain: an arm), or some view is cut by the border rule; else none. The
+            tracker's setting once a pose is trusted: the arm leaves the image in some view, and the
+            views where it ends inside are cut too, while the hand's own fingers leaving the image
+            cut nothing. Views left alone (``min_sin``) do not count.
 
     Returns:
         the same shape, dtype, device and kind (tensor or numpy) as ``silhouettes``.
@@ -262,6 +285,8 @@ def erase_forearm(silhouettes: Union[torch.Tensor, np.ndarray], cameras: Cameras
         raise TorchconicError(f"erase_forearm: band must be in [0, 1], got {band}")
     if not 0 <= cut_share <= 1:
         raise TorchconicError(f"erase_forearm: cut_share must be in [0, 1], got {cut_share}")
+    if all_views and not (at_border and beside):
+        raise TorchconicError("erase_forearm: all_views needs at_border=True and beside=True")
     as_numpy = isinstance(silhouettes, np.ndarray)
     data = torch.from_numpy(silhouettes) if as_numpy else silhouettes
     H, W = cameras.image_size
@@ -281,7 +306,7 @@ def erase_forearm(silhouettes: Union[torch.Tensor, np.ndarray], cameras: Cameras
     inf = torch.tensor(float("inf"), dtype=torch.float64, device=data.device)
     far = torch.where(active, offset, inf).float()
     near = torch.where(active, near, inf).float()
-    out = _scaled(data, direction.float(), far, near, band, at_border, ellipses, cut_share)
+    out = _scaled(data, direction.float(), far, near, band, at_border, ellipses, cut_share, all_views)
     return out.numpy() if as_numpy else out
 
 
@@ -299,28 +324,48 @@ def _beside_scale(beside: _Beside, cam: torch.Tensor, cols: torch.Tensor, rows: 
     near_hand = ((along > start[cam]) & (along <= far[cam])).nonzero(as_tuple=True)[0]
     if near_hand.numel():
         c = cam[near_hand]
-        offset = torch.stack([cols[near_hand], rows[near_hand]], -1).double()[:, None] - beside.centers[c]  # (n, E, 2)
-
-        def within(inverse):  # (n, E) whether the pixel lies in each ellipse
-            return torch.einsum("nei,neij,nej->ne", offset, inverse[c], offset) <= 1
-
-        inside = (within(beside.inner) & beside.thick[c]).any(-1)
+        offset = _offsets(beside, c, cols[near_hand], rows[near_hand])
+        inside = (_within(offset, beside.inner[c]) & beside.thick[c]).any(-1)
         behind = along[near_hand] > beside.wrist[c].float()
         # beyond the wrist line: band near the hand, 0 beyond the grown ellipses
-        lateral = torch.where(behind, torch.where(within(beside.grown).any(-1), band, 0.0), 1.0).to(scale.dtype)
+        grown = _within(offset, beside.grown[c]).any(-1)
+        lateral = torch.where(behind, torch.where(grown, band, 0.0), 1.0).to(scale.dtype)
         scale[near_hand] = torch.where(inside, torch.ones_like(lateral), torch.minimum(plane[near_hand], lateral))
     return scale
 
 
+def _offsets(beside: _Beside, cam: torch.Tensor, cols: torch.Tensor, rows: torch.Tensor) -> torch.Tensor:
+    """(N, E, 2) float64: the pixels (N,) of cameras ``cam``, columns ``cols`` and rows ``rows`` less
+    the centres of their camera's ellipses of the hand (:class:`_Beside`)."""
+    return torch.stack([cols, rows], -1).double()[:, None] - beside.centers[cam]
+
+
+def _within(offset: torch.Tensor, inverse: torch.Tensor) -> torch.Tensor:
+    """(N, E) bool: whether each offset (N, E, 2) lies in its ellipse of inverse covariance (N, E, 2, 2)."""
+    return torch.einsum("nei,neij,nej->ne", offset, inverse, offset) <= 1
+
+
+def _arm_leaves(beside: _Beside, on: torch.Tensor, cam: torch.Tensor, cols: torch.Tensor,
+                rows: torch.Tensor) -> torch.Tensor:
+    """() bool: whether some of the pixels (N,) marked ``on`` (data on the border, deep enough) lie
+    outside every grown ellipse of the hand, in a view that is not left alone: the arm's."""
+    on = (on & torch.isfinite(beside.wrist)[cam]).nonzero(as_tuple=True)[0]
+    if not on.numel():
+        return torch.zeros((), dtype=torch.bool, device=cam.device)
+    c = cam[on]
+    return ~_within(_offsets(beside, c, cols[on], rows[on]), beside.grown[c]).any(-1).all()
+
+
 def _scaled(data: torch.Tensor, direction: torch.Tensor, far: torch.Tensor, near: torch.Tensor, band: float,
-            at_border: bool, beside: Optional[_Beside] = None, cut_share: float = 0.0) -> torch.Tensor:
+            at_border: bool, beside: Optional[_Beside] = None, cut_share: float = 0.0,
+            all_views: bool = False) -> torch.Tensor:
     """:func:`erase_forearm`'s pixel work on the nonzero pixels of ``data`` only (a zero stays zero):
     the same values as :func:`_scaled_dense`, its reference (tested), for a tenth of the time on
     masks (a hand covers a few percent of a view).
 
     ``data`` (C, H, W) or (1, C, H, W); ``direction`` (C, 2), ``far``, ``near`` (C,) float32;
-    ``beside``: the cut beside the hand (:func:`_beside_scale`), None: none; ``cut_share``: as for
-    :func:`erase_forearm`.
+    ``beside``: the cut beside the hand (:func:`_beside_scale`), None: none; ``cut_share``,
+    ``all_views``: as for :func:`erase_forearm`.
     """
     C, H, W = data.shape[-3:]
     flat = data.reshape(C, H * W)
@@ -333,13 +378,15 @@ def _scaled(data: torch.Tensor, direction: torch.Tensor, far: torch.Tensor, near
         scale = _beside_scale(beside, cam, cols, rows, along, scale, near, far, band)
     values = flat[cam, pixel]
     if at_border:
-        edge = (rows == 0) | (rows == H - 1) | (cols == 0) | (cols == W - 1)
+        edge = border_pixels(data).reshape(C, H * W)[cam, pixel]
         zeroed = (values > 0) & (scale == 0)
         leaves = torch.zeros(C, dtype=torch.bool, device=data.device).index_put_((cam,), zeroed & edge, accumulate=True)
         if cut_share > 0:
             count = torch.zeros(C, dtype=torch.long, device=data.device)
             count.index_put_((cam,), zeroed.long(), accumulate=True)
             leaves |= count >= cut_share * H * W
+        if all_views:  # every view once some view's border data are the arm's (or some view is cut)
+            leaves = (leaves.any() | _arm_leaves(beside, edge & (values > 0), cam, cols, rows)).expand(C)
         scale = torch.where(leaves[cam], scale, torch.ones_like(scale))
     out = flat.clone()
     out[cam, pixel] = (values * scale).to(data.dtype)  # integer masks (0 / 255) get 127 in the band
@@ -347,32 +394,50 @@ def _scaled(data: torch.Tensor, direction: torch.Tensor, far: torch.Tensor, near
 
 
 def _scaled_dense(data: torch.Tensor, direction: torch.Tensor, far: torch.Tensor, near: torch.Tensor, band: float,
-                  at_border: bool, beside: Optional[_Beside] = None, cut_share: float = 0.0) -> torch.Tensor:
+                  at_border: bool, beside: Optional[_Beside] = None, cut_share: float = 0.0,
+                  all_views: bool = False) -> torch.Tensor:
     """The reference form of :func:`_scaled`: every pixel of every view (C, H, W)."""
     C, H, W = data.shape[-3:]
     u = torch.arange(W, dtype=torch.float32, device=data.device)
     v = torch.arange(H, dtype=torch.float32, device=data.device)
     along = direction[:, 0, None, None] * u + direction[:, 1, None, None] * v[:, None]
     scale = torch.where(along > far[:, None, None], 0.0, torch.where(along > near[:, None, None], band, 1.0))
+    # every pixel's camera, column and row (N = C H W,)
+    cam = torch.arange(C, device=data.device)[:, None, None].expand(C, H, W).reshape(-1)
+    cols = torch.arange(W, device=data.device).expand(C, H, W).reshape(-1)
+    rows = torch.arange(H, device=data.device)[:, None].expand(C, H, W).reshape(-1)
     if beside is not None:
-        cam = torch.arange(C, device=data.device)[:, None, None].expand(C, H, W).reshape(-1)
-        cols = torch.arange(W, device=data.device).expand(C, H, W).reshape(-1)
-        rows = torch.arange(H, device=data.device)[:, None].expand(C, H, W).reshape(-1)
         scale = _beside_scale(beside, cam, cols, rows, along.reshape(-1), scale.reshape(-1), near, far,
                               band).reshape(C, H, W)
     if at_border:
         beyond = (data.reshape(scale.shape) > 0) & (scale == 0)
-        edge = torch.zeros(H, W, dtype=torch.bool, device=data.device)
-        edge[[0, -1], :] = True
-        edge[:, [0, -1]] = True
-        leaves = (beyond & edge).flatten(1).any(-1)  # (C,): the data beyond the cut leaves the image
+        # (C,): the data beyond the cut leaves the image, BORDER_DEPTH pixels deep
+        leaves = (beyond & border_pixels(data).reshape(scale.shape)).flatten(1).any(-1)
         if cut_share > 0:
             leaves |= beyond.flatten(1).sum(-1) >= cut_share * H * W  # or is a large part of it
+        if all_views:  # every view once some view's border data are the arm's (or some view is cut)
+            on = ((data.reshape(scale.shape) > 0) & border_pixels(data).reshape(scale.shape)).reshape(-1)
+            leaves = (leaves.any() | _arm_leaves(beside, on, cam, cols, rows)).expand(C)
         scale = torch.where(leaves[:, None, None], scale, torch.ones_like(scale))
     return (data * scale).to(data.dtype)
 
 
+def border_pixels(data: torch.Tensor, depth: int = BORDER_DEPTH) -> torch.Tensor:
+    """(..., H, W) bool: the border pixels of ``data`` (..., H, W) where the data leaves the image,
+    each > 0 with its ``depth - 1`` inward neighbours (across the border it lies on; a corner
+    either way), so that isolated speckle on the border does not count (:data:`BORDER_DEPTH`).
+    An image smaller than ``depth`` either way uses its whole height or width."""
+    H, W = data.shape[-2:]
+    out = torch.zeros(data.shape, dtype=torch.bool, device=data.device)
+    dh, dw = min(depth, H), min(depth, W)
+    out[..., 0, :] = (data[..., :dh, :] > 0).all(-2)
+    out[..., -1, :] |= (data[..., H - dh:, :] > 0).all(-2)
+    out[..., :, 0] |= (data[..., :, :dw] > 0).all(-1)
+    out[..., :, -1] |= (data[..., :, W - dw:] > 0).all(-1)
+    return out
+
+
 def touches_border(data: torch.Tensor) -> bool:
-    """Whether any view of ``data`` (..., H, W) has a pixel > 0 on the image border (its outer rows and columns)."""
-    rows, columns = data[..., [0, -1], :], data[..., :, [0, -1]]
-    return bool((rows > 0).any() or (columns > 0).any())
+    """Whether any view of ``data`` (..., H, W) leaves the image: a border pixel of :func:`border_pixels`
+    (> 0, and :data:`BORDER_DEPTH` pixels deep, not speckle)."""
+    return bool(border_pixels(data).any())

@@ -180,9 +180,11 @@ class TrackOptions:
         forearm: ``"erase"``: before each frame is fitted, the silhouettes beyond the hand along
             its forearm direction at the expected pose are erased (:func:`~torchconic.app.forearm.erase_forearm`:
             real silhouettes hold the arm): on binary silhouettes after a good frame, when some
-            view's data reach the image border, in every view, else (before any good frame, after
-            a suspect one, field images) only in the views where they reach the image border (on
-            the first frame, at its given start, also where the cut takes 1% of the image);
+            view's data leave the image outside the hand's grown ellipses (an arm, not the hand's
+            own fingers), in every view, else (before any good frame, after a suspect one, field
+            images) only in the views where the data beyond the cut reach the image border (on
+            the first frame, at its given start, also where the cut takes 1% of the image; data on
+            the border count when :data:`~torchconic.app.forearm.BORDER_DEPTH` pixels deep, not speckle);
             a first frame found by the search is refitted once erased at its pose. Each cut also
             takes the arm beside the hand beyond the wrist (``erase_forearm(beside=True)``; the
             fingers get twice the margin), and a suspect frame is refitted once with every view
@@ -1098,12 +1100,14 @@ def _erased(tracker: Tracker, silhouettes, h: TrackHistory, init: Optional[torch
     the velocity is known (after a good frame), else the last pose, and the margin grows by the
     wrist's last motion: hand pixels must never be cut because the hand moved. A suspect last
     frame still cuts: an arm left in the data keeps the next frames suspect too. After a good frame
-    (``forearm="erase"`` or ``"erase-plane"``, binary silhouettes), when some view's data reach the
-    image border, every view is cut; otherwise (before any good frame, after a suspect one, or
-    always with ``forearm="erase-border"``) only the views whose data beyond the cut reach the image
-    border: where the pose is uncertain a hand that moved past the cut must not be cut. On the first
-    frame, at its given start, ``forearm="erase"`` also cuts the views where the cut takes
-    :data:`FIRST_CUT_SHARE` of the image (measured, ``scripts/forearm.py`` seed 9: the hand leaves
+    on binary silhouettes, every view is cut when some view's data leave the image outside the
+    hand's grown ellipses (``forearm="erase"``: ``erase_forearm(all_views=True)``; the hand's own
+    fingers leaving the image are not an arm: measured, ``scripts/robustness.py`` over seeds 0-7,
+    README) or reach the image border at all (``"erase-plane"``); otherwise (before any good frame,
+    after a suspect one, or always with ``forearm="erase-border"``) only the views whose data beyond
+    the cut reach the image border: where the pose is uncertain a hand that moved past the cut must
+    not be cut. On the first frame, at its given start, ``forearm="erase"`` also cuts the views
+    where the cut takes :data:`FIRST_CUT_SHARE` of the image (measured, ``scripts/forearm.py`` seed 9: the hand leaves
     a view at the border while its arm ends inside it, so the border rule kept the arm and the next
     16 frames were flagged; cutting every view there instead lost brisk sequences without a forearm,
     ``scripts/robustness.py`` 5 deg/frame 4 cameras seed 1: 100% -> 97.5% of frames within 10 mm).
@@ -1125,12 +1129,15 @@ def _erased(tracker: Tracker, silhouettes, h: TrackHistory, init: Optional[torch
             pose = tracker.predict(h.state, h.previous)
         # The wrist is the root joint, the state's first three entries (HandModel.joints[:, 0]).
         margin += float((h.state[0, :3].double() - h.previous[0, :3].double()).norm())
-    # Every view once the pose is trusted and some view's data reach the image border (an arm leaves
-    # the image somewhere; the views where it does not are then cut too). Field images (the model's
-    # own renders) are exact: the band would only bias them.
-    forearm = tracker.options.forearm
-    every_view = (forearm in ("erase", "erase-plane") and h.last_good and tracker.binary
-                  and touches_border(torch.as_tensor(silhouettes)))
+    # Every view once the pose is trusted and some view's data leave the image outside the hand's
+    # grown ellipses (an arm leaves it somewhere; the views where it ends inside are then cut too);
+    # "erase-plane": as soon as any data leave the image, the hand's own too. Field images (the
+    # model's own renders) are exact: the band would only bias them.
+    forearm, trusted = tracker.options.forearm, h.last_good and tracker.binary
+    if forearm == "erase" and trusted:
+        return erase_forearm(silhouettes, tracker.cameras, tracker.hand, pose, margin_mm=margin, at_border=True,
+                             beside=True, all_views=True)
+    every_view = forearm == "erase-plane" and trusted and touches_border(torch.as_tensor(silhouettes))
     return erase_forearm(silhouettes, tracker.cameras, tracker.hand, pose, margin_mm=margin, at_border=not every_view,
                          beside=_beside(tracker))
 
@@ -1174,7 +1181,11 @@ def _recut(tracker: Tracker, silhouettes, target: torch.Tensor, fit: FrameFit, a
            h: TrackHistory) -> FrameFit:
     """A suspect frame's fit refitted on its data cut in every view at the fit itself, with the arm
     beside the hand (:func:`_beside`: ``forearm="erase"``, binary silhouettes; and some view's data
-    at the image border); kept when the loss test then passes, else ``fit`` as it is.
+    leave the image, :func:`~torchconic.app.forearm.touches_border`); kept when the loss test then
+    passes, else ``fit`` as it is. Not :func:`_erased`'s rule for every view (data on the border
+    outside the hand's grown ellipses): measured with it, ``scripts/forearm.py`` seed 3 lost the hand
+    (70% of frames within 10 mm instead of 100%); a suspect frame's fit may be the hand dragged down
+    the arm, and its grown ellipses then cover the arm's border pixels.
 
     After a suspect frame only the views whose arm reaches the border are cut (:func:`_erased`), so
     an arm that ends inside a view stays in its data, lowers its IoU and keeps the later frames
