@@ -377,8 +377,8 @@ def test_the_tracker_cuts_nothing_from_speckled_masks_without_an_arm(hand):
                                                           ("erase-border", (True, False), False)])
 def test_every_view_is_cut_after_a_good_frame(hand, monkeypatch, forearm, after_good, beside):
     """Once a frame was good (the pose is then trusted), forearm="erase" cuts every view as soon as
-    some view's data beyond the cut leave the image (``all_views``), and "erase-plane" as soon as any
-    data touch the border; the border rule before that (the first frame, at its given start, too,
+    some view's data leave the image outside the hand's grown ellipses (``all_views``; the run put
+    on the border here is such data), and "erase-plane" as soon as any data touch the border; the border rule before that (the first frame, at its given start, too,
     where "erase" also cuts a view whose cut takes 1% of the image), after a suspect frame and on
     data that touch no border; "erase-border" keeps the border rule always. Only "erase" also cuts
     beside the hand. (The values seen are ``at_border, all_views``: at_border False cuts every view.)"""
@@ -423,7 +423,7 @@ def test_every_view_is_cut_after_a_good_frame(hand, monkeypatch, forearm, after_
 def test_all_views_cuts_every_view_once_an_arm_leaves_one_and_nothing_for_a_hand_at_the_border(hand, arm):
     """``all_views`` (with ``at_border``): an arm that leaves the image in one view and ends inside the
     others gets every view cut, as without ``at_border``; the hand alone leaving the image (its
-    fingers on the border, nothing beyond the cut) gets none."""
+    fingers on the border, within its grown ellipses) gets none; without ``at_border`` it is refused."""
     cameras = demo_cameras(3, SIZE)
     x = arm.rest_state(1)
     x[0, -2:] = torch.tensor([0.25, 0.1])
