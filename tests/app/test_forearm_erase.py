@@ -475,18 +475,20 @@ def test_the_sparse_pixel_work_is_the_dense_reference(dtype, at_border):
     thick = torch.tensor([True, False]).expand(3, 2)  # the second is thinner than its shrinking: no inner ellipse
     beside = _Beside(torch.tensor([18.0, 20.0, float("inf")], dtype=torch.float64), centers,
                      inverse(-1.5).expand(3, 2, 2, 2), inverse(3.0).expand(3, 2, 2, 2), thick)
+    border = border_pixels(data) if at_border else None  # the border rule's pixels, or none
     for ellipses in (None, beside):
         for x in (data, data[None]):
             for share in (0.0, 0.002, 0.5):  # the share of the image a view's cut takes, that cuts it
                 for every in (False, True) if at_border and ellipses is not None else (False,):
-                    got = _scaled(x, direction, far, near, 0.5, at_border, ellipses, share, every)
-                    want = _scaled_dense(x, direction, far, near, 0.5, at_border, ellipses, share, every)
+                    edges = border_pixels(x) if at_border else None
+                    got = _scaled(x, direction, far, near, 0.5, edges, ellipses, share, every)
+                    want = _scaled_dense(x, direction, far, near, 0.5, edges, ellipses, share, every)
                     assert got.dtype == want.dtype == x.dtype and got.shape == x.shape and torch.equal(got, want)
                     if every:  # data on the border outside the ellipses: every view is cut
-                        assert torch.equal(got, _scaled(x, direction, far, near, 0.5, False, ellipses))
-        assert not torch.equal(_scaled(data, direction, far, near, 0.5, at_border, ellipses), data)  # something was cut
-    plain = _scaled_dense(data, direction, far, near, 0.5, at_border)
-    cut = _scaled_dense(data, direction, far, near, 0.5, at_border, beside)
+                        assert torch.equal(got, _scaled(x, direction, far, near, 0.5, None, ellipses))
+        assert not torch.equal(_scaled(data, direction, far, near, 0.5, border, ellipses), data)  # something was cut
+    plain = _scaled_dense(data, direction, far, near, 0.5, border)
+    cut = _scaled_dense(data, direction, far, near, 0.5, border, beside)
     assert not torch.equal(cut, plain)  # it cut more
     # ... and kept whole what the inner ellipse holds within the half-plane's band (camera 0)
     u = torch.arange(50, dtype=torch.float64)

@@ -294,7 +294,8 @@ def erase_forearm(silhouettes: Union[torch.Tensor, np.ndarray], cameras: Cameras
         check_shape(data, ["1", str(cameras.num_cameras), str(H), str(W)], "silhouettes")
     else:
         check_shape(data, [str(cameras.num_cameras), str(H), str(W)], "silhouettes")
-    if at_border and not touches_border(data):
+    border = border_pixels(data) if at_border else None  # once: the early exit and the border rule
+    if border is not None and not border.any():
         _check_arguments(hand, state, margin_mm, min_sin)
         # No view's data reaches the border, so none has a forearm to cut: the lines (a pose's
         # projection, 4-6 ms a frame) are not needed. The same values as below, a new array.
@@ -306,7 +307,7 @@ def erase_forearm(silhouettes: Union[torch.Tensor, np.ndarray], cameras: Cameras
     inf = torch.tensor(float("inf"), dtype=torch.float64, device=data.device)
     far = torch.where(active, offset, inf).float()
     near = torch.where(active, near, inf).float()
-    out = _scaled(data, direction.float(), far, near, band, at_border, ellipses, cut_share, all_views)
+    out = _scaled(data, direction.float(), far, near, band, border, ellipses, cut_share, all_views)
     return out.numpy() if as_numpy else out
 
 
@@ -357,15 +358,16 @@ def _arm_leaves(beside: _Beside, on: torch.Tensor, cam: torch.Tensor, cols: torc
 
 
 def _scaled(data: torch.Tensor, direction: torch.Tensor, far: torch.Tensor, near: torch.Tensor, band: float,
-            at_border: bool, beside: Optional[_Beside] = None, cut_share: float = 0.0,
+            border: Optional[torch.Tensor], beside: Optional[_Beside] = None, cut_share: float = 0.0,
             all_views: bool = False) -> torch.Tensor:
     """:func:`erase_forearm`'s pixel work on the nonzero pixels of ``data`` only (a zero stays zero):
     the same values as :func:`_scaled_dense`, its reference (tested), for a tenth of the time on
     masks (a hand covers a few percent of a view).
 
     ``data`` (C, H, W) or (1, C, H, W); ``direction`` (C, 2), ``far``, ``near`` (C,) float32;
-    ``beside``: the cut beside the hand (:func:`_beside_scale`), None: none; ``cut_share``,
-    ``all_views``: as for :func:`erase_forearm`.
+    ``border``: :func:`border_pixels` of ``data`` for the border rule (``erase_forearm(at_border=True)``),
+    None: no border rule; ``beside``: the cut beside the hand (:func:`_beside_scale`), None: none;
+    ``cut_share``, ``all_views``: as for :func:`erase_forearm`.
     """
     C, H, W = data.shape[-3:]
     flat = data.reshape(C, H * W)
@@ -377,8 +379,8 @@ def _scaled(data: torch.Tensor, direction: torch.Tensor, far: torch.Tensor, near
     if beside is not None:
         scale = _beside_scale(beside, cam, cols, rows, along, scale, near, far, band)
     values = flat[cam, pixel]
-    if at_border:
-        edge = border_pixels(data).reshape(C, H * W)[cam, pixel]
+    if border is not None:
+        edge = border.reshape(C, H * W)[cam, pixel]
         zeroed = (values > 0) & (scale == 0)
         leaves = torch.zeros(C, dtype=torch.bool, device=data.device).index_put_((cam,), zeroed & edge, accumulate=True)
         if cut_share > 0:
@@ -394,7 +396,7 @@ def _scaled(data: torch.Tensor, direction: torch.Tensor, far: torch.Tensor, near
 
 
 def _scaled_dense(data: torch.Tensor, direction: torch.Tensor, far: torch.Tensor, near: torch.Tensor, band: float,
-                  at_border: bool, beside: Optional[_Beside] = None, cut_share: float = 0.0,
+                  border: Optional[torch.Tensor], beside: Optional[_Beside] = None, cut_share: float = 0.0,
                   all_views: bool = False) -> torch.Tensor:
     """The reference form of :func:`_scaled`: every pixel of every view (C, H, W)."""
     C, H, W = data.shape[-3:]
@@ -409,14 +411,15 @@ def _scaled_dense(data: torch.Tensor, direction: torch.Tensor, far: torch.Tensor
     if beside is not None:
         scale = _beside_scale(beside, cam, cols, rows, along.reshape(-1), scale.reshape(-1), near, far,
                               band).reshape(C, H, W)
-    if at_border:
+    if border is not None:
+        border = border.reshape(scale.shape)
         beyond = (data.reshape(scale.shape) > 0) & (scale == 0)
         # (C,): the data beyond the cut leaves the image, BORDER_DEPTH pixels deep
-        leaves = (beyond & border_pixels(data).reshape(scale.shape)).flatten(1).any(-1)
+        leaves = (beyond & border).flatten(1).any(-1)
         if cut_share > 0:
             leaves |= beyond.flatten(1).sum(-1) >= cut_share * H * W  # or is a large part of it
         if all_views:  # every view once some view's border data are the arm's (or some view is cut)
-            on = ((data.reshape(scale.shape) > 0) & border_pixels(data).reshape(scale.shape)).reshape(-1)
+            on = ((data.reshape(scale.shape) > 0) & border).reshape(-1)
             leaves = (leaves.any() | _arm_leaves(beside, on, cam, cols, rows)).expand(C)
         scale = torch.where(leaves[:, None, None], scale, torch.ones_like(scale))
     return (data * scale).to(data.dtype)
