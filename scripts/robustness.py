@@ -9,7 +9,11 @@ Sequences (binary silhouettes of the model's own hand, 320x240, float32, seeded)
   and every finger within the joint limits at ``--speeds`` degrees of wrist turn per frame
   (the root also moves 1.2 mm and each finger joint up to 1.6 degrees per degree of wrist turn:
   5 is the issue's "brisk" motion), from ``--cameras`` cameras (:func:`~torchconic.cameras.demo_cameras`),
-  ``--seeds`` sequences each;
+  ``--seeds`` sequences each. The fingers stop where they would pass into another part of the
+  hand by more than ``--penetration-mm`` (1 mm; :func:`~torchconic.app.synth.kept_apart`); with
+  ``--penetration-mm inf`` they sweep their limits through each other and the thumb through the
+  palm, as in this script's measurements before (over 5 mm of overlap on half the frames, up to
+  22 mm: a hidden finger then has no pose to be found at);
 * **fist**: the closing fist of the paper's experiment (``gesture_states(hand, "fist")``) from
   ``--fist-cameras`` cameras.
 
@@ -25,7 +29,9 @@ the forearm's erasing, which should cost nothing here: these masks have no forea
 ``robust-border``, the default with an earlier erasing (only views whose data beyond the cut
 reach the image border: ``forearm="erase-border"``); ``robust-plane``, the default with the erasing
 of two sessions ago (the half-plane cut alone, no refit at the fit: ``forearm="erase-plane"``); and
-``robust-nosweep``, the default without the recovery's finger sweep (``finger_sweep=False``).
+``robust-nosweep``, the default without the recovery's finger sweep (``finger_sweep=False``);
+and, only when named in ``--trackers`` (3-4 times slower), ``robust-apart``: the default with the
+interpenetration prior (``interpenetration=1``).
 
 Per setting and tracker: the share of frames with every joint within 10 mm, the mean and worst
 joint error, the longest loss (consecutive frames with some joint beyond 10 mm), the frames
@@ -37,10 +43,11 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import sys
 import time
-from typing import Dict, List
+from typing import Dict, List, Optional
 
 import numpy as np
 import torch
@@ -75,7 +82,10 @@ TRACKERS = {
     "robust-plane": {"forearm": "erase-plane"},
     # The default before the recovery's finger sweep: the same run's comparison.
     "robust-nosweep": {"finger_sweep": False},
+    # The default with the interpenetration prior (off by default): the same run's comparison.
+    "robust-apart": {"interpenetration": 1.0},
 }
+ON_REQUEST = ("robust-apart",)  # measured only when named in --trackers
 WITHIN_MM = 10.0
 
 
@@ -107,6 +117,11 @@ def track(hand, cameras, masks: np.ndarray, truth: torch.Tensor, options: TrackO
             "starts": sum(f.starts for f in fits), "fps": len(fits) / seconds}
 
 
+def penetration(args) -> Optional[float]:
+    """``--penetration-mm`` as :func:`random_trajectory` takes it (``inf``: None, no limit)."""
+    return None if math.isinf(args.penetration_mm) else args.penetration_mm
+
+
 def settings(args) -> List[Dict]:
     """Every (sequence, cameras, seed) to measure, with its states."""
     hand = tc.HandModel.default()
@@ -115,7 +130,9 @@ def settings(args) -> List[Dict]:
         for cams in args.cameras:
             for seed in args.seeds:
                 out.append({"sequence": "random", "speed": speed, "cameras": cams, "seed": seed,
-                            "states": random_trajectory(hand, args.frames, speed, seed=seed)})
+                            "penetration_mm": penetration(args),
+                            "states": random_trajectory(hand, args.frames, speed, seed=seed,
+                                                        penetration_mm=penetration(args))})
     fist = gesture_states(hand, "fist", args.fist_frames)
     for cams in args.fist_cameras:
         out.append({"sequence": "fist", "speed": None, "cameras": cams, "seed": 0, "states": fist})
@@ -196,11 +213,17 @@ def main() -> int:
     parser.add_argument("--fist-cameras", type=int, nargs="*", default=[2, 3, 6])
     parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1])
     parser.add_argument("--speckle", type=float, default=0.002)
-    parser.add_argument("--trackers", nargs="+", choices=list(TRACKERS), default=list(TRACKERS))
+    parser.add_argument("--penetration-mm", type=float, default=1.0,
+                        help="the random motions' fingers stop where they would pass into another part by more "
+                             "than this (random_trajectory's penetration_mm); inf: they pass through, as before")
+    parser.add_argument("--trackers", nargs="+", choices=list(TRACKERS),
+                        default=[name for name in TRACKERS if name not in ON_REQUEST])
     parser.add_argument("--size", default="320x240")
     parser.add_argument("--out", default="robustness")
     parser.add_argument("--replot", action="store_true", help="only redraw OUT/robustness.png from OUT/robustness.json")
     args = parser.parse_args()
+    if not args.penetration_mm >= 0:
+        parser.error(f"--penetration-mm must be >= 0 (inf: no limit), got {args.penetration_mm}")
     if args.replot:
         replot(args.out)
         return 0
@@ -221,8 +244,11 @@ def main() -> int:
                   f"{result['max_mm']:6.1f}  loss {result['longest_loss']:2d}  flagged {result['suspect']:2d}  "
                   f"{result['fps']:5.1f} fps", file=sys.stderr, flush=True)
     table = summarise(rows, args.trackers)
+    fingers = ("passing through each other" if penetration(args) is None else
+               f"kept apart within {args.penetration_mm:g} mm")
     header = (f"Binary masks with {100 * args.speckle:g}% speckle, {W}x{H}, float32, {args.frames}-frame random "
-              f"sequences (seeds {', '.join(map(str, args.seeds))}) and the {args.fist_frames}-frame fist; {_cpu()}; "
+              f"sequences (seeds {', '.join(map(str, args.seeds))}; fingers {fingers}) and the {args.fist_frames}-frame "
+              f"fist; {_cpu()}; "
               f"torch {torch.__version__}, 1 torch thread, {cpu_kernel.get_threads()} kernel threads.\n"
               f"command: python scripts/robustness.py {' '.join(sys.argv[1:])}")
     text = markdown(table, header)

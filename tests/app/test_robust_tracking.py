@@ -5,7 +5,7 @@ import pytest
 import torch
 
 import torchconic as tc
-from torchconic.app.tracking import PAPER_TRACKER, FrameFit, TrackOptions, Tracker, track_sequence
+from torchconic.app.tracking import PAPER_TRACKER, FrameFit, TrackHistory, TrackOptions, Tracker, _drifting, track_sequence
 from torchconic.cameras import demo_cameras
 from torchconic.errors import TorchconicError
 
@@ -90,6 +90,66 @@ def test_the_finger_sweep_refinds_a_hand_whose_fingers_all_moved(hand, cameras):
     assert errors[True][1] < 5.0
 
 
+def test_the_finger_check_refinds_a_wrong_spread_that_lm_keeps(hand, cameras):
+    """A little finger spread the wrong way (one entry, 23 degrees off): LM from there stays (the
+    silhouettes barely change along the way back), the finger check's single-entry sweep finds it."""
+    truth = hand.rest_state(1)
+    entry = hand.dof_names.index("proximal_little.rz")
+    truth[0, entry] = 0.1
+    truth[0, hand.dof_names.index("proximal_index.rx")] = 0.3
+    target = _masks(hand, cameras, truth)
+    tracker = Tracker(hand, cameras, TrackOptions())
+    start = truth.clone().float()
+    start[0, entry] = -0.1
+    fit = tracker.fit(target, start, anchor=start)
+    assert _error(hand, fit.state, truth) > 20.0  # lost, so the test can fail
+    checked = tracker.check(target, fit, start, anchor=start)
+    assert checked.cost < fit.cost and _error(hand, checked.state, truth) < 2.0
+    assert checked.starts == fit.starts + 1 and checked.iterations > fit.iterations
+
+
+def test_the_finger_check_keeps_a_right_fit(hand, cameras):
+    truth = hand.rest_state(1)
+    truth[0, hand.dof_names.index("proximal_index.rx")] = 0.3
+    target = _masks(hand, cameras, truth)
+    tracker = Tracker(hand, cameras, TrackOptions())
+    fit = tracker.fit(target, truth.float(), anchor=truth.float())
+    checked = tracker.check(target, fit, truth.float(), anchor=truth.float())
+    assert checked.cost <= fit.cost and _error(hand, checked.state, truth) < 2.0
+
+
+def test_the_finger_check_runs_where_the_agreement_fell_a_little(hand):
+    """_drifting: after a good frame, the lowest camera IoU more than finger_check below the recent
+    good frames' median; never for the paper's tracker or after a suspect frame."""
+    history = TrackHistory()
+    for _ in range(4):
+        history.update(FrameFit(hand.rest_state(1), 100.0, 1, True, True, iou=(0.95, 0.96, 0.97)))
+    fell = FrameFit(hand.rest_state(1), 100.0, 1, True, True, iou=(0.935, 0.96, 0.97))
+    held = FrameFit(hand.rest_state(1), 100.0, 1, True, True, iou=(0.945, 0.96, 0.97))
+    options = TrackOptions()
+    assert options.finger_check == 0.01
+    assert _drifting(options, fell, history) and not _drifting(options, held, history)
+    assert not _drifting(TrackOptions.paper(), fell, history)
+    history.update(dataclasses.replace(fell, suspect=True))
+    assert not _drifting(options, fell, history)  # after a suspect frame the recovery's rules apply
+
+
+def test_track_sequence_checks_the_frames_that_drift(monkeypatch, hand, cameras):
+    """The wiring: every frame after the first that passed the loss test and that _drifting picks goes
+    through Tracker.check, whose result is the frame's."""
+    import torchconic.app.tracking as tracking
+
+    x = hand.rest_state(3)
+    x[:, 0] += torch.arange(3) * 2.0
+    targets = list(_masks(hand, cameras, x))
+    picked = []
+    monkeypatch.setattr(tracking, "_drifting", lambda o, fit, h: picked.append(fit.cost) or True)
+    monkeypatch.setattr(Tracker, "check", lambda self, target, fit, start, anchor=None:
+                        dataclasses.replace(fit, starts=fit.starts + 40))
+    fits = list(track_sequence(Tracker(hand, cameras, TrackOptions()), targets, init=x[:1].float()))
+    assert len(picked) == 2 and [f.starts for f in fits] == [1, 41, 41]
+
+
 def test_recovery_keeps_the_fit_when_nothing_is_cheaper(hand, cameras):
     truth = hand.rest_state(1)
     target = _masks(hand, cameras, truth)
@@ -169,6 +229,7 @@ def test_the_paper_options_fit_exactly_as_before(hand, cameras):
 
 
 @pytest.mark.parametrize("field, value", [("temporal", -1.0), ("interpenetration", float("nan")),
+                                          ("finger_check", -0.01), ("finger_check", float("inf")),
                                           ("motion", "fast"), ("sharp_saturation", 0.0), ("recovery_keep", 99),
                                           ("sharp_iterations", -1), ("fine_saturation", 1.5), ("fine_iterations", -1)])
 def test_bad_robust_options_are_refused(field, value):

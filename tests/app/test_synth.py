@@ -8,9 +8,10 @@ import torch
 
 import torchconic as tc
 from torchconic.app.dataset import DataError
-from torchconic.app.synth import recovery_trials, synthesize
+from torchconic.app.synth import kept_apart, random_trajectory, recovery_trials, synthesize
 from torchconic.cameras import demo_cameras
 from torchconic.errors import TorchconicError
+from torchconic.priors import Interpenetration
 
 
 def test_recovery_trials_ranges_and_seeding():
@@ -69,3 +70,69 @@ def test_bad_arguments_are_torchconic_errors(tmp_path, change):
     with pytest.raises(TorchconicError):
         synthesize(str(tmp_path / "d"), tc.HandModel.default(), **args)
     assert not (tmp_path / "d").exists()
+
+
+def _turn_per_frame(hand, x):
+    """Mean degrees of root rotation per frame of states ``x`` (F, D)."""
+    rot = hand.bone_poses(x).rotations[:, 0]
+    cos = ((rot[1:] * rot[:-1]).sum((-1, -2)) - 1) / 2
+    return math.degrees(float(cos.clamp(-1, 1).acos().mean()))
+
+
+def test_random_trajectory_speed_limits_and_seeding():
+    hand = tc.HandModel.default()
+    lower, upper = hand.joint_limits(torch.float64, "cpu")
+    x = random_trajectory(hand, 30, 5.0, seed=4)
+    assert x.shape == (30, 26) and x.dtype == torch.float64
+    assert torch.equal(x, random_trajectory(hand, 30, 5.0, seed=4))
+    assert not torch.equal(x, random_trajectory(hand, 30, 5.0, seed=5))
+    assert ((x >= lower) & (x <= upper)).all()
+    # the mean wrist turn is about the asked speed (its time scale is set at unit scale: not exact)
+    assert 4.0 < _turn_per_frame(hand, x) < 6.0
+    assert 8.0 < _turn_per_frame(hand, random_trajectory(hand, 30, 10.0, seed=4)) < 12.0
+    assert random_trajectory(hand, 30, 5.0, seed=4, dtype=torch.float32).dtype == torch.float32
+
+
+def test_free_fingers_interpenetrate_and_kept_apart_ones_do_not():
+    hand = tc.HandModel.default()
+    prior = Interpenetration(hand)
+    root = hand.root_mask()
+    lower, upper = hand.joint_limits(torch.float64, "cpu")
+    free = random_trajectory(hand, 30, 5.0, seed=2)
+    apart = random_trajectory(hand, 30, 5.0, seed=2, penetration_mm=1.0)
+    assert prior.residuals(free).amax() > 10  # the free fingers pass through each other
+    assert prior.residuals(apart).amax() <= 1.0 + 0.02  # the documented bound (kept_apart)
+    assert torch.equal(apart[:, root], free[:, root])  # the root is not held back
+    assert ((apart >= lower) & (apart <= upper)).all()
+    # no finger entry moves faster than the free motion's fastest step in that entry
+    assert ((apart[1:] - apart[:-1]).abs() <= (free[1:] - free[:-1]).abs().amax(0) + 1e-12).all()
+    assert (apart - free)[:, ~root].abs().amax() > 0.1
+
+
+def test_kept_apart_leaves_a_motion_without_contact_as_it_is():
+    hand = tc.HandModel.default()
+    prior = Interpenetration(hand)
+    x = hand.rest_state(6, dtype=torch.float64)
+    x[:, 6:] = torch.linspace(0, 0.015, 6, dtype=torch.float64)[:, None]  # a little bend, under 1 mm of contact
+    x[:, :3] += torch.arange(6.0, dtype=torch.float64)[:, None]
+    assert prior.residuals(x).amax() <= 1.0
+    assert torch.allclose(kept_apart(hand, x, 1.0), x, rtol=0, atol=1e-12)
+    single = hand.rest_state(1, dtype=torch.float64) + 0.01
+    assert torch.allclose(kept_apart(hand, single, 1.0), single, rtol=0, atol=1e-12)
+
+
+@pytest.mark.parametrize("change", [dict(num_frames=0), dict(wrist_deg=-1.0), dict(penetration_mm=-1.0),
+                                    dict(penetration_mm=float("inf"))],
+                         ids=["no frame", "negative speed", "negative penetration", "infinite penetration"])
+def test_random_trajectory_bad_arguments(change):
+    args = {**dict(num_frames=3, wrist_deg=5.0), **change}
+    with pytest.raises(TorchconicError):
+        random_trajectory(tc.HandModel.default(), **args)
+
+
+def test_kept_apart_bad_arguments():
+    hand = tc.HandModel.default()
+    x = hand.rest_state(2, dtype=torch.float64)
+    for bad in (dict(penetration_mm=-1.0), dict(penetration_mm=float("nan")), dict(max_halvings=-1)):
+        with pytest.raises(TorchconicError, match="kept_apart"):
+            kept_apart(hand, x, **bad)

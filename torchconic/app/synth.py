@@ -35,7 +35,7 @@ from .dataset import DataError, read_synth_info, write_image
 from .gestures import gesture_states
 from .poses import append_record
 
-__all__ = ["random_trajectory", "recovery_trials", "synthesize"]
+__all__ = ["kept_apart", "random_trajectory", "recovery_trials", "synthesize"]
 
 MAX_OFFSET_MM = 15.0
 MAX_TURN = 0.04
@@ -176,13 +176,15 @@ def _rescaled(values, speed_of, target: float) -> np.ndarray:
 
 
 def random_trajectory(hand, num_frames: int, wrist_deg: float = 5.0, seed: int = 0,
-                      dtype: torch.dtype = torch.float64) -> torch.Tensor:
+                      dtype: torch.dtype = torch.float64, penetration_mm: Optional[float] = None) -> torch.Tensor:
     """Random smooth motion of the whole hand within its joint limits (for robustness measurements).
 
     * the root turns by ``wrist_deg`` degrees per frame on average (each rotation entry swings
       smoothly through +-0.5 half-angle radians, +-57 degrees, around a random orientation of up
       to +-0.3 per entry) and moves ``1.2 * wrist_deg`` mm per frame on average (within +-40 mm
-      per axis of the rest position);
+      per axis of the rest position); "on average" approximately: the motion's time scale is
+      set from its mean speed at unit scale, which is not exactly proportional to the scale
+      (measured over 30 frames: 2.2-2.7 degrees per frame for 2, 4.8-5.1 for 5, 9.5-9.9 for 10);
     * every finger entry with finite limits sweeps smoothly between them, at up to ``1.6 * wrist_deg``
       degrees of joint angle per frame (so ``wrist_deg = 5``: the issue's "brisk" motion, about
       5 deg/frame of wrist turn, 6 mm/frame and 8 deg/frame per finger joint).
@@ -190,11 +192,20 @@ def random_trajectory(hand, num_frames: int, wrist_deg: float = 5.0, seed: int =
     Every entry's phase advances at a rate that varies smoothly between half and 1.5 times its
     mean, so motion speeds up and slows down; ``seed`` fixes everything.
 
+    The fingers sweep their limits independently, so they pass through each other and the thumb
+    through the palm (measured with :class:`~torchconic.priors.Interpenetration`: over 5 mm of
+    overlap on half the frames at 5 deg/frame, up to 22 mm), poses no hand takes, in which a hidden
+    finger is explained by many poses. With ``penetration_mm`` a finger stops where it would touch
+    another part instead (:func:`kept_apart`): no pair of the prior's proxy spheres then overlaps by
+    more than ``penetration_mm`` (to within 0.02 mm) beyond the rest pose's own overlaps.
+
     Returns:
         (num_frames, D) states.
     """
     if num_frames < 1 or not wrist_deg >= 0:
         raise TorchconicError(f"need num_frames >= 1 and wrist_deg >= 0, got {num_frames} and {wrist_deg}")
+    if penetration_mm is not None and not (math.isfinite(penetration_mm) and penetration_mm >= 0):
+        raise TorchconicError(f"penetration_mm must be None or a finite number >= 0, got {penetration_mm!r}")
     rng = np.random.default_rng(seed)
     root = hand.root_mask().numpy()
     lower, upper = (v.numpy() for v in hand.joint_limits(torch.float64, "cpu"))
@@ -229,4 +240,84 @@ def random_trajectory(hand, num_frames: int, wrist_deg: float = 5.0, seed: int =
     span = upper[fingers] - lower[fingers]
     rate = np.radians(1.6 * wrist_deg) / 2 / (np.maximum(span, 1e-9) / 2 * 1.5)
     x[:, fingers] = lower[fingers] + span * (1 - np.cos(_phases(len(fingers), num_frames, rng, rate))) / 2
-    return torch.as_tensor(x, dtype=dtype)
+    x = torch.as_tensor(x, dtype=torch.float64)
+    if penetration_mm is not None:
+        x = kept_apart(hand, x, penetration_mm)
+    return x.to(dtype)
+
+
+@torch.no_grad()
+def kept_apart(hand, states: torch.Tensor, penetration_mm: float = 1.0, max_halvings: int = 8) -> torch.Tensor:
+    """A sequence whose fingers stop where they would pass into another part of the hand.
+
+    Each frame moves every finger from the previous frame's pose towards its pose in ``states``
+    by at most the largest step any frame of ``states`` takes in that entry (so no entry moves
+    faster than in ``states``, and a finger held back catches up at that speed once free). A
+    finger whose proxy spheres (:class:`~torchconic.priors.Interpenetration`, weight 1: mm) would
+    then overlap those of another part (another finger, or the palm) by more than
+    ``penetration_mm`` beyond the rest pose's own overlaps has its step halved, up to
+    ``max_halvings`` times, and then stays where it was: a contact. The root follows ``states``
+    exactly (the overlaps do not depend on it). The first frame is reached from the rest pose the
+    same way (the rest pose has no such overlap). A frame gets ``max_halvings + 2`` rounds of
+    halving; contacts still unresolved then (a chain of fingers pushing each other) keep their
+    overlap, and the following frames start from it: measured over seeds 0-11 of
+    :func:`random_trajectory` at 2, 5 and 10 deg/frame (40 frames), six sequences exceed
+    ``penetration_mm = 1`` by at most 0.02 mm.
+
+    Args:
+        hand: the :class:`~torchconic.hand.HandModel`.
+        states: (F, D) float64 states (e.g. of :func:`random_trajectory`).
+        penetration_mm: the overlap allowed between parts, mm.
+        max_halvings: halvings of a finger's step before it stays.
+
+    Returns:
+        (F, D) float64 states: the root entries those of ``states``, the fingers held apart.
+    """
+    from ..multistart import finger_groups
+    from ..priors import Interpenetration, part_of_bones
+
+    if not (math.isfinite(penetration_mm) and penetration_mm >= 0) or max_halvings < 0:
+        raise TorchconicError(f"kept_apart: need a finite penetration_mm >= 0 and max_halvings >= 0, got "
+                              f"{penetration_mm!r} and {max_halvings!r}")
+    x = states.to(torch.float64).cpu()
+    prior = Interpenetration(hand)
+    groups = finger_groups(hand)
+    if not groups or len(x) == 0:  # nothing that could touch
+        return x
+    masks = torch.stack(list(groups.values())).to(torch.float64)  # (G, D)
+    first_bones = [hand.bone_names.index(name) for name in groups]
+    sphere_part = torch.tensor(part_of_bones(hand))[prior.sphere_bone]
+    # (P, 2) the finger of each pair's two spheres, -1 for the palm (which never moves)
+    part_finger = {bone: g for g, bone in enumerate(first_bones)}
+    pair_finger = torch.tensor([[part_finger.get(int(sphere_part[s]), -1) for s in pair] for pair in prior.pairs.tolist()],
+                               dtype=torch.long).reshape(-1, 2)
+    fingers = masks.sum(0) > 0  # (D,)
+    previous = hand.rest_state(1, dtype=torch.float64)[0].cpu()
+    # a single frame is reached from the rest pose in one step
+    cap = (x[1:] - x[:-1]).abs().amax(0) if len(x) > 1 else (x[0] - previous).abs()
+    cap = torch.where(fingers, cap, torch.zeros_like(cap))
+
+    def step(previous: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+        move = torch.maximum(torch.minimum(target - previous, cap), -cap)
+        scale = torch.ones(len(groups), dtype=torch.float64)
+        for halving in range(max_halvings + 2):
+            y = torch.where(fingers, previous + (scale @ masks).clamp_max(1) * move, target)
+            bad = prior.residuals(y[None])[0] > penetration_mm
+            involved = pair_finger[bad].flatten()
+            involved = involved[involved >= 0].unique()
+            if not len(involved):
+                return y
+            scale[involved] = 0.0 if halving >= max_halvings else scale[involved] * 0.5
+        return y  # the rounds spent: the overlap left stays (an exact bound would change the measured sequences)
+
+    out = torch.empty_like(x)
+    # the first frame from the rest pose, in as many steps as its farthest entry needs (and the
+    # first frame's own step below); an entry that never moves in ``states`` keeps its rest value
+    moving = cap > 0
+    gap = (x[0] - previous).abs()[moving] / cap[moving]
+    for _ in range(int(min(1000, math.ceil(float(gap.max())))) if len(gap) else 0):
+        previous = step(previous, x[0])
+    for f in range(len(x)):
+        previous = step(previous, x[f])
+        out[f] = previous
+    return out

@@ -21,7 +21,9 @@ adds four parts, each measured by ``scripts/robustness.py`` (README, "Robust tra
   on the wide profile alone, wrong poses cost less than the truth;
 * **recovery** (``recovery``): a frame the loss test flags is fitted again from many starts
   (:meth:`Tracker.recover`: finger re-seeds, root perturbations, earlier good poses, screened
-  by cost, the best few refined), which also re-acquires a hand after it was lost.
+  by cost, the best few refined), which also re-acquires a hand after it was lost; a frame that
+  passes the loss test while its agreement fell a little (``finger_check``) gets the cheaper
+  finger check (:meth:`Tracker.check`), for a finger drifting away too slowly to be flagged.
 
 An optional interpenetration prior (``interpenetration``, :class:`~torchconic.priors.Interpenetration`)
 keeps fingers out of each other; it is off by default (measured: the synthetic fist's own
@@ -107,7 +109,7 @@ FOREARMS = ("erase", "erase-plane", "erase-border", "none")
 FIRST_CUT_SHARE = 0.01  # the first frame: a view is also cut where the cut takes 1% of the image (_erased)
 # The fields that make TrackOptions the paper's single-start tracker (TrackOptions.paper).
 PAPER_TRACKER = dict(recovery=False, motion="none", temporal=0.0, sharp_saturation=None, fine_saturation=None,
-                     interpenetration=0.0, forearm="none", finger_sweep=False)
+                     interpenetration=0.0, forearm="none", finger_sweep=False, finger_check=None)
 TRACKERS = ("robust", "paper")
 RECOVERY_MEMORY = 3  # earlier good poses the recovery also starts from
 # The recovery's generated starts: root turns and shifts of the size of a brisk frame's motion,
@@ -174,6 +176,16 @@ class TrackOptions:
             data hand itself): mean joint error 1.75 / 2.63 / 3.21 -> 0.35 / 0.55 / 0.64 mm (seeds
             10-12, where it was chosen); the README has the other figures. False: the recovery
             without it.
+        finger_check: a good frame (after a good one) whose lowest camera IoU is more than this
+            below the median of the recent good frames' (but not enough to be suspect) gets the
+            finger check (:meth:`Tracker.check`): the finger sweep of its fit with single entries
+            too, screened at 1/2 resolution, fitted as a frame is, kept where it costs less. A
+            finger drifting away a few degrees a frame lowers the IoU too slowly for the loss test
+            (measured, ``scripts/robustness.py``'s brisk 3-camera seed 4: the thumb's last joint
+            93 degrees off over ten frames, the lowest IoU 0.96-0.97 -> 0.92, never 0.03 below the
+            recent median; with the check, brisk 3 cameras over seeds 0-7 90.3% -> 94.7% of frames
+            within 10 mm, README "Robust tracking"). None: no check (the paper's tracker, and the
+            default before it).
         reacquire_after: a frame still suspect after its recovery, following this many suspect
             frames in a row or a frame that was not tracked (the hand left the view), also gets
             the first frame's global search (with ``placement="search"``): re-acquisition.
@@ -243,6 +255,7 @@ class TrackOptions:
     recovery_starts: int = 32
     recovery_keep: int = 4
     finger_sweep: bool = True
+    finger_check: Optional[float] = 0.01
     motion: str = "velocity"
     interpenetration: float = 0.0
     sharp_saturation: Optional[float] = 0.2
@@ -273,6 +286,8 @@ class TrackOptions:
         if self.recovery_keep > self.recovery_starts:
             raise TorchconicError(f"recovery_keep ({self.recovery_keep}) must be <= recovery_starts "
                                   f"({self.recovery_starts})")
+        if self.finger_check is not None and not (math.isfinite(self.finger_check) and self.finger_check >= 0):
+            raise TorchconicError(f"finger_check must be None or a finite IoU drop >= 0, got {self.finger_check}")
         if not (math.isfinite(self.temporal) and self.temporal >= 0):
             raise TorchconicError(f"temporal must be a finite weight >= 0, got {self.temporal}")
         if not (math.isfinite(self.interpenetration) and self.interpenetration >= 0):
@@ -666,6 +681,27 @@ class Tracker:
         again = self.fit(target, swept)
         return dataclasses.replace(again if again.cost < fit.cost else fit, starts=fit.starts + swept.shape[0],
                                    iterations=fit.iterations + again.iterations)
+
+    def check(self, target: torch.Tensor, fit: FrameFit, start: torch.Tensor,
+              anchor: Optional[torch.Tensor] = None) -> FrameFit:
+        """The finger check of a good frame whose agreement fell a little (``finger_check``): the
+        finger sweep of its fit and its ``start`` (1, D) with single entries too (:meth:`sweep`,
+        beginning at the fit), screened at the search's finest scale (:meth:`search_factors`); the
+        first mix that is neither of them is fitted as a frame is (:meth:`fit`, the temporal prior
+        towards ``anchor`` as the frame's), and kept where it costs less. ``starts`` counts it.
+
+        For a finger that drifted off a little at a time, most often one wrong joint (the sweep's
+        single entries): one LM start, where the recovery (:meth:`recover`, kept for the frames the
+        loss test flags) screens dozens and refines ``recovery_keep`` and the sweep's.
+        """
+        sources = torch.cat([fit.state, start.to(fit.state)])
+        swept = self.sweep(target, sources, entries=True, factor=self.search_factors()[2])
+        mixes = [x for x in swept if not any(torch.equal(x, source) for source in sources)]
+        if not mixes:
+            return fit
+        again = self.fit(target, mixes[0][None], anchor=anchor)
+        kept = again if again.cost < fit.cost else fit
+        return dataclasses.replace(kept, starts=fit.starts + 1, iterations=fit.iterations + again.iterations)
 
     @torch.no_grad()
     def sweep(self, target: torch.Tensor, sources: torch.Tensor, entries: bool = False,
@@ -1158,6 +1194,9 @@ def _track_frame(tracker: Tracker, target: torch.Tensor, h: TrackHistory, silhou
         start = tracker.choose_start(target, state, tracker.predict(state, h.previous))
     fit = tracker.fit(target, start, anchor=start)
     fit.suspect = tracker.suspect(fit, h.recent_costs, h.recent_ious)
+    if not fit.suspect and _drifting(o, fit, h):
+        fit = tracker.check(target, fit, start, anchor=start)
+        fit.suspect = tracker.suspect(fit, h.recent_costs, h.recent_ious)
     if fit.suspect and tracker.erases_forearm:
         fit = _recut(tracker, silhouettes, target, fit, start, h)
     if fit.suspect and o.recovery:
@@ -1175,6 +1214,14 @@ def _track_frame(tracker: Tracker, target: torch.Tensor, h: TrackHistory, silhou
             found.suspect = tracker.suspect(found, h.recent_costs, h.recent_ious)
             fit = found
     return fit
+
+
+def _drifting(o: TrackOptions, fit: FrameFit, h: TrackHistory) -> bool:
+    """Whether a frame that passed the loss test gets the finger check (``finger_check``): after a good
+    frame, its lowest camera IoU more than ``finger_check`` below the median of the recent good
+    frames' (the loss test's ``suspect_iou_drop`` is the same against a larger drop)."""
+    return (o.finger_check is not None and h.last_good and bool(h.recent_ious) and bool(fit.iou)
+            and min(fit.iou) < statistics.median(h.recent_ious) - o.finger_check)
 
 
 def _recut(tracker: Tracker, silhouettes, target: torch.Tensor, fit: FrameFit, anchor: torch.Tensor,
@@ -1229,7 +1276,7 @@ def run_description(data: str, hand, hand_file: Optional[str], options: TrackOpt
 # flag), so any values of those match.
 _ADDED_OPTIONS = {"placement": "hull", "recovery": False, "motion": "none", "interpenetration": 0.0,
                   "sharp_saturation": None, "fine_saturation": None, "temporal": 0.0, "forearm": "none",
-                  "finger_sweep": False}
+                  "finger_sweep": False, "finger_check": None}
 _FLAG_OPTIONS = ("suspect_iou", "suspect_cost", "suspect_window", "suspect_iou_drop", "search_rotations", "search_starts",
                  "search_iterations", "recovery_starts", "recovery_keep", "sharp_iterations", "fine_iterations",
                  "reacquire_after")
