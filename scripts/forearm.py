@@ -4,7 +4,9 @@
     python scripts/forearm.py --frames 20 --seeds 0 --ways plain arm erase
 
 Sequences: :func:`torchconic.app.synth.random_trajectory` of the default hand (``--speed`` degrees
-of wrist turn per frame, seeded) for its 26 entries, and the wrist slowly flexing (+-``--flexion``
+of wrist turn per frame, seeded; with ``--penetration-mm MM`` its fingers kept apart as in
+``scripts/robustness.py``, whose default that is; here the default is ``inf``, the fingers passing
+through each other, as this script's tables in the README were measured) for its 26 entries, and the wrist slowly flexing (+-``--flexion``
 degrees) and deviating (+-half of it) relative to a ``--length`` mm forearm
 (:func:`torchconic.forearm.with_forearm`); binary masks (``alpha > 0``), ``--size``, from
 ``--cameras`` cameras (:func:`~torchconic.cameras.demo_cameras`), rendered beforehand. The script
@@ -168,8 +170,14 @@ def main() -> int:
     parser.add_argument("--ways", nargs="+",
                         choices=["plain", "plain-erase", "arm", "erase", "erase-plane", "erase-border", "cut", "model"],
                         default=["plain", "plain-erase", "arm", "erase", "erase-plane", "erase-border", "model"])
+    parser.add_argument("--penetration-mm", type=float, default=math.inf,
+                        help="the fingers stop where they would pass into another part by more than this "
+                             "(random_trajectory's penetration_mm); inf (the default): they pass through")
     parser.add_argument("--out", default="forearm")
     args = parser.parse_args()
+    if not args.penetration_mm >= 0:
+        parser.error(f"--penetration-mm must be >= 0 (inf: no limit), got {args.penetration_mm}")
+    apart = None if math.isinf(args.penetration_mm) else args.penetration_mm
     use_fit_threads()  # as torchconic fit: torch's ops on one thread, the C kernel on the idle cores
     W, H = (int(v) for v in args.size.split("x"))
     hand = tc.HandModel.default()
@@ -178,7 +186,7 @@ def main() -> int:
     os.makedirs(args.out, exist_ok=True)
     rows, borders = [], []
     for seed in args.seeds:
-        truth = random_trajectory(hand, args.frames, args.speed, seed=seed)
+        truth = random_trajectory(hand, args.frames, args.speed, seed=seed, penetration_mm=apart)
         truth_arm = torch.cat([truth, wrist_motion(args.frames, args.flexion, seed)], 1)
         plain, masks = render_masks(hand, cameras, truth, 0.0, 0), render_masks(arm, cameras, truth_arm, 0.0, 0)
         borders.append(border_share(masks, plain))
@@ -210,7 +218,9 @@ def main() -> int:
                   flush=True)
     table = summarise(rows)
     header = (f"Binary masks {W}x{H}, {args.cameras} cameras, {args.frames}-frame random sequences at "
-              f"{args.speed:g} deg/frame (seeds {', '.join(map(str, args.seeds))}), wrist flexing +-{args.flexion:g} "
+              f"{args.speed:g} deg/frame (seeds {', '.join(map(str, args.seeds))}; fingers "
+              f"{'passing through each other' if apart is None else f'kept apart within {apart:g} mm'}), "
+              f"wrist flexing +-{args.flexion:g} "
               f"deg against a {args.length:g} mm forearm; forearm at the image border in "
               f"{100 * float(np.mean(borders)):.0f}% of the views; default TrackOptions, true first pose; torch "
               f"{torch.__version__}, 1 thread.\ncommand: python scripts/forearm.py {' '.join(sys.argv[1:])}")
