@@ -596,7 +596,7 @@ class Tracker:
             return False
         if fit.iou and min(fit.iou) < o.suspect_iou:
             return True
-        if recent_ious and fit.iou and min(fit.iou) < statistics.median(recent_ious) - o.suspect_iou_drop:
+        if _iou_fell(fit, recent_ious, o.suspect_iou_drop):
             return True
         return len(recent_costs) >= 3 and fit.cost > o.suspect_cost * statistics.median(recent_costs)
 
@@ -1216,12 +1216,18 @@ def _track_frame(tracker: Tracker, target: torch.Tensor, h: TrackHistory, silhou
     return fit
 
 
+def _iou_fell(fit: FrameFit, recent_ious: Sequence[float], drop: float) -> bool:
+    """Whether ``fit``'s lowest camera IoU is more than ``drop`` below the median of ``recent_ious`` (False
+    without either): the loss test's relative IoU rule (``suspect_iou_drop``) and the finger check's
+    (``finger_check``)."""
+    return bool(recent_ious) and bool(fit.iou) and min(fit.iou) < statistics.median(recent_ious) - drop
+
+
 def _drifting(o: TrackOptions, fit: FrameFit, h: TrackHistory) -> bool:
     """Whether a frame that passed the loss test gets the finger check (``finger_check``): after a good
     frame, its lowest camera IoU more than ``finger_check`` below the median of the recent good
-    frames' (the loss test's ``suspect_iou_drop`` is the same against a larger drop)."""
-    return (o.finger_check is not None and h.last_good and bool(h.recent_ious) and bool(fit.iou)
-            and min(fit.iou) < statistics.median(h.recent_ious) - o.finger_check)
+    frames' (:func:`_iou_fell`, the loss test's rule with a smaller drop)."""
+    return o.finger_check is not None and h.last_good and _iou_fell(fit, h.recent_ious, o.finger_check)
 
 
 def _recut(tracker: Tracker, silhouettes, target: torch.Tensor, fit: FrameFit, anchor: torch.Tensor,
