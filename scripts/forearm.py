@@ -59,7 +59,8 @@ from torchconic.app.tracking import TrackOptions, Tracker, track_sequence, use_f
 from torchconic.cameras import demo_cameras
 from torchconic.forearm import with_forearm
 
-from robustness import render_masks  # the same masks as the robustness measurements (scripts/ is on sys.path)
+# the same masks and motions as the robustness measurements (scripts/ is on sys.path)
+from robustness import add_penetration_argument, penetration, render_masks
 
 WITHIN_MM = 10.0
 TIPS = ("distal_thumb", "distal_index", "distal_middle", "distal_ring", "distal_little")
@@ -170,14 +171,10 @@ def main() -> int:
     parser.add_argument("--ways", nargs="+",
                         choices=["plain", "plain-erase", "arm", "erase", "erase-plane", "erase-border", "cut", "model"],
                         default=["plain", "plain-erase", "arm", "erase", "erase-plane", "erase-border", "model"])
-    parser.add_argument("--penetration-mm", type=float, default=math.inf,
-                        help="the fingers stop where they would pass into another part by more than this "
-                             "(random_trajectory's penetration_mm); inf (the default): they pass through")
+    add_penetration_argument(parser, math.inf)
     parser.add_argument("--out", default="forearm")
     args = parser.parse_args()
-    if not args.penetration_mm >= 0:
-        parser.error(f"--penetration-mm must be >= 0 (inf: no limit), got {args.penetration_mm}")
-    apart = None if math.isinf(args.penetration_mm) else args.penetration_mm
+    apart = penetration(parser, args)
     use_fit_threads()  # as torchconic fit: torch's ops on one thread, the C kernel on the idle cores
     W, H = (int(v) for v in args.size.split("x"))
     hand = tc.HandModel.default()

@@ -117,22 +117,34 @@ def track(hand, cameras, masks: np.ndarray, truth: torch.Tensor, options: TrackO
             "starts": sum(f.starts for f in fits), "fps": len(fits) / seconds}
 
 
-def penetration(args) -> Optional[float]:
-    """``--penetration-mm`` as :func:`random_trajectory` takes it (``inf``: None, no limit)."""
+def add_penetration_argument(parser: argparse.ArgumentParser, default: float) -> None:
+    """``--penetration-mm`` (this script's and ``scripts/forearm.py``'s): the random motions' fingers stop
+    where they would pass into another part by more than it (:func:`random_trajectory`'s
+    ``penetration_mm``); ``inf``: they pass through. Check it with :func:`penetration`."""
+    parser.add_argument("--penetration-mm", type=float, default=default,
+                        help=f"the random motions' fingers stop where they would pass into another part by more "
+                             f"than this (random_trajectory's penetration_mm; default {default:g}); inf: they pass "
+                             f"through each other")
+
+
+def penetration(parser: argparse.ArgumentParser, args) -> Optional[float]:
+    """``--penetration-mm`` as :func:`random_trajectory` takes it (``inf``: None, no limit); a negative or
+    NaN value is the parser's one-line error."""
+    if not args.penetration_mm >= 0:
+        parser.error(f"--penetration-mm must be >= 0 (inf: no limit), got {args.penetration_mm}")
     return None if math.isinf(args.penetration_mm) else args.penetration_mm
 
 
-def settings(args) -> List[Dict]:
-    """Every (sequence, cameras, seed) to measure, with its states."""
+def settings(args, apart: Optional[float]) -> List[Dict]:
+    """Every (sequence, cameras, seed) to measure, with its states (``apart``: :func:`penetration`)."""
     hand = tc.HandModel.default()
     out = []
     for speed in args.speeds:
         for cams in args.cameras:
             for seed in args.seeds:
                 out.append({"sequence": "random", "speed": speed, "cameras": cams, "seed": seed,
-                            "penetration_mm": penetration(args),
-                            "states": random_trajectory(hand, args.frames, speed, seed=seed,
-                                                        penetration_mm=penetration(args))})
+                            "penetration_mm": apart,
+                            "states": random_trajectory(hand, args.frames, speed, seed=seed, penetration_mm=apart)})
     fist = gesture_states(hand, "fist", args.fist_frames)
     for cams in args.fist_cameras:
         out.append({"sequence": "fist", "speed": None, "cameras": cams, "seed": 0, "states": fist})
@@ -213,17 +225,14 @@ def main() -> int:
     parser.add_argument("--fist-cameras", type=int, nargs="*", default=[2, 3, 6])
     parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1])
     parser.add_argument("--speckle", type=float, default=0.002)
-    parser.add_argument("--penetration-mm", type=float, default=1.0,
-                        help="the random motions' fingers stop where they would pass into another part by more "
-                             "than this (random_trajectory's penetration_mm); inf: they pass through, as before")
+    add_penetration_argument(parser, 1.0)
     parser.add_argument("--trackers", nargs="+", choices=list(TRACKERS),
                         default=[name for name in TRACKERS if name not in ON_REQUEST])
     parser.add_argument("--size", default="320x240")
     parser.add_argument("--out", default="robustness")
     parser.add_argument("--replot", action="store_true", help="only redraw OUT/robustness.png from OUT/robustness.json")
     args = parser.parse_args()
-    if not args.penetration_mm >= 0:
-        parser.error(f"--penetration-mm must be >= 0 (inf: no limit), got {args.penetration_mm}")
+    apart = penetration(parser, args)
     if args.replot:
         replot(args.out)
         return 0
@@ -232,7 +241,7 @@ def main() -> int:
     hand = tc.HandModel.default()
     os.makedirs(args.out, exist_ok=True)
     rows = []
-    for setting in settings(args):
+    for setting in settings(args, apart):
         cameras = demo_cameras(setting["cameras"], (H, W))
         truth = setting.pop("states")
         masks = render_masks(hand, cameras, truth, args.speckle, setting["seed"] + 1000)
@@ -244,8 +253,7 @@ def main() -> int:
                   f"{result['max_mm']:6.1f}  loss {result['longest_loss']:2d}  flagged {result['suspect']:2d}  "
                   f"{result['fps']:5.1f} fps", file=sys.stderr, flush=True)
     table = summarise(rows, args.trackers)
-    fingers = ("passing through each other" if penetration(args) is None else
-               f"kept apart within {args.penetration_mm:g} mm")
+    fingers = "passing through each other" if apart is None else f"kept apart within {apart:g} mm"
     header = (f"Binary masks with {100 * args.speckle:g}% speckle, {W}x{H}, float32, {args.frames}-frame random "
               f"sequences (seeds {', '.join(map(str, args.seeds))}; fingers {fingers}) and the {args.fist_frames}-frame "
               f"fist; {_cpu()}; "
