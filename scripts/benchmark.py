@@ -40,6 +40,7 @@ import platform
 import statistics
 import sys
 import time
+from typing import Optional
 
 import torch
 
@@ -448,13 +449,14 @@ def _tracking_only(dtype, device, kernel_threads=None, repeats: int = 3) -> int:
 
     threads = idle_threads(KERNEL_THREADS) if kernel_threads is None else kernel_threads
     runs = {"default": dict(kernel_threads=threads), "default, 1 kernel thread": dict(kernel_threads=1),
-            "default, torch reduction + step": dict(kernel_threads=threads, torch_tail=True),
+            "default, four kernel calls": dict(kernel_threads=threads, path="parts"),
+            "default, torch reduction + step": dict(kernel_threads=threads, path="torch tail"),
             "paper": dict(paper=True, kernel_threads=threads)}
     best = {}
     for _ in range(repeats):
         for name, settings in runs.items():
-            options = {k: v for k, v in settings.items() if k != "torch_tail"}
-            with _torch_tail(settings.get("torch_tail", False)):
+            options = {k: v for k, v in settings.items() if k != "path"}
+            with _kernel_path(settings.get("path")):
                 fps, error = tracking_fps(dtype, device, **options)
             if fps > best.get(name, (0.0, 0.0))[0]:
                 best[name] = (fps, error)
@@ -463,22 +465,25 @@ def _tracking_only(dtype, device, kernel_threads=None, repeats: int = 3) -> int:
               f"50-frame binary fist, 3 cameras 320x240, mean joint error {error:.2f} mm)")
     fastest = best["default"][0]
     print(f"  (kernel threads: {threads}; the default tracker on them against one: "
-          f"{fastest / best['default, 1 kernel thread'][0]:.2f}x; against the normal equations' reduction and "
+          f"{fastest / best['default, 1 kernel thread'][0]:.2f}x; against the normal equations as four kernel "
+          f"calls: {fastest / best['default, four kernel calls'][0]:.2f}x; against their reduction and "
           f"the LM step in torch ops: {fastest / best['default, torch reduction + step'][0]:.2f}x)")
     return 0
 
 
 @contextlib.contextmanager
-def _torch_tail(active: bool):
-    """With ``active``, the tracker's normal-equation reduction and LM step run as their torch references
-    (``jacobian.moments_from_sums`` + ``reduced_normal_equations``; the solver's own ops) instead of the C
-    kernel's ``moment_equations`` and ``lm_step``: the naive path of those two, timed in the same run."""
-    if not active:
+def _kernel_path(path: Optional[str]):
+    """The tracker's normal equations and LM step on a slower path, the naive ones timed in the same run:
+    ``"parts"``: the normal equations as the four kernel calls from Python (``cpu_kernel.hand_equations_in_parts``)
+    instead of the one; ``"torch tail"``: those four calls with the reduction as its torch reference
+    (``jacobian.moments_from_sums`` + ``reduced_normal_equations``) and the solver's own LM step ops instead of
+    the kernel's ``moment_equations`` and ``lm_step``; None: as it is."""
+    if path is None:
         yield
         return
     from torchconic import cpu_kernel, jacobian, solvers
 
-    saved = cpu_kernel.moment_equations, cpu_kernel.lm_step
+    saved = cpu_kernel.hand_equations, cpu_kernel.moment_equations, cpu_kernel.lm_step
 
     def reduction(sums, tangents, directions):
         moments, g = jacobian.moments_from_sums(sums.to(tangents.dtype))
@@ -487,11 +492,13 @@ def _torch_tail(active: bool):
     def step(JtJ, Jtr, free, lam, diag_floor):
         return solvers._METHODS["lm"].torch_step(JtJ, Jtr, free, lam, solvers.FitOptions(diag_floor=diag_floor))
 
-    cpu_kernel.moment_equations, cpu_kernel.lm_step = reduction, step
+    cpu_kernel.hand_equations = cpu_kernel.hand_equations_in_parts
+    if path == "torch tail":
+        cpu_kernel.moment_equations, cpu_kernel.lm_step = reduction, step
     try:
         yield
     finally:
-        cpu_kernel.moment_equations, cpu_kernel.lm_step = saved
+        cpu_kernel.hand_equations, cpu_kernel.moment_equations, cpu_kernel.lm_step = saved
 
 
 def _learning_only(args, dtype, device):

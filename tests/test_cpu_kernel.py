@@ -4,6 +4,7 @@ The two paths are compared by tolerances derived from rounding, not bitwise, so 
 may be refactored: see :func:`_pair_bounds` for the derivation.
 """
 import logging
+import threading
 import warnings
 
 import pytest
@@ -237,18 +238,47 @@ def test_renderer_uses_the_kernel_and_agrees_with_the_torch_path(hand, monkeypat
     cams, x, target = _scene(hand, torch.float64, seed=2)
     renderer = tc.SilhouetteRenderer(hand, cams, edge_width=edge, saturation=sat)
     calls = []
-    for name in ("field_raster", "hard_moments"):
+    for name in ("field_raster", "hand_equations"):
         real = getattr(cpu_kernel, name)
         monkeypatch.setattr(cpu_kernel, name, lambda *a, _real=real, _name=name, **k: calls.append(_name)
                             or _real(*a, **k))
     fast_image = renderer(x)
     fast = renderer.normal_equations(x, target)
-    assert calls == ["field_raster", "hard_moments"]
+    assert calls == ["field_raster", "hand_equations"]
     with backend.torch_only():
         assert (renderer(x) - fast_image).abs().max() < 1e-12
         for got, want in zip(fast, renderer.normal_equations(x, target)):
             assert torch.allclose(got, want, rtol=1e-9, atol=1e-9 * want.abs().max().item())
     assert len(calls) == 2
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+@pytest.mark.parametrize("edge,sat", [(0.0, 1.0), (0.25, 0.5)])
+def test_the_one_call_equals_its_four_calls_to_the_bit(hand, dtype, edge, sat):
+    # The same C functions on the same arguments in the same order (hard_raster's tiles on scratch
+    # rows instead of an image): equal bits, not a tolerance.
+    cams, x, target = _scene(hand, dtype, batch=3, seed=4)
+    settings = RenderSettings(edge_width=edge, saturation=sat)
+    K, R, t = cams.K.to(dtype), cams.R.to(dtype), cams.t.to(dtype)
+    for threads in (1, 2):
+        one = cpu_kernel.hand_equations(hand, x, K, R, t, (H, W), settings, target, threads)
+        parts = cpu_kernel.hand_equations_in_parts(hand, x, K, R, t, (H, W), settings, target, threads)
+        assert [v.shape for v in one] == [(3, 26, 26), (3, 26), (3,)] and all(v.dtype == torch.float64 for v in one)
+        assert all(torch.equal(a, b) for a, b in zip(one, parts))
+        assert one[2].min() > 0 and one[1].abs().max() > 0
+
+
+def test_the_one_call_checks_its_tensors(hand):
+    cams, x, target = _scene(hand, torch.float64, batch=1)
+    K, R, t = cams.K, cams.R, cams.t
+    with pytest.raises(ShapeError, match="target"):
+        cpu_kernel.hand_equations(hand, x, K, R, t, (H, W), RenderSettings(), target[:, :2])
+    with pytest.raises(ShapeError, match="state"):
+        cpu_kernel.hand_equations(hand, x[:, :20], K, R, t, (H, W), RenderSettings(), target)
+    with pytest.raises(TorchconicError, match="dtype"):
+        cpu_kernel.hand_equations(hand, x, K.float(), R, t, (H, W), RenderSettings(), target)
+    with pytest.raises(TorchconicError, match="tau"):
+        cpu_kernel.hand_equations(hand, x, K, R, t, (H, W), RenderSettings(tau=0.1), target)
 
 
 def test_autograd_derivatives_reach_the_hand_tensors(hand):
@@ -852,6 +882,28 @@ def test_build_is_cached_by_its_key(monkeypatch, tmp_path):
     stamp = built[0].stat().st_mtime_ns
     monkeypatch.setattr(cpu_kernel, "_library", None)
     assert cpu_kernel.available() is True and built[0].stat().st_mtime_ns == stamp  # loaded, not rebuilt
+
+
+def test_threads_asking_at_once_build_it_once(monkeypatch, tmp_path):
+    # The tracker's read-ahead thread and the main thread both ask on a fresh machine: without the
+    # lock both built and staged under the same process id, and one lost its file to the other.
+    _fresh(monkeypatch, tmp_path)
+    builds, real = [], cpu_kernel._build
+    monkeypatch.setattr(cpu_kernel, "_build", lambda: builds.append(1) or real())
+    start, answers = threading.Barrier(4), []
+
+    def ask():
+        start.wait()
+        answers.append(cpu_kernel.available())
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        workers = [threading.Thread(target=ask) for _ in range(4)]
+        for w in workers:
+            w.start()
+        for w in workers:
+            w.join()
+    assert answers == [True] * 4 and builds == [1] and len(list(tmp_path.glob("hard_raster_*.so"))) == 1
 
 
 def test_a_cache_others_can_write_is_not_used(monkeypatch, tmp_path):

@@ -80,15 +80,17 @@ import torch
 
 from .check import check_shape
 from .errors import TorchconicError
+from .projection import _MIN_KAPPA  # neither module imports this one
+from .rotations import _SERIES, _SERIES_BELOW
 
 if TYPE_CHECKING:  # raster imports this module: no import cycle at run time
     from .hand import HandModel
     from .raster import RenderSettings
 
 __all__ = ["FieldRaster", "HandTwists", "HardMoments", "ProjectedTwists", "available", "field_raster", "field_vjp",
-           "get_threads", "hand_twists", "hard_moments", "hard_raster", "lm_step", "moment_equations", "moment_threads",
-           "one_thread", "project_twists", "render_threads", "set_threads", "soft_margin", "sum_layout",
-           "tangent_vjp", "threads_setting"]
+           "get_threads", "hand_equations", "hand_equations_in_parts", "hand_twists", "hard_moments", "hard_raster",
+           "lm_step", "moment_equations", "moment_threads", "one_thread", "project_twists", "render_threads",
+           "set_threads", "soft_margin", "sum_layout", "tangent_vjp", "threads_setting"]
 
 log = logging.getLogger(__name__)
 
@@ -97,6 +99,7 @@ _FLAGS = ["-O3", "-fPIC", "-shared", "-ffp-contract=off", "-fno-fast-math", "-st
 _library: Optional[ctypes.CDLL] = None
 _failed: Optional[str] = None
 _versions: Dict[str, str] = {}  # compiler path -> first line of its --version, per process
+_build_lock = threading.Lock()
 
 
 class HardMoments(NamedTuple):
@@ -232,11 +235,16 @@ def _declare(lib: ctypes.CDLL) -> ctypes.CDLL:
         "tangent_vjp": [i64] * 5 + [ptr] * 5,
         "moment_equations": [i64] * 6 + [ptr] * 8,
         "lm_step": [i64] * 2 + [ptr] * 4 + [f64] + [ptr] * 3,
+        "hand_equations": [i64] * 4 + [ptr] * 9 + [f64, ptr, i64] + [i64] + [ptr] * 3 + [f64] + [i64] * 2
+                          + [f64] * 3 + [ptr, i64] + [ptr] * 2 + [i64] + [ptr] * 4 + [i64],
     }
     for name, args in signatures.items():
         for suffix in ("_f32", "_f64"):
             fn = getattr(lib, name + suffix)
             fn.argtypes, fn.restype = args, i32
+    for suffix in ("_f32", "_f64"):
+        size = getattr(lib, "hand_equations_work_size" + suffix)
+        size.argtypes, size.restype = [i64] * 6, i64
     lib.hand_twists_work_size.argtypes, lib.hand_twists_work_size.restype = [i64, i64], i64
     lib.sum_layout_max_power.argtypes, lib.sum_layout_max_power.restype = [], i64
     lib.threads_supported.argtypes, lib.threads_supported.restype = [], i64
@@ -249,11 +257,19 @@ def available() -> bool:
     ``TORCHCONIC_CPU_KERNEL=0`` disables it (logged at info level). A missing compiler or a
     failed build gives one :class:`RuntimeWarning` per process; either way the torch path runs.
     """
-    global _library, _failed
     if _library is not None:
         return True
     if _failed is not None:
         return False
+    with _build_lock:  # threads of one process asking at once (the tracker's read-ahead) build it once
+        return _load()
+
+
+def _load() -> bool:
+    """:func:`available`'s body, under its lock."""
+    global _library, _failed
+    if _library is not None or _failed is not None:
+        return _library is not None
     if os.environ.get("TORCHCONIC_CPU_KERNEL", "1") == "0":
         _failed = "disabled by TORCHCONIC_CPU_KERNEL=0"
         log.info("torchconic CPU kernel %s: the torch path renders instead", _failed)
@@ -265,7 +281,7 @@ def available() -> bool:
         _failed = str(err)
     warnings.warn(f"torchconic: the C kernel of the CPU fast path could not be built ({_failed}); the torch path "
                   "(about 6x slower on CPU) is used instead. For the fast path install a C compiler such as gcc, "
-                  "or set CC to one; TORCHCONIC_CPU_KERNEL=0 silences this.", RuntimeWarning, stacklevel=2)
+                  "or set CC to one; TORCHCONIC_CPU_KERNEL=0 silences this.", RuntimeWarning, stacklevel=3)
     return False
 
 
@@ -806,8 +822,6 @@ def project_twists(centers: torch.Tensor, shapes: torch.Tensor, K: torch.Tensor,
     Raises:
         ShapeError, TorchconicError: as :func:`hard_raster`.
     """
-    from .projection import _MIN_KAPPA
-
     _lib()
     ops = _Operands()
     inputs = [ops.take(centers, ["B", "E", "3"], "centers"), ops.take(shapes, ["B", "E", "3", "3"], "shapes"),
@@ -844,7 +858,8 @@ def _hand_operands(hand: "HandModel", x: torch.Tensor) -> List[torch.Tensor]:
     replaced or written in place (the key holds each buffer's storage and version) or the dtype
     changes: a solver calls this every iteration with the same hand.
     """
-    raw = [getattr(hand, name) for name, _, _ in _HAND_BUFFERS]
+    buffers = hand._buffers  # the module's own dict: nn.Module.__getattr__ costs a microsecond a name
+    raw = [buffers[name] for name, _, _ in _HAND_BUFFERS]
     key = (x.dtype, *((b.data_ptr(), b._version, b.shape, b.dtype, b.device) for b in raw))
     cached = _checked_hands.get(hand)
     if cached is not None and cached[0] == key:
@@ -878,8 +893,6 @@ def hand_twists(hand: "HandModel", x: torch.Tensor) -> HandTwists:
     Raises:
         ShapeError, TorchconicError: as :func:`hard_raster`, for ``x`` and the hand's buffers.
     """
-    from .rotations import _SERIES_BELOW
-
     lib = _lib()
     NB, E, D = hand.num_bones, hand.num_ellipsoids, hand.num_dof
     xc = _Operands(D=D).take(x, ["B", "D"], "state")
@@ -903,7 +916,72 @@ def _series() -> torch.Tensor:
     """:data:`torchconic.rotations._SERIES` as a (terms, 3) float64 tensor (made once)."""
     global _SERIES_TENSOR
     if _SERIES_TENSOR is None:
-        from .rotations import _SERIES
-
         _SERIES_TENSOR = torch.tensor(_SERIES, dtype=torch.float64)
     return _SERIES_TENSOR
+
+
+# ------------------------------------------------------------------ the tracker's one call
+
+def hand_equations(hand: "HandModel", x: torch.Tensor, K: torch.Tensor, R: torch.Tensor, t: torch.Tensor,
+                   image_size: Tuple[int, int], settings: "RenderSettings", target: torch.Tensor,
+                   threads: Optional[int] = None) -> Tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """A hand's normal equations on hard-min silhouettes, as one call into C.
+
+    :func:`hand_twists`, :func:`project_twists`, :func:`hard_moments` and :func:`moment_equations`
+    in turn, inside the C (``hand_equations`` in ``csrc/hard_raster_impl.h``), with the
+    intermediates in one work buffer: the same values to the bit as those four calls
+    (``tests/test_cpu_kernel.py``), without their Python round trips (about a tenth of a solver
+    iteration of a 3-camera 320x240 frame).
+
+    Args:
+        hand: a :class:`~torchconic.hand.HandModel` (its buffers are checked as :func:`hand_twists` does).
+        x: (B, D) float32 or float64 states.
+        K, R: (C, 3, 3); t: (C, 3) the cameras, in ``x``'s dtype.
+        image_size, settings: as :func:`hard_raster` (hard settings only).
+        target: (B, C, H, W) in ``x``'s dtype.
+        threads: as :func:`hard_moments`.
+
+    Returns:
+        JtJ (B, D, D), Jtr (B, D) and cost (B,) ``sum (target - image)^2``, float64.
+
+    Raises:
+        ShapeError, TorchconicError: as :func:`hand_twists` and :func:`hard_moments`.
+    """
+    lib = _lib()
+    settings = _hard_settings(settings)
+    H, W = _image_size(image_size)
+    NB, E, D = hand.num_bones, hand.num_ellipsoids, hand.num_dof
+    ops = _Operands(D=D, H=H, W=W)
+    xc = ops.take(x, ["B", "D"], "state")
+    cams = [ops.take(K, ["C", "3", "3"], "K"), ops.take(R, ["C", "3", "3"], "R"), ops.take(t, ["C", "3"], "t")]
+    tc = ops.take(target, ["B", "C", "H", "W"], "target")
+    B, C = ops.dims["B"], ops.dims["C"]
+    if B * C * E >= 2 ** 31:
+        raise TorchconicError(f"state: too many conics for the CPU kernel ({B * C * E})")
+    rest, lengths, etrans, eshape, mobile, parents, ebone, moves = _hand_operands(hand, xc)
+    series, layout, dtype = _series(), _layout(), xc.dtype
+    suffix = "_f32" if dtype == torch.float32 else "_f64"
+    size = getattr(lib, "hand_equations_work_size" + suffix)(B, C, E, NB, D, layout.shape[0])
+    work = torch.empty(size, dtype=torch.uint8)  # torch aligns CPU storage to 64 bytes
+    JtJ, Jtr = torch.empty(B, D, D, dtype=torch.float64), torch.empty(B, D, dtype=torch.float64)
+    cost = torch.empty(B, C, dtype=torch.float64)  # per image
+    _call("hand_equations", dtype, B, NB, D, E, xc.data_ptr(), rest.data_ptr(), mobile.data_ptr(),
+          parents.data_ptr(), lengths.data_ptr(), ebone.data_ptr(), etrans.data_ptr(), eshape.data_ptr(),
+          moves.data_ptr(), _SERIES_BELOW, series.data_ptr(), series.shape[0], C, *(v.data_ptr() for v in cams),
+          _MIN_KAPPA, H, W, 1.0 + settings.edge_width, settings.edge_width, settings.saturation, tc.data_ptr(),
+          layout.shape[0], layout.data_ptr(), _moment_map().data_ptr(),
+          moment_threads(B * C) if threads is None else max(1, int(threads)),
+          JtJ.data_ptr(), Jtr.data_ptr(), cost.data_ptr(), work.data_ptr(), size)
+    return JtJ, Jtr, cost.sum(1)
+
+
+def hand_equations_in_parts(hand: "HandModel", x: torch.Tensor, K: torch.Tensor, R: torch.Tensor, t: torch.Tensor,
+                            image_size: Tuple[int, int], settings: "RenderSettings", target: torch.Tensor,
+                            threads: Optional[int] = None) -> Tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """:func:`hand_equations` as its four calls from Python (the same arguments, the same results to the
+    bit): the reference it is tested against, and the benchmark's path before the one call."""
+    centers, shapes, twists = hand_twists(hand, x)
+    center, precision, valid, tangents = project_twists(centers, shapes, K, R, t)
+    _, sums, cost = hard_moments(center, precision, valid, image_size, settings, target, threads)
+    JtJ, Jtr = moment_equations(sums, tangents, twists)
+    return JtJ, Jtr, cost

@@ -330,6 +330,12 @@ class HandModel(nn.Module):
                                            d_root, d_local)
 
     @outside_autocast
+    def uses_kernel(self, x: torch.Tensor) -> bool:
+        """Whether :meth:`ellipsoid_twists` of ``x`` (B, num_dof) runs in the C kernel
+        (:func:`torchconic.backend.kernel_applies` of ``x`` and the hand's own tensors)."""
+        # The module's own dicts: .buffers() costs tens of us per call (this runs every solver iteration).
+        return kernel_applies(x, *self._parameters.values(), *self._buffers.values())
+
     def ellipsoid_twists(self, x: torch.Tensor) -> "EllipsoidTwists":
         """Ellipsoids and the world-frame twist of every state parameter acting on each.
 
@@ -351,8 +357,7 @@ class HandModel(nn.Module):
             :class:`EllipsoidTwists`: centers (B, E, 3), shapes (B, E, 3, 3), and twists (B, E, 6, D):
             column s holds ``(omega, v)`` of parameter s if it moves the ellipsoid's bone, else zeros.
         """
-        # The same values, as loops in C. (The module's own dicts: .buffers() costs tens of us per call.)
-        if kernel_applies(x, *self._parameters.values(), *self._buffers.values()):
+        if self.uses_kernel(x):  # the same values, as loops in C
             return EllipsoidTwists(*cpu_kernel.hand_twists(self, x))
         B = x.shape[0]
         local, rates = rotvec_to_rotmat_with_rates(self.full_rotations(x))  # eqs (5)-(6), (36)-(39)

@@ -31,7 +31,7 @@ limits, a Gauss-Newton step then sees the penalty once it is active).
 from __future__ import annotations
 
 import math
-from typing import Any, List, Tuple
+from typing import Any, Dict, List, Tuple
 
 import torch
 from torch import Tensor
@@ -229,6 +229,8 @@ class TemporalPrior:
         check_shape(prediction, ["B", "D"], "prediction")
         check_shape(weights, [str(prediction.shape[1])], "weights")
         self.prediction, self.weights = prediction.detach(), weights.to(prediction)
+        # J = diag(w) is constant: its J^T J and -w, made once per dtype (this runs every solver iteration).
+        self._constant: Dict[Tuple[torch.dtype, torch.device], Tuple[Tensor, Tensor]] = {}
 
     def residuals(self, x: Tensor) -> Tensor:
         """(B, D) ``w * (x - prediction)``."""
@@ -240,8 +242,12 @@ class TemporalPrior:
 
     def normal_equations(self, x: Tensor) -> Tuple[Tensor, Tensor, Tensor]:
         """``J^T J = diag(w^2)`` (B, D, D), ``J^T r = -w p`` (B, D) and the cost (B,) (``J = diag(w)``,
-        residual ``r = -p``, as in :meth:`Interpenetration.normal_equations`)."""
+        residual ``r = -p``, as in :meth:`Interpenetration.normal_equations`). ``J^T J`` is one
+        (D, D) matrix broadcast over the batch (a read-only view)."""
         p = self.residuals(x)
-        w = self.weights.to(x)
-        A = torch.diag_embed((w * w).expand_as(x))
-        return A, -w * p, p.square().sum(-1)
+        key = (x.dtype, x.device)
+        if key not in self._constant:
+            w = self.weights.to(x)
+            self._constant[key] = (torch.diag(w * w), -w)
+        curvature, minus_w = self._constant[key]
+        return curvature.expand(x.shape[0], -1, -1), minus_w * p, p.square().sum(-1)

@@ -21,6 +21,7 @@ from .cameras import Cameras
 from .check import check_shape
 from .ellipsoids import dual_quadric_to_ellipsoid
 from .errors import TorchconicError
+from .hand import HandModel
 from .precision import LOW_PRECISION, autocast_disabled, outside_autocast
 from .projection import Conics, project_ellipsoid_tangents, project_ellipsoid_twists, project_ellipsoids
 from .raster import Method, RenderSettings, check_settings, rasterize_culled, rasterize_dense
@@ -382,16 +383,15 @@ class SilhouetteRenderer(nn.Module):
             JtJ (B, D, D), Jtr (B, D), cost (B,) = sum r^2.
         """
         target = self._check_target(x, target)
-        with torch.no_grad():
-            kernel = self._kernel_projection(x) if self.settings.hard else None  # soft: covered-pixel rows
-        if kernel is None:
-            return _jac.normal_equations(self.linearize(x), target, self.settings)
-        # The CPU fast path: pixels, moments and their reduction in C, equal to the torch path to
-        # rounding (tests/test_cpu_kernel.py; the reduction in double instead of x's dtype).
-        twists, (center, precision, valid, w) = kernel
-        _, sums, cost = cpu_kernel.hard_moments(center, precision, valid, self.image_size, self.settings, target)
-        JtJ, Jtr = cpu_kernel.moment_equations(sums, w, twists)
-        return JtJ.to(x.dtype), Jtr.to(x.dtype), cost.to(x.dtype)
+        cams = self._cameras_like(x)
+        # The CPU fast path (hard mode; soft mode sums covered-pixel rows): the hand's kinematics,
+        # the conics, their pixels' moments and the reduction in one call into C, equal to the torch
+        # path to rounding (tests/test_cpu_kernel.py; the reduction in double instead of x's dtype).
+        if (self.settings.hard and self.method == "culled" and isinstance(self.hand, HandModel)
+                and kernel_applies(x, *cams) and self.hand.uses_kernel(x)):
+            JtJ, Jtr, cost = cpu_kernel.hand_equations(self.hand, x, *cams, self.image_size, self.settings, target)
+            return JtJ.to(x.dtype), Jtr.to(x.dtype), cost.to(x.dtype)
+        return _jac.normal_equations(self.linearize(x), target, self.settings)
 
     @outside_autocast
     @torch.no_grad()

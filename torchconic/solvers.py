@@ -260,17 +260,24 @@ def _cost(model, x: Tensor, target) -> Tensor:
     return cost
 
 
-def _finite(JtJ: Tensor, Jtr: Tensor, cost: Tensor) -> Tensor:
-    """(B,) bool: the normal equations and cost of each problem are finite.
+def _all_finite(JtJ: Tensor, Jtr: Tensor, cost: Tensor) -> bool:
+    """Whether every entry is known finite without the per-entry test: True only on the CPU.
 
-    On the CPU first one sum of everything, in double: a non-finite entry makes it non-finite, and
-    a finite sum proves every entry finite (a float32 sum cannot overflow in double), so the
-    per-entry test (a few times dearer, every iteration) runs only when the sum is not finite.
+    One sum of everything, in double: a non-finite entry makes it non-finite, and a finite sum
+    proves every entry finite (a float32 sum cannot overflow in double), so the per-entry test
+    (a few times dearer, every iteration) runs only when the sum is not finite. Off the CPU the
+    answer is False (the per-entry test needs no host sync).
     """
-    if JtJ.device.type == "cpu":
-        total = JtJ.sum(dtype=torch.float64) + Jtr.sum(dtype=torch.float64) + cost.sum(dtype=torch.float64)
-        if math.isfinite(total.item()):
-            return torch.ones(cost.shape, dtype=torch.bool)
+    if JtJ.device.type != "cpu":
+        return False
+    total = JtJ.sum(dtype=torch.float64) + Jtr.sum(dtype=torch.float64) + cost.sum(dtype=torch.float64)
+    return math.isfinite(total.item())
+
+
+def _finite(JtJ: Tensor, Jtr: Tensor, cost: Tensor) -> Tensor:
+    """(B,) bool: the normal equations and cost of each problem are finite."""
+    if _all_finite(JtJ, Jtr, cost):
+        return torch.ones(cost.shape, dtype=torch.bool)
     return torch.isfinite(JtJ).all(-1).all(-1) & torch.isfinite(Jtr).all(-1) & torch.isfinite(cost)
 
 
@@ -364,8 +371,9 @@ def fit(
     n_loops = opts.max_iters if bool(running.any()) else 0
     for _ in range(n_loops):
         # LM can accept a state whose normal equations turn out non-finite; no damping fixes that.
-        bad = running & ~_finite(JtJ, Jtr, cost)
-        failed, running = failed | bad, running & ~bad
+        if not _all_finite(JtJ, Jtr, cost):
+            bad = running & ~_finite(JtJ, Jtr, cost)
+            failed, running = failed | bad, running & ~bad
         iterations += running
 
         if bounded and bool(((x <= lower) | (x >= upper)).any()):
@@ -394,7 +402,9 @@ def fit(
             cost_trial = trial[2]
             accepted = ok & _finite(*trial)
 
-        small_step = ok & ((x_trial - x).norm(dim=-1) <= opts.xtol * (x.norm(dim=-1) + opts.xtol))
+        # (torch.linalg.vector_norm: Tensor.norm's own value, without its dispatch in Python)
+        step_norm, x_norm = torch.linalg.vector_norm(x_trial - x, dim=-1), torch.linalg.vector_norm(x, dim=-1)
+        small_step = ok & (step_norm <= opts.xtol * (x_norm + opts.xtol))
         small_change = accepted & ((cost - cost_trial).abs() <= opts.ftol * cost)
         done = small_step | small_change
         if step_rule.damped:

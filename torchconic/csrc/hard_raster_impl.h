@@ -101,11 +101,12 @@ typedef struct {
     const uint8_t *valid;
     real reach, edge, sat;
     const real *target;
-    real *image;
-    int32_t *winner;
+    real *image;       /* (num_images, H, W), or 0: each tile renders into its own scratch rows */
+    int32_t *winner;   /* as image */
     const int64_t *layout;
     double *partial;   /* (tiles of the group, E, num_sums): each tile's own moment sums */
     double *tile_cost; /* (tiles of the group) */
+    int failed;        /* a tile's scratch could not be allocated (set once, read after the join) */
 } SUFFIX(moment_job);
 
 /* Tile t of the job's group: image first_image + t / bands, band t % bands. The render (per-pixel
@@ -113,7 +114,7 @@ typedef struct {
  * pixel's winner is decided by the conics covering it, all of which the tile visits, so tiles
  * share nothing. */
 static void SUFFIX(moment_tile)(const void *arg, int64_t t) {
-    const SUFFIX(moment_job) *J = (const SUFFIX(moment_job) *)arg;
+    SUFFIX(moment_job) *J = (SUFFIX(moment_job) *)arg;
     const int64_t E = J->E, H = J->H, W = J->W, num_sums = J->num_sums;
     const int64_t i = J->first_image + t / J->bands, band = t % J->bands;
     const int64_t r0 = band * BAND_ROWS, r1 = r0 + BAND_ROWS < H ? r0 + BAND_ROWS : H; /* rows [r0, r1) */
@@ -121,11 +122,21 @@ static void SUFFIX(moment_tile)(const void *arg, int64_t t) {
     const real *center = J->center, *prec = J->prec, *target = J->target;
     const uint8_t *valid = J->valid;
     const int64_t *layout = J->layout;
-    real *restrict image = J->image;
-    int32_t *restrict winner = J->winner;
     const int64_t first = i * H * W + r0 * W, count = (r1 - r0) * W;
-    memset(image + first, 0, sizeof(real) * count);
-    for (int64_t p = first; p < first + count; ++p) winner[p] = -1;
+    /* The tile's rows: of the caller's image and winners, or of scratch that stays in cache (the
+     * same values either way; without an image wanted, a call touches no full-image buffer). */
+    void *scratch = 0;
+    if (J->image == 0) {
+        scratch = malloc((sizeof(real) + sizeof(int32_t)) * (size_t)(count > 0 ? count : 1));
+        if (scratch == 0) {
+            __atomic_store_n(&J->failed, 1, __ATOMIC_RELAXED);
+            return;
+        }
+    }
+    real *restrict image = scratch ? (real *)scratch : J->image + first;
+    int32_t *restrict winner = scratch ? (int32_t *)((real *)scratch + count) : J->winner + first;
+    memset(image, 0, sizeof(real) * count);
+    for (int64_t p = 0; p < count; ++p) winner[p] = -1;
     for (int64_t k = i * E; k < (i + 1) * E; ++k) {
         const SUFFIX(conic) q = SUFFIX(setup)(center, prec, valid, k, E, H, W, reach);
         const int64_t v_lo = q.v_lo > r0 ? q.v_lo : r0, v_hi = q.v_hi < r1 - 1 ? q.v_hi : r1 - 1;
@@ -133,7 +144,7 @@ static void SUFFIX(moment_tile)(const void *arg, int64_t t) {
             int64_t u_lo, u_hi;
             real dv;
             SUFFIX(row_span)(&q, v, W, &u_lo, &u_hi, &dv);
-            const int64_t row = q.base + v * W;
+            const int64_t row = (v - r0) * W; /* in the tile */
             for (int64_t u = u_lo; u <= u_hi; ++u) {
                 real du;
                 const real s = SUFFIX(pixel_s)(&q, u, dv, &du);
@@ -156,7 +167,7 @@ static void SUFFIX(moment_tile)(const void *arg, int64_t t) {
             int64_t u_lo, u_hi;
             real dv;
             SUFFIX(row_span)(&q, v, W, &u_lo, &u_hi, &dv);
-            const int64_t row = q.base + v * W;
+            const int64_t row = (v - r0) * W, pixel = q.base + v * W; /* in the tile, in the image */
             /* dv is constant along the row: accumulate the weighted powers of du only, then
              * combine them with the powers of dv. In scalars while the row runs (an array indexed
              * by the layout below would live in memory and serialise the adds), c^2 du^a in s_a
@@ -168,7 +179,7 @@ static void SUFFIX(moment_tile)(const void *arg, int64_t t) {
                 const real s = SUFFIX(pixel_s)(&q, u, dv, &du);
                 real slope;
                 SUFFIX(profile)(s, w, sat, &slope);
-                const double c = slope, c2 = c * c, cr = c * (double)(target[row + u] - image[row + u]);
+                const double c = slope, c2 = c * c, cr = c * (double)(target[pixel + u] - image[row + u]);
                 const double x = du, x2 = x * x, x3 = x2 * x, x4 = x2 * x2;
                 s0 += c2; s1 += c2 * x; s2 += c2 * x2; s3 += c2 * x3; s4 += c2 * x4;
                 r0_ += cr; r1_ += cr * x; r2 += cr * x2; r3 += cr * x3; r4 += cr * x4;
@@ -184,7 +195,7 @@ static void SUFFIX(moment_tile)(const void *arg, int64_t t) {
     }
     /* Four partial sums: a single accumulator would serialise on the add latency. */
     double part[4] = {0, 0, 0, 0};
-    const real *ti = target + first, *ai = image + first;
+    const real *ti = target + first, *ai = image;
     int64_t p = 0;
     for (; p + 4 <= count; p += 4)
         for (int j = 0; j < 4; ++j) {
@@ -196,6 +207,7 @@ static void SUFFIX(moment_tile)(const void *arg, int64_t t) {
         part[0] += r * r;
     }
     J->tile_cost[t] = (part[0] + part[1]) + (part[2] + part[3]);
+    free(scratch);
 }
 
 /* Render: image = per-pixel max of the conics' alpha, winner = first conic reaching it;
@@ -203,15 +215,16 @@ static void SUFFIX(moment_tile)(const void *arg, int64_t t) {
  * factor * sum over conic k's winning pixels of (c^2 if weight == 0 else c r) du^a dv^b (c the
  * profile slope, r = target - image), and cost (num_images) = sum (target - image)^2 per image.
  * center (K, 2), prec (K, 2, 2), valid (K), image and target (num_images, H, W),
- * winner (num_images * H * W) with K = num_images * E. threads >= 1.
+ * winner (num_images * H * W) with K = num_images * E; image and winner may both be 0 (no image
+ * wanted: the sums and costs alone, each tile on scratch rows). threads >= 1.
  *
  * Threaded over tiles of BAND_ROWS rows (a 3-camera frame is a few images, too few to split by
  * image): each tile sums its own rows, and a conic's sum (and an image's cost) is its tiles' sums
  * added in row order, so the result does not depend on the number of threads, nor on the images
  * around it in the batch. Tiles are done TILE_GROUP at a time (their sums' buffer stays small
  * for a batch of thousands of images). Returns 0; 1 for a layout that asks for a weight other
- * than 0 and 1 or a power above SUM_MAX_POWER, 2 where the work buffer could not be allocated
- * (nothing written in either case). */
+ * than 0 and 1 or a power above SUM_MAX_POWER, 2 where the work buffer or a tile's scratch could not
+ * be allocated (nothing written for 1; for 2 the outputs are undefined). */
 int SUFFIX(hard_raster)(int64_t num_images, int64_t E, int64_t H, int64_t W, const real *center,
                         const real *prec, const uint8_t *valid, double reach_d, double edge_d,
                         double sat_d, const real *target, real *image, int32_t *winner,
@@ -230,11 +243,12 @@ int SUFFIX(hard_raster)(int64_t num_images, int64_t E, int64_t H, int64_t W, con
         return 2;
     }
     SUFFIX(moment_job) job = {E, H, W, bands, 0, num_sums, center, prec, valid, (real)reach_d, (real)edge_d,
-                              (real)sat_d, target, image, winner, layout, partial, tile_cost};
+                              (real)sat_d, target, image, winner, layout, partial, tile_cost, 0};
     for (int64_t g = 0; g < num_images; g += group) {
         const int64_t n = group < num_images - g ? group : num_images - g;
         job.first_image = g;
         for_each_image(n * bands, threads, SUFFIX(moment_tile), &job);
+        if (job.failed) break;
         for (int64_t i = 0; i < n; ++i) {
             double *out = sums + (g + i) * E * num_sums;
             memset(out, 0, sizeof(double) * E * num_sums);
@@ -249,7 +263,7 @@ int SUFFIX(hard_raster)(int64_t num_images, int64_t E, int64_t H, int64_t W, con
     }
     free(partial);
     free(tile_cost);
-    return 0;
+    return job.failed ? 2 : 0;
 }
 
 
@@ -539,4 +553,85 @@ int SUFFIX(hand_twists)(int64_t B, int64_t NB, int64_t D, int64_t E, const real 
         }
     }
     return 0;
+}
+
+
+/* Byte offsets into hand_equations' work buffer (each segment 64-byte aligned) and its size:
+ * hand_twists' outputs and work, project_twists' outputs, hard_raster's moment sums, and
+ * moment_equations' work (hard_raster renders on its tiles' scratch rows: no image is kept). */
+typedef struct {
+    int64_t centers, shapes, directions, twist, center, prec, valid, tangents, sums, moments, columns, size;
+} SUFFIX(equations_work);
+
+static int64_t SUFFIX(aligned)(int64_t *at, int64_t bytes) {
+    const int64_t start = *at;
+    *at = start + ((bytes + 63) / 64) * 64;
+    return start;
+}
+
+static SUFFIX(equations_work) SUFFIX(equations_layout)(int64_t B, int64_t C, int64_t E, int64_t NB, int64_t D,
+                                                       int64_t num_sums) {
+    SUFFIX(equations_work) w;
+    const int64_t r = (int64_t)sizeof(real), K = B * C * E, T = 6;
+    int64_t at = 0;
+    w.centers = SUFFIX(aligned)(&at, r * B * E * 3);
+    w.shapes = SUFFIX(aligned)(&at, r * B * E * 9);
+    w.directions = SUFFIX(aligned)(&at, r * B * E * T * D);
+    w.twist = SUFFIX(aligned)(&at, r * twist_work_layout(NB, D).size);
+    w.center = SUFFIX(aligned)(&at, r * K * 2);
+    w.prec = SUFFIX(aligned)(&at, r * K * 4);
+    w.valid = SUFFIX(aligned)(&at, K);
+    w.tangents = SUFFIX(aligned)(&at, r * K * T * 5);
+    w.sums = SUFFIX(aligned)(&at, (int64_t)sizeof(double) * K * num_sums);
+    w.moments = SUFFIX(aligned)(&at, (int64_t)sizeof(double) * (E * T * (T + 1) + T * D));
+    w.columns = SUFFIX(aligned)(&at, (int64_t)sizeof(int64_t) * (D > 0 ? D : 1));
+    w.size = at;
+    return w;
+}
+
+/* The size in bytes of the work buffer hand_equations needs (64-byte aligned segments: the
+ * buffer itself must be 64-byte aligned, as torch's CPU allocations are). */
+int64_t SUFFIX(hand_equations_work_size)(int64_t B, int64_t C, int64_t E, int64_t NB, int64_t D, int64_t num_sums) {
+    return SUFFIX(equations_layout)(B, C, E, NB, D, num_sums).size;
+}
+
+/* A hand's Gauss-Newton normal equations on hard-min silhouettes in one call: hand_twists,
+ * project_twists, hard_raster and moment_equations in turn, each called with the arguments the
+ * four separate calls from Python get (so the same values to the bit), except that hard_raster
+ * keeps no image (its tiles render on scratch rows that stay in cache), the intermediates in one
+ * work buffer of hand_equations_work_size bytes instead of a tensor each.
+ * The hand's arguments are hand_twists', the cameras' project_twists', the raster's
+ * hard_raster's (target (B * C, H, W)), map moment_equations'. Out: JtJ (B, D, D), Jtr (B, D)
+ * and the per-image costs (B * C), in double. Returns 0, or the first nonzero status of a part
+ * (3 for a work buffer too small or misaligned). */
+int SUFFIX(hand_equations)(int64_t B, int64_t NB, int64_t D, int64_t E, const real *x, const real *rest,
+                           const int64_t *mobile, const int64_t *parents, const real *lengths,
+                           const int64_t *ebone, const real *etrans, const real *eshape, const uint8_t *moves,
+                           double series_below, const double *series, int64_t series_terms,
+                           int64_t C, const real *Kc, const real *Rc, const real *tc, double min_kappa,
+                           int64_t H, int64_t W, double reach, double edge, double sat, const real *target,
+                           int64_t num_sums, const int64_t *layout, const double *map, int64_t threads,
+                           double *JtJ, double *Jtr, double *cost, void *work, int64_t work_bytes) {
+    const SUFFIX(equations_work) at = SUFFIX(equations_layout)(B, C, E, NB, D, num_sums);
+    if (work_bytes < at.size || ((uintptr_t)work & 63) != 0) return 3;
+    char *base = (char *)work;
+    real *centers = (real *)(base + at.centers), *shapes = (real *)(base + at.shapes);
+    real *directions = (real *)(base + at.directions), *tangents = (real *)(base + at.tangents);
+    real *center = (real *)(base + at.center), *prec = (real *)(base + at.prec);
+    uint8_t *valid = (uint8_t *)(base + at.valid);
+    int status = SUFFIX(hand_twists)(B, NB, D, E, x, rest, mobile, parents, lengths, ebone, etrans, eshape, moves,
+                                     series_below, series, series_terms, centers, shapes, directions,
+                                     (real *)(base + at.twist), twist_work_layout(NB, D).size);
+    if (status == 0)
+        status = SUFFIX(project_twists)(B, C, E, centers, shapes, Kc, Rc, tc, min_kappa, center, prec, valid,
+                                        tangents);
+    if (status == 0)
+        status = SUFFIX(hard_raster)(B * C, E, H, W, center, prec, valid, reach, edge, sat, target,
+                                     0, 0, num_sums, layout,
+                                     (double *)(base + at.sums), cost, threads);
+    if (status == 0)
+        status = SUFFIX(moment_equations)(B, C, E, 6, D, num_sums, (const double *)(base + at.sums), map, tangents,
+                                          directions, JtJ, Jtr, (double *)(base + at.moments),
+                                          (int64_t *)(base + at.columns));
+    return status;
 }
