@@ -352,6 +352,41 @@ def test_the_kernel_step_leaves_fits_where_the_torch_step_takes_them():
     torch.testing.assert_close(a.state, b.state, rtol=1e-9, atol=1e-9)
 
 
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_the_kernel_trial_is_the_loops_torch_trial_to_the_bit(dtype):
+    """cpu_kernel.lm_trial (the active set, the step and the projection as one loop) against the
+    loop's own ops around the same step (solvers._trial): parameters on either bound, masks or none,
+    stopped problems, a singular and an all-zero system, bounded or not. The same C step and the
+    same elementwise float ops, so the same bits, not a tolerance."""
+    from torchconic import cpu_kernel
+    from torchconic.solvers import _METHODS, _trial
+
+    if not cpu_kernel.available():
+        pytest.skip("no C kernel")
+    gen = torch.Generator().manual_seed(3)
+    opts = FitOptions()
+    JtJ, Jtr, free, lam = _step_cases(dtype)
+    JtJ[2] = torch.nan_to_num(JtJ[2])  # finite, so its step runs
+    JtJ[3] = 0.0  # no scale at all
+    B, n = Jtr.shape
+    held = 0
+    for case in range(24):
+        lower = -torch.rand(B, n, generator=gen, dtype=dtype)
+        upper = torch.rand(B, n, generator=gen, dtype=dtype)
+        x = lower + torch.rand(B, n, generator=gen, dtype=dtype) * (upper - lower)
+        on = torch.rand(B, n, generator=gen) < 0.25
+        x = torch.where(on & (torch.rand(B, n, generator=gen) < 0.5), lower, torch.where(on, upper, x))
+        mask = None if case % 3 == 0 else free
+        running = torch.rand(B, generator=gen) < 0.8
+        bounded = case % 4 != 0
+        want = _trial(_METHODS["lm"], JtJ, Jtr, x, lower, upper, mask, running, lam, opts, bounded)
+        got = cpu_kernel.lm_trial(JtJ, Jtr, x, lower, upper, mask, running, lam, opts.diag_floor, bounded)
+        assert torch.equal(got[0], want[0]) and torch.equal(got[1], want[1])
+        assert torch.equal(got[0][~got[1]], x[~got[1]]) and bool(((got[0] >= lower) & (got[0] <= upper)).all())
+        held += int(bounded and bool(got[1].any()) and bool((got[0] == x)[on].any()))
+    assert held > 0  # some parameter on a bound was held there
+
+
 def test_finite_is_per_problem_and_exact():
     """_finite's quick sum gives the per-entry answer: a NaN or inf marks only its problem, and finite
     entries whose sum overflows (float64 near its max) are still finite."""

@@ -28,7 +28,11 @@ torch ops over pixel pairs. Both field kernels split the batch and cameras by im
 calls; the result does not depend on the count).
 
 **Entry points.** :func:`hard_raster`, :func:`hard_moments`, :func:`project_twists`,
-:func:`hand_twists`, :func:`field_raster`, :func:`field_vjp` and :func:`tangent_vjp`. Each checks
+:func:`hand_twists`, :func:`field_raster`, :func:`field_vjp` and :func:`tangent_vjp`;
+:func:`hand_equations`, the tracker's normal equations as one call (:func:`hand_twists`,
+:func:`project_twists`, :func:`hard_moments` and :func:`moment_equations` inside the C, the same
+bits as :func:`hand_equations_in_parts`, their calls from Python); :func:`lm_step` and
+:func:`lm_trial`, the solver's damped step and its trial state around it. Each checks
 every tensor before it reaches C: the documented shape (:class:`~torchconic.errors.ShapeError`,
 naming the argument), a CPU device and one floating
 dtype (float32 or float64, the main input's) for all real tensors
@@ -89,7 +93,7 @@ if TYPE_CHECKING:  # raster imports this module: no import cycle at run time
 
 __all__ = ["FieldRaster", "HandTwists", "HardMoments", "ProjectedTwists", "available", "field_raster", "field_vjp",
            "get_threads", "hand_equations", "hand_equations_in_parts", "hand_twists", "hard_moments", "hard_raster",
-           "lm_step", "moment_equations", "moment_threads", "one_thread", "project_twists", "render_threads",
+           "lm_step", "lm_trial", "moment_equations", "moment_threads", "one_thread", "project_twists", "render_threads",
            "set_threads", "soft_margin", "sum_layout", "tangent_vjp", "threads_setting"]
 
 log = logging.getLogger(__name__)
@@ -235,6 +239,7 @@ def _declare(lib: ctypes.CDLL) -> ctypes.CDLL:
         "tangent_vjp": [i64] * 5 + [ptr] * 5,
         "moment_equations": [i64] * 6 + [ptr] * 8,
         "lm_step": [i64] * 2 + [ptr] * 4 + [f64] + [ptr] * 3,
+        "lm_trial": [i64] * 2 + [ptr] * 8 + [f64, i64] + [ptr] * 3,
         "hand_equations": [i64] * 4 + [ptr] * 9 + [f64, ptr, i64] + [i64] + [ptr] * 3 + [f64] + [i64] * 2
                           + [f64] * 3 + [ptr, i64] + [ptr] * 2 + [i64] + [ptr] * 4 + [i64],
     }
@@ -568,6 +573,40 @@ def lm_step(JtJ: torch.Tensor, Jtr: torch.Tensor, free: Optional[torch.Tensor], 
     _call("lm_step", A.dtype, B, n, A.data_ptr(), g.data_ptr(), None if f is None else f.data_ptr(), lam.data_ptr(),
           float(diag_floor), delta.data_ptr(), ok.data_ptr(), work.data_ptr())
     return delta, ok
+
+
+def lm_trial(JtJ: torch.Tensor, Jtr: torch.Tensor, x: torch.Tensor, lower: torch.Tensor, upper: torch.Tensor,
+             mask: Optional[torch.Tensor], running: torch.Tensor, lam: torch.Tensor, diag_floor: float,
+             bounded: bool) -> Tuple[torch.Tensor, torch.Tensor]:
+    """One trial state of the solver's LM loop (:func:`torchconic.solvers.fit`: its active set, its
+    :func:`lm_step` and the projection into the bounds) as loops: the same values as the loop's torch
+    ops around the same step (:func:`torchconic.solvers._trial`, tested), in one call.
+
+    Args:
+        JtJ: (B, n, n) float32 or float64; Jtr, x, lower, upper: (B, n), lam: (B,), same dtype.
+        mask: (B, n) bool, the parameters that may move; None: all.
+        running: (B,) bool, the problems still iterating (the others keep ``x``).
+        diag_floor: as :func:`lm_step`.
+        bounded: whether the fit has bounds (parameters on one are held where the step pushes out).
+
+    Returns:
+        x_trial (B, n) in the inputs' dtype and ok (B,) bool (a running problem's step succeeded).
+    """
+    _lib()
+    ops = _Operands()
+    A = ops.take(JtJ, ["B", "n", "n"], "JtJ")
+    g, xc = ops.take(Jtr, ["B", "n"], "Jtr"), ops.take(x, ["B", "n"], "x")
+    lo, hi = ops.take(lower, ["B", "n"], "lower"), ops.take(upper, ["B", "n"], "upper")
+    m = None if mask is None else ops.take(mask, ["B", "n"], "mask", torch.bool)
+    run, lam = ops.take(running, ["B"], "running", torch.bool), ops.take(lam, ["B"], "lam")
+    B, n = ops.dims["B"], ops.dims["n"]
+    x_trial = torch.empty(B, n, dtype=A.dtype)
+    ok = torch.empty(B, dtype=torch.bool)
+    work = torch.empty(n * n + 3 * n, dtype=torch.float64)  # lm_step's, then the step and the free set
+    _call("lm_trial", A.dtype, B, n, A.data_ptr(), g.data_ptr(), xc.data_ptr(), lo.data_ptr(), hi.data_ptr(),
+          None if m is None else m.data_ptr(), run.data_ptr(), lam.data_ptr(), float(diag_floor), int(bool(bounded)),
+          x_trial.data_ptr(), ok.data_ptr(), work.data_ptr())
+    return x_trial, ok
 
 
 # ------------------------------------------------------------------- the learning path

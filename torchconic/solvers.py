@@ -215,6 +215,25 @@ def _outward(x: Tensor, direction: Tensor, lower: Tensor, upper: Tensor) -> Tens
     return ((x <= lower) & (direction < 0)) | ((x >= upper) & (direction > 0))
 
 
+def _trial(step_rule: "_Method", JtJ: Tensor, Jtr: Tensor, x: Tensor, lower: Tensor, upper: Tensor,
+           free: Optional[Tensor], running: Tensor, lam: Tensor, opts: FitOptions, bounded: bool
+           ) -> Tuple[Tensor, Tensor]:
+    """One trial state of :func:`fit`'s loop: ``x_trial`` (B,n), the step from ``x`` projected into the
+    bounds, and ``ok`` (B,) (a running problem's step succeeded; the others keep ``x``). ``free``: the
+    parameters that may move (None: all). The reference of :func:`~torchconic.cpu_kernel.lm_trial`."""
+    if bounded and bool(((x <= lower) | (x >= upper)).any()):
+        # Active set: a parameter on a bound that the descent direction (Jtr) or, through
+        # coupling, the step itself pushes outward is held, so the rest solve the reduced system.
+        # (With no parameter on a bound nothing is held: the extra solve is skipped.)
+        held = _outward(x, Jtr, lower, upper)
+        free = ~held if free is None else free & ~held
+        delta, _ = step_rule.step(JtJ, Jtr, free, lam, opts)
+        free = free & ~_outward(x, delta, lower, upper)
+    delta, ok = step_rule.step(JtJ, Jtr, free, lam, opts)
+    ok = ok & running
+    return torch.where(ok.unsqueeze(-1), torch.clamp(x + delta, lower, upper), x), ok
+
+
 @dataclass(frozen=True)
 class _Method:
     """What differs between GN and LM: the diagonal term, and whether a step may be rejected."""
@@ -368,6 +387,10 @@ def fit(
     iterations = torch.zeros(B, **idx)
     history = [cost]
 
+    # LM on the CPU: each trial state is one call into C (cpu_kernel.lm_trial), with dense bounds and mask.
+    kernel_trial = step_rule.shift is _lm_shift and backend.kernel_applies(x, JtJ, Jtr, lam)
+    if kernel_trial:
+        dense_lower, dense_upper, dense_mask = lower.contiguous(), upper.contiguous(), mask.contiguous()
     n_loops = opts.max_iters if bool(running.any()) else 0
     for _ in range(n_loops):
         # LM can accept a state whose normal equations turn out non-finite; no damping fixes that.
@@ -376,18 +399,12 @@ def fit(
             failed, running = failed | bad, running & ~bad
         iterations += running
 
-        if bounded and bool(((x <= lower) | (x >= upper)).any()):
-            # Active set: a parameter on a bound that the descent direction (Jtr) or, through
-            # coupling, the step itself pushes outward is held, so the rest solve the reduced system.
-            # (With no parameter on a bound nothing is held: the extra solve is skipped.)
-            free = mask & ~_outward(x, Jtr, lower, upper)
-            delta, _ = step_rule.step(JtJ, Jtr, free, lam, opts)
-            free = free & ~_outward(x, delta, lower, upper)
+        if kernel_trial:  # the same trial as one loop in C (the ops below are its reference)
+            x_trial, ok = cpu_kernel.lm_trial(JtJ, Jtr, x, dense_lower, dense_upper, None if all_free else dense_mask,
+                                              running, lam, opts.diag_floor, bounded)
         else:
-            free = None if all_free else mask
-        delta, ok = step_rule.step(JtJ, Jtr, free, lam, opts)
-        ok = ok & running
-        x_trial = torch.where(ok.unsqueeze(-1), torch.clamp(x + delta, lower, upper), x)
+            x_trial, ok = _trial(step_rule, JtJ, Jtr, x, lower, upper, None if all_free else mask, running, lam,
+                                 opts, bounded)
 
         if step_rule.damped and opts.linearize_trials:
             trial = _normal_equations(model, x_trial, target)  # one model call per iteration

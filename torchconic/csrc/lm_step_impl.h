@@ -71,3 +71,52 @@ int SUFFIX(lm_step)(int64_t B, int64_t n, const real *JtJ, const real *Jtr, cons
     }
     return 0;
 }
+
+
+/* A parameter on a bound that `direction` would push out of the box (torchconic.solvers._outward). */
+static int SUFFIX(outward)(real x, real direction, real lower, real upper) {
+    return (x <= lower && direction < 0) || (x >= upper && direction > 0);
+}
+
+/* One trial state of torchconic.solvers.fit's LM loop (the loop form of its active set, step and
+ * projection), per problem b, with F the parameters of mask_b (all when mask is NULL):
+ *   if bounded and some parameter sits on a bound (x <= lower or x >= upper): F loses those that
+ *     Jtr pushes outward, a first step is solved on F, and F loses those it pushes outward;
+ *   delta, ok_b = lm_step on F; ok_b &= running_b; x_trial_b = ok_b ? clamp(x + delta, lower, upper) : x.
+ * The torch loop asks "some parameter on a bound" of the whole batch; a problem with none gets the
+ * same step either way (nothing is held), so asking per problem changes no value. x, lower,
+ * upper, x_trial (B, n); mask (B, n) or NULL; running, ok (B); work: n * n + 3 n doubles (lm_step's
+ * n * n + n, then the step's n reals and the free set's n bytes). Returns 0. */
+int SUFFIX(lm_trial)(int64_t B, int64_t n, const real *JtJ, const real *Jtr, const real *x, const real *lower,
+                     const real *upper, const uint8_t *mask, const uint8_t *running, const real *lam,
+                     double diag_floor, int64_t bounded, real *x_trial, uint8_t *ok, double *work) {
+    real *delta = (real *)(work + n * n + n);
+    uint8_t *free = (uint8_t *)(delta + n);
+    for (int64_t b = 0; b < B; ++b) {
+        const real *J = JtJ + b * n * n, *g = Jtr + b * n, *xb = x + b * n, *lo = lower + b * n, *hi = upper + b * n;
+        const uint8_t *m = mask != 0 ? mask + b * n : 0;
+        int on_bound = 0;
+        for (int64_t i = 0; i < n && bounded && !on_bound; ++i) on_bound = xb[i] <= lo[i] || xb[i] >= hi[i];
+        const uint8_t *f = m;
+        uint8_t good;
+        if (on_bound) {
+            for (int64_t i = 0; i < n; ++i) free[i] = (m == 0 || m[i]) && !SUFFIX(outward)(xb[i], g[i], lo[i], hi[i]);
+            SUFFIX(lm_step)(1, n, J, g, free, lam + b, diag_floor, delta, &good, work);
+            for (int64_t i = 0; i < n; ++i) free[i] = free[i] && !SUFFIX(outward)(xb[i], delta[i], lo[i], hi[i]);
+            f = free;
+        }
+        SUFFIX(lm_step)(1, n, J, g, f, lam + b, diag_floor, delta, &good, work);
+        ok[b] = (uint8_t)(good && running[b]);
+        real *out = x_trial + b * n;
+        for (int64_t i = 0; i < n; ++i) {
+            if (!ok[b]) {
+                out[i] = xb[i];
+                continue;
+            }
+            /* torch.clamp: min(max(v, lo), hi), in std::max / std::min's form */
+            const real v = xb[i] + delta[i], above = v < lo[i] ? lo[i] : v;
+            out[i] = hi[i] < above ? hi[i] : above;
+        }
+    }
+    return 0;
+}
