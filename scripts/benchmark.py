@@ -449,7 +449,7 @@ def _tracking_only(dtype, device, kernel_threads=None, repeats: int = 3) -> int:
 
     threads = idle_threads(KERNEL_THREADS) if kernel_threads is None else kernel_threads
     runs = {"default": dict(kernel_threads=threads), "default, 1 kernel thread": dict(kernel_threads=1),
-            "default, four kernel calls": dict(kernel_threads=threads, path="parts"),
+            "default, kernel calls as before": dict(kernel_threads=threads, path="parts"),
             "default, torch reduction + step": dict(kernel_threads=threads, path="torch tail"),
             "paper": dict(paper=True, kernel_threads=threads)}
     best = {}
@@ -461,12 +461,13 @@ def _tracking_only(dtype, device, kernel_threads=None, repeats: int = 3) -> int:
             if fps > best.get(name, (0.0, 0.0))[0]:
                 best[name] = (fps, error)
     for name, (fps, error) in best.items():
-        print(f"  tracking_fps, {name + ' tracker':32s} {fps:8.2f}   (target >= {TARGETS['tracking_fps']} frames/s; "
+        print(f"  tracking_fps, {name + ' tracker':40s} {fps:8.2f}   (target >= {TARGETS['tracking_fps']} frames/s; "
               f"50-frame binary fist, 3 cameras 320x240, mean joint error {error:.2f} mm)")
     fastest = best["default"][0]
     print(f"  (kernel threads: {threads}; the default tracker on them against one: "
           f"{fastest / best['default, 1 kernel thread'][0]:.2f}x; against the normal equations as four kernel "
-          f"calls: {fastest / best['default, four kernel calls'][0]:.2f}x; against their reduction and "
+          f"calls and the trial in torch ops around the kernel's step: "
+          f"{fastest / best['default, kernel calls as before'][0]:.2f}x; against their reduction and "
           f"the LM step in torch ops: {fastest / best['default, torch reduction + step'][0]:.2f}x)")
     return 0
 
@@ -475,7 +476,9 @@ def _tracking_only(dtype, device, kernel_threads=None, repeats: int = 3) -> int:
 def _kernel_path(path: Optional[str]):
     """The tracker's normal equations and LM step on a slower path, the naive ones timed in the same run:
     ``"parts"``: the normal equations as the four kernel calls from Python (``cpu_kernel.hand_equations_in_parts``)
-    instead of the one; ``"torch tail"``: those four calls with the reduction as its torch reference
+    instead of the one, and each LM trial state as the loop's torch ops around the kernel's step
+    (``solvers._trial`` instead of ``cpu_kernel.lm_trial``): the path before both;
+    ``"torch tail"``: that with the reduction as its torch reference
     (``jacobian.moments_from_sums`` + ``reduced_normal_equations``) and the solver's own LM step ops instead of
     the kernel's ``moment_equations`` and ``lm_step``; None: as it is."""
     if path is None:
@@ -483,7 +486,7 @@ def _kernel_path(path: Optional[str]):
         return
     from torchconic import cpu_kernel, jacobian, solvers
 
-    saved = cpu_kernel.hand_equations, cpu_kernel.moment_equations, cpu_kernel.lm_step
+    saved = cpu_kernel.hand_equations, cpu_kernel.lm_trial, cpu_kernel.moment_equations, cpu_kernel.lm_step
 
     def reduction(sums, tangents, directions):
         moments, g = jacobian.moments_from_sums(sums.to(tangents.dtype))
@@ -492,13 +495,17 @@ def _kernel_path(path: Optional[str]):
     def step(JtJ, Jtr, free, lam, diag_floor):
         return solvers._METHODS["lm"].torch_step(JtJ, Jtr, free, lam, solvers.FitOptions(diag_floor=diag_floor))
 
-    cpu_kernel.hand_equations = cpu_kernel.hand_equations_in_parts
+    def trial(JtJ, Jtr, x, lower, upper, mask, running, lam, diag_floor, bounded):
+        return solvers._trial(solvers._METHODS["lm"], JtJ, Jtr, x, lower, upper, mask, running, lam,
+                              solvers.FitOptions(diag_floor=diag_floor), bounded)
+
+    cpu_kernel.hand_equations, cpu_kernel.lm_trial = cpu_kernel.hand_equations_in_parts, trial
     if path == "torch tail":
         cpu_kernel.moment_equations, cpu_kernel.lm_step = reduction, step
     try:
         yield
     finally:
-        cpu_kernel.hand_equations, cpu_kernel.moment_equations, cpu_kernel.lm_step = saved
+        cpu_kernel.hand_equations, cpu_kernel.lm_trial, cpu_kernel.moment_equations, cpu_kernel.lm_step = saved
 
 
 def _learning_only(args, dtype, device):
