@@ -268,6 +268,20 @@ def test_the_one_call_equals_its_four_calls_to_the_bit(hand, dtype, edge, sat):
         assert one[2].min() > 0 and one[1].abs().max() > 0
 
 
+def test_the_one_call_reads_a_hand_tensor_made_a_parameter():
+    # Shape fitting may make a hand's tensor a Parameter (no longer a buffer); under no_grad the
+    # kernel still applies and must find it.
+    hand = tc.HandModel.default()
+    cams, x, target = _scene(hand, torch.float64, batch=1)
+    renderer = tc.SilhouetteRenderer(hand, cams)
+    with torch.no_grad():
+        want = renderer.normal_equations(x, target)
+        hand.lengths = torch.nn.Parameter(hand.lengths.clone())
+        assert "lengths" not in hand._buffers
+        got = renderer.normal_equations(x, target)
+    assert all(torch.equal(a, b) for a, b in zip(got, want))
+
+
 def test_the_one_call_checks_its_tensors(hand):
     cams, x, target = _scene(hand, torch.float64, batch=1)
     K, R, t = cams.K, cams.R, cams.t

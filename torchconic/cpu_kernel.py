@@ -898,7 +898,7 @@ def _hand_operands(hand: "HandModel", x: torch.Tensor) -> List[torch.Tensor]:
     changes: a solver calls this every iteration with the same hand.
     """
     buffers = hand._buffers  # the module's own dict: nn.Module.__getattr__ costs a microsecond a name
-    raw = [buffers[name] for name, _, _ in _HAND_BUFFERS]
+    raw = [buffers[name] if name in buffers else getattr(hand, name) for name, _, _ in _HAND_BUFFERS]
     key = (x.dtype, *((b.data_ptr(), b._version, b.shape, b.dtype, b.device) for b in raw))
     cached = _checked_hands.get(hand)
     if cached is not None and cached[0] == key:
