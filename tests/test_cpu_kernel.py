@@ -268,6 +268,21 @@ def test_the_one_call_equals_its_four_calls_to_the_bit(hand, dtype, edge, sat):
         assert one[2].min() > 0 and one[1].abs().max() > 0
 
 
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_the_render_calls_are_the_twist_calls_without_their_tangents(hand, dtype):
+    # A render needs the ellipsoids and conics only: the same C code with the tangents skipped,
+    # so the same bits as the calls that also write them.
+    cams, x, _ = _scene(hand, dtype, batch=3, seed=6)
+    K, R, t = cams.K.to(dtype), cams.R.to(dtype), cams.t.to(dtype)
+    twisted = cpu_kernel.hand_twists(hand, x)
+    plain = cpu_kernel.hand_ellipsoids(hand, x)
+    assert len(plain) == 2 and all(torch.equal(a, b) for a, b in zip(plain, twisted[:2]))
+    projected = cpu_kernel.project_twists(*twisted[:2], K, R, t)
+    conics = cpu_kernel.project_conics(*plain, K, R, t)
+    assert len(conics) == 3 and all(torch.equal(a, b) for a, b in zip(conics, projected[:3]))
+    assert bool(conics[2].any())
+
+
 def test_the_one_call_reads_a_hand_tensor_made_a_parameter():
     # Shape fitting may make a hand's tensor a Parameter (no longer a buffer); under no_grad the
     # kernel still applies and must find it.
@@ -951,7 +966,8 @@ def test_moment_equations_are_the_torch_reduction(hand, dtype):
     double rounding, exactly symmetric; an ellipsoid that no parameter moves adds nothing."""
     cams, x, target = _scene(hand, dtype)
     renderer = tc.SilhouetteRenderer(hand, cams, saturation=0.5)
-    twists, (center, precision, valid, w) = renderer._kernel_projection(x)
+    centers, shapes, twists = cpu_kernel.hand_twists(hand, x)
+    center, precision, valid, w = cpu_kernel.project_twists(centers, shapes, *renderer._cameras_like(x))
     _, sums, _ = cpu_kernel.hard_moments(center, precision, valid, (H, W), renderer.settings, target)
     JtJ, Jtr = cpu_kernel.moment_equations(sums, w, twists)
     moments, g = _jac.moments_from_sums(sums)

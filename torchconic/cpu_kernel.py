@@ -92,8 +92,9 @@ if TYPE_CHECKING:  # raster imports this module: no import cycle at run time
     from .raster import RenderSettings
 
 __all__ = ["FieldRaster", "HandTwists", "HardMoments", "ProjectedTwists", "available", "field_raster", "field_vjp",
-           "get_threads", "hand_equations", "hand_equations_in_parts", "hand_twists", "hard_moments", "hard_raster",
-           "lm_step", "lm_trial", "moment_equations", "moment_threads", "one_thread", "project_twists", "render_threads",
+           "get_threads", "hand_ellipsoids", "hand_equations", "hand_equations_in_parts", "hand_twists", "hard_moments",
+           "hard_raster", "lm_step", "lm_trial", "moment_equations", "moment_threads", "one_thread", "project_conics",
+           "project_twists", "render_threads",
            "set_threads", "soft_margin", "sum_layout", "tangent_vjp", "threads_setting"]
 
 log = logging.getLogger(__name__)
@@ -861,16 +862,27 @@ def project_twists(centers: torch.Tensor, shapes: torch.Tensor, K: torch.Tensor,
     Raises:
         ShapeError, TorchconicError: as :func:`hard_raster`.
     """
+    return ProjectedTwists(*_project(centers, shapes, K, R, t, tangents=True))
+
+
+def project_conics(centers: torch.Tensor, shapes: torch.Tensor, K: torch.Tensor, R: torch.Tensor,
+                   t: torch.Tensor) -> Tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """:func:`project_twists` without the tangents (for a render): the same conics to the bit, for a
+    fifth of the work. Returns ``(center (B, C, E, 2), precision (B, C, E, 2, 2), valid (B, C, E) bool)``."""
+    return _project(centers, shapes, K, R, t, tangents=False)
+
+
+def _project(centers, shapes, K, R, t, tangents: bool) -> Tuple[torch.Tensor, ...]:
     _lib()
     ops = _Operands()
     inputs = [ops.take(centers, ["B", "E", "3"], "centers"), ops.take(shapes, ["B", "E", "3", "3"], "shapes"),
               ops.take(K, ["C", "3", "3"], "K"), ops.take(R, ["C", "3", "3"], "R"), ops.take(t, ["C", "3"], "t")]
     B, C, E = (ops.dims[d] for d in "BCE")
     dtype = ops.real
-    out = ProjectedTwists(torch.empty(B, C, E, 2, dtype=dtype), torch.empty(B, C, E, 2, 2, dtype=dtype),
-                          torch.empty(B, C, E, dtype=torch.bool), torch.empty(B, C, E, 6, 5, dtype=dtype))
+    out = (torch.empty(B, C, E, 2, dtype=dtype), torch.empty(B, C, E, 2, 2, dtype=dtype),
+           torch.empty(B, C, E, dtype=torch.bool)) + ((torch.empty(B, C, E, 6, 5, dtype=dtype),) if tangents else ())
     _call("project_twists", dtype, B, C, E, *(v.data_ptr() for v in inputs), _MIN_KAPPA,
-          *(v.data_ptr() for v in out))
+          *(v.data_ptr() for v in out), *(() if tangents else (None,)))
     return out
 
 
@@ -932,19 +944,29 @@ def hand_twists(hand: "HandModel", x: torch.Tensor) -> HandTwists:
     Raises:
         ShapeError, TorchconicError: as :func:`hard_raster`, for ``x`` and the hand's buffers.
     """
+    return HandTwists(*_hand(hand, x, twists=True))
+
+
+def hand_ellipsoids(hand: "HandModel", x: torch.Tensor) -> Tuple[torch.Tensor, torch.Tensor]:
+    """:func:`hand_twists` without the twists (for a render): the same ellipsoids to the bit, without
+    writing the (B, E, 6, D) twists. Returns ``(centers (B, E, 3), shapes (B, E, 3, 3))``."""
+    return _hand(hand, x, twists=False)
+
+
+def _hand(hand: "HandModel", x: torch.Tensor, twists: bool) -> Tuple[torch.Tensor, ...]:
     lib = _lib()
     NB, E, D = hand.num_bones, hand.num_ellipsoids, hand.num_dof
     xc = _Operands(D=D).take(x, ["B", "D"], "state")
     rest, lengths, etrans, eshape, mobile, parents, ebone, moves = _hand_operands(hand, xc)
     series = _series()
     B, dtype = xc.shape[0], xc.dtype
-    out = HandTwists(torch.empty(B, E, 3, dtype=dtype), torch.empty(B, E, 3, 3, dtype=dtype),
-                     torch.empty(B, E, 6, D, dtype=dtype))
+    out = (torch.empty(B, E, 3, dtype=dtype), torch.empty(B, E, 3, 3, dtype=dtype)) + (
+        (torch.empty(B, E, 6, D, dtype=dtype),) if twists else ())
     work = torch.empty(lib.hand_twists_work_size(NB, D), dtype=dtype)
     _call("hand_twists", dtype, B, NB, D, E, xc.data_ptr(), rest.data_ptr(), mobile.data_ptr(), parents.data_ptr(),
           lengths.data_ptr(), ebone.data_ptr(), etrans.data_ptr(), eshape.data_ptr(), moves.data_ptr(),
-          _SERIES_BELOW, series.data_ptr(), series.shape[0], *(v.data_ptr() for v in out), work.data_ptr(),
-          work.numel())
+          _SERIES_BELOW, series.data_ptr(), series.shape[0], *(v.data_ptr() for v in out),
+          *(() if twists else (None,)), work.data_ptr(), work.numel())
     return out
 
 

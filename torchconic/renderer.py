@@ -301,23 +301,18 @@ class SilhouetteRenderer(nn.Module):
         return conics.center, conics.precision, conics.valid, _jac.field_tangents(conics.precision, d_m, d_a), twists
 
     def _render(self, x: torch.Tensor) -> torch.Tensor:
-        kernel = self._kernel_projection(x)
-        if kernel is not None:  # the same image, in loops
-            _, p = kernel
-            return cpu_kernel.field_raster(p.center, p.precision, p.valid, self.image_size, self.settings).image
+        cams = self._cameras_like(x)
+        if self._kernel_renders(x, cams):  # the same image, in loops
+            center, precision, valid = cpu_kernel.project_conics(*cpu_kernel.hand_ellipsoids(self.hand, x), *cams)
+            return cpu_kernel.field_raster(center, precision, valid, self.image_size, self.settings).image
         return render_conics(self.conics(x), self.image_size, settings=self.settings)
 
-    def _kernel_projection(self, x: torch.Tensor) -> Optional[Tuple[torch.Tensor, cpu_kernel.ProjectedTwists]]:
-        """The body's twists and the C kernel's projection of its ellipsoids, or None where the kernel
-        does not apply: dense settings, or a derivative wanted of the state, the cameras, or
-        the ellipsoids (the body's own tensors; the body decides where it computes them)."""
-        cams = self._cameras_like(x)
-        if not (self.method == "culled" and kernel_applies(x, *cams)):
-            return None
-        centers, shapes, twists = self.hand.ellipsoid_twists(x)
-        if not kernel_applies(centers, shapes):
-            return None
-        return twists, cpu_kernel.project_twists(centers, shapes, *cams)
+    def _kernel_renders(self, x: torch.Tensor, cams) -> bool:
+        """Whether the C kernel renders ``x`` (the hand's ellipsoids, their conics and the raster):
+        culled settings, a :class:`~torchconic.hand.HandModel`, and no derivative wanted of the
+        state, the cameras or the hand's own tensors."""
+        return (self.method == "culled" and isinstance(self.hand, HandModel) and kernel_applies(x, *cams)
+                and self.hand.uses_kernel(x))
 
     def _check_target(self, x: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
         """``target`` as (B, C, H, W) in ``x``'s dtype; a ShapeError (a ValueError) naming ``target`` otherwise."""
@@ -387,8 +382,7 @@ class SilhouetteRenderer(nn.Module):
         # The CPU fast path (hard mode; soft mode sums covered-pixel rows): the hand's kinematics,
         # the conics, their pixels' moments and the reduction in one call into C, equal to the torch
         # path to rounding (tests/test_cpu_kernel.py; the reduction in double instead of x's dtype).
-        if (self.settings.hard and self.method == "culled" and isinstance(self.hand, HandModel)
-                and kernel_applies(x, *cams) and self.hand.uses_kernel(x)):
+        if self.settings.hard and self._kernel_renders(x, cams):
             JtJ, Jtr, cost = cpu_kernel.hand_equations(self.hand, x, *cams, self.image_size, self.settings, target)
             return JtJ.to(x.dtype), Jtr.to(x.dtype), cost.to(x.dtype)
         return _jac.normal_equations(self.linearize(x), target, self.settings)

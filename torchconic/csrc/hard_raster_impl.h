@@ -371,7 +371,9 @@ static void SUFFIX(mv)(const real *a, const real *x, real *out) { /* a x */
  * torchconic.jacobian.field_tangents (same formulas, same order of operations; see the
  * docstring there for the derivation). centers (B, E, 3), shapes (B, E, 3, 3), Kc and Rc
  * (C, 3, 3), tc (C, 3); per (b, c, e): centre (2), precision (a, b, b, c), valid, and
- * W (6, 5). A conic is valid when in front and kappa > min_kappa z^2. Returns 0. */
+ * W (6, 5); W_out may be 0 (the conics alone, for a render: the same conics, without the
+ * tangents' four fifths of the work). A conic is valid when in front and kappa > min_kappa z^2.
+ * Returns 0. */
 int SUFFIX(project_twists)(int64_t B, int64_t C, int64_t E, const real *centers, const real *shapes,
                              const real *Kc, const real *Rc, const real *tc, double min_kappa,
                              real *center_out, real *prec_out, uint8_t *valid_out, real *W_out) {
@@ -413,6 +415,7 @@ int SUFFIX(project_twists)(int64_t B, int64_t C, int64_t E, const real *centers,
                 center_out[2 * i + 1] = mu[1] + delta[1];
                 for (int r = 0; r < 4; ++r) prec_out[4 * i + r] = A[r];
                 valid_out[i] = (uint8_t)valid;
+                if (W_out == 0) continue;
                 real *Wi = W_out + 30 * i;
                 for (int j = 0; j < 6; ++j) {
                     real Wg[9] = {0, 0, 0, 0, 0, 0, 0, 0, 0}, u[3];
@@ -468,7 +471,8 @@ int SUFFIX(project_twists)(int64_t B, int64_t C, int64_t E, const real *centers,
  * ebone (E), etrans (E, 3), eshape (E, 3, 3), moves (E, D) bool; below |v|^2 < series_below
  * the half-angle terms [cos t, sin t / t, (cos t - sin t / t) / t^2] come from the Taylor
  * series (series_terms, 3) in powers of t^2 (rotations._SERIES). Out: centers (B, E, 3),
- * shapes (B, E, 3, 3), directions (B, E, 6, D); work has work_size reals, at least
+ * shapes (B, E, 3, 3), directions (B, E, 6, D) or 0 (the ellipsoids alone, for a render: the
+ * same ellipsoids, without the twists); work has work_size reals, at least
  * hand_twists_work_size(NB, D). Returns 0, or 1 for a work buffer too small (nothing written). */
 int SUFFIX(hand_twists)(int64_t B, int64_t NB, int64_t D, int64_t E, const real *x, const real *rest,
                         const int64_t *mobile, const int64_t *parents, const real *lengths,
@@ -523,7 +527,7 @@ int SUFFIX(hand_twists)(int64_t B, int64_t NB, int64_t D, int64_t E, const real 
         }
         for (int64_t i = 0; i < 6 * D; ++i) tw[i] = (real)0;
         for (int r = 0; r < 3; ++r) tw[(3 + r) * D + r] = (real)1; /* position: pure translation */
-        for (int64_t s = 0; s < Dr; ++s) {
+        for (int64_t s = 0; s < Dr && directions != 0; ++s) {
             const int64_t j = mobile[s] / 3, a = mobile[s] % 3, p = parents[j];
             const real *W = rates + 9 * j, *base = p < 0 ? xb : tips + 3 * p;
             const real w[3] = {W[a], W[3 + a], W[6 + a]};
@@ -547,6 +551,7 @@ int SUFFIX(hand_twists)(int64_t B, int64_t NB, int64_t D, int64_t E, const real 
                         + (G[3 * r] * te[0] + G[3 * r + 1] * te[1] + G[3 * r + 2] * te[2]);
             SUFFIX(mm)(G, Se, GS);
             SUFFIX(mmt)(GS, G, S);
+            if (directions == 0) continue;
             real *out = directions + (b * E + e) * 6 * D;
             for (int r = 0; r < 6; ++r)
                 for (int64_t s = 0; s < D; ++s) out[r * D + s] = moves[e * D + s] ? tw[r * D + s] : (real)0;
