@@ -1,4 +1,5 @@
 """The first frame's global search (placement="search") and the per-frame distrust signals."""
+import dataclasses
 import importlib.util
 import json
 import math
@@ -13,7 +14,8 @@ import torchconic as tc
 from torchconic.app.gestures import gesture_states
 from torchconic.app.poses import POSE_KEYS, PoseFileError, read_records
 from torchconic.app.synth import demo_cameras, synthesize
-from torchconic.app.tracking import TrackOptions, Tracker, rotation_candidates, track_folder, track_sequence
+from torchconic.app.tracking import (SEARCH_RESWEEPS, TrackOptions, Tracker, rotation_candidates, track_folder,
+                                     track_sequence)
 from torchconic.errors import TorchconicError
 from torchconic.rotations import rotvec_to_quat
 
@@ -84,6 +86,26 @@ def test_the_search_ends_with_the_finger_sweep_or_else_the_recovery(hand):
     without = Tracker(hand, cams, TrackOptions(finger_sweep=False))
     fit = next(track_sequence(without, [target[0]]))
     assert fit.starts == TrackOptions().search_starts + TrackOptions().recovery_keep
+
+
+@pytest.mark.parametrize("helps,calls", [(0, 1), (2, 3), (9, SEARCH_RESWEEPS)])
+def test_the_search_sweeps_again_only_after_a_sweep_that_helped(hand, monkeypatch, helps, calls):
+    """Another round of the last sweep only after one that lowered the cost, at most SEARCH_RESWEEPS:
+    a search whose first sweep finds nothing ends as before."""
+    cams = demo_cameras(3, (60, 80))
+    truth = placement_script.turned_hands(hand, 1, seed=5)
+    target = (tc.SilhouetteRenderer(hand, cams)(truth) > 0).float()
+    seen = []
+
+    def resweep(self, target, fit):
+        seen.append(fit.cost)
+        better = len(seen) <= helps
+        return dataclasses.replace(fit, cost=fit.cost - 1.0 if better else fit.cost, starts=fit.starts + 1)
+
+    monkeypatch.setattr(Tracker, "resweep", resweep)
+    fit = Tracker(hand, cams, TrackOptions()).search(Tracker(hand, cams, TrackOptions()).target(target[0]))
+    assert len(seen) == calls and fit.starts == TrackOptions().search_starts + calls
+    assert fit.cost == seen[0] - min(helps, calls)
 
 
 def test_search_handles_a_root_with_fewer_axes(hand):

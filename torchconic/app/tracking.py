@@ -121,6 +121,7 @@ SEARCH_KEEP = 16  # candidates kept after the search's coarsest screening (half 
 SEARCH_STEPS = (12.0, 6.0, 3.0)  # degrees: the hill climb's turns
 SEARCH_LM = (20, 30)  # the search's LM at 1/2 resolution: root, then all iterations
 SEARCH_CHUNK = 256  # candidates per screening render: bounds the memory of a batch of images
+SEARCH_RESWEEPS = 3  # the most rounds of the search's last finger sweep (another only after one that helped)
 # The most threads the search splits its batches over (each a contiguous share of the states; every
 # state's result does not depend on its batch, so the result is the same for any count): the
 # search is once per sequence, and a second core may be idle then (torch fits on one thread).
@@ -872,8 +873,9 @@ class Tracker:
         4. the ``search_starts`` lowest costs are fitted by LM at full resolution (:meth:`fit`,
            ``first_root_iterations``, then ``search_iterations``); the lowest cost wins;
         5. with ``recovery``, :meth:`resweep` (with ``finger_sweep``: the finger sweep of single
-           entries and whole fingers) or else :meth:`recover` from that pose (per-finger re-seeds
-           and small root turns around it) replaces it where it costs less.
+           entries and whole fingers; again after a round that lowered the cost, at most
+           :data:`SEARCH_RESWEEPS` rounds) or else :meth:`recover` from that pose (per-finger
+           re-seeds and small root turns around it) replaces it where it costs less.
 
         Falls back to :meth:`place` (the rest pose at the visual-hull centre) when the silhouettes
         give no centre (one camera). Returns the frame's :class:`FrameFit` (``starts``: search_starts).
@@ -908,7 +910,17 @@ class Tracker:
             # The right orientation with one finger on a wrong branch is the search's usual miss
             # (scripts/placement.py: 24-35 mm): the sweep (or the recovery's per-finger re-seeds)
             # around the found pose fixes it, and its result is kept only where it costs less.
-            fit = self.resweep(target, fit) if self.options.finger_sweep else self.recover(target, fit, fit.state)
+            if self.options.finger_sweep:
+                # Another round only after one that helped: with one finger fixed, the sweep of the
+                # next can find what the wrong one hid (a second round placed a 66 mm miss of
+                # scripts/placement.py's seed 2026 within 0.6 mm).
+                for _ in range(SEARCH_RESWEEPS):
+                    swept = self.resweep(target, fit)
+                    helped, fit = swept.cost < fit.cost, swept
+                    if not helped:
+                        break
+            else:
+                fit = self.recover(target, fit, fit.state)
         return fit
 
     def _search_lm(self, target: torch.Tensor, x: torch.Tensor, factor: int) -> torch.Tensor:
