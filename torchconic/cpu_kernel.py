@@ -305,6 +305,11 @@ def _call(fn_name: str, dtype: torch.dtype, *args) -> None:
         raise RuntimeError(f"torchconic CPU kernel {fn_name}{suffix} refused its arguments (status {status})")
 
 
+def _ptr(t: Optional[torch.Tensor]) -> Optional[int]:
+    """A tensor's address for C, or None (NULL) for an output not wanted."""
+    return None if t is None else t.data_ptr()
+
+
 # ------------------------------------------------------------------------ checked boundary
 
 class _Operands:
@@ -758,9 +763,8 @@ def field_raster(center: torch.Tensor, precision: torch.Tensor, valid: torch.Ten
     _, c, A, ok, (B, C, E, H, W), scalars = _field_operands(center, precision, valid, image_size, settings)
     image = torch.empty(B, C, H, W, dtype=c.dtype)
     top, den = (None, None) if settings.hard else (torch.empty_like(image), torch.empty_like(image))
-    ptr = (lambda x: None if x is None else x.data_ptr())
     _call("field_raster", c.dtype, B * C, E, H, W, c.data_ptr(), A.data_ptr(), ok.data_ptr(), *scalars,
-          render_threads(B * C) if threads is None else max(1, int(threads)), image.data_ptr(), ptr(top), ptr(den))
+          render_threads(B * C) if threads is None else max(1, int(threads)), image.data_ptr(), _ptr(top), _ptr(den))
     return FieldRaster(image, top, den)
 
 
@@ -800,11 +804,10 @@ def field_vjp(center: torch.Tensor, precision: torch.Tensor, valid: torch.Tensor
         extra = [ops.take(raster.top, ["B", "C", "H", "W"], "raster.top"),
                  ops.take(raster.den, ["B", "C", "H", "W"], "raster.den")]
     out = torch.empty(B, C, E, 5, dtype=c.dtype)
-    ptr = (lambda x: None if x is None else x.data_ptr())
     fn = getattr(_lib(), "field_vjp" + ("_f32" if c.dtype == torch.float32 else "_f64"))
     status = fn(B * C, E, H, W, c.data_ptr(), A.data_ptr(), ok.data_ptr(), *scalars,
                 render_threads(B * C) if threads is None else max(1, int(threads)), image.data_ptr(),
-                *(ptr(t) for t in extra), g.data_ptr(), out.data_ptr())
+                *(_ptr(t) for t in extra), g.data_ptr(), out.data_ptr())
     if status == 2:
         raise MemoryError(f"torchconic CPU kernel field_vjp: no memory for a {H}x{W} byte work buffer")
     if status != 0:
@@ -880,10 +883,11 @@ def _project(centers, shapes, K, R, t, tangents: bool) -> Tuple[torch.Tensor, ..
     B, C, E = (ops.dims[d] for d in "BCE")
     dtype = ops.real
     out = (torch.empty(B, C, E, 2, dtype=dtype), torch.empty(B, C, E, 2, 2, dtype=dtype),
-           torch.empty(B, C, E, dtype=torch.bool)) + ((torch.empty(B, C, E, 6, 5, dtype=dtype),) if tangents else ())
+           torch.empty(B, C, E, dtype=torch.bool))
+    W = torch.empty(B, C, E, 6, 5, dtype=dtype) if tangents else None
     _call("project_twists", dtype, B, C, E, *(v.data_ptr() for v in inputs), _MIN_KAPPA,
-          *(v.data_ptr() for v in out), *(() if tangents else (None,)))
-    return out
+          *(v.data_ptr() for v in out), _ptr(W))
+    return out if W is None else (*out, W)
 
 
 def _index(t: torch.Tensor, name: str, low: int, high: int) -> None:
@@ -960,14 +964,14 @@ def _hand(hand: "HandModel", x: torch.Tensor, twists: bool) -> Tuple[torch.Tenso
     rest, lengths, etrans, eshape, mobile, parents, ebone, moves = _hand_operands(hand, xc)
     series = _series()
     B, dtype = xc.shape[0], xc.dtype
-    out = (torch.empty(B, E, 3, dtype=dtype), torch.empty(B, E, 3, 3, dtype=dtype)) + (
-        (torch.empty(B, E, 6, D, dtype=dtype),) if twists else ())
+    out = (torch.empty(B, E, 3, dtype=dtype), torch.empty(B, E, 3, 3, dtype=dtype))
+    directions = torch.empty(B, E, 6, D, dtype=dtype) if twists else None
     work = torch.empty(lib.hand_twists_work_size(NB, D), dtype=dtype)
     _call("hand_twists", dtype, B, NB, D, E, xc.data_ptr(), rest.data_ptr(), mobile.data_ptr(), parents.data_ptr(),
           lengths.data_ptr(), ebone.data_ptr(), etrans.data_ptr(), eshape.data_ptr(), moves.data_ptr(),
-          _SERIES_BELOW, series.data_ptr(), series.shape[0], *(v.data_ptr() for v in out),
-          *(() if twists else (None,)), work.data_ptr(), work.numel())
-    return out
+          _SERIES_BELOW, series.data_ptr(), series.shape[0], *(v.data_ptr() for v in out), _ptr(directions),
+          work.data_ptr(), work.numel())
+    return out if directions is None else (*out, directions)
 
 
 _SERIES_TENSOR: Optional[torch.Tensor] = None

@@ -297,6 +297,11 @@ def _finite(JtJ: Tensor, Jtr: Tensor, cost: Tensor) -> Tensor:
     """(B,) bool: the normal equations and cost of each problem are finite."""
     if _all_finite(JtJ, Jtr, cost):
         return torch.ones(cost.shape, dtype=torch.bool)
+    return _finite_entries(JtJ, Jtr, cost)
+
+
+def _finite_entries(JtJ: Tensor, Jtr: Tensor, cost: Tensor) -> Tensor:
+    """:func:`_finite`'s per-entry test (B,) bool, for where :func:`_all_finite` already said no."""
     return torch.isfinite(JtJ).all(-1).all(-1) & torch.isfinite(Jtr).all(-1) & torch.isfinite(cost)
 
 
@@ -395,7 +400,7 @@ def fit(
     for _ in range(n_loops):
         # LM can accept a state whose normal equations turn out non-finite; no damping fixes that.
         if not _all_finite(JtJ, Jtr, cost):
-            bad = running & ~_finite(JtJ, Jtr, cost)
+            bad = running & ~_finite_entries(JtJ, Jtr, cost)
             failed, running = failed | bad, running & ~bad
         iterations += running
 

@@ -525,21 +525,24 @@ int SUFFIX(hand_twists)(int64_t B, int64_t NB, int64_t D, int64_t E, const real 
             }
             for (int r = 0; r < 3; ++r) tips[3 * n + r] = base[r] + lengths[n] * G[3 * r + 1]; /* eq. (9) */
         }
-        for (int64_t i = 0; i < 6 * D; ++i) tw[i] = (real)0;
-        for (int r = 0; r < 3; ++r) tw[(3 + r) * D + r] = (real)1; /* position: pure translation */
-        for (int64_t s = 0; s < Dr && directions != 0; ++s) {
-            const int64_t j = mobile[s] / 3, a = mobile[s] % 3, p = parents[j];
-            const real *W = rates + 9 * j, *base = p < 0 ? xb : tips + 3 * p;
-            const real w[3] = {W[a], W[3 + a], W[6 + a]};
-            real om[3];
-            for (int r = 0; r < 3; ++r) /* omega = R^S_parent w (eq. 34) */
-                om[r] = p < 0 ? w[r]
-                              : rot[9 * p + 3 * r] * w[0] + rot[9 * p + 3 * r + 1] * w[1] + rot[9 * p + 3 * r + 2] * w[2];
-            const real vel[3] = {base[1] * om[2] - base[2] * om[1], base[2] * om[0] - base[0] * om[2],
-                              base[0] * om[1] - base[1] * om[0]};
-            for (int r = 0; r < 3; ++r) {
-                tw[r * D + 3 + s] = om[r];
-                tw[(3 + r) * D + 3 + s] = vel[r];
+        if (directions != 0) { /* the (6, D) twists of this state: not wanted for a render */
+            for (int64_t i = 0; i < 6 * D; ++i) tw[i] = (real)0;
+            for (int r = 0; r < 3; ++r) tw[(3 + r) * D + r] = (real)1; /* position: pure translation */
+            for (int64_t s = 0; s < Dr; ++s) {
+                const int64_t j = mobile[s] / 3, a = mobile[s] % 3, p = parents[j];
+                const real *W = rates + 9 * j, *base = p < 0 ? xb : tips + 3 * p;
+                const real w[3] = {W[a], W[3 + a], W[6 + a]};
+                real om[3];
+                for (int r = 0; r < 3; ++r) /* omega = R^S_parent w (eq. 34) */
+                    om[r] = p < 0 ? w[r]
+                                  : rot[9 * p + 3 * r] * w[0] + rot[9 * p + 3 * r + 1] * w[1]
+                                        + rot[9 * p + 3 * r + 2] * w[2];
+                const real vel[3] = {base[1] * om[2] - base[2] * om[1], base[2] * om[0] - base[0] * om[2],
+                                  base[0] * om[1] - base[1] * om[0]};
+                for (int r = 0; r < 3; ++r) {
+                    tw[r * D + 3 + s] = om[r];
+                    tw[(3 + r) * D + 3 + s] = vel[r];
+                }
             }
         }
         for (int64_t e = 0; e < E; ++e) {
