@@ -985,3 +985,11 @@ def test_moment_equations_are_the_torch_reduction(hand, dtype):
     assert (Jtr0 - ref_r0).abs().max() <= 1e-12 * ref_r0.abs().max()
     with pytest.raises(ShapeError, match="sums"):
         cpu_kernel.moment_equations(sums[:-1], w, twists)
+
+
+def test_conic_count_limit_names_the_argument():
+    # The kernel indexes conics (each pixel's winner) with int32; the limit cannot be allocated in a test.
+    cpu_kernel._check_conic_count(2 ** 31 - 1, "center")
+    for name in ("center", "state"):
+        with pytest.raises(TorchconicError, match=f"^{name}: too many conics for the CPU kernel \\(2147483648\\)$"):
+            cpu_kernel._check_conic_count(2 ** 31, name)

@@ -633,3 +633,21 @@ def test_fit_with_joint_limits_never_leaves_them():
     unbounded = tc.fit(renderer, target, init, max_iters=15)
     assert (unbounded.state[:, flex] > upper[flex]).any()  # without the limits the fit does leave them
     assert (result.cost < result.history[0]).all()
+
+
+def test_uses_kernel_asks_of_the_state_the_others_and_the_hand():
+    from torchconic import cpu_kernel
+    if not cpu_kernel.available():
+        pytest.skip("the C kernel is not built here")
+    hand = HandModel.default()
+    x = hand.rest_state(2)
+    camera = torch.eye(3)
+    assert hand.uses_kernel(x) and hand.uses_kernel(x, camera)
+    assert not hand.uses_kernel(x.requires_grad_(), camera)  # a derivative of the state wanted
+    assert not hand.uses_kernel(x.detach(), camera.requires_grad_())  # one of a camera's tensors
+    assert hand.uses_kernel(x.detach(), camera.detach())
+    with torch.no_grad():  # under no_grad nothing records, whatever requires grad
+        assert hand.uses_kernel(x.requires_grad_(), camera.requires_grad_())
+    hand.lengths.requires_grad_()  # a derivative of the hand's own tensors wanted
+    assert not hand.uses_kernel(x.detach())
+    assert not hand.uses_kernel(x.detach().double())  # nor in float64

@@ -431,6 +431,13 @@ def _layout() -> torch.Tensor:
 
 # ------------------------------------------------------------------------------ rendering
 
+def _check_conic_count(count: int, name: str) -> None:
+    """The kernel indexes conics with int32 (each pixel's winner): a TorchconicError naming ``name``
+    for 2**31 conics or more."""
+    if count >= 2 ** 31:
+        raise TorchconicError(f"{name}: too many conics for the CPU kernel ({count})")
+
+
 def _moments(center, precision, valid, image_size, settings, target, threads) -> Tuple[torch.Tensor, ...]:
     """The body of :func:`hard_moments`: image (B, C, H, W); winner (B * C * H * W) int32, the index of each
     pixel's winning conic in the flattened (B * C * E) conics, -1 where none covers it (the first to reach
@@ -444,8 +451,7 @@ def _moments(center, precision, valid, image_size, settings, target, threads) ->
     ok = ops.take(valid, ["B", "C", "E"], "valid", torch.bool)
     t = ops.take(target, ["B", "C", "H", "W"], "target")
     B, C, E = (ops.dims[d] for d in "BCE")
-    if B * C * E >= 2 ** 31:
-        raise TorchconicError(f"center: too many conics for the CPU kernel ({B * C * E})")
+    _check_conic_count(B * C * E, "center")
     image = torch.empty(B, C, H, W, dtype=c.dtype)
     winner = torch.empty(B * C * H * W, dtype=torch.int32)  # each pixel's winning conic: the kernel's work space
     layout = _layout()
@@ -732,8 +738,7 @@ def _field_operands(center, precision, valid, image_size, settings):
     A = ops.take(precision, ["B", "C", "E", "2", "2"], "precision")
     ok = ops.take(valid, ["B", "C", "E"], "valid", torch.bool)
     B, C, E = (ops.dims[d] for d in "BCE")
-    if B * C * E >= 2 ** 31:
-        raise TorchconicError(f"center: too many conics for the CPU kernel ({B * C * E})")
+    _check_conic_count(B * C * E, "center")
     scalars = (1.0 + settings.edge_width, settings.edge_width, settings.saturation, settings.tau,
                soft_margin(settings.tau, c.dtype))
     return ops, c, A, ok, (B, C, E, H, W), scalars
@@ -1021,8 +1026,7 @@ def hand_equations(hand: "HandModel", x: torch.Tensor, K: torch.Tensor, R: torch
     cams = [ops.take(K, ["C", "3", "3"], "K"), ops.take(R, ["C", "3", "3"], "R"), ops.take(t, ["C", "3"], "t")]
     tc = ops.take(target, ["B", "C", "H", "W"], "target")
     B, C = ops.dims["B"], ops.dims["C"]
-    if B * C * E >= 2 ** 31:
-        raise TorchconicError(f"state: too many conics for the CPU kernel ({B * C * E})")
+    _check_conic_count(B * C * E, "state")
     rest, lengths, etrans, eshape, mobile, parents, ebone, moves = _hand_operands(hand, xc)
     series, layout, dtype = _series(), _layout(), xc.dtype
     suffix = "_f32" if dtype == torch.float32 else "_f64"

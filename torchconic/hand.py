@@ -330,11 +330,12 @@ class HandModel(nn.Module):
                                            d_root, d_local)
 
     @outside_autocast
-    def uses_kernel(self, x: torch.Tensor) -> bool:
+    def uses_kernel(self, x: torch.Tensor, *others: torch.Tensor) -> bool:
         """Whether :meth:`ellipsoid_twists` of ``x`` (B, num_dof) runs in the C kernel
-        (:func:`torchconic.backend.kernel_applies` of ``x`` and the hand's own tensors)."""
+        (:func:`torchconic.backend.kernel_applies` of ``x``, the hand's own tensors and ``others``,
+        e.g. the cameras' tensors of a render that goes on in the kernel)."""
         # The module's own dicts: .buffers() costs tens of us per call (this runs every solver iteration).
-        return kernel_applies(x, *self._parameters.values(), *self._buffers.values())
+        return kernel_applies(x, *others, *self._parameters.values(), *self._buffers.values())
 
     def ellipsoid_twists(self, x: torch.Tensor) -> "EllipsoidTwists":
         """Ellipsoids and the world-frame twist of every state parameter acting on each.

@@ -311,8 +311,7 @@ class SilhouetteRenderer(nn.Module):
         """Whether the C kernel renders ``x`` (the hand's ellipsoids, their conics and the raster):
         culled settings, a :class:`~torchconic.hand.HandModel`, and no derivative wanted of the
         state, the cameras or the hand's own tensors."""
-        return (self.method == "culled" and isinstance(self.hand, HandModel) and kernel_applies(x, *cams)
-                and self.hand.uses_kernel(x))
+        return self.method == "culled" and isinstance(self.hand, HandModel) and self.hand.uses_kernel(x, *cams)
 
     def _check_target(self, x: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
         """``target`` as (B, C, H, W) in ``x``'s dtype; a ShapeError (a ValueError) naming ``target`` otherwise."""

@@ -58,8 +58,9 @@ def test_search_finds_turned_hands_the_hull_placement_does_not(hand):
         fits = [next(track_sequence(tracker, [targets[k]])) for k in range(len(truth))]
         errors[name] = torch.stack([(hand.joints(f.state.double()) - hand.joints(truth[k:k + 1])).norm(dim=-1).max()
                                     for k, f in enumerate(fits)])
-        if name == "search":  # the search's starts, then the finger sweep's around the found pose
-            assert all(f.starts == TrackOptions().search_starts + 1 and min(f.iou) > 0.9 for f in fits)
+        if name == "search":  # the search's starts, then one finger sweep around the found pose per round
+            first, last = TrackOptions().search_starts + 1, TrackOptions().search_starts + SEARCH_RESWEEPS
+            assert all(first <= f.starts <= last and min(f.iou) > 0.9 for f in fits), [f.starts for f in fits]
     assert float(errors["search"].max()) < 5.0, errors
     assert float(errors["hull"].max()) > 20.0, errors
 
@@ -205,7 +206,7 @@ def test_resume_of_a_run_written_without_the_new_keys(sequence, hand, tmp_path):
     assert summary["new_frames"] == 2
     resumed = read_records(os.path.join(old, "poses.jsonl"), POSE_KEYS)[0]
     assert [list(r) for r in resumed[:2]] == [list(POSE_KEYS)] * 2
-    assert all(r["starts"] == 1 and len(r["iou"]) == 3 and r["suspect"] is False for r in resumed[2:])
+    assert all(r["starts"] == 1 and len(r["iou"]) == 3 and r["suspect"] is False for r in resumed[2:]), [(r["starts"], r["suspect"]) for r in resumed[2:]]
     assert [r["state"] for r in resumed[2:]] == [r["state"] for r in records[2:]]  # from the same poses
 
 

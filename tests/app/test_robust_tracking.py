@@ -231,7 +231,8 @@ def test_the_paper_options_fit_exactly_as_before(hand, cameras):
 @pytest.mark.parametrize("field, value", [("temporal", -1.0), ("interpenetration", float("nan")),
                                           ("finger_check", -0.01), ("finger_check", float("inf")),
                                           ("motion", "fast"), ("sharp_saturation", 0.0), ("recovery_keep", 99),
-                                          ("sharp_iterations", -1), ("fine_saturation", 1.5), ("fine_iterations", -1)])
+                                          ("sharp_iterations", -1), ("fine_saturation", 1.5), ("fine_iterations", -1),
+                                          ("search_rotations", 0), ("reacquire_rotations", 0)])
 def test_bad_robust_options_are_refused(field, value):
     with pytest.raises(TorchconicError, match=field):
         dataclasses.replace(TrackOptions(), **{field: value})
@@ -253,6 +254,29 @@ def test_a_hand_that_comes_back_elsewhere_after_a_gap_is_reacquired(hand, camera
         if placement == "search":
             assert fits[2].starts > 1 + TrackOptions().recovery_keep and not fits[2].suspect
     assert errors["search"] < 5.0 < errors["hull"], errors
+
+
+def test_reacquisition_screens_its_own_count_of_orientations(hand, cameras, monkeypatch):
+    """The first frame's search screens ``search_rotations`` root orientations, re-acquisition's
+    ``reacquire_rotations`` (the same gap as above: the hand leaves every view, then comes back)."""
+    x = hand.rest_state(3)
+    x[2, :3] += torch.tensor([50.0, -40.0, 30.0])
+    targets = _masks(hand, cameras, x)
+    targets[1] = 0
+    screened = []
+    candidates = Tracker.candidates
+
+    def counted(self, rotations=None):
+        x = candidates(self, rotations)
+        screened.append(x.shape[0] // self._shapes().shape[0])
+        return x
+
+    monkeypatch.setattr(Tracker, "candidates", counted)
+    tracker = Tracker(hand, cameras, TrackOptions(search_rotations=96, reacquire_rotations=40))
+    fits = list(track_sequence(tracker, list(targets)))  # no init: the first frame is searched
+    assert [f.tracked for f in fits] == [True, False, True]
+    assert screened == [96, 40]
+    assert TrackOptions().search_rotations == 1024 and TrackOptions().reacquire_rotations == 256
 
 
 def test_the_fine_profile_refines_the_sharp_fit_and_judges_the_frame(hand, cameras):

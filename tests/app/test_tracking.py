@@ -189,6 +189,29 @@ def test_a_run_json_from_before_the_finger_sweep(full_run, sequence, hand, tmp_p
             assert prepare_run(str(folder), new, frames, resume=True, overwrite=False) == []
 
 
+def test_a_run_json_from_before_reacquire_rotations(full_run, sequence, hand, tmp_path):
+    """An older run.json has no reacquire_rotations: its re-acquisition screened search_rotations
+    orientations, so it is the same run only with both counts as then."""
+    out, _, records = full_run
+    frames = [r["frame"] for r in records]
+    cases = ((TrackOptions(search_rotations=256), TrackOptions(), r"\(search_rotations 256 vs 1024\)"),
+             (TrackOptions(), TrackOptions(), r"\(reacquire_rotations 1024 vs 256\)"),
+             (TrackOptions(search_rotations=256), TrackOptions(search_rotations=256), None))
+    for k, (before, now, differs) in enumerate(cases):
+        old = run_description(sequence, hand, None, before)
+        del old["options"]["reacquire_rotations"]
+        folder = tmp_path / str(k)
+        folder.mkdir()
+        (folder / "run.json").write_text(json.dumps(old))
+        (folder / "poses.jsonl").write_text("")
+        new = run_description(sequence, hand, None, now)
+        if differs:
+            with pytest.raises(RunError, match=r"holds a different run " + differs + "; use --overwrite"):
+                prepare_run(str(folder), new, frames, resume=True, overwrite=False)
+        else:
+            assert prepare_run(str(folder), new, frames, resume=True, overwrite=False) == []
+
+
 def test_options_are_checked():
     with pytest.raises(TorchconicError, match="saturation"):
         TrackOptions(saturation=0.0)
@@ -303,3 +326,15 @@ def test_tracker_on_cuda_keeps_the_callers_hand_on_the_cpu(hand):
     tracker = Tracker(hand, demo_cameras(2, (30, 40)), TrackOptions(), device="cuda")
     assert all(b.device.type == "cuda" for b in tracker.hand.buffers())
     assert all(b is buffers[name] and b.device.type == "cpu" for name, b in hand.named_buffers())
+
+
+def test_history_from_older_records_has_no_ious():
+    """Records of older runs (no ``iou`` / ``suspect``) are good frames of unknown IoU: their costs
+    and states count, and no IoU is made up for them (an IoU of 1 made the next frames' look fallen)."""
+    old = {"frame": "0", "state": [0.0] * 26, "cost": 5.0, "iterations": 3, "converged": True, "tracked": True}
+    new = {**old, "frame": "1", "cost": 6.0, "iou": [0.97, 0.95, 0.99], "suspect": False}
+    history = TrackHistory.from_records([old, old], window=10, dtype=torch.float32)
+    assert list(history.recent_costs) == [5.0, 5.0] and len(history.good_states) == 2 and history.last_good
+    assert list(history.recent_ious) == []
+    history = TrackHistory.from_records([old, new], window=10, dtype=torch.float32)
+    assert list(history.recent_costs) == [5.0, 6.0] and list(history.recent_ious) == [0.95]

@@ -154,7 +154,19 @@ class TrackOptions:
             ``"search"``, the global search over the root's orientation (:meth:`Tracker.search`),
             or ``"hull"``, the rest pose moved to the visual-hull centre (:meth:`Tracker.place`).
             Measured by ``scripts/placement.py`` (see the README).
-        search_rotations: root orientations the search screens (times 3 hand shapes).
+        search_rotations: root orientations the first frame's search screens (times 3 hand shapes). With 1024 an
+            orientation is 12 degrees from the nearest on average, at most 21 (256: 19 and 35); measured
+            (``scripts/placement.py --hands 30``, seeds 4242, 2026, 777, 11, 12345): 150 of 150
+            turned hands placed with 3 cameras instead of 146 (256; 512: 150), 148 with 4
+            instead of 147 (512: 146): with 256 the orientation nearest a hand's often ranked just
+            below :data:`SEARCH_KEEP` after the coarse screening, or none was near enough for the
+            hill climb to reach.
+        reacquire_rotations: the same for re-acquisition's search (``reacquire_after``). Kept at
+            256: re-acquisition keeps the pose it finds where that costs less than the frame's
+            fit, and with 1024 it found more cheaper wrong poses (``scripts/robustness.py``,
+            the robust tracker: seeds 0-7 87.1% -> 86.6% of the frames within 10 mm, brisk
+            2-camera seed 1 65% -> 35%; seeds 8-11 the same shares, the worst frame of one
+            sequence 128 -> 178 mm; the motions through each other 86.5% -> 86.1%).
         search_starts: hypotheses the search hands to the full-resolution LM.
         search_iterations: that LM's all-parameter iterations (instead of ``iterations``):
             measured on 30 turned hands (``scripts/placement.py --seed 4242``, 320x240), 80
@@ -245,7 +257,8 @@ class TrackOptions:
     limits: bool = True
     ftol: float = 1e-3
     placement: str = "search"
-    search_rotations: int = 256
+    search_rotations: int = 1024
+    reacquire_rotations: int = 256
     search_starts: int = 4
     search_iterations: int = 80
     suspect_iou: float = 0.8
@@ -280,8 +293,8 @@ class TrackOptions:
         for name in ("iterations", "root_iterations", "first_root_iterations", "sharp_iterations", "fine_iterations"):
             if getattr(self, name) < 0:
                 raise TorchconicError(f"{name} must be >= 0, got {getattr(self, name)}")
-        for name in ("search_rotations", "search_starts", "search_iterations", "suspect_window", "recovery_starts",
-                     "recovery_keep", "reacquire_after"):
+        for name in ("search_rotations", "reacquire_rotations", "search_starts", "search_iterations",
+                     "suspect_window", "recovery_starts", "recovery_keep", "reacquire_after"):
             if getattr(self, name) < 1:
                 raise TorchconicError(f"{name} must be >= 1, got {getattr(self, name)}")
         if self.recovery_keep > self.recovery_starts:
@@ -763,10 +776,11 @@ class Tracker:
             shapes.append(shape)
         return torch.cat(shapes)
 
-    def candidates(self) -> torch.Tensor:
-        """The search's first starts (before placing): every root orientation times every hand shape,
-        (N * S, D), the root position at rest."""
-        rotations, shapes = self._root_rotations(self.options.search_rotations), self._shapes()
+    def candidates(self, rotations: Optional[int] = None) -> torch.Tensor:
+        """The search's first starts (before placing): every root orientation (``rotations`` of them,
+        None: ``search_rotations``) times every hand shape, (N * S, D), the root position at rest."""
+        count = self.options.search_rotations if rotations is None else rotations
+        rotations, shapes = self._root_rotations(count), self._shapes()
         x = shapes.repeat_interleave(rotations.shape[0], 0)
         x[:, self.root_mask.nonzero().flatten()[3:]] = rotations.repeat(shapes.shape[0], 1)
         return x
@@ -859,12 +873,14 @@ class Tracker:
 
         return torch.cat(_in_threads(placed_costs, x))
 
-    def search(self, target: torch.Tensor) -> FrameFit:
-        """The first frame without a given start: a global search over the root's orientation.
+    def search(self, target: torch.Tensor, rotations: Optional[int] = None) -> FrameFit:
+        """The first frame without a given start: a global search over the root's orientation
+        (``rotations`` orientations, None: ``search_rotations``; re-acquisition passes
+        ``reacquire_rotations``).
 
         With ``coarse, middle, fine`` the :meth:`search_factors` (8, 4, 2 at 320x240):
 
-        1. every candidate of :meth:`candidates` (``search_rotations`` orientations times the
+        1. every candidate of :meth:`candidates` (``rotations`` orientations times the
            hand shapes) is placed and screened by cost at 1/coarse; the best :data:`SEARCH_KEEP` go on;
         2. each climbs at 1/middle: it is replaced by the best of itself and its :meth:`_neighbours`,
            turns of :data:`SEARCH_STEPS` degrees in turn; the better half goes on;
@@ -883,7 +899,7 @@ class Tracker:
         if visual_hull_centre(self.cameras, target[0]) is None:
             return self.fit(target, self.place(target), first=True)
         coarse, middle, fine = self.search_factors()
-        x = self.candidates()
+        x = self.candidates(rotations)
         x = x[self.screen(target, x, coarse).argsort()[:SEARCH_KEEP]]
         self.screen(target, x, middle, rounds=1)  # placed again at this scale
         for step in SEARCH_STEPS:
@@ -1060,7 +1076,8 @@ class TrackHistory:
             self.any_tracked = True
             if not fit.suspect:
                 self.recent_costs.append(fit.cost)
-                self.recent_ious.append(min(fit.iou) if fit.iou else 1.0)
+                if fit.iou:  # an older run's record has none: unknown, not a perfect 1
+                    self.recent_ious.append(min(fit.iou))
                 self.good_states.append(fit.state)
 
     @classmethod
@@ -1069,7 +1086,9 @@ class TrackHistory:
         """The history after the ``poses.jsonl`` records (in order), as the run that wrote them had it.
 
         States read back from the file are bit-identical to the ones written, so the replay gives
-        the same history; records of older runs (no ``iou`` / ``suspect``) count as good frames.
+        the same history; records of older runs (no ``iou`` / ``suspect``) count as good frames
+        whose IoU is unknown: none enters ``recent_ious`` (an IoU of 1 there made the next frames'
+        IoU look fallen, and sent them to the finger check).
         """
         history = cls(window)
         for r in records:
@@ -1220,7 +1239,7 @@ def _track_frame(tracker: Tracker, target: torch.Tensor, h: TrackHistory, silhou
         # Re-acquisition: still lost after a gap in the data or for `reacquire_after` frames, the
         # first frame's global search, kept where its silhouette cost is the lower (compared without
         # the temporal prior: the search has none).
-        found = tracker.search(target)
+        found = tracker.search(target, o.reacquire_rotations)
         if float(tracker.judge.cost(found.state, target)[0]) < float(tracker.judge.cost(fit.state, target)[0]):
             found.starts += fit.starts
             found.suspect = tracker.suspect(found, h.recent_costs, h.recent_ious)
@@ -1295,13 +1314,17 @@ def run_description(data: str, hand, hand_file: Optional[str], options: TrackOpt
 _ADDED_OPTIONS = {"placement": "hull", "recovery": False, "motion": "none", "interpenetration": 0.0,
                   "sharp_saturation": None, "fine_saturation": None, "temporal": 0.0, "forearm": "none",
                   "finger_sweep": False, "finger_check": None}
-_FLAG_OPTIONS = ("suspect_iou", "suspect_cost", "suspect_window", "suspect_iou_drop", "search_rotations", "search_starts",
+_FLAG_OPTIONS = ("suspect_iou", "suspect_cost", "suspect_window", "suspect_iou_drop", "search_rotations",
+                 "reacquire_rotations", "search_starts",
                  "search_iterations", "recovery_starts", "recovery_keep", "sharp_iterations", "fine_iterations",
                  "reacquire_after")
 
 
 def _differences(old: Dict[str, Any], new: Dict[str, Any]) -> List[str]:
     options = old.get("options") or {}
+    if isinstance(options, dict) and "search_rotations" in options and "reacquire_rotations" not in options:
+        # Before reacquire_rotations, re-acquisition screened search_rotations orientations.
+        options = {**options, "reacquire_rotations": options["search_rotations"]}
     if isinstance(options, dict) and "iterations" in options:  # fill in what an older run.json lacks
         older = {k: v for k, v in _ADDED_OPTIONS.items() if k not in options}
         if older:
