@@ -8,8 +8,8 @@ import torchconic as tc
 from torchconic.app.synth import recovery_trials
 from torchconic.cameras import demo_cameras
 from torchconic.errors import TorchconicError
-from torchconic.multistart import (MultistartResult, StartSpread, finger_groups, fit_multistart, make_starts,
-                                   sweep_fingers)
+from torchconic.multistart import (MultistartResult, StartSpread, _flexion, finger_groups, finger_levels,
+                                   fit_multistart, make_starts, sweep_fingers)
 from torchconic.solvers import FitResult
 
 D = torch.float64
@@ -342,3 +342,58 @@ def test_sweep_bad_arguments_raise(renderer, mixed, bad, match):
         target = target[:bad.pop("target_rows")]
     with pytest.raises(TorchconicError, match=match):
         sweep_fingers(model, target, sources, **bad)
+
+
+def test_sweep_rest_sets_a_level_with_the_spread_at_rest(hand, renderer, mixed):
+    """A finger bent and turned sideways on a wrong branch: its levels keep the wrong spread and
+    its single entries move one entry at a time, while a level with the finger's other entries at
+    the rest pose reaches the truth (the flexion at half its range, the spread at rest)."""
+    truth = mixed[0]
+    lower, upper = hand.joint_limits(dtype=D)
+    rest = hand.rest_state(1, dtype=D)[0]
+    names = [f"{p}_index.rx" for p in ("proximal", "intermediate", "distal")]
+    index = [hand.dof_names.index(n) for n in names]
+    half = {n: float(lower[i] + 0.5 * (upper[i] - lower[i])) for n, i in zip(names, index)}
+    spread = hand.dof_names.index("proximal_index.rz")
+    right = _with_fingers(hand, truth, {**half, "proximal_index.rz": float(rest[spread])})
+    wrong = _with_fingers(hand, truth, {**{n: 0.0 for n in names}, "proximal_index.rz": float(rest[spread]) + 0.25})
+    with torch.no_grad():
+        target = renderer(right)
+    levels = (0.0, 0.5, 1.0)
+    for entries in (False, True):
+        state, cost = sweep_fingers(renderer, target, wrong[None], levels=levels, lower=lower, upper=upper,
+                                    entries=entries)
+        assert bool((cost > 1e-3).all()), entries  # without rest, the test can fail
+    state, cost = sweep_fingers(renderer, target, wrong[None], levels=levels, lower=lower, upper=upper, rest=True)
+    assert torch.allclose(state, right, atol=1e-12) and bool((cost < 1e-9).all())
+
+
+def test_finger_levels_re_seed_one_finger_at_a_time(hand):
+    lower, upper = hand.joint_limits(dtype=D)
+    x = hand.rest_state(1, dtype=D)
+    x[0, 6:] = 0.5 * (lower[6:] + upper[6:]) + 0.01  # every finger somewhere, none at a level
+    x[0, :6] = torch.tensor([1.0, 2.0, 3.0, 0.1, 0.2, 0.3], dtype=D)
+    levels = (0.0, 0.5, 1.0)
+    rest = hand.rest_state(1, dtype=D)[0]
+    groups = list(finger_groups(hand).values())
+    for with_rest in (False, True):
+        starts = finger_levels(hand, x, levels, lower=lower, upper=upper, rest=with_rest)
+        per_level = 1 + with_rest
+        assert starts.shape == (len(groups) * len(levels) * per_level, hand.num_dof) and starts.dtype == D
+        for f, group in enumerate(groups):
+            flexion = _flexion(hand, group)
+            for k, level in enumerate(levels):
+                for r in range(per_level):
+                    start = starts[(f * len(levels) + k) * per_level + r]
+                    assert torch.equal(start[~group], x[0, ~group])  # the root and the other fingers stay
+                    assert torch.allclose(start[flexion], (lower + level * (upper - lower))[flexion])
+                    assert torch.equal(start[group & ~flexion], (rest if r else x[0])[group & ~flexion])
+    # Clamped into narrower bounds; on the state's device and dtype.
+    narrow = upper.clone()
+    narrow[6:] = lower[6:] + 0.1
+    starts = finger_levels(hand, x.float(), (1.0,), lower=lower, upper=narrow)
+    assert starts.dtype == torch.float32 and bool((starts[:, 6:] <= narrow[6:].float() + 1e-6).all())
+    with pytest.raises(TorchconicError, match="levels"):
+        finger_levels(hand, x, (2.0,))
+    with pytest.raises(TorchconicError, match="x"):
+        finger_levels(hand, x[0])

@@ -49,8 +49,8 @@ from .check import check_shape
 from .errors import TorchconicError
 from .solvers import FitResult, fit_staged
 
-__all__ = ["MultistartResult", "SWEEP_LEVELS", "StartSpread", "finger_groups", "fit_multistart", "make_starts",
-           "sweep_fingers"]
+__all__ = ["MultistartResult", "SWEEP_LEVELS", "StartSpread", "finger_groups", "finger_levels", "fit_multistart",
+           "make_starts", "sweep_fingers"]
 
 # Screening renders at most this many pixels (all starts, cameras) per model call, so that
 # expanding the target to (starts, C, H, W) stays within ~128 MB in float64.
@@ -490,9 +490,53 @@ def fit_multistart(
 SWEEP_LEVELS = (0.0, 0.25, 0.5, 0.75, 1.0)
 
 
+def finger_levels(hand, x: Tensor, levels: Sequence[float] = SWEEP_LEVELS, lower: Optional[Tensor] = None,
+                  upper: Optional[Tensor] = None, rest: bool = False) -> Tensor:
+    """Every finger of ``x`` re-seeded at every flexion level, one finger at a time: the starts
+    :func:`sweep_fingers` screens from one pose, without its greedy mixing.
+
+    Args:
+        hand: a :class:`~torchconic.hand.HandModel`.
+        x: (1, n) the pose whose fingers are re-seeded; the other fingers and the root stay.
+        levels: L flexion fractions in [0, 1] of each entry's range (``lower`` / ``upper`` where
+            finite, else the hand's joint limits).
+        lower, upper: optional (n,) bounds; the starts are clamped into them.
+        rest: also each level with the finger's other entries (its spread) at the rest pose.
+
+    Returns:
+        (F * L * (1 + rest), n) starts in ``x``'s dtype and device, finger by finger (state order),
+        per finger level by level, each level's with the spread at rest right after it.
+    """
+    levels = tuple(float(v) for v in levels)
+    if not all(0 <= v <= 1 for v in levels):
+        raise TorchconicError(f"levels: expected fractions in [0, 1], got {levels}")
+    check_shape(x, ["1", str(hand.num_dof)], "x")
+    n = hand.num_dof
+    lower, upper = _bound(lower, n, "lower", x), _bound(upper, n, "upper", x)
+    _, _, limit_lo, limit_hi = _limits(hand, lower, upper, n)
+    bounded = torch.isfinite(limit_lo) & torch.isfinite(limit_hi)
+    at_rest = hand.rest_state(1, dtype=x.dtype, device=x.device)[0]
+    starts = []
+    for group in finger_groups(hand).values():
+        group = group.to(x.device)
+        flexion = (_flexion(hand, group) & bounded).to(x.device)
+        for level in levels:
+            value = (limit_lo + level * (limit_hi - limit_lo)).to(x)
+            start = x.clone()
+            start[:, flexion] = value[flexion]
+            starts.append(start)
+            if rest:
+                start = start.clone()
+                start[:, group & ~flexion] = at_rest[group & ~flexion]
+                starts.append(start)
+    starts = torch.cat(starts) if starts else x[:0]
+    return torch.clamp(starts, lower, upper) if lower is not None or upper is not None else starts
+
+
 def sweep_fingers(model: Any, target: Tensor, sources: Tensor, levels: Sequence[float] = SWEEP_LEVELS,
                   lower: Optional[Tensor] = None, upper: Optional[Tensor] = None, passes: int = 1,
-                  workers: int = 1, begin: Optional[int] = None, entries: bool = False) -> Tuple[Tensor, Tensor]:
+                  workers: int = 1, begin: Optional[int] = None, entries: bool = False,
+                  rest: bool = False) -> Tuple[Tensor, Tensor]:
     """Per problem, the pose that mixes its sources finger by finger at the lowest cost (greedy, screened).
 
     A hand whose fingers all moved fast (a fist closing in a few frames) leaves every single
@@ -507,13 +551,15 @@ def sweep_fingers(model: Any, target: Tensor, sources: Tensor, levels: Sequence[
        with that finger's entries taken from every source, and with its flexion entries set to
        every ``level`` of their joint range (as :class:`StartSpread`'s re-seeds); with
        ``entries``, also with each of the finger's bounded entries alone set to every level (one
-       wrong joint, or a wrong spread, in an otherwise right finger); keep the lowest cost
-       (ties: the current pose);
+       wrong joint, or a wrong spread, in an otherwise right finger); with ``rest``, also with
+       its flexion entries at every level and its other entries (the spread) at the rest pose's
+       (a finger bent on a wrong branch turns sideways to cover its pixels, so the right flexion
+       with that wrong spread still costs more); keep the lowest cost (ties: the current pose);
     3. repeat step 2 ``passes`` times.
 
     Only renders (``model.cost``), no derivatives: ``passes * fingers * (S + L)`` poses per
     problem, plus ``L`` per bounded entry of each finger with ``entries`` (4 for the default
-    hand's fingers: ``S + 5 L``). The result is a start for LM (e.g. one of
+    hand's fingers: ``S + 5 L``), plus ``L`` with ``rest``. The result is a start for LM (e.g. one of
     :func:`fit_multistart`'s ``extra_starts``), never costlier than the best source.
 
     Args:
@@ -529,6 +575,8 @@ def sweep_fingers(model: Any, target: Tensor, sources: Tensor, levels: Sequence[
         begin: the source (row of ``sources``) every problem begins at (None: each problem's
             source of lowest cost).
         entries: also set each bounded entry of a finger alone to every level (see step 2).
+        rest: also set a finger's flexion to every level with its other entries at the hand's
+            rest pose (see step 2).
 
     Returns:
         ``(state, cost)``: (B, n) the mixed poses, in ``sources``' dtype and device, and (B,)
@@ -572,14 +620,19 @@ def sweep_fingers(model: Any, target: Tensor, sources: Tensor, levels: Sequence[
                for group in finger_groups(hand).values()]
     L = len(levels)
     values = [(limit_lo + level * (limit_hi - limit_lo)).to(sources) for level in levels]
+    at_rest = hand.rest_state(1, dtype=sources.dtype, device=sources.device)[0] if rest else None
     for _ in range(passes):
         for group, flexion, singles in fingers:
-            candidates = state.expand(S + L * (1 + len(singles)), B, n).clone()
+            R = L * rest  # rows S + L (1 + len(singles)) + k: the level with the rest of the finger at rest
+            candidates = state.expand(S + L * (1 + len(singles)) + R, B, n).clone()
             candidates[:S, :, group] = sources[:, :, group]
             for k, value in enumerate(values):
                 candidates[S + k, :, flexion] = value[flexion]
                 for j, entry in enumerate(singles):  # rows S + L (1 + j) + k
                     candidates[S + L * (1 + j) + k, :, entry] = value[entry]
+                if rest:
+                    row = S + L * (1 + len(singles)) + k
+                    candidates[row, :, group] = torch.where(flexion, value, at_rest)[group]
             if lower is not None or upper is not None:
                 candidates = torch.clamp(candidates, lower, upper)
             c = torch.nan_to_num(_screen(model, target, candidates, workers), nan=math.inf)

@@ -14,9 +14,10 @@ import torchconic as tc
 from torchconic.app.gestures import gesture_states
 from torchconic.app.poses import POSE_KEYS, PoseFileError, read_records
 from torchconic.app.synth import demo_cameras, synthesize
-from torchconic.app.tracking import (SEARCH_RESWEEPS, TrackOptions, Tracker, rotation_candidates, track_folder,
-                                     track_sequence)
+from torchconic.app.tracking import (SEARCH_ALTERNATIVES, SEARCH_RESWEEPS, TrackOptions, Tracker, rotation_candidates,
+                                     track_folder, track_sequence)
 from torchconic.errors import TorchconicError
+from torchconic.multistart import _flexion, finger_groups
 from torchconic.rotations import rotvec_to_quat
 
 from test_tracking import hand, one_thread  # noqa: F401 (fixtures: the default hand, one torch thread)
@@ -58,8 +59,10 @@ def test_search_finds_turned_hands_the_hull_placement_does_not(hand):
         fits = [next(track_sequence(tracker, [targets[k]])) for k in range(len(truth))]
         errors[name] = torch.stack([(hand.joints(f.state.double()) - hand.joints(truth[k:k + 1])).norm(dim=-1).max()
                                     for k, f in enumerate(fits)])
-        if name == "search":  # the search's starts, then one finger sweep around the found pose per round
-            first, last = TrackOptions().search_starts + 1, TrackOptions().search_starts + SEARCH_RESWEEPS
+        if name == "search":  # the search's starts, then per round the sweep's mix and the alternative
+            per_round = 1 + (SEARCH_ALTERNATIVES > 0)
+            first = TrackOptions().search_starts + per_round
+            last = TrackOptions().search_starts + per_round * SEARCH_RESWEEPS
             assert all(first <= f.starts <= last and min(f.iou) > 0.9 for f in fits), [f.starts for f in fits]
     assert float(errors["search"].max()) < 5.0, errors
     assert float(errors["hull"].max()) > 20.0, errors
@@ -80,13 +83,41 @@ def test_the_search_ends_with_the_finger_sweep_or_else_the_recovery(hand):
     error = lambda x: float((hand.joints(x.double()) - hand.joints(truth)).norm(dim=-1).max())  # noqa: E731
     assert error(found.state) > 5.0  # one joint on a wrong branch: the test can fail
     fixed = tracker.resweep(target, found)
-    assert error(fixed.state) < 2.0 and fixed.cost < found.cost and fixed.starts == found.starts + 1
+    assert error(fixed.state) < 2.0 and fixed.cost < found.cost
+    assert fixed.starts == found.starts + 1 + (SEARCH_ALTERNATIVES > 0)  # the sweep's mix and the alternative
     # Nothing cheaper: the found pose stays.
     again = tracker.resweep(target, fixed)
     assert torch.equal(again.state, fixed.state) or again.cost < fixed.cost
     without = Tracker(hand, cams, TrackOptions(finger_sweep=False))
     fit = next(track_sequence(without, [target[0]]))
     assert fit.starts == TrackOptions().search_starts + TrackOptions().recovery_keep
+
+
+def test_the_alternative_refines_the_cheapest_finger_re_seeds(hand):
+    """Resweep's alternative: the finger re-seeds of a pose (each finger at each level, its spread
+    as it is and at rest) screened at 1/factor, the cheapest refined by LM there, the best one: a
+    ring finger bent the wrong way and turned sideways comes back to the truth, which is one of
+    the re-seeds (half its range, the spread at rest)."""
+    cams = demo_cameras(3, (120, 160))
+    truth = placement_script.turned_hands(hand, 1, seed=5)
+    lower, upper = hand.joint_limits(dtype=torch.float64)
+    ring = finger_groups(hand)["proximal_ring"]
+    flexion = _flexion(hand, ring)
+    truth[0, flexion] = (lower + 0.5 * (upper - lower))[flexion]
+    truth[0, ring & ~flexion] = hand.rest_state(1, dtype=torch.float64)[0, ring & ~flexion]
+    target = (tc.SilhouetteRenderer(hand, cams)(truth) > 0).float()
+    tracker = Tracker(hand, cams, TrackOptions())
+    wrong = truth.float().clone()
+    entries = flexion.nonzero().flatten()
+    for entry, share in zip(entries.tolist(), (0.05, 0.95, 0.05)):  # straight, bent, straight: a wrong branch
+        wrong[0, entry] = float(lower[entry] + share * (upper[entry] - lower[entry]))
+    spread = (ring & ~flexion).nonzero().flatten()
+    wrong[0, spread] = upper[spread].float()  # turned to its limit
+    error = lambda x: float((hand.joints(x.double()) - hand.joints(truth)).norm(dim=-1).max())  # noqa: E731
+    assert error(wrong) > 10.0  # the test can fail
+    fine = tracker.search_factors()[2]
+    found = tracker._alternative(tracker.target(target[0]), wrong, fine, keep=4)
+    assert found.shape == (1, hand.num_dof) and error(found) < 2.0, error(found)
 
 
 @pytest.mark.parametrize("helps,calls", [(0, 1), (2, 3), (9, SEARCH_RESWEEPS)])
@@ -186,7 +217,8 @@ def test_resume_of_a_run_written_without_the_new_keys(sequence, hand, tmp_path):
     track_folder(sequence, full, hand)
     records = read_records(os.path.join(full, "poses.jsonl"), POSE_KEYS)[0]
     assert all({"starts", "iou", "suspect"} <= set(r) for r in records)
-    assert records[0]["starts"] == TrackOptions().search_starts + 1 and records[1]["starts"] == 1
+    assert records[0]["starts"] >= TrackOptions().search_starts + 1 + (SEARCH_ALTERNATIVES > 0)
+    assert records[1]["starts"] == 1
     old = str(tmp_path / "old")
     shutil.copytree(full, old)
     with open(os.path.join(old, "run.json")) as f:

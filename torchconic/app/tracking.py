@@ -88,7 +88,7 @@ from ..renderer import SilhouetteRenderer
 from ..forearm import FOREARM_BONES
 from ..hand import HandModel
 from ..rotations import rotvec_to_quat
-from ..multistart import StartSpread, fit_multistart, sweep_fingers
+from ..multistart import StartSpread, finger_levels, fit_multistart, sweep_fingers
 from ..priors import Interpenetration, PenalizedModel, TemporalPrior
 from ..solvers import fit_staged
 from .dataset import PREFETCH_FRAMES, DataError, Dataset
@@ -122,6 +122,7 @@ SEARCH_STEPS = (12.0, 6.0, 3.0)  # degrees: the hill climb's turns
 SEARCH_LM = (20, 30)  # the search's LM at 1/2 resolution: root, then all iterations
 SEARCH_CHUNK = 256  # candidates per screening render: bounds the memory of a batch of images
 SEARCH_RESWEEPS = 3  # the most rounds of the search's last finger sweep (another only after one that helped)
+SEARCH_ALTERNATIVES = 4  # per round of that sweep, the finger re-seeds (finger_levels) refined by LM at 1/fine
 # The most threads the search splits its batches over (each a contiguous share of the states; every
 # state's result does not depend on its batch, so the result is the same for any count): the
 # search is once per sequence, and a second core may be idle then (torch fits on one thread).
@@ -682,7 +683,9 @@ class Tracker:
     def resweep(self, target: torch.Tensor, fit: FrameFit) -> FrameFit:
         """The first frame's search's last step (with ``finger_sweep``): the finger sweep of the found
         pose with single entries too, screened at the search's finest scale (:meth:`sweep`,
-        :meth:`search_factors`), then fitted as a frame is (:meth:`fit`); kept where it costs less.
+        :meth:`search_factors`), and the best of its finger re-seeds refined at that scale
+        (:meth:`_alternative`, :data:`SEARCH_ALTERNATIVES` of them), both then fitted as a frame is
+        (:meth:`fit`); kept where it costs less.
 
         The search's usual miss is the right orientation with one finger on a wrong branch: one
         wrong joint or a wrong spread, which the whole-finger levels cannot set alone. Measured
@@ -690,11 +693,38 @@ class Tracker:
         within 0.5 mm, and it replaced :meth:`recover` there (the same hands placed on seeds 4242
         and 777, 0.3-0.4 s less per first frame on average at 4 cameras, at most 1.5-1.7 s instead
         of 1.8-2.6 s); the sweep screened at full resolution took 0.25 s a frame, at 1/2 0.06 s.
+        The levels with the spread at rest place a finger bent on a wrong branch and turned
+        sideways with it (both entries wrong: seed 99's hands 7 and 15, 42 and 30 mm off, within
+        0.4 mm; nothing else moved on seven seeds, README).
         """
-        swept = self.sweep(target, fit.state, entries=True, factor=self.search_factors()[2])
+        fine = self.search_factors()[2]
+        swept = self.sweep(target, fit.state, entries=True, factor=fine)
+        if SEARCH_ALTERNATIVES:
+            swept = torch.cat([swept, self._alternative(target, fit.state, fine, SEARCH_ALTERNATIVES)])
         again = self.fit(target, swept)
         return dataclasses.replace(again if again.cost < fit.cost else fit, starts=fit.starts + swept.shape[0],
                                    iterations=fit.iterations + again.iterations)
+
+    def _alternative(self, target: torch.Tensor, x: torch.Tensor, factor: int, keep: int) -> torch.Tensor:
+        """(1, D): of the finger re-seeds of ``x`` (1, D) (:func:`~torchconic.multistart.finger_levels`,
+        each finger at each flexion level, with its spread as it is and at rest), the ``keep``
+        (>= 1; :data:`SEARCH_ALTERNATIVES` in :meth:`resweep`) of lowest cost at ``1/factor``, refined there by LM
+        (:data:`SEARCH_LM`), the one of lowest cost.
+
+        The sweep keeps a re-seed only where it costs less than the pose as it is, while LM from
+        a re-seed that costs more can still reach the truth: a finger bent on a wrong branch and
+        turned sideways to cover its pixels (scripts/placement.py, seed 99: a ring finger 19 mm
+        off, whose re-seed at half its range with the spread at rest costs 458 against the
+        found pose's 367 at 1/2, and LM takes it to the truth, 120).
+        """
+        starts = finger_levels(self.hand, x, lower=self.lower, upper=self.upper, rest=True)
+        renderer = self._scale(factor)[1]
+        small = torch.nn.functional.avg_pool2d(target, factor) if factor > 1 else target
+        with torch.no_grad():
+            cost = renderer.cost(starts, small.expand(starts.shape[0], *small.shape[1:]))
+        starts = starts[torch.nan_to_num(cost, nan=math.inf).argsort()[:keep]]
+        result = self._refine(target, starts, *SEARCH_LM, factor)
+        return result.state[int(torch.nan_to_num(result.cost, nan=math.inf).argmin())][None]
 
     def check(self, target: torch.Tensor, fit: FrameFit, start: torch.Tensor,
               anchor: Optional[torch.Tensor] = None) -> FrameFit:
@@ -729,6 +759,15 @@ class Tracker:
         finger entry alone at each level too (the sweep's ``entries``; five times the renders).
         ``factor``: screen at ``1/factor`` resolution on the wide profile (the search's
         :meth:`screen` renderer) instead.
+
+        Each flexion level is also tried with the finger's spread at rest (the sweep's ``rest``):
+        a finger bent on a wrong branch turns sideways to cover its pixels. Measured against the
+        sweep without it (same masks, same hour): ``scripts/placement.py`` placed 2 more of 420
+        turned hands (seed 99's 42 and 30 mm misses within 0.4 mm), none lost; in the finger
+        check and the recovery, ``scripts/robustness.py --trackers robust`` 87.1% -> 87.7% of the
+        random frames within 10 mm on seeds 0-7 (10 deg/frame 4 cameras 90.9% -> 94.4%), seeds
+        8-11 88.5% -> 88.7%, the motions through each other 86.5% -> 87.4%; losses: 10 deg/frame 2
+        cameras seed 4 20% -> 5%, seed 7 65% -> 55%, 3 cameras seed 0 62.5% -> 55% (README).
         """
         if factor > 1:
             model, target = self._scale(factor)[1], torch.nn.functional.avg_pool2d(target, factor)
@@ -737,7 +776,7 @@ class Tracker:
         cost = model.cost(sources, target.expand(sources.shape[0], *target.shape[1:]))
         best = int(torch.nan_to_num(cost, nan=math.inf).argmin())
         return torch.cat([sweep_fingers(model, target, sources[:, None], lower=self.lower, upper=self.upper, begin=b,
-                                        entries=entries)[0] for b in sorted({0, best})])
+                                        entries=entries, rest=True)[0] for b in sorted({0, best})])
 
     # ------------------------------------------------------------------ first-frame search
     def _root_rotations(self, count: int) -> torch.Tensor:
@@ -889,7 +928,8 @@ class Tracker:
         4. the ``search_starts`` lowest costs are fitted by LM at full resolution (:meth:`fit`,
            ``first_root_iterations``, then ``search_iterations``); the lowest cost wins;
         5. with ``recovery``, :meth:`resweep` (with ``finger_sweep``: the finger sweep of single
-           entries and whole fingers; again after a round that lowered the cost, at most
+           entries and whole fingers, and the best of the finger re-seeds refined at 1/fine,
+           :meth:`_alternative`; again after a round that lowered the cost, at most
            :data:`SEARCH_RESWEEPS` rounds) or else :meth:`recover` from that pose (per-finger
            re-seeds and small root turns around it) replaces it where it costs less.
 
