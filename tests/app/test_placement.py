@@ -238,7 +238,8 @@ def test_resume_of_a_run_written_without_the_new_keys(sequence, hand, tmp_path):
     assert summary["new_frames"] == 2
     resumed = read_records(os.path.join(old, "poses.jsonl"), POSE_KEYS)[0]
     assert [list(r) for r in resumed[:2]] == [list(POSE_KEYS)] * 2
-    assert all(r["starts"] == 1 and len(r["iou"]) == 3 and r["suspect"] is False for r in resumed[2:]), [(r["starts"], r["suspect"]) for r in resumed[2:]]
+    assert all(r["starts"] == 1 and len(r["iou"]) == 3 and r["suspect"] is False for r in resumed[2:]), \
+        [(r["starts"], r["suspect"]) for r in resumed[2:]]
     assert [r["state"] for r in resumed[2:]] == [r["state"] for r in records[2:]]  # from the same poses
 
 

@@ -155,8 +155,9 @@ class TrackOptions:
             ``"search"``, the global search over the root's orientation (:meth:`Tracker.search`),
             or ``"hull"``, the rest pose moved to the visual-hull centre (:meth:`Tracker.place`).
             Measured by ``scripts/placement.py`` (see the README).
-        search_rotations: root orientations the first frame's search screens (times 3 hand shapes). With 1024 an
-            orientation is 12 degrees from the nearest on average, at most 21 (256: 19 and 35); measured
+        search_rotations: root orientations the first frame's search screens (times 3 hand
+            shapes). With 1024 an orientation is 12 degrees from the nearest on average, at most
+            21 (256: 19 and 35); measured
             (``scripts/placement.py --hands 30``, seeds 4242, 2026, 777, 11, 12345): 150 of 150
             turned hands placed with 3 cameras instead of 146 (256; 512: 150), 148 with 4
             instead of 147 (512: 146): with 256 the orientation nearest a hand's often ranked just
@@ -708,8 +709,8 @@ class Tracker:
     def _alternative(self, target: torch.Tensor, x: torch.Tensor, factor: int, keep: int) -> torch.Tensor:
         """(1, D): of the finger re-seeds of ``x`` (1, D) (:func:`~torchconic.multistart.finger_levels`,
         each finger at each flexion level, with its spread as it is and at rest), the ``keep``
-        (>= 1; :data:`SEARCH_ALTERNATIVES` in :meth:`resweep`) of lowest cost at ``1/factor``, refined there by LM
-        (:data:`SEARCH_LM`), the one of lowest cost.
+        (>= 1; :data:`SEARCH_ALTERNATIVES` in :meth:`resweep`) of lowest cost at ``1/factor``,
+        refined there by LM (:data:`SEARCH_LM`), the one of lowest cost.
 
         The sweep keeps a re-seed only where it costs less than the pose as it is, while LM from
         a re-seed that costs more can still reach the truth: a finger bent on a wrong branch and
