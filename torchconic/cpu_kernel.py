@@ -582,7 +582,7 @@ def lm_step(JtJ: torch.Tensor, Jtr: torch.Tensor, free: Optional[torch.Tensor], 
     delta = torch.empty(B, n, dtype=A.dtype)
     ok = torch.empty(B, dtype=torch.bool)
     work = torch.empty(n * n + n, dtype=torch.float64)
-    _call("lm_step", A.dtype, B, n, A.data_ptr(), g.data_ptr(), None if f is None else f.data_ptr(), lam.data_ptr(),
+    _call("lm_step", A.dtype, B, n, A.data_ptr(), g.data_ptr(), _ptr(f), lam.data_ptr(),
           float(diag_floor), delta.data_ptr(), ok.data_ptr(), work.data_ptr())
     return delta, ok
 
@@ -616,7 +616,7 @@ def lm_trial(JtJ: torch.Tensor, Jtr: torch.Tensor, x: torch.Tensor, lower: torch
     ok = torch.empty(B, dtype=torch.bool)
     work = torch.empty(n * n + 3 * n, dtype=torch.float64)  # lm_step's, then the step and the free set
     _call("lm_trial", A.dtype, B, n, A.data_ptr(), g.data_ptr(), xc.data_ptr(), lo.data_ptr(), hi.data_ptr(),
-          None if m is None else m.data_ptr(), run.data_ptr(), lam.data_ptr(), float(diag_floor), int(bool(bounded)),
+          _ptr(m), run.data_ptr(), lam.data_ptr(), float(diag_floor), int(bool(bounded)),
           x_trial.data_ptr(), ok.data_ptr(), work.data_ptr())
     return x_trial, ok
 
@@ -845,7 +845,7 @@ def tangent_vjp(v: torch.Tensor, tangents: torch.Tensor, directions: Optional[to
     D = ops.dims.get("D", 0)
     out = torch.empty((B, D) if V is not None else (B, E, T), dtype=v.dtype)
     work = torch.empty(E * T + D, dtype=torch.float64)
-    _call("tangent_vjp", v.dtype, B, C, E, T, D, v.data_ptr(), W.data_ptr(), None if V is None else V.data_ptr(),
+    _call("tangent_vjp", v.dtype, B, C, E, T, D, v.data_ptr(), W.data_ptr(), _ptr(V),
           out.data_ptr(), work.data_ptr())
     return out
 

@@ -719,10 +719,7 @@ class Tracker:
         found pose's 367 at 1/2, and LM takes it to the truth, 120).
         """
         starts = finger_levels(self.hand, x, lower=self.lower, upper=self.upper, rest=True)
-        renderer = self._scale(factor)[1]
-        small = torch.nn.functional.avg_pool2d(target, factor) if factor > 1 else target
-        with torch.no_grad():
-            cost = renderer.cost(starts, small.expand(starts.shape[0], *small.shape[1:]))
+        cost = self.screen(target, starts, factor, rounds=0)  # the costs alone: nothing placed
         starts = starts[torch.nan_to_num(cost, nan=math.inf).argsort()[:keep]]
         result = self._refine(target, starts, *SEARCH_LM, factor)
         return result.state[int(torch.nan_to_num(result.cost, nan=math.inf).argmin())][None]
