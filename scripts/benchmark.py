@@ -7,6 +7,8 @@
     python scripts/benchmark.py --tracking      # the tracking rate only: default and paper's tracker, same run
                                                 # (also the default on one kernel thread, and with its
                                                 # reduction and LM step as the torch references)
+    python scripts/benchmark.py --search        # the first-frame search only: its LM batches compact
+                                                # (FitOptions.compact) against every row, same run
 
 Every figure is the median over repeats of wall time, measured in this run. The
 reference paths (dense rasteriser with a dense Jacobian from torch.func.jvp, and
@@ -372,6 +374,9 @@ def main(argv=None):
     parser.add_argument("--tracking", action="store_true",
                         help="the tracking rate only: the default tracker (also on one kernel thread, and with the "
                              "torch reduction and LM step) and the paper's in the same run, best of 3")
+    parser.add_argument("--search", action="store_true",
+                        help="the first-frame search only: its LM batches compact (FitOptions.compact, the tracker's "
+                             "default) against every row, alternating per hand, 4 cameras 320x240")
     parser.add_argument("--learning-threads", type=int, default=0,
                         help="torch CPU threads for the learning section (default: all cores)")
     args = parser.parse_args(argv)
@@ -388,6 +393,8 @@ def main(argv=None):
         return _learning_only(args, dtype, device)
     if args.tracking:
         return _tracking_only(dtype, device, args.kernel_threads)
+    if args.search:
+        return _search_only(dtype, device, repeats=3 if args.quick else 5)
     print("Headline: default hand, 3 cameras 320x240, batch 1")
     rows = headline(args, dtype, device)
     for key, value in rows.items():
@@ -470,6 +477,43 @@ def _tracking_only(dtype, device, kernel_threads=None, repeats: int = 3) -> int:
           f"{fastest / best['default, kernel calls as before'][0]:.2f}x; against their reduction and "
           f"the LM step in torch ops: {fastest / best['default, torch reduction + step'][0]:.2f}x)")
     return 0
+
+
+def _search_only(dtype, device, repeats: int, hands: int = 6, num_cameras: int = 4) -> int:
+    """``--search``: :meth:`~torchconic.app.tracking.Tracker.search` of ``hands`` turned hands
+    (``scripts/placement.py``'s, seed 4242), its LM batches compact (``tracking.COMPACT_LM``, the
+    default) and on every row, alternating per hand; per way the median over ``repeats`` of the
+    seconds for all hands. Fails (exit 1) if the two ways find other poses."""
+    from placement import turned_hands
+
+    from torchconic.app import tracking
+
+    hand = tc.HandModel.default()
+    cams = demo_cameras(num_cameras, (240, 320))
+    with torch.no_grad():
+        targets = (tc.SilhouetteRenderer(hand, cams)(turned_hands(hand, hands, 4242)) > 0).float().to(device)
+    tracking.use_fit_threads(1)
+    options = tracking.TrackOptions(dtype=str(dtype).removeprefix("torch."))
+    tracker = tracking.Tracker(hand, cams, options, device=device)
+    seconds, states = {True: [], False: []}, {}
+    default = tracking.COMPACT_LM
+    try:
+        for _ in range(repeats):
+            for compact in (True, False):
+                tracking.COMPACT_LM = compact
+                start = time.perf_counter()
+                states[compact] = torch.cat([tracker.search(tracker.target(t)).state for t in targets])
+                _sync()
+                seconds[compact].append(time.perf_counter() - start)
+    finally:
+        tracking.COMPACT_LM = default
+    on, off = statistics.median(seconds[True]), statistics.median(seconds[False])
+    print(f"  first-frame search, {hands} turned hands, {num_cameras} cameras 320x240, median of {repeats}:")
+    print(f"    LM batches compact (default)   {on / hands:8.3f} s per first frame")
+    print(f"    LM batches on every row        {off / hands:8.3f} s per first frame   (compact: {off / on:.2f}x)")
+    same = torch.equal(states[True], states[False])
+    print(f"    the same poses both ways: {'yes' if same else 'NO'}")
+    return 0 if same else 1
 
 
 @contextlib.contextmanager

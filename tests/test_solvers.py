@@ -3,6 +3,7 @@ import pytest
 import torch
 from torch.func import jacrev, vmap
 
+from torchconic.errors import TorchconicError
 from torchconic.solvers import FitOptions, FitResult, FitStatus, fit
 
 
@@ -400,3 +401,36 @@ def test_finite_is_per_problem_and_exact():
     big = torch.full((2, 4, 4), 1.5e308, dtype=torch.float64)
     assert _finite(big, torch.zeros(2, 4, dtype=torch.float64), torch.ones(2, dtype=torch.float64)).all()
     assert _finite(JtJ.float(), Jtr.float(), cost.float()).tolist() == [True, False, False]
+
+
+@pytest.mark.parametrize("method,linearize", [("lm", True), ("lm", False), ("gn", False)])
+def test_compact_gives_the_same_iterates_on_the_running_rows(method, linearize):
+    """compact: once problems stop, the model sees only the running rows (of the states and of the
+    target), and each problem takes the same steps: the same results up to the rounding of the toy
+    model's batched products (a float64 matmul of another batch size), as each problem alone
+    (test_problems_are_independent)."""
+    model, target, truth, init = curve_problem(B=6)
+    init = init.clone()
+    init[0], init[3] = truth[0], truth[3]  # at their optimum: they stop at once
+    init[4] = truth[4] + torch.tensor([2.0, -1.0, 3.0], dtype=torch.float64)  # a longer way
+    plain = fit(model, target, init, method=method, max_iters=40, linearize_trials=linearize)
+    rows = []
+    counting = ResidualModel(model.residual)
+    for name in ("normal_equations", "cost"):
+        call = getattr(counting, name)
+        setattr(counting, name, lambda x, y, call=call: (rows.append(x.shape[0]), call(x, y))[1])
+    compact = fit(counting, target, init, method=method, max_iters=40, linearize_trials=linearize, compact=True)
+    for key in ("iterations", "status", "lambda_"):
+        assert torch.equal(getattr(plain, key), getattr(compact, key)), key
+    torch.testing.assert_close(plain.state, compact.state, atol=1e-12, rtol=0)
+    torch.testing.assert_close(plain.history, compact.history, atol=1e-20, rtol=1e-9)
+    assert len(set(plain.iterations.tolist())) > 1  # the problems stop at different iterations
+    assert rows[0] == 6 and min(rows) < 6 and sorted(rows, reverse=True) == rows  # fewer rows as they stop
+
+
+def test_compact_needs_the_targets_rows():
+    model, target, _, init = curve_problem(B=3)
+    with pytest.raises(TorchconicError, match="compact: target must be a tensor with the batch's 3 rows"):
+        fit(model, target[:1], init, compact=True)
+    with pytest.raises(TorchconicError, match="compact"):
+        fit(model, (target,), init, compact=True)

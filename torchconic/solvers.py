@@ -104,6 +104,11 @@ class FitOptions:
         gn_ridge: GN Tikhonov term, ``gn_ridge * mean(diag(JtJ))`` added to
             the diagonal (at least ``100 * eps`` of the dtype, so float32
             rank-deficient systems still factorise).
+        compact: once some problems have stopped (converged or failed), call the model
+            on the rows of the running ones only (of ``x`` and of ``target``, which must
+            then be a tensor with B rows); for a model whose rows are independent, as
+            every renderer of this library is: the iterates are the same, for less work
+            when the problems stop at different iterations (a batch of starts).
     """
 
     max_iters: int = 20
@@ -117,6 +122,7 @@ class FitOptions:
     diag_floor: float = 1e-6
     gn_ridge: float = 1e-9
     linearize_trials: bool = False
+    compact: bool = False
 
     def __post_init__(self) -> None:
         rules = [
@@ -279,6 +285,45 @@ def _cost(model, x: Tensor, target) -> Tensor:
     return cost
 
 
+class _Rows:
+    """The running problems' rows of a batch (:attr:`FitOptions.compact`): the model is called on
+    those rows of the states and of ``target`` (B, ...), the target's rows gathered once per set."""
+
+    def __init__(self, model, target, B: int):
+        if not isinstance(target, Tensor) or target.dim() == 0 or target.shape[0] != B:
+            raise TorchconicError(f"FitOptions.compact: target must be a tensor with the batch's {B} rows")
+        self.model, self.target, self.B = model, target, B
+        self.index, self.rows, self.all = None, target, True
+
+    def select(self, running: Tensor) -> None:
+        """Take the rows where ``running`` (B,) bool is True (a host sync; the target's rows again
+        only when the set changed)."""
+        index = running.nonzero()[:, 0]
+        if self.index is not None and torch.equal(index, self.index):
+            return
+        self.index, self.all = index, index.numel() == self.B
+        self.rows = self.target if self.all else self.target.index_select(0, index)
+
+    def equations(self, x: Tensor, current: Tuple[Tensor, Tensor, Tensor]) -> Tuple[Tensor, Tensor, Tensor]:
+        """The normal equations at ``x`` (B, n) for the selected rows; the others keep ``current``'s
+        and an infinite cost (a trial no problem can accept)."""
+        JtJ, Jtr, cost = _normal_equations(self.model, x.index_select(0, self.index), self.rows)
+        return (current[0].index_copy(0, self.index, JtJ), current[1].index_copy(0, self.index, Jtr),
+                torch.full_like(current[2], math.inf).index_copy(0, self.index, cost))
+
+    def cost(self, x: Tensor, current: Tensor) -> Tensor:
+        """The cost at ``x`` (B, n) for the selected rows, infinite for the others."""
+        cost = _cost(self.model, x.index_select(0, self.index), self.rows)
+        return torch.full_like(current, math.inf).index_copy(0, self.index, cost)
+
+
+def _equations(model, x: Tensor, target, rows: Optional[_Rows], current) -> Tuple[Tensor, Tensor, Tensor]:
+    """The model's normal equations at ``x``: of every row, or with ``rows`` (compact) of the selected ones."""
+    if rows is None or rows.all:
+        return _normal_equations(model, x, target)
+    return rows.equations(x, current)
+
+
 def _all_finite(JtJ: Tensor, Jtr: Tensor, cost: Tensor) -> bool:
     """Whether every entry is known finite without the per-entry test: True only on the CPU.
 
@@ -384,6 +429,7 @@ def fit(
     # (no masking of the equations), and below, whether every problem took its step.
     all_free = bool(mask.all())
 
+    rows = _Rows(model, target, B) if opts.compact and B > 1 else None  # one problem: nothing to leave out
     JtJ, Jtr, cost = _normal_equations(model, x, target)
     # Each problem is running, converged or failed (disjoint masks; the status codes at the end).
     running = _finite(JtJ, Jtr, cost)
@@ -403,6 +449,8 @@ def fit(
             bad = running & ~_finite_entries(JtJ, Jtr, cost)
             failed, running = failed | bad, running & ~bad
         iterations += running
+        if rows is not None:
+            rows.select(running)
 
         if kernel_trial:  # the same trial as one loop in C (the ops below are its reference)
             x_trial, ok = cpu_kernel.lm_trial(JtJ, Jtr, x, dense_lower, dense_upper, None if all_free else dense_mask,
@@ -412,15 +460,15 @@ def fit(
                                  opts, bounded)
 
         if step_rule.damped and opts.linearize_trials:
-            trial = _normal_equations(model, x_trial, target)  # one model call per iteration
+            trial = _equations(model, x_trial, target, rows, (JtJ, Jtr, cost))  # one model call per iteration
             cost_trial = trial[2]
             accepted = ok & (cost_trial < cost)
         elif step_rule.damped:
             trial = None  # normal equations are evaluated only once a step is accepted
-            cost_trial = _cost(model, x_trial, target)
+            cost_trial = _cost(model, x_trial, target) if rows is None or rows.all else rows.cost(x_trial, cost)
             accepted = ok & (cost_trial < cost)  # NaN/inf trial costs compare False: rejected
         else:
-            trial = _normal_equations(model, x_trial, target)
+            trial = _equations(model, x_trial, target, rows, (JtJ, Jtr, cost))
             cost_trial = trial[2]
             accepted = ok & _finite(*trial)
 
@@ -457,7 +505,7 @@ def fit(
             break
         if any_accepted:
             if trial is None:
-                trial = _normal_equations(model, x, target)
+                trial = _equations(model, x, target, rows, (JtJ, Jtr, cost))
             if all_accepted:
                 JtJ, Jtr = trial[0], trial[1]
             else:

@@ -14,8 +14,8 @@ import torchconic as tc
 from torchconic.app.gestures import gesture_states
 from torchconic.app.poses import POSE_KEYS, PoseFileError, read_records
 from torchconic.app.synth import demo_cameras, synthesize
-from torchconic.app.tracking import (SEARCH_ALTERNATIVES, SEARCH_RESWEEPS, TrackOptions, Tracker, rotation_candidates,
-                                     track_folder, track_sequence)
+from torchconic.app.tracking import (SEARCH_ALTERNATIVES, SEARCH_RESWEEP_GAIN, SEARCH_RESWEEPS, TrackOptions, Tracker,
+                                     rotation_candidates, track_folder, track_sequence)
 from torchconic.errors import TorchconicError
 from torchconic.multistart import _flexion, finger_groups
 from torchconic.rotations import rotvec_to_quat
@@ -120,10 +120,12 @@ def test_the_alternative_refines_the_cheapest_finger_re_seeds(hand):
     assert found.shape == (1, hand.num_dof) and error(found) < 2.0, error(found)
 
 
-@pytest.mark.parametrize("helps,calls", [(0, 1), (2, 3), (9, SEARCH_RESWEEPS)])
-def test_the_search_sweeps_again_only_after_a_sweep_that_helped(hand, monkeypatch, helps, calls):
-    """Another round of the last sweep only after one that lowered the cost, at most SEARCH_RESWEEPS:
-    a search whose first sweep finds nothing ends as before."""
+@pytest.mark.parametrize("helps,gain,calls", [(0, 0.5, 1), (2, 0.5, 3), (9, 0.5, SEARCH_RESWEEPS),
+                                               (9, SEARCH_RESWEEP_GAIN / 2, 1)])
+def test_the_search_sweeps_again_only_after_a_sweep_that_helped(hand, monkeypatch, helps, gain, calls):
+    """Another round of the last sweep only after one that lowered the cost by SEARCH_RESWEEP_GAIN
+    or more, at most SEARCH_RESWEEPS: a search whose first sweep finds nothing, or only polishes
+    the pose (the last case), ends after it; what each round found is kept."""
     cams = demo_cameras(3, (60, 80))
     truth = placement_script.turned_hands(hand, 1, seed=5)
     target = (tc.SilhouetteRenderer(hand, cams)(truth) > 0).float()
@@ -132,12 +134,12 @@ def test_the_search_sweeps_again_only_after_a_sweep_that_helped(hand, monkeypatc
     def resweep(self, target, fit):
         seen.append(fit.cost)
         better = len(seen) <= helps
-        return dataclasses.replace(fit, cost=fit.cost - 1.0 if better else fit.cost, starts=fit.starts + 1)
+        return dataclasses.replace(fit, cost=fit.cost * (1.0 - gain) if better else fit.cost, starts=fit.starts + 1)
 
     monkeypatch.setattr(Tracker, "resweep", resweep)
     fit = Tracker(hand, cams, TrackOptions()).search(Tracker(hand, cams, TrackOptions()).target(target[0]))
     assert len(seen) == calls and fit.starts == TrackOptions().search_starts + calls
-    assert fit.cost == seen[0] - min(helps, calls)
+    assert fit.cost == pytest.approx(seen[0] * (1.0 - gain) ** min(helps, calls), rel=1e-12)
 
 
 def test_search_handles_a_root_with_fewer_axes(hand):

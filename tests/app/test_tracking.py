@@ -13,7 +13,7 @@ from torchconic.app.gestures import gesture_states
 from torchconic.app.poses import POSE_KEYS, read_records
 from torchconic.app.synth import demo_cameras, synthesize
 from torchconic.app.tracking import RunError, TrackHistory, TrackOptions, Tracker, prepare_run, read_run, run_description, \
-    track_folder, track_sequence, visual_hull_centre
+    hull_centres, track_folder, track_sequence, visual_hull_centre
 from torchconic.errors import TorchconicError
 
 FRAMES = 6
@@ -70,6 +70,21 @@ def test_visual_hull_centre_finds_a_point_seen_by_every_camera():
                              depths=torch.full((4,), float(depth)))
     assert (one - point).norm() < 1.0
     assert visual_hull_centre(cams, torch.zeros(4, 60, 80)) is None
+
+
+def test_hull_centres_of_masks_are_those_of_their_float64_weights():
+    """Masks take the float32 sums (exact counts): the same points, to the bit, as the same
+    silhouettes given as float64 weights (the general path), for a batch with empty cameras and
+    an empty set."""
+    cams = demo_cameras(4, (30, 40))
+    masks = torch.rand(6, 4, 30, 40, generator=torch.Generator().manual_seed(3)) > 0.8
+    masks[1] = False
+    masks[2, :3] = False  # one camera left: no point
+    masks[4, 1] = False
+    points, ok = hull_centres(cams, masks)
+    reference, reference_ok = hull_centres(cams, masks.double())
+    assert ok.tolist() == [True, False, False, True, True, True] and torch.equal(ok, reference_ok)
+    assert torch.equal(points, reference)
 
 
 def test_place_moves_the_rest_pose_onto_the_silhouettes(hand):

@@ -122,12 +122,17 @@ SEARCH_STEPS = (12.0, 6.0, 3.0)  # degrees: the hill climb's turns
 SEARCH_LM = (20, 30)  # the search's LM at 1/2 resolution: root, then all iterations
 SEARCH_CHUNK = 256  # candidates per screening render: bounds the memory of a batch of images
 SEARCH_RESWEEPS = 3  # the most rounds of the search's last finger sweep (another only after one that helped)
+SEARCH_RESWEEP_GAIN = 0.05  # helped: lowered the cost by this share (a finger fixed; not LM polishing the pose)
 SEARCH_ALTERNATIVES = 4  # per round of that sweep, the finger re-seeds (finger_levels) refined by LM at 1/fine
 # The most threads the search splits its batches over (each a contiguous share of the states; every
 # state's result does not depend on its batch, so the result is the same for any count): the
 # search is once per sequence, and a second core may be idle then (torch fits on one thread).
 # _search_threads() takes fewer on a busy machine, where a split only adds its overhead.
 SEARCH_THREADS = 2
+# The tracker's LM batches (the search's, the alternative's, the recovery's starts) leave a start out
+# of the model's calls once it stopped (FitOptions.compact): the same results, and the search's LM
+# took a quarter of its renders for stopped starts (scripts/benchmark.py --search times both).
+COMPACT_LM = True
 
 
 class RunError(TorchconicError):
@@ -380,12 +385,17 @@ def _centroid_rays(cameras: Cameras, silhouettes: torch.Tensor) -> Tuple[torch.T
         rays (B, C, 3) float64 world directions (unnormalised, camera z = 1) and seen (B, C) bool
         (the camera's silhouette has mass; its ray is meaningless otherwise).
     """
-    sil = silhouettes.detach().to("cpu", torch.float64)
-    H, W = sil.shape[-2:]
-    mass = sil.sum((-2, -1))
+    H, W = silhouettes.shape[-2:]
+    # A mask's column and row counts are exact in float32 (each <= H or W < 2**24), and float32
+    # halves the copy and the sums of the search's batches of masks (measured: 5.6 -> 3 ms for
+    # 256 x 4 masks of 40x30): the same float64 values as summing float64 ones.
+    exact = silhouettes.dtype == torch.bool and max(H, W) < 2 ** 24
+    sil = silhouettes.detach().to("cpu", torch.float32 if exact else torch.float64)
+    columns, rows = sil.sum(-2).double(), sil.sum(-1).double()  # (B, C, W), (B, C, H)
+    mass = rows.sum(-1)
     safe = mass.clamp_min(1e-300)
-    u = (sil.sum(-2) * torch.arange(W, dtype=torch.float64)).sum(-1) / safe  # eq. pixel (i, j) at (u, v) = (j, i)
-    v = (sil.sum(-1) * torch.arange(H, dtype=torch.float64)).sum(-1) / safe
+    u = (columns * torch.arange(W, dtype=torch.float64)).sum(-1) / safe  # eq. pixel (i, j) at (u, v) = (j, i)
+    v = (rows * torch.arange(H, dtype=torch.float64)).sum(-1) / safe
     K, R = cameras.K.detach().cpu().double(), cameras.R.detach().cpu().double()
     pixels = torch.stack([u, v, torch.ones_like(u)], -1)  # (B, C, 3)
     rays = torch.einsum("cji,cjk,bck->bci", R, torch.linalg.inv(K), pixels)
@@ -552,7 +562,8 @@ class Tracker:
         result, steps = None, 0
         for model, iterations in self.sharp[first:]:
             result = fit_staged(self.anchored(model, anchor), targets, x, [(None, iterations)], method="lm",
-                                lower=self.lower, upper=self.upper, linearize_trials=True, ftol=self.options.ftol)
+                                lower=self.lower, upper=self.upper, linearize_trials=True, compact=COMPACT_LM,
+                                ftol=self.options.ftol)
             x, steps = result.state, steps + result.iterations
         return dataclasses.replace(result, iterations=steps)
 
@@ -567,7 +578,8 @@ class Tracker:
         # linearize_trials: one render + normal equations per LM iteration (most steps are accepted).
         return fit_staged(renderer, target.expand(init.shape[0], *target.shape[1:]), init,
                           [(self.root_mask, root_iterations), (None, iterations)], method="lm",
-                          lower=self.lower, upper=self.upper, linearize_trials=True, ftol=self.options.ftol)
+                          lower=self.lower, upper=self.upper, linearize_trials=True, compact=COMPACT_LM,
+                          ftol=self.options.ftol)
 
     def iou(self, target: torch.Tensor, state: torch.Tensor) -> Tuple[float, ...]:
         """Per camera, IoU of the model's silhouette (alpha > 0) at ``state`` (1, D) and the data's
@@ -662,7 +674,7 @@ class Tracker:
                                 hypotheses=o.recovery_starts, seed=0, spread=RECOVERY_SPREAD, keep=o.recovery_keep,
                                 stages=[(self.root_mask, o.root_iterations), (None, o.iterations)],
                                 lower=self.lower, upper=self.upper, extra_starts=extra,
-                                method="lm", linearize_trials=True, ftol=o.ftol)
+                                method="lm", linearize_trials=True, compact=COMPACT_LM, ftol=o.ftol)
         refined = fit.starts + o.recovery_keep
         steps = int(result.iterations[0])
         if len(self.sharp) > 1:  # the fine stages, on the winner only
@@ -927,9 +939,10 @@ class Tracker:
            ``first_root_iterations``, then ``search_iterations``); the lowest cost wins;
         5. with ``recovery``, :meth:`resweep` (with ``finger_sweep``: the finger sweep of single
            entries and whole fingers, and the best of the finger re-seeds refined at 1/fine,
-           :meth:`_alternative`; again after a round that lowered the cost, at most
-           :data:`SEARCH_RESWEEPS` rounds) or else :meth:`recover` from that pose (per-finger
-           re-seeds and small root turns around it) replaces it where it costs less.
+           :meth:`_alternative`; again after a round that lowered the cost by at least
+           :data:`SEARCH_RESWEEP_GAIN`, at most :data:`SEARCH_RESWEEPS` rounds) or else
+           :meth:`recover` from that pose (per-finger re-seeds and small root turns around it)
+           replaces it where it costs less.
 
         Falls back to :meth:`place` (the rest pose at the visual-hull centre) when the silhouettes
         give no centre (one camera). Returns the frame's :class:`FrameFit` (``starts``: search_starts).
@@ -967,10 +980,13 @@ class Tracker:
             if self.options.finger_sweep:
                 # Another round only after one that helped: with one finger fixed, the sweep of the
                 # next can find what the wrong one hid (a second round placed a 66 mm miss of
-                # scripts/placement.py's seed 2026 within 0.6 mm).
+                # scripts/placement.py's seed 2026 within 0.6 mm). Helped means a finger fixed,
+                # not the refit polishing the pose: on scripts/placement.py's 420 hands of seven
+                # seeds, rounds that fixed a finger lowered the cost by 9.6-88%, and no round after
+                # one that lowered it by less than 5% moved a joint by more than 0.4 mm.
                 for _ in range(SEARCH_RESWEEPS):
                     swept = self.resweep(target, fit)
-                    helped, fit = swept.cost < fit.cost, swept
+                    helped, fit = swept.cost < (1.0 - SEARCH_RESWEEP_GAIN) * fit.cost, swept
                     if not helped:
                         break
             else:
