@@ -92,7 +92,7 @@ def test_killed_run_resumed_gives_the_same_files(recordings, tmp_path, capsys):
                                 "--workers", "2"], env=env, start_new_session=True,
                                stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     poses = [out / name / "poses.jsonl" for name in GOOD]
-    deadline = time.time() + 60
+    deadline = time.time() + 600  # a bound for a hang only (a loaded machine can take over a minute)
     while process.poll() is None and time.time() < deadline:
         if any(p.exists() and p.read_bytes().count(b"\n") >= 1 for p in poses):
             break
@@ -166,7 +166,9 @@ def test_ray_tracks_each_recording_as_fit_does_and_retries_killed_tasks(recordin
 
     def kill_tasks():
         """Once the first frame is written: kill the Ray worker processes running tasks (a lost node)."""
-        deadline = time.time() + 60
+        # A bound for a hang only: on a loaded 2-core machine Ray's start and the first frame took
+        # more than a minute, and a kill before any task runs tests nothing.
+        deadline = time.time() + 600
         while time.time() < deadline and not any((out / name / "poses.jsonl").exists() and
                                                  (out / name / "poses.jsonl").read_bytes().count(b"\n")
                                                  for name in GOOD):

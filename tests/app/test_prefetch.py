@@ -78,7 +78,7 @@ def test_prefetch_reads_ahead_in_another_thread_but_no_further_than_its_depth(da
     frames = dataset.prefetched(range(FRAMES), depth=2)
     assert not threads  # nothing read before the first frame is asked for
     next(frames)
-    deadline = time.monotonic() + 10
+    deadline = time.monotonic() + 120  # a bound for a hang only
     while len(threads) < 4 and time.monotonic() < deadline:
         time.sleep(0.01)
     time.sleep(0.2)
