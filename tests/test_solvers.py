@@ -434,3 +434,20 @@ def test_compact_needs_the_targets_rows():
         fit(model, target[:1], init, compact=True)
     with pytest.raises(TorchconicError, match="compact"):
         fit(model, (target,), init, compact=True)
+
+
+def test_compact_calls_the_model_on_no_rows_when_none_runs():
+    """Every problem failed at an iteration's start: the compact rows call nothing and offer no trial."""
+    from torchconic.solvers import _Rows
+
+    model, target, _, init = curve_problem(B=3)
+    rows = _Rows(model, target, 3)
+    rows.select(torch.zeros(3, dtype=torch.bool))
+    current = model.normal_equations(init, target)
+    calls = dict(model.calls)
+    JtJ, Jtr, cost = rows.equations(init, current)
+    assert torch.equal(JtJ, current[0]) and torch.equal(Jtr, current[1]) and torch.isinf(cost).all()
+    assert torch.isinf(rows.cost(init, current[2])).all() and model.calls == calls
+    rows.select(torch.tensor([False, True, False]))
+    JtJ, _, cost = rows.equations(init + 0.1, current)
+    assert torch.isinf(cost[[0, 2]]).all() and torch.isfinite(cost[1]) and torch.equal(JtJ[0], current[0][0])

@@ -306,13 +306,18 @@ class _Rows:
 
     def equations(self, x: Tensor, current: Tuple[Tensor, Tensor, Tensor]) -> Tuple[Tensor, Tensor, Tensor]:
         """The normal equations at ``x`` (B, n) for the selected rows; the others keep ``current``'s
-        and an infinite cost (a trial no problem can accept)."""
+        and an infinite cost (a trial no problem can accept); no model call when none is selected
+        (every problem failed at the iteration's start)."""
+        if self.index.numel() == 0:
+            return current[0], current[1], torch.full_like(current[2], math.inf)
         JtJ, Jtr, cost = _normal_equations(self.model, x.index_select(0, self.index), self.rows)
         return (current[0].index_copy(0, self.index, JtJ), current[1].index_copy(0, self.index, Jtr),
                 torch.full_like(current[2], math.inf).index_copy(0, self.index, cost))
 
     def cost(self, x: Tensor, current: Tensor) -> Tensor:
         """The cost at ``x`` (B, n) for the selected rows, infinite for the others."""
+        if self.index.numel() == 0:
+            return torch.full_like(current, math.inf)
         cost = _cost(self.model, x.index_select(0, self.index), self.rows)
         return torch.full_like(current, math.inf).index_copy(0, self.index, cost)
 
