@@ -982,8 +982,9 @@ class Tracker:
                 # next can find what the wrong one hid (a second round placed a 66 mm miss of
                 # scripts/placement.py's seed 2026 within 0.6 mm). Helped means a finger fixed,
                 # not the refit polishing the pose: on scripts/placement.py's 420 hands of seven
-                # seeds, rounds that fixed a finger lowered the cost by 9.6-88%, and no round after
-                # one that lowered it by less than 5% moved a joint by more than 0.4 mm.
+                # seeds, the 21 rounds that fixed a finger (the worst joint's error down by over 1 mm)
+                # lowered the cost by 12-94%, and no round after one that lowered it by less than
+                # 5% changed the worst joint's error by more than 0.4 mm.
                 for _ in range(SEARCH_RESWEEPS):
                     swept = self.resweep(target, fit)
                     helped, fit = swept.cost < (1.0 - SEARCH_RESWEEP_GAIN) * fit.cost, swept
