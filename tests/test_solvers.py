@@ -441,7 +441,7 @@ def test_compact_calls_the_model_on_no_rows_when_none_runs():
     from torchconic.solvers import _Rows
 
     model, target, _, init = curve_problem(B=3)
-    rows = _Rows(model, target, 3)
+    rows = _Rows(model, target, 3, compact=True)
     rows.select(torch.zeros(3, dtype=torch.bool))
     current = model.normal_equations(init, target)
     calls = dict(model.calls)

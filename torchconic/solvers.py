@@ -286,18 +286,21 @@ def _cost(model, x: Tensor, target) -> Tensor:
 
 
 class _Rows:
-    """The running problems' rows of a batch (:attr:`FitOptions.compact`): the model is called on
-    those rows of the states and of ``target`` (B, ...), the target's rows gathered once per set."""
+    """The rows of a batch the model is called on: every row, or with :attr:`FitOptions.compact` (and
+    B > 1) the running problems' rows of the states and of ``target`` (B, ...), the target's rows
+    gathered once per set of rows."""
 
-    def __init__(self, model, target, B: int):
-        if not isinstance(target, Tensor) or target.dim() == 0 or target.shape[0] != B:
+    def __init__(self, model, target, B: int, compact: bool):
+        self.model, self.target, self.B, self.compact = model, target, B, compact and B > 1
+        if self.compact and (not isinstance(target, Tensor) or target.dim() == 0 or target.shape[0] != B):
             raise TorchconicError(f"FitOptions.compact: target must be a tensor with the batch's {B} rows")
-        self.model, self.target, self.B = model, target, B
         self.index, self.rows, self.all = None, target, True
 
     def select(self, running: Tensor) -> None:
-        """Take the rows where ``running`` (B,) bool is True (a host sync; the target's rows again
-        only when the set changed)."""
+        """With ``compact``, take the rows where ``running`` (B,) bool is True (a host sync; the
+        target's rows again only when the set changed); every row otherwise."""
+        if not self.compact:
+            return
         index = running.nonzero()[:, 0]
         if self.index is not None and torch.equal(index, self.index):
             return
@@ -308,25 +311,25 @@ class _Rows:
         """The normal equations at ``x`` (B, n) for the selected rows; the others keep ``current``'s
         and an infinite cost (a trial no problem can accept); no model call when none is selected
         (every problem failed at the iteration's start)."""
+        if self.all:
+            return _normal_equations(self.model, x, self.target)
         if self.index.numel() == 0:
-            return current[0], current[1], torch.full_like(current[2], math.inf)
+            return current[0], current[1], self._spread(None, current[2])
         JtJ, Jtr, cost = _normal_equations(self.model, x.index_select(0, self.index), self.rows)
         return (current[0].index_copy(0, self.index, JtJ), current[1].index_copy(0, self.index, Jtr),
-                torch.full_like(current[2], math.inf).index_copy(0, self.index, cost))
+                self._spread(cost, current[2]))
 
     def cost(self, x: Tensor, current: Tensor) -> Tensor:
-        """The cost at ``x`` (B, n) for the selected rows, infinite for the others."""
-        if self.index.numel() == 0:
-            return torch.full_like(current, math.inf)
-        cost = _cost(self.model, x.index_select(0, self.index), self.rows)
-        return torch.full_like(current, math.inf).index_copy(0, self.index, cost)
+        """The cost at ``x`` (B, n) for the selected rows, infinite for the others (as :meth:`equations`)."""
+        if self.all:
+            return _cost(self.model, x, self.target)
+        cost = _cost(self.model, x.index_select(0, self.index), self.rows) if self.index.numel() else None
+        return self._spread(cost, current)
 
-
-def _equations(model, x: Tensor, target, rows: Optional[_Rows], current) -> Tuple[Tensor, Tensor, Tensor]:
-    """The model's normal equations at ``x``: of every row, or with ``rows`` (compact) of the selected ones."""
-    if rows is None or rows.all:
-        return _normal_equations(model, x, target)
-    return rows.equations(x, current)
+    def _spread(self, cost: Optional[Tensor], current: Tensor) -> Tensor:
+        """(B,) like ``current``: the selected rows' ``cost`` (None: no row selected), infinite elsewhere."""
+        full = torch.full_like(current, math.inf)
+        return full if cost is None else full.index_copy(0, self.index, cost)
 
 
 def _all_finite(JtJ: Tensor, Jtr: Tensor, cost: Tensor) -> bool:
@@ -434,7 +437,7 @@ def fit(
     # (no masking of the equations), and below, whether every problem took its step.
     all_free = bool(mask.all())
 
-    rows = _Rows(model, target, B) if opts.compact and B > 1 else None  # one problem: nothing to leave out
+    rows = _Rows(model, target, B, opts.compact)  # (compact with one problem: nothing to leave out)
     JtJ, Jtr, cost = _normal_equations(model, x, target)
     # Each problem is running, converged or failed (disjoint masks; the status codes at the end).
     running = _finite(JtJ, Jtr, cost)
@@ -454,8 +457,7 @@ def fit(
             bad = running & ~_finite_entries(JtJ, Jtr, cost)
             failed, running = failed | bad, running & ~bad
         iterations += running
-        if rows is not None:
-            rows.select(running)
+        rows.select(running)
 
         if kernel_trial:  # the same trial as one loop in C (the ops below are its reference)
             x_trial, ok = cpu_kernel.lm_trial(JtJ, Jtr, x, dense_lower, dense_upper, None if all_free else dense_mask,
@@ -465,15 +467,15 @@ def fit(
                                  opts, bounded)
 
         if step_rule.damped and opts.linearize_trials:
-            trial = _equations(model, x_trial, target, rows, (JtJ, Jtr, cost))  # one model call per iteration
+            trial = rows.equations(x_trial, (JtJ, Jtr, cost))  # one model call per iteration
             cost_trial = trial[2]
             accepted = ok & (cost_trial < cost)
         elif step_rule.damped:
             trial = None  # normal equations are evaluated only once a step is accepted
-            cost_trial = _cost(model, x_trial, target) if rows is None or rows.all else rows.cost(x_trial, cost)
+            cost_trial = rows.cost(x_trial, cost)
             accepted = ok & (cost_trial < cost)  # NaN/inf trial costs compare False: rejected
         else:
-            trial = _equations(model, x_trial, target, rows, (JtJ, Jtr, cost))
+            trial = rows.equations(x_trial, (JtJ, Jtr, cost))
             cost_trial = trial[2]
             accepted = ok & _finite(*trial)
 
@@ -510,7 +512,7 @@ def fit(
             break
         if any_accepted:
             if trial is None:
-                trial = _equations(model, x, target, rows, (JtJ, Jtr, cost))
+                trial = rows.equations(x, (JtJ, Jtr, cost))
             if all_accepted:
                 JtJ, Jtr = trial[0], trial[1]
             else:

@@ -561,11 +561,17 @@ class Tracker:
         targets = target.expand(x.shape[0], *target.shape[1:])
         result, steps = None, 0
         for model, iterations in self.sharp[first:]:
-            result = fit_staged(self.anchored(model, anchor), targets, x, [(None, iterations)], method="lm",
-                                lower=self.lower, upper=self.upper, linearize_trials=True, compact=COMPACT_LM,
-                                ftol=self.options.ftol)
+            result = fit_staged(self.anchored(model, anchor), targets, x, [(None, iterations)], **self._lm())
             x, steps = result.state, steps + result.iterations
         return dataclasses.replace(result, iterations=steps)
+
+    def _lm(self) -> Dict[str, Any]:
+        """The tracker's LM settings for :func:`~torchconic.solvers.fit_staged` (and what passes them on):
+        the joint limits; linearize_trials, one render + normal equations per iteration (most steps
+        are accepted); compact (:data:`COMPACT_LM`, read at each call), the starts of a batch stop
+        at different iterations."""
+        return dict(method="lm", lower=self.lower, upper=self.upper, linearize_trials=True, compact=COMPACT_LM,
+                    ftol=self.options.ftol)
 
     def _refine(self, target: torch.Tensor, init: torch.Tensor, root_iterations: int, iterations: int,
                 factor: int = 1, anchor: Optional[torch.Tensor] = None):
@@ -575,11 +581,8 @@ class Tracker:
         if factor > 1:
             target = torch.nn.functional.avg_pool2d(target, factor)
         init = init.to(self.device, self.dtype)
-        # linearize_trials: one render + normal equations per LM iteration (most steps are accepted).
         return fit_staged(renderer, target.expand(init.shape[0], *target.shape[1:]), init,
-                          [(self.root_mask, root_iterations), (None, iterations)], method="lm",
-                          lower=self.lower, upper=self.upper, linearize_trials=True, compact=COMPACT_LM,
-                          ftol=self.options.ftol)
+                          [(self.root_mask, root_iterations), (None, iterations)], **self._lm())
 
     def iou(self, target: torch.Tensor, state: torch.Tensor) -> Tuple[float, ...]:
         """Per camera, IoU of the model's silhouette (alpha > 0) at ``state`` (1, D) and the data's
@@ -673,8 +676,7 @@ class Tracker:
         result = fit_multistart(self.anchored(searched, anchor), target, start.to(fit.state),
                                 hypotheses=o.recovery_starts, seed=0, spread=RECOVERY_SPREAD, keep=o.recovery_keep,
                                 stages=[(self.root_mask, o.root_iterations), (None, o.iterations)],
-                                lower=self.lower, upper=self.upper, extra_starts=extra,
-                                method="lm", linearize_trials=True, compact=COMPACT_LM, ftol=o.ftol)
+                                extra_starts=extra, **self._lm())
         refined = fit.starts + o.recovery_keep
         steps = int(result.iterations[0])
         if len(self.sharp) > 1:  # the fine stages, on the winner only
