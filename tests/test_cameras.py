@@ -94,6 +94,17 @@ def test_to_dtype_float32():
         cams.to(dtype=torch.int64)
 
 
+def test_to_takes_a_dtype_alone_as_tensors_do():
+    cams, _ = random_cameras(2, dist=np.zeros((2, 5)))
+    cams32 = cams.to(torch.float32)
+    assert all(x.dtype == torch.float32 for x in (cams32.K, cams32.R, cams32.t, cams32.dist))
+    assert cams32.device == cams.device
+    with pytest.raises(ValueError, match="two dtypes"):
+        cams.to(torch.float32, torch.float64)
+    with pytest.raises(ValueError, match="floating"):
+        cams.to(torch.int64)
+
+
 def test_indexing_keeps_2d_shapes():
     cams, _ = random_cameras(4, dist=np.arange(20.0).reshape(4, 5))
     one = cams[2]

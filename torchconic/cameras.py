@@ -207,7 +207,12 @@ class Cameras:
         return self.K.dtype
 
     def to(self, device: torch.device | str | None = None, dtype: torch.dtype | None = None) -> Cameras:
-        """Return a new ``Cameras`` with all tensors on ``device`` and cast to the floating ``dtype``."""
+        """Return a new ``Cameras`` with all tensors on ``device`` and cast to the floating ``dtype``;
+        as with tensors, ``cameras.to(torch.float64)`` names the dtype alone."""
+        if isinstance(device, torch.dtype):
+            if dtype is not None:
+                raise TorchconicError(f"to: two dtypes given, {device} and {dtype}")
+            device, dtype = None, device
         if dtype is not None and not dtype.is_floating_point:
             raise TorchconicError(f"to: expected a floating dtype, got {dtype}")
         K, R, t, dist = (None if x is None else x.to(device=device, dtype=dtype)
