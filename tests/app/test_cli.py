@@ -556,13 +556,37 @@ def test_calibrate_passes_its_options_and_prints_the_message(sequence, tmp_path,
                       "000001,000003,000005")]
 
 
+def _fit_two_frames(capsys, data, out, *options) -> dict:
+    """``torchconic fit`` of 2 frames with 2 iterations and ``options``: its run.json options."""
+    status, text, _ = run(capsys, "fit", data, out, *options, "--stop", "2", "--iterations", "2")
+    assert status == 0 and text.startswith("tracked 2/2 frames")
+    with open(out / "run.json") as f:
+        return json.load(f)["options"]
+
+
+def _default_resume_refused(capsys, data, out) -> str:
+    """The one-line error of resuming the run in ``out`` with the default options."""
+    status, _, err = run(capsys, "fit", data, out, "--stop", "2", "--iterations", "2", "--resume")
+    assert status == 2
+    return error_line(err)
+
+
+def test_fit_velocity_gain_is_recorded_and_checked(sequence, tmp_path, capsys):
+    data, _ = sequence
+    out = tmp_path / "gain"
+    assert _fit_two_frames(capsys, data, out, "--velocity-gain", "0.75")["velocity_gain"] == 0.75
+    assert "velocity_gain 0.75 vs 1.0" in _default_resume_refused(capsys, data, out)  # the default is another run
+    for bad in ("-1", "nan", "fast"):
+        with pytest.raises(SystemExit) as exit:
+            cli.main(["fit", str(data), str(tmp_path / "bad"), "--velocity-gain", bad])
+        err = capsys.readouterr().err
+        assert exit.value.code == 2 and "--velocity-gain: expected a finite number >= 0" in err, err
+        assert not (tmp_path / "bad").exists()
+
+
 def test_fit_tracker_paper_records_the_papers_options(sequence, tmp_path, capsys):
     data, _ = sequence
     out = tmp_path / "paper"
-    status, text, _ = run(capsys, "fit", data, out, "--tracker", "paper", "--stop", "2", "--iterations", "2")
-    assert status == 0 and text.startswith("tracked 2/2 frames")
-    with open(out / "run.json") as f:
-        options = json.load(f)["options"]
+    options = _fit_two_frames(capsys, data, out, "--tracker", "paper")
     assert {k: options[k] for k in PAPER_TRACKER} == PAPER_TRACKER
-    status, _, err = run(capsys, "fit", data, out, "--stop", "2", "--iterations", "2", "--resume")
-    assert status == 2 and "recovery False vs True" in error_line(err)  # the robust default is another run
+    assert "recovery False vs True" in _default_resume_refused(capsys, data, out)  # the robust default is another run

@@ -174,15 +174,20 @@ def test_velocity_prediction_follows_a_brisk_turn_the_paper_tracker_loses(hand, 
     assert errors["motion"] < 5.0 and errors["motion"] < errors["paper"] / 2, errors
 
 
-def test_prediction_is_the_constant_velocity_step_within_the_limits(hand, cameras):
-    tracker = Tracker(hand, cameras, TrackOptions())
+def test_prediction_carries_the_velocity_gain_of_the_last_step_within_the_limits(hand, cameras):
     a, b = hand.rest_state(1), hand.rest_state(1)
     b[0, :3] += torch.tensor([1.0, 2.0, 3.0])
+    tracker = Tracker(hand, cameras, TrackOptions(velocity_gain=0.75))
     b[0, 10] = tracker.upper[10] - 0.01  # a joint near its limit keeps moving only up to it
     a[0, 10] = b[0, 10] - 0.1
     p = tracker.predict(b, a)
-    torch.testing.assert_close(p[0, :3], 2 * b[0, :3] - a[0, :3])
+    torch.testing.assert_close(p[0, :3], b[0, :3] + 0.75 * (b[0, :3] - a[0, :3]))
     assert p[0, 10] == tracker.upper[10]
+    # The default, gain 1, is the constant-velocity step of before, to the bit; gain 0 stays at the last pose.
+    assert TrackOptions().velocity_gain == 1.0
+    constant = Tracker(hand, cameras, TrackOptions()).predict(b, a)
+    assert torch.equal(constant[0, :3], 2 * b[0, :3] - a[0, :3]) and constant[0, 10] == tracker.upper[10]
+    assert torch.equal(Tracker(hand, cameras, TrackOptions(velocity_gain=0.0)).predict(b, a), b)
 
 
 def test_the_temporal_prior_holds_what_the_silhouettes_cannot_see(hand):

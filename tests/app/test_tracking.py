@@ -1,4 +1,5 @@
 import json
+import math
 import os
 import shutil
 
@@ -204,6 +205,23 @@ def test_a_run_json_from_before_the_finger_sweep(full_run, sequence, hand, tmp_p
             assert prepare_run(str(folder), new, frames, resume=True, overwrite=False) == []
 
 
+def _check_older_run(folder, sequence, hand, frames, before, now, missing, differs):
+    """A run folder whose run.json has ``before``'s options without the keys ``missing`` (an older
+    version's): resuming it with ``now`` is refused naming ``differs`` (a regex), or, when None, resumes."""
+    old = run_description(sequence, hand, None, before)
+    for key in missing:
+        del old["options"][key]
+    folder.mkdir()
+    (folder / "run.json").write_text(json.dumps(old))
+    (folder / "poses.jsonl").write_text("")
+    new = run_description(sequence, hand, None, now)
+    if differs:
+        with pytest.raises(RunError, match=r"holds a different run " + differs + "; use --overwrite"):
+            prepare_run(str(folder), new, frames, resume=True, overwrite=False)
+    else:
+        assert prepare_run(str(folder), new, frames, resume=True, overwrite=False) == []
+
+
 def test_a_run_json_from_before_reacquire_rotations(full_run, sequence, hand, tmp_path):
     """An older run.json has no reacquire_rotations: its re-acquisition screened search_rotations
     orientations, so it is the same run only with both counts as then."""
@@ -213,18 +231,22 @@ def test_a_run_json_from_before_reacquire_rotations(full_run, sequence, hand, tm
              (TrackOptions(), TrackOptions(), r"\(reacquire_rotations 1024 vs 256\)"),
              (TrackOptions(search_rotations=256), TrackOptions(search_rotations=256), None))
     for k, (before, now, differs) in enumerate(cases):
-        old = run_description(sequence, hand, None, before)
-        del old["options"]["reacquire_rotations"]
-        folder = tmp_path / str(k)
-        folder.mkdir()
-        (folder / "run.json").write_text(json.dumps(old))
-        (folder / "poses.jsonl").write_text("")
-        new = run_description(sequence, hand, None, now)
-        if differs:
-            with pytest.raises(RunError, match=r"holds a different run " + differs + "; use --overwrite"):
-                prepare_run(str(folder), new, frames, resume=True, overwrite=False)
-        else:
-            assert prepare_run(str(folder), new, frames, resume=True, overwrite=False) == []
+        _check_older_run(tmp_path / str(k), sequence, hand, frames, before, now, ["reacquire_rotations"], differs)
+
+
+def test_a_run_json_from_before_velocity_gain(full_run, sequence, hand, tmp_path):
+    """An older run.json has no velocity_gain: its prediction was the constant-velocity step (gain 1,
+    the default), so a run with another gain there is another run, and the paper's tracker (no
+    prediction, whose gain decides nothing) resumes whatever the gains."""
+    out, _, records = full_run
+    frames = [r["frame"] for r in records]
+    cases = ((TrackOptions(), TrackOptions(velocity_gain=0.75), r"\(velocity_gain 1.0 vs 0.75\)"),
+             (TrackOptions(), TrackOptions(), None),
+             (TrackOptions.paper(), TrackOptions.paper(), None),
+             (TrackOptions.paper(velocity_gain=0.5), TrackOptions.paper(), None))
+    for k, (before, now, differs) in enumerate(cases):
+        missing = ["velocity_gain"] if k < 3 else []  # the last: a run.json that records its gain
+        _check_older_run(tmp_path / str(k), sequence, hand, frames, before, now, missing, differs)
 
 
 def test_options_are_checked():
@@ -234,6 +256,9 @@ def test_options_are_checked():
         TrackOptions(dtype="float16")
     with pytest.raises(TorchconicError, match="iterations"):
         TrackOptions(iterations=-1)
+    for gain in (-0.1, math.nan, math.inf):
+        with pytest.raises(TorchconicError, match="velocity_gain"):
+            TrackOptions(velocity_gain=gain)
 
 
 def test_read_run_gives_one_line_errors(tmp_path):

@@ -41,6 +41,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import logging
+import math
 import os
 import sys
 from typing import Any, Dict, Iterator, List, Optional, Tuple
@@ -93,6 +94,17 @@ def _positive_int(text: str) -> int:
         raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}") from None
     if value < 1:
         raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}")
+    return value
+
+
+def _velocity_gain(text: str) -> float:
+    """``--velocity-gain``: a finite number >= 0 (:attr:`TrackOptions.velocity_gain`)."""
+    try:
+        value = float(text)
+    except ValueError:
+        value = math.nan
+    if not (math.isfinite(value) and value >= 0):
+        raise argparse.ArgumentTypeError(f"expected a finite number >= 0, got {text!r}")
     return value
 
 
@@ -205,7 +217,7 @@ def _track_options(args: argparse.Namespace) -> TrackOptions:
         raise CommandError("--resume and --overwrite exclude each other")
     options = dict(iterations=args.iterations, saturation=args.saturation, dtype=args.dtype,
                    silhouette=args.silhouette, threshold=args.threshold, limits=not args.no_limits,
-                   placement=args.placement)
+                   placement=args.placement, velocity_gain=args.velocity_gain)
     return TrackOptions.paper(**options) if args.tracker == "paper" else TrackOptions(**options)
 
 
@@ -437,6 +449,10 @@ def _add_fit_options(parser: argparse.ArgumentParser, resume: str, overwrite: st
                         help="robust (default): motion prediction, temporal prior, sharp profile and recovery "
                              "of suspect frames; paper: one start per frame from the previous pose, as in the "
                              "paper (see the README's robustness table)")
+    parser.add_argument("--velocity-gain", type=_velocity_gain, default=TrackOptions.velocity_gain, metavar="G",
+                        help="share of the last frame's motion the robust tracker's prediction carries on "
+                             f"(default {TrackOptions.velocity_gain:g}: constant velocity; 0.75 held closing fists "
+                             "better and lost faster random motion: see the README)")
     parser.add_argument("--placement", choices=["search", "hull"], default=TrackOptions.placement,
                         help="first frame without init.json: search the hand's orientation, or move the rest "
                              f"pose to the silhouettes' visual-hull centre (default {TrackOptions.placement})")

@@ -230,6 +230,15 @@ class TrackOptions:
             rule), or ``"velocity"``, the constant-velocity prediction from the last two frames
             (within the joint limits), whichever of the two has the lower cost (one render), and
             only after a frame that was not suspect. Measured by ``scripts/robustness.py`` (README).
+        velocity_gain: the share of the last frame's motion that ``"velocity"``'s prediction carries
+            on: ``state + velocity_gain * (state - previous)`` (1, the default: constant velocity,
+            the poses of before the option to the bit). The temporal prior pulls towards the chosen
+            start, so a prediction that carries a finger's drift on in full feeds the drift.
+            Measured against 1 on the same masks (``scripts/robustness.py``, README): 0.75 holds
+            the 3-camera closing fist (worst joint 14.5 -> 3.7 mm) and keeps the random motions
+            of fingers kept apart (seeds 0-7 87.7% -> 88.2% of the frames within 10 mm, seeds 8-11
+            88.7% both) but loses where fingers move fastest (through each other: 87.5% -> 83.7%);
+            0.9 and 0.5 lose on every random set.
         interpenetration: weight of the interpenetration prior (:class:`~torchconic.priors.Interpenetration`,
             per mm of overlap) added to the cost; 0 leaves it out.
         sharp_saturation, sharp_iterations: the annealed edge on binary silhouettes: after LM on
@@ -278,6 +287,7 @@ class TrackOptions:
     finger_sweep: bool = True
     finger_check: Optional[float] = 0.01
     motion: str = "velocity"
+    velocity_gain: float = 1.0
     interpenetration: float = 0.0
     sharp_saturation: Optional[float] = 0.2
     sharp_iterations: int = 10
@@ -309,6 +319,8 @@ class TrackOptions:
                                   f"({self.recovery_starts})")
         if self.finger_check is not None and not (math.isfinite(self.finger_check) and self.finger_check >= 0):
             raise TorchconicError(f"finger_check must be None or a finite IoU drop >= 0, got {self.finger_check}")
+        if not (math.isfinite(self.velocity_gain) and self.velocity_gain >= 0):
+            raise TorchconicError(f"velocity_gain must be a finite share >= 0, got {self.velocity_gain}")
         if not (math.isfinite(self.temporal) and self.temporal >= 0):
             raise TorchconicError(f"temporal must be a finite weight >= 0, got {self.temporal}")
         if not (math.isfinite(self.interpenetration) and self.interpenetration >= 0):
@@ -638,8 +650,12 @@ class Tracker:
                         starts=0, iou=self.iou(target, state))
 
     def predict(self, state: torch.Tensor, previous: torch.Tensor) -> torch.Tensor:
-        """The constant-velocity prediction ``2 state - previous`` ((1, D) each), within the joint limits."""
-        x = 2 * state - previous.to(state)
+        """The motion prediction ``state + velocity_gain * (state - previous)`` ((1, D) each), within
+        the joint limits; with a gain of 1 the constant-velocity step ``2 state - previous`` (as
+        before the gain, to the bit)."""
+        previous = previous.to(state)
+        gain = self.options.velocity_gain
+        x = 2 * state - previous if gain == 1 else state + gain * (state - previous)
         return x if self.lower is None else torch.clamp(x, self.lower, self.upper)
 
     @torch.no_grad()
@@ -1370,7 +1386,7 @@ def run_description(data: str, hand, hand_file: Optional[str], options: TrackOpt
 # flag), so any values of those match.
 _ADDED_OPTIONS = {"placement": "hull", "recovery": False, "motion": "none", "interpenetration": 0.0,
                   "sharp_saturation": None, "fine_saturation": None, "temporal": 0.0, "forearm": "none",
-                  "finger_sweep": False, "finger_check": None}
+                  "finger_sweep": False, "finger_check": None, "velocity_gain": 1.0}
 _FLAG_OPTIONS = ("suspect_iou", "suspect_cost", "suspect_window", "suspect_iou_drop", "search_rotations",
                  "reacquire_rotations", "search_starts",
                  "search_iterations", "recovery_starts", "recovery_keep", "sharp_iterations", "fine_iterations",
@@ -1387,6 +1403,9 @@ def _differences(old: Dict[str, Any], new: Dict[str, Any]) -> List[str]:
         if older:
             flags = {k: new["options"][k] for k in _FLAG_OPTIONS if k not in options}
             options = {**older, **flags, **options}
+    if isinstance(options, dict) and options.get("motion") == new["options"].get("motion") == "none":
+        # Without a motion prediction its gain decides nothing (the paper's tracker).
+        options = {**options, "velocity_gain": new["options"].get("velocity_gain")}
     flat_old = {**{k: v for k, v in old.items() if k != "options"}, **options}
     flat_new = {**{k: v for k, v in new.items() if k != "options"}, **new["options"]}
     keys = list(flat_new) + ["frames"] * ("frames" not in flat_new)  # a selection, or none, must match too
