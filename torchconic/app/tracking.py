@@ -238,7 +238,7 @@ class TrackOptions:
             the 3-camera closing fist (worst joint 14.5 -> 3.7 mm) and keeps the random motions
             of fingers kept apart (seeds 0-7 87.7% -> 88.2% of the frames within 10 mm, seeds 8-11
             88.7% both) but loses where fingers move fastest (through each other: 87.5% -> 83.7%);
-            0.9 and 0.5 lose on every random set.
+            0.9 loses on all three sets, 0.5 on both it was run on.
         interpenetration: weight of the interpenetration prior (:class:`~torchconic.priors.Interpenetration`,
             per mm of overlap) added to the cost; 0 leaves it out.
         sharp_saturation, sharp_iterations: the annealed edge on binary silhouettes: after LM on
