@@ -190,19 +190,9 @@ def test_a_run_json_from_before_the_finger_sweep(full_run, sequence, hand, tmp_p
     (its poses would differ), while the paper's tracker (no recovery, no sweep) resumes."""
     out, _, records = full_run
     frames = [r["frame"] for r in records]
-    for options, differs in ((TrackOptions(), True), (TrackOptions.paper(), False)):
-        old = run_description(sequence, hand, None, options)
-        del old["options"]["finger_sweep"]
-        folder = tmp_path / ("robust" if differs else "paper")
-        folder.mkdir()
-        (folder / "run.json").write_text(json.dumps(old))
-        (folder / "poses.jsonl").write_text("")
-        new = run_description(sequence, hand, None, options)
-        if differs:
-            with pytest.raises(RunError, match=r"holds a different run \(finger_sweep False vs True\)"):
-                prepare_run(str(folder), new, frames, resume=True, overwrite=False)
-        else:
-            assert prepare_run(str(folder), new, frames, resume=True, overwrite=False) == []
+    for name, options, differs in (("robust", TrackOptions(), r"\(finger_sweep False vs True\)"),
+                                   ("paper", TrackOptions.paper(), None)):
+        _check_older_run(tmp_path / name, sequence, hand, frames, options, options, ["finger_sweep"], differs)
 
 
 def _check_older_run(folder, sequence, hand, frames, before, now, missing, differs):
