@@ -31,7 +31,8 @@ reach the image border: ``forearm="erase-border"``); ``robust-plane``, the defau
 of two sessions ago (the half-plane cut alone, no refit at the fit: ``forearm="erase-plane"``); and
 ``robust-nosweep``, the default without the recovery's finger sweep (``finger_sweep=False``);
 and, only when named in ``--trackers`` (3-4 times slower), ``robust-apart``: the default with the
-interpenetration prior (``interpenetration=1``).
+interpenetration prior (``interpenetration=1``), and ``robust-unseen``: the default with the
+prediction damped for entries the silhouettes do not see (``unseen_gain=0.75``).
 
 Per setting and tracker: the share of frames with every joint within 10 mm, the mean and worst
 joint error, the longest loss (consecutive frames with some joint beyond 10 mm), the frames
@@ -84,8 +85,10 @@ TRACKERS = {
     "robust-nosweep": {"finger_sweep": False},
     # The default with the interpenetration prior (off by default): the same run's comparison.
     "robust-apart": {"interpenetration": 1.0},
+    # The default with the prediction damped where the silhouettes do not see an entry (off by default).
+    "robust-unseen": {"unseen_gain": 0.75},
 }
-ON_REQUEST = ("robust-apart",)  # measured only when named in --trackers
+ON_REQUEST = ("robust-apart", "robust-unseen")  # measured only when named in --trackers
 WITHIN_MM = 10.0
 
 

@@ -584,6 +584,21 @@ def test_fit_velocity_gain_is_recorded_and_checked(sequence, tmp_path, capsys):
         assert not (tmp_path / "bad").exists()
 
 
+def test_fit_unseen_gain_is_recorded_and_checked(sequence, tmp_path, capsys):
+    data, _ = sequence
+    out = tmp_path / "unseen"
+    assert _fit_two_frames(capsys, data, out, "--unseen-gain", "0.75")["unseen_gain"] == 0.75
+    assert "unseen_gain 0.75 vs 1.0" in _default_resume_refused(capsys, data, out)  # the default is another run
+    records = [json.loads(line) for line in (out / "poses.jsonl").read_text().splitlines()]
+    assert all(len(r["seen"]) == 26 for r in records)  # what --resume predicts the next frame with
+    for bad in ("-0.1", "1.5", "nan", "half"):
+        with pytest.raises(SystemExit) as exit:
+            cli.main(["fit", str(data), str(tmp_path / "bad"), "--unseen-gain", bad])
+        err = capsys.readouterr().err
+        assert exit.value.code == 2 and "--unseen-gain: expected a number in [0, 1]" in err, err
+        assert not (tmp_path / "bad").exists()
+
+
 def test_fit_tracker_paper_records_the_papers_options(sequence, tmp_path, capsys):
     data, _ = sequence
     out = tmp_path / "paper"

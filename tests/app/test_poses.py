@@ -99,3 +99,11 @@ def test_truth_with_joints_only(tmp_path):
     path.write_text(json.dumps({"frame": "000000", "joints": [[1.0, 2.0, 3.0]], "state": []}) + "\n")
     with pytest.raises(PoseFileError, match="state: expected at least one number"):
         read_records(str(path), JOINT_TRUTH_KEYS)  # a state that is there is still checked
+
+
+@pytest.mark.parametrize("value", [[0.5, 1.5], [-0.1], "all", [float("nan")]], ids=["above-1", "negative", "text", "NaN"])
+def test_the_seen_shares_of_poses_are_checked(tmp_path, value):
+    path = tmp_path / "poses.jsonl"
+    path.write_text(json.dumps(dict(RECORD, seen=[0.25] * 26)) + "\n" + json.dumps(dict(RECORD, seen=value)) + "\n")
+    with pytest.raises(PoseFileError, match=f"^{re.escape(str(path))}: line 2: seen: expected a list of numbers in "):
+        read_records(str(path), POSE_KEYS)

@@ -190,6 +190,37 @@ def test_prediction_carries_the_velocity_gain_of_the_last_step_within_the_limits
     assert torch.equal(Tracker(hand, cameras, TrackOptions(velocity_gain=0.0)).predict(b, a), b)
 
 
+def test_the_prediction_damps_the_entries_the_silhouettes_do_not_see(hand, cameras):
+    """unseen_gain: entry i carries velocity_gain * (u + (1 - u) seen[i]) of its last step; without
+    shares, or with unseen_gain 1, the prediction is velocity_gain's."""
+    a, b = hand.rest_state(1), hand.rest_state(1)
+    b[0, :3] += torch.tensor([1.0, 2.0, 3.0])
+    b[0, 12] = a[0, 12] + 0.1
+    seen = [1.0] * hand.num_dof
+    seen[12] = 0.0
+    damped = Tracker(hand, cameras, TrackOptions(unseen_gain=0.25, velocity_gain=0.8)).predict(b, a, seen)
+    torch.testing.assert_close(damped[0, :3], b[0, :3] + 0.8 * (b[0, :3] - a[0, :3]))
+    torch.testing.assert_close(damped[0, 12], b[0, 12] + 0.8 * 0.25 * 0.1)
+    seen[12] = 0.5
+    half = Tracker(hand, cameras, TrackOptions(unseen_gain=0.5)).predict(b, a, seen)
+    torch.testing.assert_close(half[0, 12], b[0, 12] + 0.75 * 0.1)
+    constant = Tracker(hand, cameras, TrackOptions()).predict(b, a)
+    assert torch.equal(Tracker(hand, cameras, TrackOptions()).predict(b, a, seen), constant)
+    assert torch.equal(Tracker(hand, cameras, TrackOptions(unseen_gain=0.5)).predict(b, a), constant)
+
+
+def test_the_seen_shares_tell_an_entry_the_silhouettes_pin_from_one_they_cannot_see(hand):
+    # One camera looking along the index finger's flexion axis (as below) sees no flexion, but it
+    # sees the root move across its view and the fingers splay.
+    cams = demo_cameras(1, (120, 160))
+    truth = hand.rest_state(1)
+    tracker = Tracker(hand, cams, TrackOptions(unseen_gain=0.5))
+    seen = tracker.seen(tracker.target(_masks(hand, cams, truth)[0]), truth.float())
+    assert len(seen) == hand.num_dof and all(0.0 <= s <= 1.0 for s in seen)
+    assert max(seen[12], seen[13]) < 0.01, seen  # the index finger's flexions
+    assert min(seen[0], seen[1], seen[15]) > 0.5, seen  # the root across the view, the middle finger's splay
+
+
 def test_the_temporal_prior_holds_what_the_silhouettes_cannot_see(hand):
     # One camera looking along the index finger's flexion axis sees no flexion: the prior keeps it
     # at the prediction, where without it the fit is free to drift.

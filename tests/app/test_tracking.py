@@ -249,6 +249,9 @@ def test_options_are_checked():
     for gain in (-0.1, math.nan, math.inf):
         with pytest.raises(TorchconicError, match="velocity_gain"):
             TrackOptions(velocity_gain=gain)
+    for gain in (-0.1, 1.5, math.nan):
+        with pytest.raises(TorchconicError, match=r"unseen_gain must be a share in \[0, 1\]"):
+            TrackOptions(unseen_gain=gain)
 
 
 def test_read_run_gives_one_line_errors(tmp_path):
@@ -368,3 +371,36 @@ def test_history_from_older_records_has_no_ious():
     assert list(history.recent_ious) == []
     history = TrackHistory.from_records([old, new], window=10, dtype=torch.float32)
     assert list(history.recent_costs) == [5.0, 6.0] and list(history.recent_ious) == [0.95]
+
+
+def test_the_seen_shares_are_recorded_and_a_rebuilt_history_predicts_with_them(in_memory, hand):
+    """unseen_gain < 1: every tracked frame gets its seen shares (D, in [0, 1]), its record carries
+    them, and the history rebuilt from the records continues as the uninterrupted run (--resume);
+    the default neither computes nor writes them."""
+    cams, targets = in_memory
+    init = gesture_states(hand, "fist", 4)[:1].float()
+    tracker = Tracker(hand, cams, TrackOptions(iterations=5, unseen_gain=0.5))
+    assert tracker.weighs_seen and not Tracker(hand, cams, TrackOptions()).weighs_seen
+    whole = list(track_sequence(tracker, targets, init=init))
+    for fit in whole:
+        assert len(fit.seen) == hand.num_dof and all(0.0 <= s <= 1.0 for s in fit.seen), fit.seen
+    records = [tracker.record(f"{k:06d}", fit) for k, fit in enumerate(whole[:2])]
+    assert all(r["seen"] == list(fit.seen) for r, fit in zip(records, whole))
+    rebuilt = TrackHistory.from_records(records, tracker.options.suspect_window, tracker.dtype)
+    assert rebuilt.seen == whole[1].seen
+    assert _states(list(track_sequence(tracker, targets[2:], history=rebuilt))) == _states(whole[2:])
+    default = Tracker(hand, cams, TrackOptions(iterations=5))
+    fit = next(track_sequence(default, targets, init=init))
+    assert fit.seen == () and "seen" not in default.record("000000", fit)
+
+
+def test_a_run_json_from_before_unseen_gain(full_run, sequence, hand, tmp_path):
+    """An older run.json has no unseen_gain: every entry had the velocity gain (unseen_gain 1, the
+    default), so another unseen_gain is another run, except for the paper's tracker (no prediction)."""
+    out, _, records = full_run
+    frames = [r["frame"] for r in records]
+    cases = ((TrackOptions(), TrackOptions(unseen_gain=0.75), r"\(unseen_gain 1.0 vs 0.75\)"),
+             (TrackOptions(), TrackOptions(), None),
+             (TrackOptions.paper(unseen_gain=0.5), TrackOptions.paper(), None))
+    for k, (before, now, differs) in enumerate(cases):
+        _check_older_run(tmp_path / str(k), sequence, hand, frames, before, now, ["unseen_gain"] * (k < 2), differs)

@@ -97,6 +97,17 @@ def _positive_int(text: str) -> int:
     return value
 
 
+def _unseen_gain(text: str) -> float:
+    """``--unseen-gain``: a number in [0, 1] (:attr:`TrackOptions.unseen_gain`)."""
+    try:
+        value = float(text)
+    except ValueError:
+        value = math.nan
+    if not 0 <= value <= 1:
+        raise argparse.ArgumentTypeError(f"expected a number in [0, 1], got {text!r}")
+    return value
+
+
 def _velocity_gain(text: str) -> float:
     """``--velocity-gain``: a finite number >= 0 (:attr:`TrackOptions.velocity_gain`)."""
     try:
@@ -217,7 +228,7 @@ def _track_options(args: argparse.Namespace) -> TrackOptions:
         raise CommandError("--resume and --overwrite exclude each other")
     options = dict(iterations=args.iterations, saturation=args.saturation, dtype=args.dtype,
                    silhouette=args.silhouette, threshold=args.threshold, limits=not args.no_limits,
-                   placement=args.placement, velocity_gain=args.velocity_gain)
+                   placement=args.placement, velocity_gain=args.velocity_gain, unseen_gain=args.unseen_gain)
     return TrackOptions.paper(**options) if args.tracker == "paper" else TrackOptions(**options)
 
 
@@ -453,6 +464,11 @@ def _add_fit_options(parser: argparse.ArgumentParser, resume: str, overwrite: st
                         help="share of the last frame's motion the robust tracker's prediction carries on "
                              f"(default {TrackOptions.velocity_gain:g}: constant velocity; 0.75 held closing fists "
                              "better and lost faster random motion: see the README)")
+    parser.add_argument("--unseen-gain", type=_unseen_gain, default=TrackOptions.unseen_gain, metavar="U",
+                        help="the prediction's gain of a joint the last frame's silhouettes do not see, as a "
+                             f"share of --velocity-gain (default {TrackOptions.unseen_gain:g}: every joint alike; "
+                             "0.75 held closing fists better and lost fingers passing through each other: "
+                             "see the README)")
     parser.add_argument("--placement", choices=["search", "hull"], default=TrackOptions.placement,
                         help="first frame without init.json: search the hand's orientation, or move the rest "
                              f"pose to the silhouettes' visual-hull centre (default {TrackOptions.placement})")

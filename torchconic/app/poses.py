@@ -7,8 +7,10 @@ One JSON object per line, one line per frame, in frame order::
 
 Since the tracker's loss signals, a ``poses.jsonl`` line may also have ``"starts"`` (how many
 starts LM refined), ``"iou"`` (per camera, model against data silhouette) and ``"suspect"``
-(the loss test fired); files without them (older runs) are read as before, and the keys are
-checked only where present (:data:`OPTIONAL_POSE_KEYS`).
+(the loss test fired), and with ``TrackOptions.unseen_gain`` below 1 ``"seen"`` (per state
+entry, the share of it the frame's silhouettes see, which the next frame's prediction uses;
+``--resume`` reads it back); files without them (older runs) are read as before, and the keys
+are checked only where present (:data:`OPTIONAL_POSE_KEYS`).
 
 ``ground_truth.jsonl`` has the ``frame``, ``state`` and ``joints`` keys (``torchconic synth``
 writes all three); truth from other sources may have only ``frame`` and ``joints``
@@ -29,7 +31,7 @@ __all__ = ["JOINT_TRUTH_KEYS", "OPTIONAL_POSE_KEYS", "POSE_KEYS", "PoseFileError
            "read_fit_poses", "read_records", "write_records"]
 
 POSE_KEYS = ("frame", "state", "joints", "cost", "iterations", "converged", "tracked")
-OPTIONAL_POSE_KEYS = ("starts", "iou", "suspect")
+OPTIONAL_POSE_KEYS = ("starts", "iou", "suspect", "seen")
 TRUTH_KEYS = ("frame", "state", "joints")
 JOINT_TRUTH_KEYS = ("frame", "joints")  # ground truth from other sources: 3D joints only, no state
 
@@ -47,6 +49,8 @@ _FIT_FIELDS: Dict[str, Tuple[Callable[[Any], bool], str]] = {
     "starts": (lambda v: type(v) is int and v >= 0, "a count of starts"),
     "iou": (lambda v: isinstance(v, list) and all(is_number(u) and 0 <= u <= 1 for u in v),
             "a list of numbers in [0, 1]"),
+    "seen": (lambda v: isinstance(v, list) and all(is_number(u) and 0 <= u <= 1 for u in v),
+             "a list of numbers in [0, 1]"),
     "suspect": (lambda v: type(v) is bool, "true or false"),
 }
 

@@ -133,6 +133,10 @@ SEARCH_THREADS = 2
 # of the model's calls once it stopped (FitOptions.compact): the same results, and the search's LM
 # took a quarter of its renders for stopped starts (scripts/benchmark.py --search times both).
 COMPACT_LM = True
+# Tracker.seen: an entry counts as half seen where the data give it this many times the temporal
+# prior's information (w^2). Entries the silhouettes pin down get 100-1000 times it at the fit, a
+# finger folded over the palm in the closing fist falls below 0.01 times (measured, 3 cameras).
+SEEN_INFORMATION = 10.0
 
 
 class RunError(TorchconicError):
@@ -239,6 +243,17 @@ class TrackOptions:
             of fingers kept apart (seeds 0-7 87.7% -> 88.2% of the frames within 10 mm, seeds 8-11
             88.7% both) but loses where fingers move fastest (through each other: 87.5% -> 83.7%);
             0.9 loses on all three sets, 0.5 on both it was run on.
+        unseen_gain: the gain of an entry the last frame's silhouettes do not see, relative to
+            ``velocity_gain``: entry ``i`` carries ``velocity_gain * (u + (1 - u) s_i)`` of its last
+            step on, ``s_i`` its share seen (:meth:`Tracker.seen`: the information the data give the
+            entry at the last fit, against :data:`SEEN_INFORMATION` times the temporal prior's). A
+            folded finger's extrapolated step is then damped, a finger the data pin down keeps its
+            velocity. 1 (the default): every entry at ``velocity_gain``, the poses of before the
+            option to the bit. Binary silhouettes with the temporal prior only (without it nothing
+            feeds a drift). Measured against 1 (``scripts/robustness.py``'s masks, README): 0.75
+            holds the 3-camera closing fist (worst joint 14.5 -> 9.6 mm; 2 / 6 cameras 52.2 / 3.6 ->
+            60.6 / 4.1) and gains on random motions of fingers kept apart (seeds 0-7: 87.7% -> 89.2%
+            of the frames within 10 mm) but loses fingers that pass through each other (87.5% -> 84.5%).
         interpenetration: weight of the interpenetration prior (:class:`~torchconic.priors.Interpenetration`,
             per mm of overlap) added to the cost; 0 leaves it out.
         sharp_saturation, sharp_iterations: the annealed edge on binary silhouettes: after LM on
@@ -288,6 +303,7 @@ class TrackOptions:
     finger_check: Optional[float] = 0.01
     motion: str = "velocity"
     velocity_gain: float = 1.0
+    unseen_gain: float = 1.0
     interpenetration: float = 0.0
     sharp_saturation: Optional[float] = 0.2
     sharp_iterations: int = 10
@@ -321,6 +337,8 @@ class TrackOptions:
             raise TorchconicError(f"finger_check must be None or a finite IoU drop >= 0, got {self.finger_check}")
         if not (math.isfinite(self.velocity_gain) and self.velocity_gain >= 0):
             raise TorchconicError(f"velocity_gain must be a finite share >= 0, got {self.velocity_gain}")
+        if not 0 <= self.unseen_gain <= 1:  # NaN fails too
+            raise TorchconicError(f"unseen_gain must be a share in [0, 1], got {self.unseen_gain}")
         if not (math.isfinite(self.temporal) and self.temporal >= 0):
             raise TorchconicError(f"temporal must be a finite weight >= 0, got {self.temporal}")
         if not (math.isfinite(self.interpenetration) and self.interpenetration >= 0):
@@ -358,6 +376,9 @@ class FrameFit:
         iou: per camera (C,), intersection over union of the model's silhouette (alpha > 0) at
             ``state`` and the data's (> 0.5); 1 where both are empty.
         suspect: the loss test (:meth:`Tracker.suspect`) flags the frame; False when not tracked.
+        seen: per state entry (D,), the share of it the frame's silhouettes see at ``state``
+            (:meth:`Tracker.seen`), which sets the next prediction's per-entry gain; () when the
+            options do not weigh it (``unseen_gain`` 1, the default) or the frame was not tracked.
     """
 
     state: torch.Tensor
@@ -369,6 +390,7 @@ class FrameFit:
     starts: int = 1
     iou: Tuple[float, ...] = ()
     suspect: bool = False
+    seen: Tuple[float, ...] = ()
 
 
 def rotation_candidates(count: int, dtype: torch.dtype = torch.float64) -> torch.Tensor:
@@ -649,14 +671,48 @@ class Tracker:
         return FrameFit(state, float(self.judge.cost(state, target)[0]), 0, False, False, tuple(empty),
                         starts=0, iou=self.iou(target, state))
 
-    def predict(self, state: torch.Tensor, previous: torch.Tensor) -> torch.Tensor:
+    def predict(self, state: torch.Tensor, previous: torch.Tensor, seen: Sequence[float] = ()) -> torch.Tensor:
         """The motion prediction ``state + velocity_gain * (state - previous)`` ((1, D) each), within
         the joint limits; with a gain of 1 the constant-velocity step ``2 state - previous`` (as
-        before the gain, to the bit)."""
+        before the gain, to the bit). ``seen``: ``state``'s frame's :attr:`FrameFit.seen` (D,); given,
+        and ``unseen_gain`` below 1, entry ``i``'s gain is ``velocity_gain * (unseen_gain + (1 -
+        unseen_gain) * seen[i])``."""
         previous = previous.to(state)
-        gain = self.options.velocity_gain
-        x = 2 * state - previous if gain == 1 else state + gain * (state - previous)
+        o = self.options
+        if seen and o.unseen_gain < 1:
+            share = torch.tensor(seen, dtype=state.dtype, device=state.device)
+            gain = o.velocity_gain * (o.unseen_gain + (1 - o.unseen_gain) * share)
+            x = state + gain * (state - previous)
+        else:
+            gain = o.velocity_gain
+            x = 2 * state - previous if gain == 1 else state + gain * (state - previous)
         return x if self.lower is None else torch.clamp(x, self.lower, self.upper)
+
+    @property
+    def weighs_seen(self) -> bool:
+        """Whether each tracked frame gets its :meth:`seen` shares: ``unseen_gain`` below 1 with the
+        velocity prediction and the temporal prior on binary silhouettes (the prior whose pull
+        towards an extrapolated step feeds a drift)."""
+        o = self.options
+        return o.unseen_gain < 1 and o.motion == "velocity" and o.temporal > 0 and self.binary
+
+    @torch.no_grad()
+    def seen(self, target: torch.Tensor, state: torch.Tensor) -> Tuple[float, ...]:
+        """Per entry of ``state`` (1, D), the share of it the silhouettes ``target`` (1, C, H, W) see:
+        ``s_i = m_i / (m_i + SEEN_INFORMATION * w_i^2)``, ``m_i = 1 / [(J^T J)^-1]_ii`` the information
+        the judging profile's data term gives entry ``i`` with every other entry free (the Schur
+        complement of ``J^T J``; paper eq. 3's normal equations, one more call), ``w_i`` the
+        temporal prior's weight. In [0, 1]: near 1 where the data pin the entry down, near 0 where
+        they do not see it (a finger folded behind the palm). A D-tuple of floats (``poses.jsonl``'s
+        ``seen``; read back bit-identical, so a resumed run predicts as the uninterrupted one)."""
+        renderer = self.judge.model if isinstance(self.judge, PenalizedModel) else self.judge
+        JtJ = renderer.normal_equations(state.to(self.device, self.dtype), target)[0][0].double()
+        w2 = self._temporal_weights.double() ** 2
+        # A tiny share of the prior's curvature keeps an entry no pixel sees invertible (its m_i -> 0).
+        covariance = torch.linalg.inv(JtJ + 1e-6 * torch.diag(w2))
+        information = 1.0 / covariance.diagonal()
+        share = information / (information + SEEN_INFORMATION * w2)
+        return tuple(share.clamp(0.0, 1.0).cpu().tolist())
 
     @torch.no_grad()
     def choose_start(self, target: torch.Tensor, *starts: torch.Tensor) -> torch.Tensor:
@@ -1032,7 +1088,8 @@ class Tracker:
         joints = self.hand.joints(state.double()[None].to(self.device))[0].cpu()
         return {"frame": frame, "state": state.tolist(), "joints": joints.tolist(), "cost": fit.cost,
                 "iterations": fit.iterations, "converged": fit.converged, "tracked": fit.tracked,
-                "starts": fit.starts, "iou": list(fit.iou), "suspect": fit.suspect}
+                "starts": fit.starts, "iou": list(fit.iou), "suspect": fit.suspect,
+                **({"seen": list(fit.seen)} if fit.seen else {})}
 
 
 def idle_threads(limit: int) -> int:
@@ -1128,6 +1185,7 @@ class TrackHistory:
         recent_costs, recent_ious: the costs and lowest camera IoUs of the last ``suspect_window``
             tracked frames that were not suspect (the loss test's history).
         good_states: the last :data:`RECOVERY_MEMORY` such poses (the recovery's earlier poses).
+        seen: the last frame's :attr:`FrameFit.seen` (the prediction's per-entry gains).
     """
 
     def __init__(self, window: int = TrackOptions.suspect_window):
@@ -1138,11 +1196,12 @@ class TrackHistory:
         self.recent_costs: Deque[float] = collections.deque(maxlen=window)
         self.recent_ious: Deque[float] = collections.deque(maxlen=window)
         self.good_states: Deque[torch.Tensor] = collections.deque(maxlen=RECOVERY_MEMORY)
+        self.seen: Tuple[float, ...] = ()
 
     def update(self, fit: FrameFit) -> None:
         """Take in the frame just fitted (or carried over)."""
         self.previous = self.state if fit.tracked and self.last_tracked else None
-        self.state = fit.state
+        self.state, self.seen = fit.state, fit.seen
         self.last_tracked, self.last_good = fit.tracked, fit.tracked and not fit.suspect
         self.suspect_run = self.suspect_run + 1 if fit.suspect else 0
         if fit.tracked:
@@ -1167,7 +1226,8 @@ class TrackHistory:
         for r in records:
             state = torch.tensor([r["state"]], dtype=dtype, device=device)
             history.update(FrameFit(state, r["cost"], r["iterations"], r["converged"], r["tracked"],
-                                    iou=tuple(r.get("iou") or ()), suspect=r.get("suspect", False)))
+                                    iou=tuple(r.get("iou") or ()), suspect=r.get("suspect", False),
+                                    seen=tuple(r.get("seen") or ())))
         return history
 
 
@@ -1230,6 +1290,8 @@ def track_sequence(tracker: Tracker, targets: Iterable[Union[np.ndarray, torch.T
             else:
                 fit = tracker.fit(target, tracker.place(target), first=True)
             fit.suspect = tracker.suspect(fit, h.recent_costs, h.recent_ious)
+        if fit.tracked and tracker.weighs_seen:
+            fit.seen = tracker.seen(target, fit.state)
         h.update(fit)
         yield fit
 
@@ -1266,7 +1328,7 @@ def _erased(tracker: Tracker, silhouettes, h: TrackHistory, init: Optional[torch
     pose, margin = h.state, MARGIN_MM
     if h.previous is not None and h.last_good:
         if tracker.options.motion == "velocity":
-            pose = tracker.predict(h.state, h.previous)
+            pose = tracker.predict(h.state, h.previous, h.seen)
         # The wrist is the root joint, the state's first three entries (HandModel.joints[:, 0]).
         margin += float((h.state[0, :3].double() - h.previous[0, :3].double()).norm())
     # Every view once the pose is trusted and some view's data leave the image outside the hand's
@@ -1295,7 +1357,7 @@ def _track_frame(tracker: Tracker, target: torch.Tensor, h: TrackHistory, silhou
     start = state
     # The velocity is known between two tracked frames, and a suspect frame's motion is not extrapolated.
     if o.motion == "velocity" and h.previous is not None and h.last_good:
-        start = tracker.choose_start(target, state, tracker.predict(state, h.previous))
+        start = tracker.choose_start(target, state, tracker.predict(state, h.previous, h.seen))
     fit = tracker.fit(target, start, anchor=start)
     fit.suspect = tracker.suspect(fit, h.recent_costs, h.recent_ious)
     if not fit.suspect and _drifting(o, fit, h):
@@ -1386,7 +1448,8 @@ def run_description(data: str, hand, hand_file: Optional[str], options: TrackOpt
 # flag), so any values of those match.
 _ADDED_OPTIONS = {"placement": "hull", "recovery": False, "motion": "none", "interpenetration": 0.0,
                   "sharp_saturation": None, "fine_saturation": None, "temporal": 0.0, "forearm": "none",
-                  "finger_sweep": False, "finger_check": None, "velocity_gain": 1.0}
+                  "finger_sweep": False, "finger_check": None, "velocity_gain": 1.0,
+                  "unseen_gain": 1.0}
 _FLAG_OPTIONS = ("suspect_iou", "suspect_cost", "suspect_window", "suspect_iou_drop", "search_rotations",
                  "reacquire_rotations", "search_starts",
                  "search_iterations", "recovery_starts", "recovery_keep", "sharp_iterations", "fine_iterations",
@@ -1404,8 +1467,8 @@ def _differences(old: Dict[str, Any], new: Dict[str, Any]) -> List[str]:
             flags = {k: new["options"][k] for k in _FLAG_OPTIONS if k not in options}
             options = {**older, **flags, **options}
     if isinstance(options, dict) and options.get("motion") == new["options"].get("motion") == "none":
-        # Without a motion prediction its gain decides nothing (the paper's tracker).
-        options = {**options, "velocity_gain": new["options"].get("velocity_gain")}
+        # Without a motion prediction its gains decide nothing (the paper's tracker).
+        options = {**options, **{k: new["options"].get(k) for k in ("velocity_gain", "unseen_gain")}}
     flat_old = {**{k: v for k, v in old.items() if k != "options"}, **options}
     flat_new = {**{k: v for k, v in new.items() if k != "options"}, **new["options"]}
     keys = list(flat_new) + ["frames"] * ("frames" not in flat_new)  # a selection, or none, must match too
