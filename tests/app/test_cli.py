@@ -571,17 +571,24 @@ def _default_resume_refused(capsys, data, out) -> str:
     return error_line(err)
 
 
+def _bad_values_refused(capsys, data, tmp_path, option, values, expected):
+    """``fit DATA BAD option value`` for each of ``values``: argparse's exit 2 with ``option: expected``,
+    and nothing written."""
+    for bad in values:
+        with pytest.raises(SystemExit) as exit:
+            cli.main(["fit", str(data), str(tmp_path / "bad"), option, bad])
+        err = capsys.readouterr().err
+        assert exit.value.code == 2 and f"{option}: {expected}" in err, err
+        assert not (tmp_path / "bad").exists()
+
+
 def test_fit_velocity_gain_is_recorded_and_checked(sequence, tmp_path, capsys):
     data, _ = sequence
     out = tmp_path / "gain"
     assert _fit_two_frames(capsys, data, out, "--velocity-gain", "0.75")["velocity_gain"] == 0.75
     assert "velocity_gain 0.75 vs 1.0" in _default_resume_refused(capsys, data, out)  # the default is another run
-    for bad in ("-1", "nan", "fast"):
-        with pytest.raises(SystemExit) as exit:
-            cli.main(["fit", str(data), str(tmp_path / "bad"), "--velocity-gain", bad])
-        err = capsys.readouterr().err
-        assert exit.value.code == 2 and "--velocity-gain: expected a finite number >= 0" in err, err
-        assert not (tmp_path / "bad").exists()
+    _bad_values_refused(capsys, data, tmp_path, "--velocity-gain", ("-1", "nan", "fast"),
+                        "expected a finite number >= 0")
 
 
 def test_fit_unseen_gain_is_recorded_and_checked(sequence, tmp_path, capsys):
@@ -591,12 +598,8 @@ def test_fit_unseen_gain_is_recorded_and_checked(sequence, tmp_path, capsys):
     assert "unseen_gain 0.75 vs 1.0" in _default_resume_refused(capsys, data, out)  # the default is another run
     records = [json.loads(line) for line in (out / "poses.jsonl").read_text().splitlines()]
     assert all(len(r["seen"]) == 26 for r in records)  # what --resume predicts the next frame with
-    for bad in ("-0.1", "1.5", "nan", "half"):
-        with pytest.raises(SystemExit) as exit:
-            cli.main(["fit", str(data), str(tmp_path / "bad"), "--unseen-gain", bad])
-        err = capsys.readouterr().err
-        assert exit.value.code == 2 and "--unseen-gain: expected a number in [0, 1]" in err, err
-        assert not (tmp_path / "bad").exists()
+    _bad_values_refused(capsys, data, tmp_path, "--unseen-gain", ("-0.1", "1.5", "nan", "half"),
+                        "expected a number in [0, 1]")
 
 
 def test_fit_tracker_paper_records_the_papers_options(sequence, tmp_path, capsys):

@@ -44,7 +44,7 @@ import logging
 import math
 import os
 import sys
-from typing import Any, Dict, Iterator, List, Optional, Tuple
+from typing import Any, Callable, Dict, Iterator, List, Optional, Tuple
 
 import numpy as np
 import torch
@@ -97,26 +97,26 @@ def _positive_int(text: str) -> int:
     return value
 
 
-def _unseen_gain(text: str) -> float:
-    """``--unseen-gain``: a number in [0, 1] (:attr:`TrackOptions.unseen_gain`)."""
+def _checked_number(text: str, ok: Callable[[float], bool], expected: str) -> float:
+    """``text`` as a float where ``ok`` holds for it (text that is no number reads as NaN), else
+    argparse's one-line error ``expected <expected>, got '<text>'``."""
     try:
         value = float(text)
     except ValueError:
         value = math.nan
-    if not 0 <= value <= 1:
-        raise argparse.ArgumentTypeError(f"expected a number in [0, 1], got {text!r}")
+    if not ok(value):
+        raise argparse.ArgumentTypeError(f"expected {expected}, got {text!r}")
     return value
+
+
+def _unseen_gain(text: str) -> float:
+    """``--unseen-gain``: a number in [0, 1] (:attr:`TrackOptions.unseen_gain`)."""
+    return _checked_number(text, lambda v: 0 <= v <= 1, "a number in [0, 1]")
 
 
 def _velocity_gain(text: str) -> float:
     """``--velocity-gain``: a finite number >= 0 (:attr:`TrackOptions.velocity_gain`)."""
-    try:
-        value = float(text)
-    except ValueError:
-        value = math.nan
-    if not (math.isfinite(value) and value >= 0):
-        raise argparse.ArgumentTypeError(f"expected a finite number >= 0, got {text!r}")
-    return value
+    return _checked_number(text, lambda v: math.isfinite(v) and v >= 0, "a finite number >= 0")
 
 
 def _hand_option(text: str) -> Optional[str]:
