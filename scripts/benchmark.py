@@ -138,22 +138,23 @@ def headline(args, dtype, device):
 
 
 def tracking_fps(dtype, device, frames: int = 50, num_cameras: int = 3, size=(240, 320), paper: bool = False,
-                 kernel_threads=None):
-    """Frames/s of the tracker (default options, or the paper's with ``paper``; hull placement) on a binary
-    fist-closing sequence, in memory, and its mean joint error; the C kernel on ``kernel_threads`` threads
-    (None: as ``torchconic fit`` gives it, the idle cores up to ``KERNEL_THREADS``)."""
+                 kernel_threads=None, options=None):
+    """Frames/s of the tracker (default options, or the paper's with ``paper``; hull placement; ``options``:
+    a dict of other :class:`TrackOptions` fields) on a binary fist-closing sequence, in memory, and its
+    mean joint error; the C kernel on ``kernel_threads`` threads (None: as ``torchconic fit`` gives it,
+    the idle cores up to ``KERNEL_THREADS``)."""
     from torchconic import cpu_kernel
     from torchconic.app.tracking import KERNEL_THREADS, idle_threads
 
     saved = cpu_kernel.threads_setting()
     cpu_kernel.set_threads(idle_threads(KERNEL_THREADS) if kernel_threads is None else kernel_threads)
     try:
-        return _tracking_fps(dtype, device, frames, num_cameras, size, paper)
+        return _tracking_fps(dtype, device, frames, num_cameras, size, paper, options or {})
     finally:
         cpu_kernel.set_threads(saved)
 
 
-def _tracking_fps(dtype, device, frames, num_cameras, size, paper):
+def _tracking_fps(dtype, device, frames, num_cameras, size, paper, options):
     from torchconic.app.gestures import gesture_states
     from torchconic.app.tracking import TrackOptions, Tracker, track_sequence
 
@@ -164,7 +165,7 @@ def _tracking_fps(dtype, device, frames, num_cameras, size, paper):
         targets = (tc.SilhouetteRenderer(hand, cams)(truth) > 0).double()
     # placement="hull": the steady tracking rate; the first-frame search (about 0.7 s once per
     # sequence, scripts/placement.py) would dominate a 50-frame sequence.
-    settings = dict(dtype=str(dtype).split(".")[-1], placement="hull")
+    settings = dict(dtype=str(dtype).split(".")[-1], placement="hull", **options)
     options = TrackOptions.paper(**settings) if paper else TrackOptions(**settings)
     tracker = Tracker(hand, cams, options, binary=True, device=device)
     t0 = time.perf_counter()
@@ -458,6 +459,8 @@ def _tracking_only(dtype, device, kernel_threads=None, repeats: int = 3) -> int:
     runs = {"default": dict(kernel_threads=threads), "default, 1 kernel thread": dict(kernel_threads=1),
             "default, kernel calls as before": dict(kernel_threads=threads, path="parts"),
             "default, torch reduction + step": dict(kernel_threads=threads, path="torch tail"),
+            "default with the release": dict(kernel_threads=threads, options=dict(release=0.03)),
+            "previous default (unseen_gain 1)": dict(kernel_threads=threads, options=dict(unseen_gain=1.0)),
             "paper": dict(paper=True, kernel_threads=threads)}
     best = {}
     for _ in range(repeats):
@@ -475,7 +478,9 @@ def _tracking_only(dtype, device, kernel_threads=None, repeats: int = 3) -> int:
           f"{fastest / best['default, 1 kernel thread'][0]:.2f}x; against the normal equations as four kernel "
           f"calls and the trial in torch ops around the kernel's step: "
           f"{fastest / best['default, kernel calls as before'][0]:.2f}x; against their reduction and "
-          f"the LM step in torch ops: {fastest / best['default, torch reduction + step'][0]:.2f}x)")
+          f"the LM step in torch ops: {fastest / best['default, torch reduction + step'][0]:.2f}x; against "
+          f"itself with the release: {fastest / best['default with the release'][0]:.2f}x, and the "
+          f"previous default: {fastest / best['previous default (unseen_gain 1)'][0]:.2f}x)")
     return 0
 
 

@@ -30,9 +30,11 @@ the forearm's erasing, which should cost nothing here: these masks have no forea
 reach the image border: ``forearm="erase-border"``); ``robust-plane``, the default with the erasing
 of two sessions ago (the half-plane cut alone, no refit at the fit: ``forearm="erase-plane"``); and
 ``robust-nosweep``, the default without the recovery's finger sweep (``finger_sweep=False``);
-and, only when named in ``--trackers`` (3-4 times slower), ``robust-apart``: the default with the
-interpenetration prior (``interpenetration=1``), and ``robust-unseen``: the default with the
-prediction damped for entries the silhouettes do not see (``unseen_gain=0.75``).
+and, only when named in ``--trackers``: ``robust-apart`` (3-4 times slower), the default with the
+interpenetration prior (``interpenetration=1``); ``robust-previous``, the default before the
+prediction was damped for entries the silhouettes do not see (``unseen_gain=1``); and
+``robust-release``, the default with the temporal prior released (``release=0.03``). (``temporal``
+and the trackers after it take the default's ``unseen_gain``.)
 
 Per setting and tracker: the share of frames with every joint within 10 mm, the mean and worst
 joint error, the longest loss (consecutive frames with some joint beyond 10 mm), the frames
@@ -85,10 +87,13 @@ TRACKERS = {
     "robust-nosweep": {"finger_sweep": False},
     # The default with the interpenetration prior (off by default): the same run's comparison.
     "robust-apart": {"interpenetration": 1.0},
-    # The default with the prediction damped where the silhouettes do not see an entry (off by default).
-    "robust-unseen": {"unseen_gain": 0.75},
+    # The default before the prediction was damped where the silhouettes do not see an entry: the
+    # same run's comparison.
+    "robust-previous": {"unseen_gain": 1.0},
+    # The default with the release of the temporal prior (TrackOptions.release; off by default).
+    "robust-release": {"release": 0.03},
 }
-ON_REQUEST = ("robust-apart", "robust-unseen")  # measured only when named in --trackers
+ON_REQUEST = ("robust-apart", "robust-previous", "robust-release")  # measured only when named in --trackers
 WITHIN_MM = 10.0
 
 

@@ -594,12 +594,25 @@ def test_fit_velocity_gain_is_recorded_and_checked(sequence, tmp_path, capsys):
 def test_fit_unseen_gain_is_recorded_and_checked(sequence, tmp_path, capsys):
     data, _ = sequence
     out = tmp_path / "unseen"
-    assert _fit_two_frames(capsys, data, out, "--unseen-gain", "0.75")["unseen_gain"] == 0.75
-    assert "unseen_gain 0.75 vs 1.0" in _default_resume_refused(capsys, data, out)  # the default is another run
+    assert _fit_two_frames(capsys, data, out, "--unseen-gain", "0.5")["unseen_gain"] == 0.5
+    assert "unseen_gain 0.5 vs 0.75" in _default_resume_refused(capsys, data, out)  # the default is another run
     records = [json.loads(line) for line in (out / "poses.jsonl").read_text().splitlines()]
     assert all(len(r["seen"]) == 26 for r in records)  # what --resume predicts the next frame with
+    before = tmp_path / "before"  # 1: the tracker of before, which computes and records no shares
+    assert _fit_two_frames(capsys, data, before, "--unseen-gain", "1")["unseen_gain"] == 1.0
+    assert all("seen" not in json.loads(line) for line in (before / "poses.jsonl").read_text().splitlines())
     _bad_values_refused(capsys, data, tmp_path, "--unseen-gain", ("-0.1", "1.5", "nan", "half"),
                         "expected a number in [0, 1]")
+
+
+def test_fit_release_is_recorded_and_checked(sequence, tmp_path, capsys):
+    data, _ = sequence
+    out = tmp_path / "release"
+    assert _fit_two_frames(capsys, data, out, "--release", "0.03")["release"] == 0.03
+    assert "release 0.03 vs None" in _default_resume_refused(capsys, data, out)  # the default is another run
+    assert _fit_two_frames(capsys, data, tmp_path / "none", "--release", "None")["release"] is None
+    _bad_values_refused(capsys, data, tmp_path, "--release", ("0", "1", "nan", "-0.5", "some"),
+                        "expected 'none' or a number in (0, 1)")
 
 
 def test_fit_tracker_paper_records_the_papers_options(sequence, tmp_path, capsys):

@@ -8,6 +8,7 @@ import torchconic as tc
 from torchconic.app.tracking import PAPER_TRACKER, FrameFit, TrackHistory, TrackOptions, Tracker, _drifting, track_sequence
 from torchconic.cameras import demo_cameras
 from torchconic.errors import TorchconicError
+from torchconic.priors import TemporalPrior
 
 from test_tracking import hand, one_thread  # noqa: F401 (fixtures: the default hand, one torch thread)
 
@@ -205,7 +206,7 @@ def test_the_prediction_damps_the_entries_the_silhouettes_do_not_see(hand, camer
     half = Tracker(hand, cameras, TrackOptions(unseen_gain=0.5)).predict(b, a, seen)
     torch.testing.assert_close(half[0, 12], b[0, 12] + 0.75 * 0.1)
     constant = Tracker(hand, cameras, TrackOptions()).predict(b, a)
-    assert torch.equal(Tracker(hand, cameras, TrackOptions()).predict(b, a, seen), constant)
+    assert torch.equal(Tracker(hand, cameras, TrackOptions(unseen_gain=1.0)).predict(b, a, seen), constant)
     assert torch.equal(Tracker(hand, cameras, TrackOptions(unseen_gain=0.5)).predict(b, a), constant)
 
 
@@ -337,3 +338,36 @@ def test_the_fine_profile_refines_the_sharp_fit_and_judges_the_frame(hand, camer
     judged = float(fine.judge.cost(fits["fine"].state, target))
     assert fits["fine"].cost == pytest.approx(judged, rel=3.5e-3)
     assert abs(float(sharp.judge.cost(fits["fine"].state, target)) - judged) > 0.05 * judged
+
+
+def test_the_release_frees_a_joint_the_prior_holds_back(hand):
+    """A joint that moved while the prediction lagged (the thumb's last joint, 0.3 half-angle radians
+    behind): from the true pose LM with the prior towards the lagging prediction ends between the
+    two; the release refits without the prior and keeps that fit, whose silhouette cost is at
+    least ``release`` lower, with the prior's cost added as the frame's. Without an anchor, or where
+    the cost would not fall that far, the fit is the one without the release."""
+    cams = demo_cameras(3, (120, 160))
+    truth = hand.rest_state(1)
+    truth[0, 9] += 0.3
+    tracker, before = Tracker(hand, cams, TrackOptions(release=0.03)), Tracker(hand, cams, TrackOptions())
+    assert tracker.releases and not before.releases  # the default: no release
+    assert not Tracker(hand, cams, TrackOptions.paper(release=0.03)).releases  # no prior, nothing to release
+    two = Tracker(hand, demo_cameras(2, (120, 160)), TrackOptions(release=0.03))
+    assert not two.releases  # two views: the prior holds
+    target = tracker.target(_masks(hand, cams, truth)[0])
+    lagging = truth.clone()
+    lagging[0, 9] -= 0.3
+    released = tracker.fit(target, truth.float(), anchor=lagging.float())
+    held = before.fit(target, truth.float(), anchor=lagging.float())
+    data = [float(tracker.judge.cost(f.state, target)[0]) for f in (released, held)]
+    assert data[0] <= (1 - tracker.options.release) * data[1], data
+
+    def error(fit):
+        return float((hand.joints(fit.state.double()) - hand.joints(truth)).norm(dim=-1).max())
+
+    assert error(released) < error(held), (error(released), error(held))
+    prior = TemporalPrior(lagging.float(), tracker._temporal_weights).cost(released.state)
+    torch.testing.assert_close(released.cost, data[0] + float(prior[0]), rtol=1e-5, atol=1e-3)
+    free = tracker.fit(target, lagging.float())  # no anchor: no prior, nothing released
+    assert torch.equal(free.state, before.fit(target, lagging.float()).state)
+    assert Tracker(hand, cams, TrackOptions(release=0.5)).release(target, held.state, lagging.float()) is None

@@ -252,6 +252,12 @@ def test_options_are_checked():
     for gain in (-0.1, 1.5, math.nan):
         with pytest.raises(TorchconicError, match=r"unseen_gain must be a share in \[0, 1\]"):
             TrackOptions(unseen_gain=gain)
+    for share in (0.0, 1.0, -0.1, math.nan):
+        with pytest.raises(TorchconicError, match=r"release must be None or a share in \(0, 1\)"):
+            TrackOptions(release=share)
+    with pytest.raises(TorchconicError, match="release_iterations must be >= 1"):
+        TrackOptions(release_iterations=0)
+    assert TrackOptions(release=None).release is None
 
 
 def test_read_run_gives_one_line_errors(tmp_path):
@@ -376,11 +382,12 @@ def test_history_from_older_records_has_no_ious():
 def test_the_seen_shares_are_recorded_and_a_rebuilt_history_predicts_with_them(in_memory, hand):
     """unseen_gain < 1: every tracked frame gets its seen shares (D, in [0, 1]), its record carries
     them, and the history rebuilt from the records continues as the uninterrupted run (--resume);
-    the default neither computes nor writes them."""
+    unseen_gain 1 (the tracker of before) neither computes nor writes them."""
     cams, targets = in_memory
     init = gesture_states(hand, "fist", 4)[:1].float()
     tracker = Tracker(hand, cams, TrackOptions(iterations=5, unseen_gain=0.5))
-    assert tracker.weighs_seen and not Tracker(hand, cams, TrackOptions()).weighs_seen
+    assert tracker.weighs_seen and Tracker(hand, cams, TrackOptions()).weighs_seen  # the default's 0.75
+    assert not Tracker(hand, cams, TrackOptions(unseen_gain=1.0)).weighs_seen
     whole = list(track_sequence(tracker, targets, init=init))
     for fit in whole:
         assert len(fit.seen) == hand.num_dof and all(0.0 <= s <= 1.0 for s in fit.seen), fit.seen
@@ -389,18 +396,31 @@ def test_the_seen_shares_are_recorded_and_a_rebuilt_history_predicts_with_them(i
     rebuilt = TrackHistory.from_records(records, tracker.options.suspect_window, tracker.dtype)
     assert rebuilt.seen == whole[1].seen
     assert _states(list(track_sequence(tracker, targets[2:], history=rebuilt))) == _states(whole[2:])
-    default = Tracker(hand, cams, TrackOptions(iterations=5))
-    fit = next(track_sequence(default, targets, init=init))
-    assert fit.seen == () and "seen" not in default.record("000000", fit)
+    before = Tracker(hand, cams, TrackOptions(iterations=5, unseen_gain=1.0))
+    fit = next(track_sequence(before, targets, init=init))
+    assert fit.seen == () and "seen" not in before.record("000000", fit)
 
 
 def test_a_run_json_from_before_unseen_gain(full_run, sequence, hand, tmp_path):
-    """An older run.json has no unseen_gain: every entry had the velocity gain (unseen_gain 1, the
-    default), so another unseen_gain is another run, except for the paper's tracker (no prediction)."""
+    """An older run.json has no unseen_gain: every entry had the velocity gain (unseen_gain 1, not
+    today's default), so another unseen_gain is another run, except for the paper's tracker (no prediction)."""
     out, _, records = full_run
     frames = [r["frame"] for r in records]
-    cases = ((TrackOptions(), TrackOptions(unseen_gain=0.75), r"\(unseen_gain 1.0 vs 0.75\)"),
-             (TrackOptions(), TrackOptions(), None),
+    cases = ((TrackOptions(), TrackOptions(), r"\(unseen_gain 1.0 vs 0.75\)"),
+             (TrackOptions(), TrackOptions(unseen_gain=1.0), None),
              (TrackOptions.paper(unseen_gain=0.5), TrackOptions.paper(), None))
     for k, (before, now, differs) in enumerate(cases):
         _check_older_run(tmp_path / str(k), sequence, hand, frames, before, now, ["unseen_gain"] * (k < 2), differs)
+
+
+def test_a_run_json_from_before_release(full_run, sequence, hand, tmp_path):
+    """An older run.json has no release: no fit was released (None, the default), so another release
+    is another run, except without the temporal prior (the paper's tracker: nothing to release)."""
+    out, _, records = full_run
+    frames = [r["frame"] for r in records]
+    cases = ((TrackOptions(), TrackOptions(release=0.03), r"\(release None vs 0.03\)"),
+             (TrackOptions(), TrackOptions(), None),
+             (TrackOptions.paper(), TrackOptions.paper(release=0.03), None),
+             (TrackOptions.paper(release=0.1), TrackOptions.paper(), None))
+    for k, (before, now, differs) in enumerate(cases):
+        _check_older_run(tmp_path / str(k), sequence, hand, frames, before, now, ["release"] * (k < 3), differs)

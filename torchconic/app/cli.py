@@ -114,6 +114,13 @@ def _unseen_gain(text: str) -> float:
     return _checked_number(text, lambda v: 0 <= v <= 1, "a number in [0, 1]")
 
 
+def _release(text: str) -> Optional[float]:
+    """``--release``: ``none`` (None: no release) or a number in (0, 1) (:attr:`TrackOptions.release`)."""
+    if text.strip().lower() == "none":
+        return None
+    return _checked_number(text, lambda v: 0 < v < 1, "'none' or a number in (0, 1)")
+
+
 def _velocity_gain(text: str) -> float:
     """``--velocity-gain``: a finite number >= 0 (:attr:`TrackOptions.velocity_gain`)."""
     return _checked_number(text, lambda v: math.isfinite(v) and v >= 0, "a finite number >= 0")
@@ -228,7 +235,8 @@ def _track_options(args: argparse.Namespace) -> TrackOptions:
         raise CommandError("--resume and --overwrite exclude each other")
     options = dict(iterations=args.iterations, saturation=args.saturation, dtype=args.dtype,
                    silhouette=args.silhouette, threshold=args.threshold, limits=not args.no_limits,
-                   placement=args.placement, velocity_gain=args.velocity_gain, unseen_gain=args.unseen_gain)
+                   placement=args.placement, velocity_gain=args.velocity_gain, unseen_gain=args.unseen_gain,
+                   release=args.release)
     return TrackOptions.paper(**options) if args.tracker == "paper" else TrackOptions(**options)
 
 
@@ -466,9 +474,13 @@ def _add_fit_options(parser: argparse.ArgumentParser, resume: str, overwrite: st
                              "better and lost faster random motion: see the README)")
     parser.add_argument("--unseen-gain", type=_unseen_gain, default=TrackOptions.unseen_gain, metavar="U",
                         help="the prediction's gain of a joint the last frame's silhouettes do not see, as a "
-                             f"share of --velocity-gain (default {TrackOptions.unseen_gain:g}: every joint alike; "
-                             "0.75 held closing fists better and lost fingers passing through each other: "
-                             "see the README)")
+                             f"share of --velocity-gain (default {TrackOptions.unseen_gain:g}; 1: every joint "
+                             "alike, the tracker of before; 0.75 holds closing fists better and loses fingers "
+                             "passing through each other: see the README)")
+    parser.add_argument("--release", type=_release, default=TrackOptions.release, metavar="R",
+                        help="with 3 cameras or more, the robust tracker's fit refined again without the "
+                             "temporal prior, kept where its silhouette cost is this share lower (e.g. 0.03; "
+                             "default none: no release; it costs about a sixth of the rate: see the README)")
     parser.add_argument("--placement", choices=["search", "hull"], default=TrackOptions.placement,
                         help="first frame without init.json: search the hand's orientation, or move the rest "
                              f"pose to the silhouettes' visual-hull centre (default {TrackOptions.placement})")

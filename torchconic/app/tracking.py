@@ -137,6 +137,11 @@ COMPACT_LM = True
 # prior's information (w^2). Entries the silhouettes pin down get 100-1000 times it at the fit, a
 # finger folded over the palm in the closing fist falls below 0.01 times (measured, 3 cameras).
 SEEN_INFORMATION = 10.0
+# The release (Tracker.release) needs this many cameras. Two views leave poses that explain both
+# silhouettes better than the truth (a thumb folded along both lines of sight), and there the prior
+# is what holds the truth: measured with 2 cameras, brisk seed 8, the release took a thumb 8-27 mm
+# off at a cost below the truth's (README, "The prior released").
+RELEASE_CAMERAS = 3
 
 
 class RunError(TorchconicError):
@@ -248,12 +253,22 @@ class TrackOptions:
             step on, ``s_i`` its share seen (:meth:`Tracker.seen`: the information the data give the
             entry at the last fit, against :data:`SEEN_INFORMATION` times the temporal prior's). A
             folded finger's extrapolated step is then damped, a finger the data pin down keeps its
-            velocity. 1 (the default): every entry at ``velocity_gain``, the poses of before the
-            option to the bit. Binary silhouettes with the temporal prior only (without it nothing
-            feeds a drift). Measured against 1 (``scripts/robustness.py``'s masks, README): 0.75
-            holds the 3-camera closing fist (worst joint 14.5 -> 9.6 mm; 2 / 6 cameras 52.2 / 3.6 ->
-            60.6 / 4.1) and gains on random motions of fingers kept apart (seeds 0-7: 87.7% -> 89.2%
-            of the frames within 10 mm) but loses fingers that pass through each other (87.5% -> 84.5%).
+            velocity. 1: every entry at ``velocity_gain`` (the tracker before 0.75 became the
+            default). Binary silhouettes with the temporal prior only (without it nothing feeds a
+            drift). Measured against 1 (``scripts/robustness.py``'s masks, README): 0.75 holds the
+            3-camera closing fist (worst joint 14.5 -> 9.6 mm; 2 / 6 cameras 52.2 / 3.6 -> 60.6 /
+            4.1), the demo (0.67 / 22.96 -> 0.36 / 3.79 mm mean / worst) and gains on random motions
+            of fingers kept apart (seeds 0-7: 87.7% -> 89.2% of the frames within 10 mm) but loses
+            fingers that pass through each other (87.5% -> 84.8%).
+        release, release_iterations: each anchored fit (a tracked frame's) refined again for
+            ``release_iterations`` of LM on the judging profile without the temporal prior, kept
+            where its silhouette cost falls by at least the share ``release`` (:meth:`Tracker.release`):
+            a joint that moved while hidden is held back by the prior once it shows again. None (the
+            default): no release. Binary silhouettes with the sharp profiles and the temporal prior,
+            from :data:`RELEASE_CAMERAS` (3) cameras or more, only. Measured with 0.03 against None
+            (README, "The prior released"): brisk 3 cameras 97.5% -> 98.8% of the frames within 10 mm
+            (seeds 0-7), seeds 12-15 92.0% against 91.9%, the same on seeds 8-11, for about 18% of the
+            tracking rate (the release's 10 iterations run on every frame), so it is not the default.
         interpenetration: weight of the interpenetration prior (:class:`~torchconic.priors.Interpenetration`,
             per mm of overlap) added to the cost; 0 leaves it out.
         sharp_saturation, sharp_iterations: the annealed edge on binary silhouettes: after LM on
@@ -303,7 +318,7 @@ class TrackOptions:
     finger_check: Optional[float] = 0.01
     motion: str = "velocity"
     velocity_gain: float = 1.0
-    unseen_gain: float = 1.0
+    unseen_gain: float = 0.75
     interpenetration: float = 0.0
     sharp_saturation: Optional[float] = 0.2
     sharp_iterations: int = 10
@@ -312,6 +327,8 @@ class TrackOptions:
     reacquire_after: int = 5
     forearm: str = "erase"
     temporal: float = 30.0
+    release: Optional[float] = None
+    release_iterations: int = 10
 
     @classmethod
     def paper(cls, **options) -> "TrackOptions":
@@ -339,6 +356,10 @@ class TrackOptions:
             raise TorchconicError(f"velocity_gain must be a finite share >= 0, got {self.velocity_gain}")
         if not 0 <= self.unseen_gain <= 1:  # NaN fails too
             raise TorchconicError(f"unseen_gain must be a share in [0, 1], got {self.unseen_gain}")
+        if self.release is not None and not 0 < self.release < 1:  # NaN fails too
+            raise TorchconicError(f"release must be None or a share in (0, 1), got {self.release}")
+        if self.release_iterations < 1:
+            raise TorchconicError(f"release_iterations must be >= 1, got {self.release_iterations}")
         if not (math.isfinite(self.temporal) and self.temporal >= 0):
             raise TorchconicError(f"temporal must be a finite weight >= 0, got {self.temporal}")
         if not (math.isfinite(self.interpenetration) and self.interpenetration >= 0):
@@ -574,9 +595,44 @@ class Tracker:
             result = self._sharpen(target, result.state, anchor)
             steps = steps + result.iterations
         best = int(result.cost.argmin()) if init.shape[0] > 1 else 0
-        state = result.state[best:best + 1]
-        return FrameFit(state, float(result.cost[best]), int(steps[best]), bool(result.converged[best]),
-                        True, starts=init.shape[0], iou=self.iou(target, state))
+        state, cost = result.state[best:best + 1], float(result.cost[best])
+        steps, converged = int(steps[best]), bool(result.converged[best])
+        if anchor is not None and self.releases:
+            released = self.release(target, state, anchor)
+            if released is not None:
+                state, cost, more, converged = released
+                steps += more
+        return FrameFit(state, cost, steps, converged, True, starts=init.shape[0], iou=self.iou(target, state))
+
+    @property
+    def releases(self) -> bool:
+        """Whether an anchored fit gets :meth:`release`: ``release`` set, binary data with the sharp
+        profiles and the temporal prior (without the prior there is nothing to release), from at
+        least :data:`RELEASE_CAMERAS` cameras."""
+        o = self.options
+        return (o.release is not None and bool(self.sharp) and self.binary and o.temporal > 0
+                and self.cameras.num_cameras >= RELEASE_CAMERAS)
+
+    def release(self, target: torch.Tensor, state: torch.Tensor, anchor: torch.Tensor):
+        """The fit ``state`` (1, D) refined again on the judging profile *without* the temporal prior
+        (``release_iterations`` of LM), kept where its silhouette cost on ``target`` (1, C, H, W) is
+        at least the share ``release`` below the fit's: ``(state, cost, iterations, converged)``, the
+        cost with the prior towards ``anchor`` (1, D) as the fit's; None where it is not kept.
+
+        The prior holds what the silhouettes do not see, and that includes a joint that began to move
+        while hidden: its prediction then lags, and once the joint shows again the prior holds it back
+        where the data would take it (measured, brisk 3 cameras seed 4: the thumb's last joint 20-43
+        degrees behind; from the true pose LM with the prior ends 6-13 mm off, without it 1-3 mm).
+        Only a clear fall of the data cost is taken, so a hidden entry's small drift is not.
+        """
+        o = self.options
+        before = float(self.judge.cost(state, target)[0])
+        result = fit_staged(self.judge, target, state, [(None, o.release_iterations)], **self._lm())
+        after = float(result.cost[0])
+        if not after <= (1 - o.release) * before:
+            return None
+        prior = TemporalPrior(anchor.to(self.device, self.dtype), self._temporal_weights).cost(result.state)
+        return result.state, after + float(prior[0]), int(result.iterations[0]), bool(result.converged[0])
 
     def anchored(self, model, anchor: Optional[torch.Tensor]):
         """``model`` plus the temporal prior towards ``anchor`` (1, D) (``temporal`` weight,
@@ -1449,11 +1505,11 @@ def run_description(data: str, hand, hand_file: Optional[str], options: TrackOpt
 _ADDED_OPTIONS = {"placement": "hull", "recovery": False, "motion": "none", "interpenetration": 0.0,
                   "sharp_saturation": None, "fine_saturation": None, "temporal": 0.0, "forearm": "none",
                   "finger_sweep": False, "finger_check": None, "velocity_gain": 1.0,
-                  "unseen_gain": 1.0}
+                  "unseen_gain": 1.0, "release": None}
 _FLAG_OPTIONS = ("suspect_iou", "suspect_cost", "suspect_window", "suspect_iou_drop", "search_rotations",
                  "reacquire_rotations", "search_starts",
                  "search_iterations", "recovery_starts", "recovery_keep", "sharp_iterations", "fine_iterations",
-                 "reacquire_after")
+                 "reacquire_after", "release_iterations")
 
 
 def _differences(old: Dict[str, Any], new: Dict[str, Any]) -> List[str]:
@@ -1469,6 +1525,9 @@ def _differences(old: Dict[str, Any], new: Dict[str, Any]) -> List[str]:
     if isinstance(options, dict) and options.get("motion") == new["options"].get("motion") == "none":
         # Without a motion prediction its gains decide nothing (the paper's tracker).
         options = {**options, **{k: new["options"].get(k) for k in ("velocity_gain", "unseen_gain")}}
+    if isinstance(options, dict) and options.get("temporal") == new["options"].get("temporal") == 0:
+        # Without the temporal prior there is nothing to release (the paper's tracker).
+        options = {**options, **{k: new["options"].get(k) for k in ("release", "release_iterations")}}
     flat_old = {**{k: v for k, v in old.items() if k != "options"}, **options}
     flat_new = {**{k: v for k, v in new.items() if k != "options"}, **new["options"]}
     keys = list(flat_new) + ["frames"] * ("frames" not in flat_new)  # a selection, or none, must match too
