@@ -215,8 +215,11 @@ def sequence(tmp_path_factory, hand):
 
 
 def test_resume_of_a_run_written_without_the_new_keys(sequence, hand, tmp_path):
+    # unseen_gain 1: the records of before had no seen shares either (a resume without them predicts
+    # as unseen_gain 1 does; test_tracking checks a resume with them)
+    before = dict(unseen_gain=1.0)
     full = str(tmp_path / "full")
-    track_folder(sequence, full, hand)
+    track_folder(sequence, full, hand, TrackOptions(**before))
     records = read_records(os.path.join(full, "poses.jsonl"), POSE_KEYS)[0]
     assert all({"starts", "iou", "suspect"} <= set(r) for r in records)
     assert records[0]["starts"] >= TrackOptions().search_starts + 1 + (SEARCH_ALTERNATIVES > 0)
@@ -235,8 +238,8 @@ def test_resume_of_a_run_written_without_the_new_keys(sequence, hand, tmp_path):
             f.write(json.dumps({k: r[k] for k in POSE_KEYS}) + "\n")
     # an older run.json meant the hull placement
     with pytest.raises(Exception, match="placement 'hull' vs 'search'"):
-        track_folder(sequence, old, hand, resume=True)
-    summary = track_folder(sequence, old, hand, TrackOptions(placement="hull"), resume=True)
+        track_folder(sequence, old, hand, TrackOptions(**before), resume=True)
+    summary = track_folder(sequence, old, hand, TrackOptions(placement="hull", **before), resume=True)
     assert summary["new_frames"] == 2
     resumed = read_records(os.path.join(old, "poses.jsonl"), POSE_KEYS)[0]
     assert [list(r) for r in resumed[:2]] == [list(POSE_KEYS)] * 2
