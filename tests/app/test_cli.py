@@ -571,6 +571,13 @@ def _default_resume_refused(capsys, data, out) -> str:
     return error_line(err)
 
 
+def _recorded_and_refused(capsys, data, out, option, text, key, value):
+    """``fit DATA OUT option text``: run.json records ``key`` as ``value``, and resuming the run with the
+    default options is refused naming ``key value vs`` the default (another run)."""
+    assert _fit_two_frames(capsys, data, out, option, text)[key] == value
+    assert f"{key} {value!r} vs {getattr(tracking.TrackOptions, key)!r}" in _default_resume_refused(capsys, data, out)
+
+
 def _bad_values_refused(capsys, data, tmp_path, option, values, expected):
     """``fit DATA BAD option value`` for each of ``values``: argparse's exit 2 with ``option: expected``,
     and nothing written."""
@@ -584,9 +591,7 @@ def _bad_values_refused(capsys, data, tmp_path, option, values, expected):
 
 def test_fit_velocity_gain_is_recorded_and_checked(sequence, tmp_path, capsys):
     data, _ = sequence
-    out = tmp_path / "gain"
-    assert _fit_two_frames(capsys, data, out, "--velocity-gain", "0.75")["velocity_gain"] == 0.75
-    assert "velocity_gain 0.75 vs 1.0" in _default_resume_refused(capsys, data, out)  # the default is another run
+    _recorded_and_refused(capsys, data, tmp_path / "gain", "--velocity-gain", "0.75", "velocity_gain", 0.75)
     _bad_values_refused(capsys, data, tmp_path, "--velocity-gain", ("-1", "nan", "fast"),
                         "expected a finite number >= 0")
 
@@ -594,8 +599,7 @@ def test_fit_velocity_gain_is_recorded_and_checked(sequence, tmp_path, capsys):
 def test_fit_unseen_gain_is_recorded_and_checked(sequence, tmp_path, capsys):
     data, _ = sequence
     out = tmp_path / "unseen"
-    assert _fit_two_frames(capsys, data, out, "--unseen-gain", "0.5")["unseen_gain"] == 0.5
-    assert "unseen_gain 0.5 vs 0.75" in _default_resume_refused(capsys, data, out)  # the default is another run
+    _recorded_and_refused(capsys, data, out, "--unseen-gain", "0.5", "unseen_gain", 0.5)
     records = [json.loads(line) for line in (out / "poses.jsonl").read_text().splitlines()]
     assert all(len(r["seen"]) == 26 for r in records)  # what --resume predicts the next frame with
     before = tmp_path / "before"  # 1: the tracker of before, which computes and records no shares
@@ -607,9 +611,7 @@ def test_fit_unseen_gain_is_recorded_and_checked(sequence, tmp_path, capsys):
 
 def test_fit_release_is_recorded_and_checked(sequence, tmp_path, capsys):
     data, _ = sequence
-    out = tmp_path / "release"
-    assert _fit_two_frames(capsys, data, out, "--release", "0.03")["release"] == 0.03
-    assert "release 0.03 vs None" in _default_resume_refused(capsys, data, out)  # the default is another run
+    _recorded_and_refused(capsys, data, tmp_path / "release", "--release", "0.03", "release", 0.03)
     assert _fit_two_frames(capsys, data, tmp_path / "none", "--release", "None")["release"] is None
     _bad_values_refused(capsys, data, tmp_path, "--release", ("0", "1", "nan", "-0.5", "some"),
                         "expected 'none' or a number in (0, 1)")

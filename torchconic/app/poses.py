@@ -40,6 +40,9 @@ class PoseFileError(InputFileError):
     """A pose file cannot be read; the one-line message names the file, the line and the field."""
 
 
+# A per-camera IoU or a per-entry seen share: a list of shares.
+_SHARES: Tuple[Callable[[Any], bool], str] = (
+    lambda v: isinstance(v, list) and all(is_number(u) and 0 <= u <= 1 for u in v), "a list of numbers in [0, 1]")
 # The fit's fields of a poses.jsonl line: what each must be, and how an error says it.
 _FIT_FIELDS: Dict[str, Tuple[Callable[[Any], bool], str]] = {
     "cost": (is_number, "a finite number"),
@@ -47,10 +50,8 @@ _FIT_FIELDS: Dict[str, Tuple[Callable[[Any], bool], str]] = {
     "converged": (lambda v: type(v) is bool, "true or false"),
     "tracked": (lambda v: type(v) is bool, "true or false"),
     "starts": (lambda v: type(v) is int and v >= 0, "a count of starts"),
-    "iou": (lambda v: isinstance(v, list) and all(is_number(u) and 0 <= u <= 1 for u in v),
-            "a list of numbers in [0, 1]"),
-    "seen": (lambda v: isinstance(v, list) and all(is_number(u) and 0 <= u <= 1 for u in v),
-             "a list of numbers in [0, 1]"),
+    "iou": _SHARES,
+    "seen": _SHARES,
     "suspect": (lambda v: type(v) is bool, "true or false"),
 }
 

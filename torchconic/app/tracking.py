@@ -1510,6 +1510,11 @@ _FLAG_OPTIONS = ("suspect_iou", "suspect_cost", "suspect_window", "suspect_iou_d
                  "reacquire_rotations", "search_starts",
                  "search_iterations", "recovery_starts", "recovery_keep", "sharp_iterations", "fine_iterations",
                  "reacquire_after", "release_iterations")
+# Options that decide nothing while another is at its idle value, so any values of them match then:
+# the prediction's gains without a motion prediction, the release without the temporal prior (both:
+# the paper's tracker).
+_IDLE_OPTIONS = (("motion", "none", ("velocity_gain", "unseen_gain")),
+                 ("temporal", 0, ("release", "release_iterations")))
 
 
 def _differences(old: Dict[str, Any], new: Dict[str, Any]) -> List[str]:
@@ -1522,12 +1527,9 @@ def _differences(old: Dict[str, Any], new: Dict[str, Any]) -> List[str]:
         if older:
             flags = {k: new["options"][k] for k in _FLAG_OPTIONS if k not in options}
             options = {**older, **flags, **options}
-    if isinstance(options, dict) and options.get("motion") == new["options"].get("motion") == "none":
-        # Without a motion prediction its gains decide nothing (the paper's tracker).
-        options = {**options, **{k: new["options"].get(k) for k in ("velocity_gain", "unseen_gain")}}
-    if isinstance(options, dict) and options.get("temporal") == new["options"].get("temporal") == 0:
-        # Without the temporal prior there is nothing to release (the paper's tracker).
-        options = {**options, **{k: new["options"].get(k) for k in ("release", "release_iterations")}}
+    for option, idle, moot in _IDLE_OPTIONS:
+        if isinstance(options, dict) and options.get(option) == new["options"].get(option) == idle:
+            options = {**options, **{k: new["options"].get(k) for k in moot}}
     flat_old = {**{k: v for k, v in old.items() if k != "options"}, **options}
     flat_new = {**{k: v for k, v in new.items() if k != "options"}, **new["options"]}
     keys = list(flat_new) + ["frames"] * ("frames" not in flat_new)  # a selection, or none, must match too
