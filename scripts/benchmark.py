@@ -460,7 +460,7 @@ def _tracking_only(dtype, device, kernel_threads=None, repeats: int = 3) -> int:
             "default, kernel calls as before": dict(kernel_threads=threads, path="parts"),
             "default, torch reduction + step": dict(kernel_threads=threads, path="torch tail"),
             "default with the release": dict(kernel_threads=threads, options=dict(release=0.03)),
-            "previous default (unseen_gain 1)": dict(kernel_threads=threads, options=dict(unseen_gain=1.0)),
+            "previous default (no re-seeds)": dict(kernel_threads=threads, options=dict(reseed=None)),
             "paper": dict(paper=True, kernel_threads=threads)}
     best = {}
     for _ in range(repeats):
@@ -480,7 +480,8 @@ def _tracking_only(dtype, device, kernel_threads=None, repeats: int = 3) -> int:
           f"{fastest / best['default, kernel calls as before'][0]:.2f}x; against their reduction and "
           f"the LM step in torch ops: {fastest / best['default, torch reduction + step'][0]:.2f}x; against "
           f"itself with the release: {fastest / best['default with the release'][0]:.2f}x, and the "
-          f"previous default: {fastest / best['previous default (unseen_gain 1)'][0]:.2f}x)")
+          f"previous default (without the finger check's re-seeds): "
+          f"{fastest / best['previous default (no re-seeds)'][0]:.2f}x)")
     return 0
 
 

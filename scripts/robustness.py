@@ -32,8 +32,10 @@ of two sessions ago (the half-plane cut alone, no refit at the fit: ``forearm="e
 ``robust-nosweep``, the default without the recovery's finger sweep (``finger_sweep=False``);
 and, only when named in ``--trackers``: ``robust-apart`` (3-4 times slower), the default with the
 interpenetration prior (``interpenetration=1``); ``robust-previous``, the default before the
-prediction was damped for entries the silhouettes do not see (``unseen_gain=1``); and
-``robust-release``, the default with the temporal prior released (``release=0.03``). (``temporal``
+prediction was damped for entries the silhouettes do not see (``unseen_gain=1``);
+``robust-release``, the default with the temporal prior released (``release=0.03``); and
+``robust-noreseed``, the default without the finger check's re-seeds (``reseed=None``, the default
+before them). (``temporal``
 and the trackers after it take the default's ``unseen_gain``.)
 
 Per setting and tracker: the share of frames with every joint within 10 mm, the mean and worst
@@ -92,8 +94,11 @@ TRACKERS = {
     "robust-previous": {"unseen_gain": 1.0},
     # The default with the release of the temporal prior (TrackOptions.release; off by default).
     "robust-release": {"release": 0.03},
+    # The default before the finger check's re-seeds (TrackOptions.reseed): the same run's comparison.
+    "robust-noreseed": {"reseed": None},
 }
-ON_REQUEST = ("robust-apart", "robust-previous", "robust-release")  # measured only when named in --trackers
+# Measured only when named in --trackers.
+ON_REQUEST = ("robust-apart", "robust-previous", "robust-release", "robust-noreseed")
 WITHIN_MM = 10.0
 
 

@@ -8,6 +8,7 @@ import torchconic as tc
 from torchconic.app.tracking import PAPER_TRACKER, FrameFit, TrackHistory, TrackOptions, Tracker, _drifting, track_sequence
 from torchconic.cameras import demo_cameras
 from torchconic.errors import TorchconicError
+from torchconic.multistart import finger_groups
 from torchconic.priors import TemporalPrior
 
 from test_tracking import hand, one_thread  # noqa: F401 (fixtures: the default hand, one torch thread)
@@ -106,7 +107,60 @@ def test_the_finger_check_refinds_a_wrong_spread_that_lm_keeps(hand, cameras):
     assert _error(hand, fit.state, truth) > 20.0  # lost, so the test can fail
     checked = tracker.check(target, fit, start, anchor=start)
     assert checked.cost < fit.cost and _error(hand, checked.state, truth) < 2.0
-    assert checked.starts == fit.starts + 1 and checked.iterations > fit.iterations
+    # The sweep's mix, and one re-seed per finger (TrackOptions.reseed)
+    assert checked.starts == fit.starts + 1 + len(finger_groups(hand)) and checked.iterations > fit.iterations
+    alone = Tracker(hand, cameras, TrackOptions(reseed=None)).check(target, fit, start, anchor=start)
+    assert alone.starts == fit.starts + 1 and _error(hand, alone.state, truth) < 2.0
+
+
+# Brisk 3-camera seed 14 of scripts/robustness.py, frame 34 (320x240): the true pose, and the
+# frame's start (its prediction), whose little finger drifted onto a wrong branch over the frames
+# before: bent at the knuckle (0.27 against 0.11) and spread the other way, at its limit.
+SEED14_TRUTH = [-37.3397, -122.9344, -30.3108, -0.2284, -0.5833, 0.6177, 0.2249, -0.1062, 0.1517, -0.0102, -0.1003,
+                -0.1514, 0.3648, 0.4994, 0.2364, 0.1405, -0.0412, 0.0433, 0.5561, -0.1297, 0.8813, -0.0456, 0.1082,
+                0.017, 0.035, 0.0264]
+SEED14_START = [-37.4584, -122.9344, -30.7038, -0.2297, -0.5821, 0.6194, 0.2306, -0.1036, 0.1427, -0.0065, -0.0998,
+                -0.1745, 0.3622, 0.4884, 0.2552, 0.1687, -0.0436, 0.0173, 0.5515, -0.1277, 0.8891, -0.0527, 0.2747,
+                -0.1658, -0.0351, 0.0928]
+
+
+def test_the_finger_checks_reseeds_take_a_finger_off_a_wrong_branch(hand):
+    """A finger on a wrong branch costs less than each of its sweep's candidates, so the sweep keeps it
+    and so does LM; LM from the finger's re-seed of lowest cost (Tracker.reseeds) reaches the truth,
+    at a silhouette cost far below the fit's (the prior towards the wrong start costs more)."""
+    cameras = demo_cameras(3, (240, 320))
+    truth, start = torch.tensor([SEED14_TRUTH], dtype=torch.float64), torch.tensor([SEED14_START])
+    target = _masks(hand, cameras, truth)
+    fits = {}
+    for reseed in (None, 0.03):
+        tracker = Tracker(hand, cameras, TrackOptions(reseed=reseed))
+        fit = tracker.fit(target, start, anchor=start)
+        fits[reseed] = (fit, tracker.check(target, fit, start, anchor=start))
+    fit, alone = fits[None]
+    assert _error(hand, fit.state, truth) > 30.0 and _error(hand, alone.state, truth) > 30.0  # lost: can fail
+    fit, checked = fits[0.03]
+    assert _error(hand, checked.state, truth) < 5.0 and checked.starts == fit.starts + 1 + len(finger_groups(hand))
+    judge = Tracker(hand, cameras, TrackOptions()).judge
+    data = [float(judge.cost(x, target)[0]) for x in (fit.state, checked.state)]
+    assert data[1] < (1 - 0.03) * data[0]
+
+
+def test_the_reseeds_are_each_fingers_cheapest(hand, cameras):
+    """Tracker.reseeds: one row per finger, that finger's re-seed (finger_levels) of lowest screening
+    cost, every other entry as the pose's."""
+    tracker = Tracker(hand, cameras, TrackOptions())
+    x = hand.rest_state(1).float()
+    x[0, hand.dof_names.index("proximal_index.rx")] = 0.3
+    target = tracker.target(_masks(hand, cameras, x)[0])
+    reseeds = tracker.reseeds(target, x, 2)
+    starts, cost = tracker._reseed_costs(target, x, 2)
+    groups = list(finger_groups(hand).values())
+    assert reseeds.shape == (len(groups), hand.num_dof)
+    per = starts.shape[0] // len(groups)
+    for f, group in enumerate(groups):
+        rows = slice(f * per, (f + 1) * per)
+        assert torch.equal(reseeds[f], starts[rows][cost[rows].argmin()])
+        assert torch.equal(reseeds[f, ~group], x[0, ~group])
 
 
 def test_the_finger_check_keeps_a_right_fit(hand, cameras):

@@ -258,6 +258,10 @@ def test_options_are_checked():
     with pytest.raises(TorchconicError, match="release_iterations must be >= 1"):
         TrackOptions(release_iterations=0)
     assert TrackOptions(release=None).release is None
+    for share in (0.0, 1.0, -0.1, math.nan):
+        with pytest.raises(TorchconicError, match=r"reseed must be None or a share in \(0, 1\)"):
+            TrackOptions(reseed=share)
+    assert TrackOptions(reseed=None).reseed is None and TrackOptions().reseed == 0.03
 
 
 def test_read_run_gives_one_line_errors(tmp_path):
@@ -424,3 +428,16 @@ def test_a_run_json_from_before_release(full_run, sequence, hand, tmp_path):
              (TrackOptions.paper(release=0.1), TrackOptions.paper(), None))
     for k, (before, now, differs) in enumerate(cases):
         _check_older_run(tmp_path / str(k), sequence, hand, frames, before, now, ["release"] * (k < 3), differs)
+
+
+def test_a_run_json_from_before_reseed(full_run, sequence, hand, tmp_path):
+    """An older run.json has no reseed: its finger check fitted no re-seeds (None, not today's default),
+    so another reseed is another run, except without the finger check (the paper's tracker)."""
+    out, _, records = full_run
+    frames = [r["frame"] for r in records]
+    cases = ((TrackOptions(), TrackOptions(), r"\(reseed None vs 0.03\)"),
+             (TrackOptions(), TrackOptions(reseed=None), None),
+             (TrackOptions.paper(), TrackOptions.paper(), None),
+             (TrackOptions(finger_check=None, reseed=0.1), TrackOptions(finger_check=None), None))
+    for k, (before, now, differs) in enumerate(cases):
+        _check_older_run(tmp_path / str(k), sequence, hand, frames, before, now, ["reseed"] * (k < 3), differs)

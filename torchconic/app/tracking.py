@@ -88,7 +88,7 @@ from ..renderer import SilhouetteRenderer
 from ..forearm import FOREARM_BONES
 from ..hand import HandModel
 from ..rotations import rotvec_to_quat
-from ..multistart import StartSpread, finger_levels, fit_multistart, sweep_fingers
+from ..multistart import StartSpread, finger_groups, finger_levels, fit_multistart, sweep_fingers
 from ..priors import Interpenetration, PenalizedModel, TemporalPrior
 from ..solvers import fit_staged
 from .dataset import PREFETCH_FRAMES, DataError, Dataset
@@ -215,6 +215,18 @@ class TrackOptions:
             recent median; with the check, brisk 3 cameras over seeds 0-7 90.3% -> 94.7% of frames
             within 10 mm, README "Robust tracking"). None: no check (the paper's tracker, and the
             default before it).
+        reseed: the finger check also fits, as one batch, each finger's re-seed of lowest cost
+            (:meth:`Tracker.reseeds`: the finger at each flexion level of the sweep, its spread as
+            it is and at rest, screened at 1/2 resolution) and keeps the best where its silhouette
+            cost (without the temporal prior, which holds the start) is at least this share below
+            that of what the check keeps otherwise. A finger on a wrong branch, its spread at the
+            opposite limit, costs less than every re-seed of it, so the sweep (which keeps a lower
+            cost only) and LM keep it, while LM from the re-seed nearest the truth reaches it
+            (measured, brisk 3-camera seed 14: the little finger 45-91 mm off for 6 frames, found
+            on the first of them). The share keeps the fit where a re-seed only trades one
+            ambiguous pose for another (a thumb no view sees well: brisk 3-camera seed 4 lost 6
+            frames in a row instead of 4 without it). None: no re-seeds (the default before them);
+            idle without the finger check.
         reacquire_after: a frame still suspect after its recovery, following this many suspect
             frames in a row or a frame that was not tracked (the hand left the view), also gets
             the first frame's global search (with ``placement="search"``): re-acquisition.
@@ -316,6 +328,7 @@ class TrackOptions:
     recovery_keep: int = 4
     finger_sweep: bool = True
     finger_check: Optional[float] = 0.01
+    reseed: Optional[float] = 0.03
     motion: str = "velocity"
     velocity_gain: float = 1.0
     unseen_gain: float = 0.75
@@ -352,6 +365,8 @@ class TrackOptions:
                                   f"({self.recovery_starts})")
         if self.finger_check is not None and not (math.isfinite(self.finger_check) and self.finger_check >= 0):
             raise TorchconicError(f"finger_check must be None or a finite IoU drop >= 0, got {self.finger_check}")
+        if self.reseed is not None and not 0 < self.reseed < 1:  # NaN fails too
+            raise TorchconicError(f"reseed must be None or a share in (0, 1), got {self.reseed}")
         if not (math.isfinite(self.velocity_gain) and self.velocity_gain >= 0):
             raise TorchconicError(f"velocity_gain must be a finite share >= 0, got {self.velocity_gain}")
         if not 0 <= self.unseen_gain <= 1:  # NaN fails too
@@ -860,9 +875,8 @@ class Tracker:
         off, whose re-seed at half its range with the spread at rest costs 458 against the
         found pose's 367 at 1/2, and LM takes it to the truth, 120).
         """
-        starts = finger_levels(self.hand, x, lower=self.lower, upper=self.upper, rest=True)
-        cost = self.screen(target, starts, factor, rounds=0)  # the costs alone: nothing placed
-        starts = starts[torch.nan_to_num(cost, nan=math.inf).argsort()[:keep]]
+        starts, cost = self._reseed_costs(target, x, factor)
+        starts = starts[cost.argsort()[:keep]]
         result = self._refine(target, starts, *SEARCH_LM, factor)
         return result.state[int(torch.nan_to_num(result.cost, nan=math.inf).argmin())][None]
 
@@ -872,20 +886,57 @@ class Tracker:
         finger sweep of its fit and its ``start`` (1, D) with single entries too (:meth:`sweep`,
         beginning at the fit), screened at the search's finest scale (:meth:`search_factors`); the
         first mix that is neither of them is fitted as a frame is (:meth:`fit`, the temporal prior
-        towards ``anchor`` as the frame's), and kept where it costs less. ``starts`` counts it.
+        towards ``anchor`` as the frame's), and kept where it costs less. With ``reseed``, the fit's
+        finger re-seeds (:meth:`reseeds`) are fitted too, as one batch, and their best is kept where
+        its silhouette cost (the judging profile's, without the prior) is at least the share
+        ``reseed`` below that of what the check keeps otherwise; the frame's cost stays the one
+        with the prior, as every fit's. ``starts`` counts every start fitted.
 
         For a finger that drifted off a little at a time, most often one wrong joint (the sweep's
         single entries): one LM start, where the recovery (:meth:`recover`, kept for the frames the
-        loss test flags) screens dozens and refines ``recovery_keep`` and the sweep's.
+        loss test flags) screens dozens and refines ``recovery_keep`` and the sweep's. The re-seeds
+        are for a finger that drifted onto a wrong branch, which the sweep cannot leave: it keeps
+        a lower cost only (``TrackOptions.reseed``).
         """
         sources = torch.cat([fit.state, start.to(fit.state)])
-        swept = self.sweep(target, sources, entries=True, factor=self.search_factors()[2])
+        fine = self.search_factors()[2]
+        swept = self.sweep(target, sources, entries=True, factor=fine)
         mixes = [x for x in swept if not any(torch.equal(x, source) for source in sources)]
-        if not mixes:
+        kept, starts, iterations = fit, fit.starts, fit.iterations
+        if mixes:
+            again = self.fit(target, mixes[0][None], anchor=anchor)
+            kept = again if again.cost < fit.cost else fit
+            starts, iterations = starts + 1, iterations + again.iterations
+        if self.options.reseed is not None:
+            reseeds = self.reseeds(target, fit.state, fine)
+            again = self.fit(target, reseeds, anchor=anchor)
+            with torch.no_grad():  # the silhouette costs alone: the prior holds the start, which may be wrong
+                data = self.judge.cost(torch.cat([kept.state, again.state]), target.expand(2, *target.shape[1:]))
+            if float(data[1]) < (1 - self.options.reseed) * float(data[0]):
+                kept = again
+            starts, iterations = starts + reseeds.shape[0], iterations + again.iterations
+        if kept is fit and starts == fit.starts:
             return fit
-        again = self.fit(target, mixes[0][None], anchor=anchor)
-        kept = again if again.cost < fit.cost else fit
-        return dataclasses.replace(kept, starts=fit.starts + 1, iterations=fit.iterations + again.iterations)
+        return dataclasses.replace(kept, starts=starts, iterations=iterations)
+
+    def _reseed_costs(self, target: torch.Tensor, x: torch.Tensor, factor: int) -> Tuple[torch.Tensor, torch.Tensor]:
+        """The finger re-seeds of ``x`` (1, D) (:func:`~torchconic.multistart.finger_levels`: each
+        finger at each flexion level, its spread as it is and at rest; (F * R, D), finger by finger)
+        and their (F * R,) costs on ``target`` (1, C, H, W) at ``1/factor`` (NaN: inf)."""
+        starts = finger_levels(self.hand, x, lower=self.lower, upper=self.upper, rest=True)
+        cost = self.screen(target, starts, factor, rounds=0)  # the costs alone: nothing placed
+        return starts, torch.nan_to_num(cost, nan=math.inf)
+
+    def reseeds(self, target: torch.Tensor, x: torch.Tensor, factor: int) -> torch.Tensor:
+        """(F, D): per finger of the hand (state order), the re-seed of ``x`` (1, D) of lowest cost on
+        ``target`` (1, C, H, W) at ``1/factor`` resolution (:meth:`_reseed_costs`), the finger check's
+        ``reseed`` starts. Whatever it costs against ``x``: a finger on a wrong branch costs less than
+        its every re-seed, and LM from the nearest one (the lowest) still reaches the truth."""
+        starts, cost = self._reseed_costs(target, x, factor)
+        fingers = len(finger_groups(self.hand))
+        per_finger = starts.shape[0] // fingers
+        rows = cost.view(fingers, per_finger).argmin(1) + per_finger * torch.arange(fingers, device=cost.device)
+        return starts[rows]
 
     @torch.no_grad()
     def sweep(self, target: torch.Tensor, sources: torch.Tensor, entries: bool = False,
@@ -1505,16 +1556,17 @@ def run_description(data: str, hand, hand_file: Optional[str], options: TrackOpt
 _ADDED_OPTIONS = {"placement": "hull", "recovery": False, "motion": "none", "interpenetration": 0.0,
                   "sharp_saturation": None, "fine_saturation": None, "temporal": 0.0, "forearm": "none",
                   "finger_sweep": False, "finger_check": None, "velocity_gain": 1.0,
-                  "unseen_gain": 1.0, "release": None}
+                  "unseen_gain": 1.0, "release": None, "reseed": None}
 _FLAG_OPTIONS = ("suspect_iou", "suspect_cost", "suspect_window", "suspect_iou_drop", "search_rotations",
                  "reacquire_rotations", "search_starts",
                  "search_iterations", "recovery_starts", "recovery_keep", "sharp_iterations", "fine_iterations",
                  "reacquire_after", "release_iterations")
 # Options that decide nothing while another is at its idle value, so any values of them match then:
-# the prediction's gains without a motion prediction, the release without the temporal prior (both:
-# the paper's tracker).
+# the prediction's gains without a motion prediction, the release without the temporal prior, the
+# finger check's re-seeds without the check (all: the paper's tracker).
 _IDLE_OPTIONS = (("motion", "none", ("velocity_gain", "unseen_gain")),
-                 ("temporal", 0, ("release", "release_iterations")))
+                 ("temporal", 0, ("release", "release_iterations")),
+                 ("finger_check", None, ("reseed",)))
 
 
 def _differences(old: Dict[str, Any], new: Dict[str, Any]) -> List[str]:
