@@ -617,6 +617,14 @@ def test_fit_release_is_recorded_and_checked(sequence, tmp_path, capsys):
                         "expected 'none' or a number in (0, 1)")
 
 
+def test_fit_reseed_is_recorded_and_checked(sequence, tmp_path, capsys):
+    data, _ = sequence
+    _recorded_and_refused(capsys, data, tmp_path / "reseed", "--reseed", "none", "reseed", None)
+    assert _fit_two_frames(capsys, data, tmp_path / "more", "--reseed", "0.1")["reseed"] == 0.1
+    _bad_values_refused(capsys, data, tmp_path, "--reseed", ("0", "1", "nan", "-0.5", "some"),
+                        "expected 'none' or a number in (0, 1)")
+
+
 def test_fit_tracker_paper_records_the_papers_options(sequence, tmp_path, capsys):
     data, _ = sequence
     out = tmp_path / "paper"

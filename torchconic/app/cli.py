@@ -114,8 +114,9 @@ def _unseen_gain(text: str) -> float:
     return _checked_number(text, lambda v: 0 <= v <= 1, "a number in [0, 1]")
 
 
-def _release(text: str) -> Optional[float]:
-    """``--release``: ``none`` (None: no release) or a number in (0, 1) (:attr:`TrackOptions.release`)."""
+def _share_or_none(text: str) -> Optional[float]:
+    """``--release``, ``--reseed``: ``none`` (None: off) or a number in (0, 1) (:attr:`TrackOptions.release`,
+    :attr:`TrackOptions.reseed`)."""
     if text.strip().lower() == "none":
         return None
     return _checked_number(text, lambda v: 0 < v < 1, "'none' or a number in (0, 1)")
@@ -236,7 +237,7 @@ def _track_options(args: argparse.Namespace) -> TrackOptions:
     options = dict(iterations=args.iterations, saturation=args.saturation, dtype=args.dtype,
                    silhouette=args.silhouette, threshold=args.threshold, limits=not args.no_limits,
                    placement=args.placement, velocity_gain=args.velocity_gain, unseen_gain=args.unseen_gain,
-                   release=args.release)
+                   release=args.release, reseed=args.reseed)
     return TrackOptions.paper(**options) if args.tracker == "paper" else TrackOptions(**options)
 
 
@@ -477,10 +478,15 @@ def _add_fit_options(parser: argparse.ArgumentParser, resume: str, overwrite: st
                              f"share of --velocity-gain (default {TrackOptions.unseen_gain:g}; 1: every joint "
                              "alike, the tracker of before; 0.75 holds closing fists better and loses fingers "
                              "passing through each other: see the README)")
-    parser.add_argument("--release", type=_release, default=TrackOptions.release, metavar="R",
+    parser.add_argument("--release", type=_share_or_none, default=TrackOptions.release, metavar="R",
                         help="with 3 cameras or more, the robust tracker's fit refined again without the "
                              "temporal prior, kept where its silhouette cost is this share lower (e.g. 0.03; "
                              "default none: no release; it costs about a sixth of the rate: see the README)")
+    parser.add_argument("--reseed", type=_share_or_none, default=TrackOptions.reseed, metavar="S",
+                        help="the robust tracker's finger check also refits each finger from its re-seed of "
+                             "lowest cost, kept where the silhouette cost is this share lower (default "
+                             f"{TrackOptions.reseed:g}; none: no re-seeds, the tracker of before, e.g. to resume "
+                             "its runs: see the README)")
     parser.add_argument("--placement", choices=["search", "hull"], default=TrackOptions.placement,
                         help="first frame without init.json: search the hand's orientation, or move the rest "
                              f"pose to the silhouettes' visual-hull centre (default {TrackOptions.placement})")

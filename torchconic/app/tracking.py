@@ -909,6 +909,9 @@ class Tracker:
             starts, iterations = starts + 1, iterations + again.iterations
         if self.options.reseed is not None:
             reseeds = self.reseeds(target, fit.state, fine)
+            # Every re-seed fitted as a frame is (all stages), the best kept: cheaper ways that picked
+            # the best re-seed earlier (LM at 1/2 resolution, or the wide stage alone) lost gains that
+            # this keeps (README, "The finger check's re-seeds").
             again = self.fit(target, reseeds, anchor=anchor)
             with torch.no_grad():  # the silhouette costs alone: the prior holds the start, which may be wrong
                 data = self.judge.cost(torch.cat([kept.state, again.state]), target.expand(2, *target.shape[1:]))
