@@ -526,3 +526,38 @@ def test_a_suspect_frame_is_refitted_with_every_view_cut_at_its_fit(hand):
     assert fits["erase-border"].suspect and min(fits["erase-border"].iou) < 0.95
     assert not fits["erase"].suspect and fits["erase"].starts == 2 and min(fits["erase"].iou) > 0.95
     assert max(error.values()) < 12.0, error
+
+
+def test_a_refit_that_explains_the_views_better_is_kept_while_still_suspect(hand, monkeypatch):
+    """The frame above with, in another view, a disc over the hand that no cut removes (an arm seen
+    end-on in front of it): the refit on the data cut at the fit stays suspect, but its cut of
+    view 1's arm raises the mean camera IoU by more than RECUT_GAIN, so it is kept, flagged (two
+    starts). Without that rule (RECUT_GAIN infinite) the frame keeps its first fit (one start). The
+    gain is set to 0.01 here: the rule, not the default's value, is under test (the mean rises by
+    about 0.02 in this frame, and a few pixels' difference between CPUs must not decide it)."""
+    import torchconic.app.tracking as tracking
+
+    cameras = demo_cameras(3, SIZE)
+    truth = random_trajectory(hand, 3, 2.0, seed=1)
+    arm = with_forearm(hand, 100.0)
+    flexed = torch.cat([truth, torch.tensor([[0.3, 0.2]], dtype=truth.dtype).expand(3, 2)], 1)
+    frame = _masks(arm, cameras, flexed[2:]).numpy()
+    frame[0, 0, :BORDER_DEPTH, 0] = 1.0  # some view's data leave the image
+    rows, cols = np.nonzero(frame[0, 2])
+    r0, c0 = rows.mean(), cols.mean()
+    yy, xx = np.mgrid[:SIZE[0], :SIZE[1]]
+    frame[0, 2][(yy - r0) ** 2 + (xx - c0) ** 2 < 25.0 ** 2] = 1.0  # a disc over the middle of the hand in view 2
+    plain = _masks(hand, cameras, truth[:2]).numpy()
+    fits = {}
+    for gain in (0.01, float("inf")):
+        monkeypatch.setattr(tracking, "RECUT_GAIN", gain)
+        tracker = Tracker(hand, cameras, TrackOptions(recovery=False))
+        history = TrackHistory()
+        good = list(track_sequence(tracker, plain, init=truth[:1].float(), history=history))
+        history.update(dataclasses.replace(good[-1], suspect=True))  # the last frame suspect: the border rule
+        fits[gain] = next(track_sequence(tracker, frame, history=history))
+    kept, first = fits[0.01], fits[float("inf")]
+    assert kept.suspect and first.suspect  # view 2's blob keeps both suspect
+    assert kept.starts == 2 and first.starts == 1
+    assert sum(kept.iou) > sum(first.iou) + 0.01 * len(kept.iou)
+    assert kept.iou[1] > first.iou[1]  # view 1's arm cut

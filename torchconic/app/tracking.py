@@ -142,6 +142,12 @@ SEEN_INFORMATION = 10.0
 # is what holds the truth: measured with 2 cameras, brisk seed 8, the release took a thumb 8-27 mm
 # off at a cost below the truth's (README, "The prior released").
 RELEASE_CAMERAS = 3
+# A suspect frame's refit on its data cut in every view at its fit (_recut) is also kept, still suspect,
+# where its mean camera IoU is this much above the fit's. An arm seen end-on in front of the hand covers
+# it in that view, no cut removes it and the refit stays suspect, while the cut of the other views' arms
+# frees the fit from them (measured, scripts/forearm.py seed 13, 4 cameras: the fingertips 2.44 -> 1.40
+# mm mean; README "The forearm").
+RECUT_GAIN = 0.02
 
 
 class RunError(TorchconicError):
@@ -1511,7 +1517,8 @@ def _recut(tracker: Tracker, silhouettes, target: torch.Tensor, fit: FrameFit, a
     """A suspect frame's fit refitted on its data cut in every view at the fit itself, with the arm
     beside the hand (:func:`_beside`: ``forearm="erase"``, binary silhouettes; and some view's data
     leave the image, :func:`~torchconic.app.forearm.touches_border`); kept when the loss test then
-    passes, else ``fit`` as it is. Not :func:`_erased`'s rule for every view (data on the border
+    passes, or, still suspect (and flagged so), when its mean camera IoU is :data:`RECUT_GAIN`
+    above the fit's; else ``fit`` as it is. Not :func:`_erased`'s rule for every view (data on the border
     outside the hand's grown ellipses): measured with it, ``scripts/forearm.py`` seed 3 lost the hand
     (70% of frames within 10 mm instead of 100%); a suspect frame's fit may be the hand dragged down
     the arm, and its grown ellipses then cover the arm's border pixels.
@@ -1533,7 +1540,7 @@ def _recut(tracker: Tracker, silhouettes, target: torch.Tensor, fit: FrameFit, a
         return fit
     refit = tracker.fit(cut, fit.state, anchor=anchor)
     refit.suspect = tracker.suspect(refit, h.recent_costs, h.recent_ious)
-    if refit.suspect:
+    if refit.suspect and not sum(refit.iou) > sum(fit.iou) + RECUT_GAIN * len(fit.iou):
         return fit
     refit.starts += fit.starts
     return refit
