@@ -609,19 +609,18 @@ def test_fit_unseen_gain_is_recorded_and_checked(sequence, tmp_path, capsys):
                         "expected a number in [0, 1]")
 
 
-def test_fit_release_is_recorded_and_checked(sequence, tmp_path, capsys):
+@pytest.mark.parametrize("option, key, other, other_value, also, also_value", [
+    ("--release", "release", "0.03", 0.03, "None", None),  # default none
+    ("--reseed", "reseed", "none", None, "0.1", 0.1),  # default 0.03
+])
+def test_fit_shares_or_none_are_recorded_and_checked(sequence, tmp_path, capsys, option, key, other, other_value,
+                                                     also, also_value):
+    """--release and --reseed (one parser): a value other than the default is recorded and another run
+    than the default's; "none" in any case, or a share in (0, 1), is taken; anything else refused."""
     data, _ = sequence
-    _recorded_and_refused(capsys, data, tmp_path / "release", "--release", "0.03", "release", 0.03)
-    assert _fit_two_frames(capsys, data, tmp_path / "none", "--release", "None")["release"] is None
-    _bad_values_refused(capsys, data, tmp_path, "--release", ("0", "1", "nan", "-0.5", "some"),
-                        "expected 'none' or a number in (0, 1)")
-
-
-def test_fit_reseed_is_recorded_and_checked(sequence, tmp_path, capsys):
-    data, _ = sequence
-    _recorded_and_refused(capsys, data, tmp_path / "reseed", "--reseed", "none", "reseed", None)
-    assert _fit_two_frames(capsys, data, tmp_path / "more", "--reseed", "0.1")["reseed"] == 0.1
-    _bad_values_refused(capsys, data, tmp_path, "--reseed", ("0", "1", "nan", "-0.5", "some"),
+    _recorded_and_refused(capsys, data, tmp_path / key, option, other, key, other_value)
+    assert _fit_two_frames(capsys, data, tmp_path / "also", option, also)[key] == also_value
+    _bad_values_refused(capsys, data, tmp_path, option, ("0", "1", "nan", "-0.5", "some"),
                         "expected 'none' or a number in (0, 1)")
 
 

@@ -498,13 +498,10 @@ def test_the_sparse_pixel_work_is_the_dense_reference(dtype, at_border):
     assert held.any() and torch.equal(cut[0][held], data[0][held]) and (plain[0][held] != data[0][held]).all()
 
 
-def test_a_suspect_frame_is_refitted_with_every_view_cut_at_its_fit(hand):
-    """After a suspect frame only the views whose arm reaches the border are cut, so an arm that ends
-    inside a view stays in its data and keeps the frame suspect (its IoU drops). forearm="erase" then
-    cuts every view at the frame's own fit and refits: the frame passes the loss test (two starts:
-    the fit and the refit). "erase-border" keeps the frame as it was fitted: suspect. The hand is
-    held either way (measured 7.6 / 6.0 mm at worst at 160x120; the same frame without an arm 5.1 mm)."""
-    cameras = demo_cameras(3, SIZE)
+def _arm_inside_view_1(hand, cameras):
+    """A 3-frame motion and its last frame with a 100 mm forearm (flexed), which ends inside view 1,
+    and a border run in view 0 (some view's data leave the image): ``(truth (3, 26), frame (1, C, H,
+    W) with the arm, plain (2, C, H, W) the first two frames without it)``."""
     truth = random_trajectory(hand, 3, 2.0, seed=1)
     arm = with_forearm(hand, 100.0)
     flexed = torch.cat([truth, torch.tensor([[0.3, 0.2]], dtype=truth.dtype).expand(3, 2)], 1)
@@ -512,15 +509,31 @@ def test_a_suspect_frame_is_refitted_with_every_view_cut_at_its_fit(hand):
     inside = frame[0, 1]
     assert not (inside[[0, -1]].any() or inside[:, [0, -1]].any())  # the arm ends inside view 1
     frame[0, 0, :BORDER_DEPTH, 0] = 1.0  # some view's data leave the image (a run on the border, not speckle)
-    plain = _masks(hand, cameras, truth[:2]).numpy()
-    fits = {}
-    for forearm in ("erase", "erase-border"):
-        tracker = Tracker(hand, cameras, TrackOptions(recovery=False, forearm=forearm))
-        history = TrackHistory()
-        good = list(track_sequence(tracker, plain, init=truth[:1].float(), history=history))
-        assert not any(f.suspect for f in good)
-        history.update(dataclasses.replace(good[-1], suspect=True))  # the last frame suspect: the border rule
-        fits[forearm] = next(track_sequence(tracker, frame, history=history))
+    return truth, frame, _masks(hand, cameras, truth[:2]).numpy()
+
+
+def _after_a_suspect_frame(hand, cameras, options, truth, frame, plain):
+    """``frame`` tracked with ``options`` after ``plain`` (good frames from the truth's first pose),
+    the last of them marked suspect (so the border rule cuts): its :class:`FrameFit`."""
+    tracker = Tracker(hand, cameras, options)
+    history = TrackHistory()
+    good = list(track_sequence(tracker, plain, init=truth[:1].float(), history=history))
+    assert not any(f.suspect for f in good)
+    history.update(dataclasses.replace(good[-1], suspect=True))  # the last frame suspect: the border rule
+    return next(track_sequence(tracker, frame, history=history))
+
+
+def test_a_suspect_frame_is_refitted_with_every_view_cut_at_its_fit(hand):
+    """After a suspect frame only the views whose arm reaches the border are cut, so an arm that ends
+    inside a view stays in its data and keeps the frame suspect (its IoU drops). forearm="erase" then
+    cuts every view at the frame's own fit and refits: the frame passes the loss test (two starts:
+    the fit and the refit). "erase-border" keeps the frame as it was fitted: suspect. The hand is
+    held either way (measured 7.6 / 6.0 mm at worst at 160x120; the same frame without an arm 5.1 mm)."""
+    cameras = demo_cameras(3, SIZE)
+    truth, frame, plain = _arm_inside_view_1(hand, cameras)
+    fits = {forearm: _after_a_suspect_frame(hand, cameras, TrackOptions(recovery=False, forearm=forearm),
+                                            truth, frame, plain)
+            for forearm in ("erase", "erase-border")}
     error = {k: (hand.joints(f.state.double()) - hand.joints(truth[2:])).norm(dim=-1).max().item()
              for k, f in fits.items()}
     assert fits["erase-border"].suspect and min(fits["erase-border"].iou) < 0.95
@@ -538,24 +551,15 @@ def test_a_refit_that_explains_the_views_better_is_kept_while_still_suspect(hand
     import torchconic.app.tracking as tracking
 
     cameras = demo_cameras(3, SIZE)
-    truth = random_trajectory(hand, 3, 2.0, seed=1)
-    arm = with_forearm(hand, 100.0)
-    flexed = torch.cat([truth, torch.tensor([[0.3, 0.2]], dtype=truth.dtype).expand(3, 2)], 1)
-    frame = _masks(arm, cameras, flexed[2:]).numpy()
-    frame[0, 0, :BORDER_DEPTH, 0] = 1.0  # some view's data leave the image
+    truth, frame, plain = _arm_inside_view_1(hand, cameras)
     rows, cols = np.nonzero(frame[0, 2])
     r0, c0 = rows.mean(), cols.mean()
     yy, xx = np.mgrid[:SIZE[0], :SIZE[1]]
     frame[0, 2][(yy - r0) ** 2 + (xx - c0) ** 2 < 25.0 ** 2] = 1.0  # a disc over the middle of the hand in view 2
-    plain = _masks(hand, cameras, truth[:2]).numpy()
     fits = {}
     for gain in (0.01, float("inf")):
         monkeypatch.setattr(tracking, "RECUT_GAIN", gain)
-        tracker = Tracker(hand, cameras, TrackOptions(recovery=False))
-        history = TrackHistory()
-        good = list(track_sequence(tracker, plain, init=truth[:1].float(), history=history))
-        history.update(dataclasses.replace(good[-1], suspect=True))  # the last frame suspect: the border rule
-        fits[gain] = next(track_sequence(tracker, frame, history=history))
+        fits[gain] = _after_a_suspect_frame(hand, cameras, TrackOptions(recovery=False), truth, frame, plain)
     kept, first = fits[0.01], fits[float("inf")]
     assert kept.suspect and first.suspect  # view 2's blob keeps both suspect
     assert kept.starts == 2 and first.starts == 1

@@ -924,7 +924,7 @@ class Tracker:
             if float(data[1]) < (1 - self.options.reseed) * float(data[0]):
                 kept = again
             starts, iterations = starts + reseeds.shape[0], iterations + again.iterations
-        if kept is fit and starts == fit.starts:
+        if starts == fit.starts:  # nothing fitted: the fit as it is
             return fit
         return dataclasses.replace(kept, starts=starts, iterations=iterations)
 
