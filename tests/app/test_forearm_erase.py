@@ -499,16 +499,19 @@ def test_the_sparse_pixel_work_is_the_dense_reference(dtype, at_border):
 
 
 def _arm_inside_view_1(hand, cameras):
-    """A 3-frame motion and its last frame with a 100 mm forearm (flexed), which ends inside view 1,
-    and a border run in view 0 (some view's data leave the image): ``(truth (3, 26), frame (1, C, H,
-    W) with the arm, plain (2, C, H, W) the first two frames without it)``."""
+    """A 3-frame motion and its last frame with a 100 mm forearm (flexed), which ends inside view 1
+    and leaves the image in views 0 and 2: ``(truth (3, 26), frame (1, C, H, W) with the arm, plain
+    (2, C, H, W) the first two frames without it)``. After a suspect frame the border rule cuts
+    views 0 and 2 at the prediction, so no data of the cut frame reaches the border any more: the
+    refit must judge the frame as given (before this was tested, it judged the cut data and never
+    ran here)."""
     truth = random_trajectory(hand, 3, 2.0, seed=1)
     arm = with_forearm(hand, 100.0)
     flexed = torch.cat([truth, torch.tensor([[0.3, 0.2]], dtype=truth.dtype).expand(3, 2)], 1)
     frame = _masks(arm, cameras, flexed[2:]).numpy()
-    inside = frame[0, 1]
-    assert not (inside[[0, -1]].any() or inside[:, [0, -1]].any())  # the arm ends inside view 1
-    frame[0, 0, :BORDER_DEPTH, 0] = 1.0  # some view's data leave the image (a run on the border, not speckle)
+    assert border_pixels(torch.from_numpy(frame[0])).flatten(1).any(-1).tolist() == [True, False, True]
+    cut = erase_forearm(frame, cameras, hand, truth[1:2].float(), at_border=True)
+    assert not touches_border(torch.from_numpy(cut))
     return truth, frame, _masks(hand, cameras, truth[:2]).numpy()
 
 

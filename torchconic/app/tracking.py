@@ -1379,9 +1379,9 @@ def track_sequence(tracker: Tracker, targets: Iterable[Union[np.ndarray, torch.T
     """
     o = tracker.options
     h = TrackHistory(o.suspect_window) if history is None else history
-    for silhouettes in targets:
-        if tracker.erases_forearm:
-            silhouettes = _erased(tracker, silhouettes, h, init)
+    for data in targets:
+        # `data` stays the frame as given: a suspect frame's refit cuts it afresh at its fit (_recut).
+        silhouettes = _erased(tracker, data, h, init) if tracker.erases_forearm else data
         target = tracker.target(silhouettes)
         seen = target[0].flatten(1).any(-1).tolist()  # one device sync for all cameras
         empty = tuple(c for c, any_pixel in enumerate(seen) if not any_pixel)
@@ -1391,7 +1391,7 @@ def track_sequence(tracker: Tracker, targets: Iterable[Union[np.ndarray, torch.T
                 state = init if init is not None else tracker.hand.rest_state(1, dtype=tracker.dtype)
             fit = tracker.carry(target, state, empty)
         elif h.any_tracked:
-            fit = _track_frame(tracker, target, h, silhouettes)
+            fit = _track_frame(tracker, target, h, data)
         else:
             if init is not None:
                 fit = tracker.fit(target, init, first=True)
@@ -1528,7 +1528,12 @@ def _recut(tracker: Tracker, silhouettes, target: torch.Tensor, fit: FrameFit, a
     suspect, until the re-acquisition's search explains the arm with the hand (measured,
     ``scripts/forearm.py`` seed 3 before the cut beside the hand: the wrist 160 mm off from frame
     24). The fit is this frame's pose, not a frame's motion away, so its cut (with the plain margin)
-    spares the hand. Only with earlier good frames known (``h.recent_ious``): the loss test then
+    spares the hand. ``silhouettes`` is the frame as given, cut afresh here, not the data cut at the
+    prediction: after a suspect frame that cut has taken the arm off the views where it reaches the
+    border, so the cut data touch no border and, judged by them, the refit never ran where an arm ends
+    inside another view (measured, ``scripts/forearm.py`` over 23 sequences: the fingertips 1.40 ->
+    1.28 times the error without an arm together, seed 22's flagged frames 15 -> 11, seed 9's 5 -> 0).
+    Only with earlier good frames known (``h.recent_ious``): the loss test then
     compares the refit with them, while without them only the absolute IoU bound judges it
     (measured, seed 0: a refit just after a suspect first frame kept a lost finger, 23 mm off, at
     IoU 0.9, where the recovery found it).
