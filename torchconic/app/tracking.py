@@ -1379,9 +1379,9 @@ def track_sequence(tracker: Tracker, targets: Iterable[Union[np.ndarray, torch.T
     """
     o = tracker.options
     h = TrackHistory(o.suspect_window) if history is None else history
-    for data in targets:
-        # `data` stays the frame as given: a suspect frame's refit cuts it afresh at its fit (_recut).
-        silhouettes = _erased(tracker, data, h, init) if tracker.erases_forearm else data
+    for frame in targets:
+        # `frame` stays as given: a suspect frame's refit cuts it afresh at its fit (_recut).
+        silhouettes = _erased(tracker, frame, h, init) if tracker.erases_forearm else frame
         target = tracker.target(silhouettes)
         seen = target[0].flatten(1).any(-1).tolist()  # one device sync for all cameras
         empty = tuple(c for c, any_pixel in enumerate(seen) if not any_pixel)
@@ -1391,14 +1391,14 @@ def track_sequence(tracker: Tracker, targets: Iterable[Union[np.ndarray, torch.T
                 state = init if init is not None else tracker.hand.rest_state(1, dtype=tracker.dtype)
             fit = tracker.carry(target, state, empty)
         elif h.any_tracked:
-            fit = _track_frame(tracker, target, h, data)
+            fit = _track_frame(tracker, target, h, frame)
         else:
             if init is not None:
                 fit = tracker.fit(target, init, first=True)
             elif o.placement == "search":
                 fit = tracker.search(target)
                 if tracker.erases_forearm:  # found with the forearm in the data: refitted without it
-                    erased = tracker.target(erase_forearm(silhouettes, tracker.cameras, tracker.hand, fit.state,
+                    erased = tracker.target(erase_forearm(frame, tracker.cameras, tracker.hand, fit.state,
                                                           at_border=True, beside=_beside(tracker)))
                     if not torch.equal(erased, target):
                         refit = tracker.fit(erased, fit.state, first=True)
@@ -1466,9 +1466,9 @@ def _beside(tracker: Tracker) -> bool:
     return tracker.options.forearm == "erase" and tracker.binary
 
 
-def _track_frame(tracker: Tracker, target: torch.Tensor, h: TrackHistory, silhouettes) -> FrameFit:
+def _track_frame(tracker: Tracker, target: torch.Tensor, h: TrackHistory, frame) -> FrameFit:
     """A frame after a tracked one: the start, the fit, the loss test, the forearm's cut at the fit
-    (``silhouettes``: the frame's data before any cut, :func:`_recut`), recovery and re-acquisition."""
+    (``frame``: the frame's data before any cut, :func:`_recut`), recovery and re-acquisition."""
     o, state = tracker.options, h.state
     start = state
     # The velocity is known between two tracked frames, and a suspect frame's motion is not extrapolated.
@@ -1480,7 +1480,7 @@ def _track_frame(tracker: Tracker, target: torch.Tensor, h: TrackHistory, silhou
         fit = tracker.check(target, fit, start, anchor=start)
         fit.suspect = tracker.suspect(fit, h.recent_costs, h.recent_ious)
     if fit.suspect and tracker.erases_forearm:
-        fit = _recut(tracker, silhouettes, target, fit, start, h)
+        fit = _recut(tracker, frame, target, fit, start, h)
     if fit.suspect and o.recovery:
         earlier = [state] * (start is not state) + list(h.good_states)
         fit = tracker.recover(target, fit, start, earlier, anchor=start)
@@ -1512,7 +1512,7 @@ def _drifting(o: TrackOptions, fit: FrameFit, h: TrackHistory) -> bool:
     return o.finger_check is not None and h.last_good and _iou_fell(fit, h.recent_ious, o.finger_check)
 
 
-def _recut(tracker: Tracker, silhouettes, target: torch.Tensor, fit: FrameFit, anchor: torch.Tensor,
+def _recut(tracker: Tracker, frame, target: torch.Tensor, fit: FrameFit, anchor: torch.Tensor,
            h: TrackHistory) -> FrameFit:
     """A suspect frame's fit refitted on its data cut in every view at the fit itself, with the arm
     beside the hand (:func:`_beside`: ``forearm="erase"``, binary silhouettes; and some view's data
@@ -1528,7 +1528,7 @@ def _recut(tracker: Tracker, silhouettes, target: torch.Tensor, fit: FrameFit, a
     suspect, until the re-acquisition's search explains the arm with the hand (measured,
     ``scripts/forearm.py`` seed 3 before the cut beside the hand: the wrist 160 mm off from frame
     24). The fit is this frame's pose, not a frame's motion away, so its cut (with the plain margin)
-    spares the hand. ``silhouettes`` is the frame as given, cut afresh here, not the data cut at the
+    spares the hand. ``frame`` is the frame as given, cut afresh here, not the data cut at the
     prediction: after a suspect frame that cut has taken the arm off the views where it reaches the
     border, so the cut data touch no border and, judged by them, the refit never ran where an arm ends
     inside another view (measured, ``scripts/forearm.py`` over 23 sequences: the fingertips 1.40 ->
@@ -1538,9 +1538,9 @@ def _recut(tracker: Tracker, silhouettes, target: torch.Tensor, fit: FrameFit, a
     (measured, seed 0: a refit just after a suspect first frame kept a lost finger, 23 mm off, at
     IoU 0.9, where the recovery found it).
     """
-    if not (_beside(tracker) and h.recent_ious and touches_border(torch.as_tensor(silhouettes))):
+    if not (_beside(tracker) and h.recent_ious and touches_border(torch.as_tensor(frame))):
         return fit
-    cut = tracker.target(erase_forearm(silhouettes, tracker.cameras, tracker.hand, fit.state))
+    cut = tracker.target(erase_forearm(frame, tracker.cameras, tracker.hand, fit.state))
     if torch.equal(cut, target):
         return fit
     refit = tracker.fit(cut, fit.state, anchor=anchor)
