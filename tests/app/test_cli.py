@@ -624,6 +624,16 @@ def test_fit_shares_or_none_are_recorded_and_checked(sequence, tmp_path, capsys,
                         "expected 'none' or a number in (0, 1)")
 
 
+def test_fit_polish_is_recorded_and_checked(sequence, tmp_path, capsys):
+    """--polish MM|none: a margin other than the default is recorded and another run than the
+    default's; "none" in any case, or a finite number of mm >= 0, is taken; anything else refused."""
+    data, _ = sequence
+    _recorded_and_refused(capsys, data, tmp_path / "polish", "--polish", "2", "polish", 2.0)
+    assert _fit_two_frames(capsys, data, tmp_path / "none", "--polish", "None")["polish"] is None
+    _bad_values_refused(capsys, data, tmp_path, "--polish", ("-1", "inf", "nan", "some"),
+                        "expected 'none' or a finite number >= 0 (mm)")
+
+
 def test_fit_tracker_paper_records_the_papers_options(sequence, tmp_path, capsys):
     data, _ = sequence
     out = tmp_path / "paper"

@@ -6,7 +6,8 @@ import pytest
 import torch
 
 from torchconic import Cameras, HandModel, ShapeError, SilhouetteRenderer, TorchconicError
-from torchconic.app.forearm import BORDER_DEPTH, FINGER, border_pixels, erase_forearm, forearm_lines, touches_border
+from torchconic.app.forearm import (BORDER_DEPTH, FINGER, _backward_axis, border_pixels, erase_forearm, forearm_lines,
+                                    touches_border)
 from torchconic.app.synth import random_trajectory
 from torchconic.app.tracking import TrackHistory, TrackOptions, Tracker, track_sequence
 from torchconic.cameras import demo_cameras
@@ -78,6 +79,23 @@ def test_keeps_every_hand_pixel(hand, arm, margin):
         state = x[None, :26].float()
         assert (erase_forearm(data, cameras, hand, state, margin_mm=margin)[plain] > 0).all()
         assert (erase_forearm(data, cameras, hand, state, margin_mm=margin, band=1.0)[plain] == 1).all()
+
+
+def test_inner_zero_keeps_every_pixel_within_the_hands_ellipses_whole(hand, arm):
+    """inner=0 (the tracker's polish at a frame's own fit): every pixel of the hand in the given pose
+    keeps its value, in the half-plane's band too, with any margin; the default inner (the ellipses
+    shrunk by INNER times the margin) leaves the hand's rim near the arm undecided (1/2), so the test
+    can fail."""
+    cameras = demo_cameras(3, SIZE)
+    halved = 0
+    for x, data, plain, forearm in _arm_frames(hand, arm, cameras):
+        state = x[None, :26].float()
+        for margin in (0.0, 5.0, 10.0):
+            assert (erase_forearm(data, cameras, hand, state, margin_mm=margin, inner=0.0)[plain] == 1).all()
+        cut = erase_forearm(data, cameras, hand, state, margin_mm=5.0)
+        halved += int((cut[plain] == 0.5).sum())
+        assert (erase_forearm(data, cameras, hand, state, margin_mm=5.0, inner=0.0)[forearm] < 1).any()
+    assert halved > 0
 
 
 def test_removes_the_forearm(hand, arm):
@@ -219,6 +237,9 @@ def test_bad_input(hand, arm):
         erase_forearm(data, cameras, hand, x, band=2.0)
     with pytest.raises(TorchconicError, match="margin"):
         erase_forearm(data, cameras, hand, x, margin_mm=-1.0)
+    for inner in (-0.5, float("nan")):
+        with pytest.raises(TorchconicError, match="inner must be >= 0"):
+            erase_forearm(data, cameras, hand, x, inner=inner)
 
 
 def _track(hand, cameras, masks, init, erase):
@@ -381,7 +402,8 @@ def test_every_view_is_cut_after_a_good_frame(hand, monkeypatch, forearm, after_
     on the border here is such data), and "erase-plane" as soon as any data touch the border; the border rule before that (the first frame, at its given start, too,
     where "erase" also cuts a view whose cut takes 1% of the image), after a suspect frame and on
     data that touch no border; "erase-border" keeps the border rule always. Only "erase" also cuts
-    beside the hand. (The values seen are ``at_border, all_views``: at_border False cuts every view.)"""
+    beside the hand. (The values seen are ``at_border, all_views``: at_border False cuts every view. The
+    trackers have no polish, whose own cut at the fit test_the_polish_* tests.)"""
     from torchconic.app import tracking
 
     seen = []
@@ -402,14 +424,14 @@ def test_every_view_is_cut_after_a_good_frame(hand, monkeypatch, forearm, after_
     assert not (inside[..., [0, -1], :].any() or inside[..., :, [0, -1]].any())
     touching = inside.copy()
     touching[:, 1, :BORDER_DEPTH, 0] = 1.0  # a run on the border of one view, deep enough to count (an arm's end)
-    tracker = Tracker(hand, cameras, TrackOptions(recovery=False, forearm=forearm))
+    tracker = Tracker(hand, cameras, TrackOptions(recovery=False, forearm=forearm, polish=None))
     fits = list(track_sequence(tracker, touching, init=truth[:1].float()))
     assert not any(f.suspect for f in fits)
     assert seen == [(True, False)] + [after_good] * 3  # the first frame: only the given start is known
     # ... though "erase" also cuts a first-frame view where the cut takes 1% of the image
     assert shares == [tracking.FIRST_CUT_SHARE if beside else 0.0] + [0.0] * 3 and tracking.FIRST_CUT_SHARE == 0.01
     seen.clear()
-    list(track_sequence(Tracker(hand, cameras, TrackOptions(recovery=False, forearm=forearm)), inside,
+    list(track_sequence(Tracker(hand, cameras, TrackOptions(recovery=False, forearm=forearm, polish=None)), inside,
                         init=truth[:1].float()))
     assert seen == [(True, False)] + [after_good if forearm == "erase" else (True, False)] * 3  # nothing is cut
     seen.clear()
@@ -568,3 +590,44 @@ def test_a_refit_that_explains_the_views_better_is_kept_while_still_suspect(hand
     assert kept.starts == 2 and first.starts == 1
     assert sum(kept.iou) > sum(first.iou) + 0.01 * len(kept.iou)
     assert kept.iou[1] > first.iou[1]  # view 1's arm cut
+
+
+def test_the_polish_takes_the_wrist_back_down_the_hands_axis(hand, arm):
+    """Tracker.polish (TrackOptions.polish), 3 cameras 320x240: a frame cut at its true pose as the
+    prediction, as the tracker cuts it, leaves the hand's rim near the arm undecided, the profile's
+    outward pull at the wrist's end of the hand goes, and the fit from the truth sits up the hand's
+    backward axis (towards the fingers: measured -0.08 to -0.15 mm). Refined on the frame cut afresh
+    at the fit, with every pixel within the fit's ellipses kept whole, it moves back down by more
+    than 0.03 mm on every frame it changes (measured 0.07-0.11), and the mean offset along the axis
+    is less than half as large (measured -0.03 mm). The same refinement on the frame cut at the
+    fit as at the prediction (``inner`` at its default) moves it by less than 0.002 mm: the test
+    fails without the whole rim. A frame the prediction's cut did not change is not polished: the
+    fit itself comes back."""
+    cameras = demo_cameras(3, (240, 320))
+    tracker = Tracker(hand, cameras, TrackOptions())
+    assert tracker.polishes and not Tracker(hand, cameras, TrackOptions(polish=None)).polishes
+    assert not Tracker(hand, cameras, TrackOptions(forearm="erase-plane")).polishes
+    before, after = [], []
+    for x in _poses(hand, arm):
+        truth = x[None, :26]
+        frame = _masks(arm, cameras, x[None])[0].numpy()
+        target = tracker.target(erase_forearm(frame, cameras, hand, truth.float(), at_border=True, all_views=True))
+        fit = tracker.fit(target, truth.float(), anchor=truth.float())
+        polished = tracker.polish(frame, target, fit, truth.float())
+        if torch.equal(target, tracker.target(frame)):
+            assert polished is fit
+            continue
+        _, axis = _backward_axis(hand, truth)
+        offset = [float((hand.joints(f.state.double())[0, 0] - hand.joints(truth)[0, 0]) @ axis) for f in (fit, polished)]
+        assert offset[1] > offset[0] + 0.03, offset
+        assert polished.iterations > fit.iterations and polished.starts == fit.starts
+        assert polished.iou == tracker.iou(target, polished.state)  # judged on the prediction's cut, as every frame
+        before.append(offset[0])
+        after.append(offset[1])
+    assert len(before) >= 2
+    mean_before, mean_after = sum(before) / len(before), sum(after) / len(after)
+    assert mean_before < -0.05 and abs(mean_after) < 0.5 * abs(mean_before), (before, after)
+    plain = _masks(hand, cameras, _poses(hand, arm)[:1, :26])[0]
+    target = tracker.target(plain)
+    fit = tracker.fit(target, _poses(hand, arm)[:1, :26].float())
+    assert tracker.polish(plain, target, fit, None) is fit

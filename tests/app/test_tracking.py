@@ -262,6 +262,11 @@ def test_options_are_checked():
         with pytest.raises(TorchconicError, match=r"reseed must be None or a share in \(0, 1\)"):
             TrackOptions(reseed=share)
     assert TrackOptions(reseed=None).reseed is None and TrackOptions().reseed == 0.03
+    for margin in (-1.0, math.inf, math.nan):
+        with pytest.raises(TorchconicError, match=r"polish must be None or a finite margin >= 0 \(mm\)"):
+            TrackOptions(polish=margin)
+    assert TrackOptions(polish=None).polish is None and TrackOptions(polish=0.0).polish == 0.0
+    assert TrackOptions().polish == 5.0
 
 
 def test_read_run_gives_one_line_errors(tmp_path):
@@ -428,6 +433,20 @@ def test_a_run_json_from_before_release(full_run, sequence, hand, tmp_path):
              (TrackOptions.paper(release=0.1), TrackOptions.paper(), None))
     for k, (before, now, differs) in enumerate(cases):
         _check_older_run(tmp_path / str(k), sequence, hand, frames, before, now, ["release"] * (k < 3), differs)
+
+
+def test_a_run_json_from_before_polish(full_run, sequence, hand, tmp_path):
+    """An older run.json has no polish: no fit was polished (None, not today's default), so another
+    polish is another run, except where the forearm is not cut by the default rule (``forearm`` other
+    than "erase": nothing to polish)."""
+    out, _, records = full_run
+    frames = [r["frame"] for r in records]
+    cases = ((TrackOptions(), TrackOptions(), r"\(polish None vs 5.0\)"),
+             (TrackOptions(), TrackOptions(polish=None), None),
+             (TrackOptions.paper(), TrackOptions.paper(), None),
+             (TrackOptions(forearm="erase-plane", polish=2.0), TrackOptions(forearm="erase-plane"), None))
+    for k, (before, now, differs) in enumerate(cases):
+        _check_older_run(tmp_path / str(k), sequence, hand, frames, before, now, ["polish"] * (k < 3), differs)
 
 
 def test_a_run_json_from_before_reseed(full_run, sequence, hand, tmp_path):

@@ -122,6 +122,13 @@ def _share_or_none(text: str) -> Optional[float]:
     return _checked_number(text, lambda v: 0 < v < 1, "'none' or a number in (0, 1)")
 
 
+def _margin_or_none(text: str) -> Optional[float]:
+    """``--polish``: ``none`` (None: off) or a finite number of mm >= 0 (:attr:`TrackOptions.polish`)."""
+    if text.strip().lower() == "none":
+        return None
+    return _checked_number(text, lambda v: math.isfinite(v) and v >= 0, "'none' or a finite number >= 0 (mm)")
+
+
 def _velocity_gain(text: str) -> float:
     """``--velocity-gain``: a finite number >= 0 (:attr:`TrackOptions.velocity_gain`)."""
     return _checked_number(text, lambda v: math.isfinite(v) and v >= 0, "a finite number >= 0")
@@ -237,7 +244,7 @@ def _track_options(args: argparse.Namespace) -> TrackOptions:
     options = dict(iterations=args.iterations, saturation=args.saturation, dtype=args.dtype,
                    silhouette=args.silhouette, threshold=args.threshold, limits=not args.no_limits,
                    placement=args.placement, velocity_gain=args.velocity_gain, unseen_gain=args.unseen_gain,
-                   release=args.release, reseed=args.reseed)
+                   release=args.release, reseed=args.reseed, polish=args.polish)
     return TrackOptions.paper(**options) if args.tracker == "paper" else TrackOptions(**options)
 
 
@@ -487,6 +494,10 @@ def _add_fit_options(parser: argparse.ArgumentParser, resume: str, overwrite: st
                              "lowest cost, kept where the silhouette cost is this share lower (default "
                              f"{TrackOptions.reseed:g}; none: no re-seeds, the tracker of before, e.g. to resume "
                              "its runs: see the README)")
+    parser.add_argument("--polish", type=_margin_or_none, default=TrackOptions.polish, metavar="MM",
+                        help="where the forearm was cut, the robust tracker's fit refined again on the frame "
+                             f"cut afresh at the fit with this margin (default {TrackOptions.polish:g} mm; "
+                             "none: no polish, the tracker of before, e.g. to resume its runs: see the README)")
     parser.add_argument("--placement", choices=["search", "hull"], default=TrackOptions.placement,
                         help="first frame without init.json: search the hand's orientation, or move the rest "
                              f"pose to the silhouettes' visual-hull centre (default {TrackOptions.placement})")

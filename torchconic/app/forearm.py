@@ -27,9 +27,9 @@ tracking, the previous frame's fit):
      beyond the wrist's own line (``a . p > a . w``, ``w`` the projected wrist) and before the
      cut, those outside every ellipse of the hand grown by the margin (at each ellipsoid's depth)
      are set to 0 and the others get at most ``band``;
-   - before the cut, data within the hand's ellipses shrunk by ``INNER`` times the margin is kept
-     whole, in the half-plane's band too: a hand within that distance of ``state`` still covers
-     it, so it is the hand's; everything else near the hand is undecided. So the arm where a
+   - before the cut, data within the hand's ellipses shrunk by ``INNER`` times the margin (the
+     argument ``inner``) is kept whole, in the half-plane's band too: a hand within that distance
+     of ``state`` still covers it, so it is the hand's; everything else near the hand is undecided. So the arm where a
      finger was at ``state`` is not kept whole once the finger moved away from it (which pulled
      the finger back onto the arm), and the thumb and palm near the wrist keep their data;
    - the fingers' ellipsoids (those moved by a joint other than the root's) get ``FINGER`` times
@@ -159,14 +159,15 @@ def forearm_lines(cameras: Cameras, hand, state: torch.Tensor, margin_mm: float 
         active (C,) bool: False for a camera that is left alone (edge-on axis, or an ellipsoid that
         does not project to an ellipse).
     """
-    return _lines(cameras, hand, state, margin_mm, min_sin, beside=False)[:4]
+    return _lines(cameras, hand, state, margin_mm, min_sin, beside=False, inner=INNER)[:4]
 
 
 @torch.no_grad()
-def _lines(cameras: Cameras, hand, state: torch.Tensor, margin_mm: float, min_sin: float, beside: bool):
+def _lines(cameras: Cameras, hand, state: torch.Tensor, margin_mm: float, min_sin: float, beside: bool,
+           inner: float):
     """:func:`forearm_lines`'s four values (with ``beside``, the cut ``offset`` also beyond each finger's
     extreme by its margin), the band's near line ``s - m`` (C,), and the :class:`_Beside` of the same
-    pose (None unless ``beside``)."""
+    pose (None unless ``beside``; its inner ellipses shrunk by ``inner`` times the margin)."""
     _check_arguments(hand, state, margin_mm, min_sin)
     f64 = torch.float64
     x = state.to(device=hand.lengths.device, dtype=f64)
@@ -212,7 +213,7 @@ def _lines(cameras: Cameras, hand, state: torch.Tensor, margin_mm: float, min_si
     def inverse(axes):  # (C, E, 2) semi-axes along the eigenvectors -> (C, E, 2, 2) inverse covariances
         return (vectors / axes.square()[..., None, :]) @ vectors.transpose(-1, -2)
 
-    shrink = INNER * by[..., None]
+    shrink = inner * by[..., None]
     thick = (semi > shrink).all(-1)
     inner = inverse(torch.where(thick[..., None], semi - shrink, semi))  # unused where not thick
     ellipses = _Beside(wrist, m0, inner, inverse(semi + grown_by[..., None]), thick)
@@ -228,7 +229,8 @@ def _finger_ellipsoids(hand) -> torch.Tensor:
 def erase_forearm(silhouettes: Union[torch.Tensor, np.ndarray], cameras: Cameras, hand, state: torch.Tensor,
                   margin_mm: float = MARGIN_MM, min_sin: float = MIN_SIN,
                   band: float = BAND, at_border: bool = False, beside: bool = True,
-                  cut_share: float = 0.0, all_views: bool = False) -> Union[torch.Tensor, np.ndarray]:
+                  cut_share: float = 0.0, all_views: bool = False, inner: float = INNER
+                  ) -> Union[torch.Tensor, np.ndarray]:
     """The silhouettes with the pixels beyond the hand along the forearm's direction set to 0, and those
     near the hand's end scaled by ``band``.
 
@@ -270,13 +272,17 @@ def erase_forearm(silhouettes: Union[torch.Tensor, np.ndarray], cameras: Cameras
             tracker's setting once a pose is trusted: the arm leaves the image in some view, and the
             views where it ends inside are cut too, while the hand's own fingers leaving the image
             cut nothing. Views left alone (``min_sin``) do not count.
+        inner: with ``beside``, data inside the hand's ellipses shrunk by this many times the margin
+            is kept whole (``INNER``: room for the hand to move between ``state`` and the data); 0
+            keeps every pixel within the ellipses of ``state`` itself (the tracker's polish at a
+            frame's own fit, :data:`~torchconic.app.tracking.POLISH_MM`).
 
     Returns:
         the same shape, dtype, device and kind (tensor or numpy) as ``silhouettes``.
 
     Raises:
         TorchconicError: bad shapes (:class:`~torchconic.errors.ShapeError`), a hand with a forearm,
-            a negative margin or a band outside [0, 1].
+            a negative margin or ``inner``, or a band outside [0, 1].
 
     Example (in a tracking loop, ``state`` the last fit):
         >>> clean = erase_forearm(masks, tracker.cameras, tracker.hand, state)
@@ -285,6 +291,8 @@ def erase_forearm(silhouettes: Union[torch.Tensor, np.ndarray], cameras: Cameras
         raise TorchconicError(f"erase_forearm: band must be in [0, 1], got {band}")
     if not 0 <= cut_share <= 1:
         raise TorchconicError(f"erase_forearm: cut_share must be in [0, 1], got {cut_share}")
+    if not inner >= 0:  # NaN fails too
+        raise TorchconicError(f"erase_forearm: inner must be >= 0, got {inner}")
     if all_views and not (at_border and beside):
         raise TorchconicError("erase_forearm: all_views needs at_border=True and beside=True")
     as_numpy = isinstance(silhouettes, np.ndarray)
@@ -300,7 +308,7 @@ def erase_forearm(silhouettes: Union[torch.Tensor, np.ndarray], cameras: Cameras
         # No view's data reaches the border, so none has a forearm to cut: the lines (a pose's
         # projection, 4-6 ms a frame) are not needed. The same values as below, a new array.
         return silhouettes.copy() if as_numpy else silhouettes.clone()
-    direction, _, offset, active, near, ellipses = _lines(cameras, hand, state, margin_mm, min_sin, beside)
+    direction, _, offset, active, near, ellipses = _lines(cameras, hand, state, margin_mm, min_sin, beside, inner)
     direction, offset, active, near = (v.to(data.device) for v in (direction, offset, active, near))
     ellipses = _Beside(*(v.to(data.device) for v in ellipses)) if beside else None
     # A camera left alone gets lines at +inf.
@@ -324,26 +332,33 @@ def _beside_scale(beside: _Beside, cam: torch.Tensor, cols: torch.Tensor, rows: 
     start = torch.minimum(beside.wrist.float(), near)
     near_hand = ((along > start[cam]) & (along <= far[cam])).nonzero(as_tuple=True)[0]
     if near_hand.numel():
-        c = cam[near_hand]
-        offset = _offsets(beside, c, cols[near_hand], rows[near_hand])
-        inside = (_within(offset, beside.inner[c]) & beside.thick[c]).any(-1)
+        c, u, v = cam[near_hand], cols[near_hand], rows[near_hand]
+        inside = _in_ellipses(beside, beside.inner, c, u, v, of=beside.thick)
         behind = along[near_hand] > beside.wrist[c].float()
         # beyond the wrist line: band near the hand, 0 beyond the grown ellipses
-        grown = _within(offset, beside.grown[c]).any(-1)
+        grown = _in_ellipses(beside, beside.grown, c, u, v)
         lateral = torch.where(behind, torch.where(grown, band, 0.0), 1.0).to(scale.dtype)
         scale[near_hand] = torch.where(inside, torch.ones_like(lateral), torch.minimum(plane[near_hand], lateral))
     return scale
 
 
-def _offsets(beside: _Beside, cam: torch.Tensor, cols: torch.Tensor, rows: torch.Tensor) -> torch.Tensor:
-    """(N, E, 2) float64: the pixels (N,) of cameras ``cam``, columns ``cols`` and rows ``rows`` less
-    the centres of their camera's ellipses of the hand (:class:`_Beside`)."""
-    return torch.stack([cols, rows], -1).double()[:, None] - beside.centers[cam]
-
-
-def _within(offset: torch.Tensor, inverse: torch.Tensor) -> torch.Tensor:
-    """(N, E) bool: whether each offset (N, E, 2) lies in its ellipse of inverse covariance (N, E, 2, 2)."""
-    return torch.einsum("nei,neij,nej->ne", offset, inverse, offset) <= 1
+def _in_ellipses(beside: _Beside, inverse: torch.Tensor, cam: torch.Tensor, cols: torch.Tensor,
+                 rows: torch.Tensor, of: Optional[torch.Tensor] = None) -> torch.Tensor:
+    """(N,) bool: whether each pixel (N,) of cameras ``cam``, columns ``cols`` and rows ``rows`` lies in
+    some ellipse of its camera, centred at :class:`_Beside`'s ``centers`` with inverse covariances
+    ``inverse`` (C, E, 2, 2) (its ``inner`` or ``grown``), of those ``of`` (C, E) bool marks (None:
+    all). Camera by camera, the quadratic form from the inverse's entries: no (N, E, 2, 2) copy of
+    the ellipses per pixel (an einsum over one took a third of a frame's cut, 5 ms at 4 cameras)."""
+    points = torch.stack([cols, rows], -1).double()
+    xx, xy, yy = inverse[..., 0, 0], inverse[..., 0, 1] + inverse[..., 1, 0], inverse[..., 1, 1]  # (C, E)
+    inside = torch.zeros(cam.shape, dtype=torch.bool, device=cam.device)
+    for k in torch.unique(cam).tolist():
+        pixels = (cam == k).nonzero(as_tuple=True)[0]
+        offset = points[pixels, None] - beside.centers[k]  # (n, E, 2)
+        x, y = offset[..., 0], offset[..., 1]
+        held = (xx[k] * x + xy[k] * y) * x + yy[k] * y * y <= 1  # (n, E)
+        inside[pixels] = (held if of is None else held & of[k]).any(-1)
+    return inside
 
 
 def _arm_leaves(beside: _Beside, on: torch.Tensor, cam: torch.Tensor, cols: torch.Tensor,
@@ -353,8 +368,7 @@ def _arm_leaves(beside: _Beside, on: torch.Tensor, cam: torch.Tensor, cols: torc
     on = (on & torch.isfinite(beside.wrist)[cam]).nonzero(as_tuple=True)[0]
     if not on.numel():
         return torch.zeros((), dtype=torch.bool, device=cam.device)
-    c = cam[on]
-    return ~_within(_offsets(beside, c, cols[on], rows[on]), beside.grown[c]).any(-1).all()
+    return ~_in_ellipses(beside, beside.grown, cam[on], cols[on], rows[on]).all()
 
 
 def _scaled(data: torch.Tensor, direction: torch.Tensor, far: torch.Tensor, near: torch.Tensor, band: float,

@@ -25,6 +25,12 @@ adds four parts, each measured by ``scripts/robustness.py`` (README, "Robust tra
   passes the loss test while its agreement fell a little (``finger_check``) gets the cheaper
   finger check (:meth:`Tracker.check`), for a finger drifting away too slowly to be flagged.
 
+Real silhouettes hold the forearm: before a frame is fitted the data beyond the wrist are cut at
+the expected pose (``forearm="erase"``, :func:`~torchconic.app.forearm.erase_forearm`), and a good
+frame whose data were cut is refined once more on the frame cut afresh at its own fit
+(``polish``, :meth:`Tracker.polish`): the cut at the prediction leaves room for the hand's motion,
+and the undecided rim it leaves at the wrist pulls the fit up the hand.
+
 An optional interpenetration prior (``interpenetration``, :class:`~torchconic.priors.Interpenetration`)
 keeps fingers out of each other; it is off by default (measured: the synthetic fist's own
 thumb passes through the middle finger, so the prior moves it away from the truth).
@@ -287,6 +293,19 @@ class TrackOptions:
             (README, "The prior released"): brisk 3 cameras 97.5% -> 98.8% of the frames within 10 mm
             (seeds 0-7), seeds 12-15 92.0% against 91.9%, the same on seeds 8-11, for about 18% of the
             tracking rate (the release's 10 iterations run on every frame), so it is not the default.
+        polish: with ``forearm="erase"`` on binary silhouettes and the sharp profiles, a frame that
+            passed the loss test and whose data the cut at the prediction changed is refined once
+            more, on the fine profile, on the frame cut afresh at its own fit with a margin of
+            ``polish`` mm and every pixel within the fit's ellipses kept whole
+            (:meth:`Tracker.polish`); kept where it passes the loss test too. The cut at the
+            prediction leaves room for the hand's motion, and so leaves the hand's rim near the
+            arm undecided (1/2): there, at the wrist's end of the hand only, the profile loses its
+            pull outwards, and the fit sits towards the fingers (measured, ``scripts/forearm.py``
+            seed 10 at its true poses: LM from the truth ends 0.10 mm up the hand's axis on data cut
+            at the truth, 0.01 mm after the polish; over its 23 sequences the wrist 1.42 -> 1.24
+            times the error without an arm, README "The forearm"). The fit is a frame's own pose,
+            within a fraction of a millimetre, so a small margin spares the hand. None: no polish
+            (the tracker before it).
         interpenetration: weight of the interpenetration prior (:class:`~torchconic.priors.Interpenetration`,
             per mm of overlap) added to the cost; 0 leaves it out.
         sharp_saturation, sharp_iterations: the annealed edge on binary silhouettes: after LM on
@@ -348,6 +367,7 @@ class TrackOptions:
     temporal: float = 30.0
     release: Optional[float] = None
     release_iterations: int = 10
+    polish: Optional[float] = 5.0
 
     @classmethod
     def paper(cls, **options) -> "TrackOptions":
@@ -379,6 +399,8 @@ class TrackOptions:
             raise TorchconicError(f"unseen_gain must be a share in [0, 1], got {self.unseen_gain}")
         if self.release is not None and not 0 < self.release < 1:  # NaN fails too
             raise TorchconicError(f"release must be None or a share in (0, 1), got {self.release}")
+        if self.polish is not None and not (math.isfinite(self.polish) and self.polish >= 0):
+            raise TorchconicError(f"polish must be None or a finite margin >= 0 (mm), got {self.polish}")
         if self.release_iterations < 1:
             raise TorchconicError(f"release_iterations must be >= 1, got {self.release_iterations}")
         if not (math.isfinite(self.temporal) and self.temporal >= 0):
@@ -790,6 +812,35 @@ class Tracker:
         information = 1.0 / covariance.diagonal()
         share = information / (information + SEEN_INFORMATION * w2)
         return tuple(share.clamp(0.0, 1.0).cpu().tolist())
+
+    @property
+    def polishes(self) -> bool:
+        """Whether a good frame gets :meth:`polish`: ``polish`` set, ``forearm="erase"`` on binary
+        silhouettes (:func:`_beside`), with the sharp profiles (the polish is the last one's stage)."""
+        return self.options.polish is not None and _beside(self) and bool(self.sharp)
+
+    def polish(self, frame, target: torch.Tensor, fit: FrameFit, anchor: Optional[torch.Tensor]) -> FrameFit:
+        """``fit`` refined on ``frame`` (the frame as given, (C, H, W)) cut afresh at ``fit.state``
+        (``erase_forearm`` with the margin ``polish`` and ``inner=0``: every pixel within the fit's
+        ellipses kept whole) in the views where its cut at the prediction, ``target`` (1, C, H, W),
+        changed the data, the others as given: ``fine_iterations`` of LM on the last sharp profile,
+        the temporal prior towards ``anchor`` (1, D) as the frame's. The result's cost and IoU are
+        those on ``target``, as every frame's, so that the loss test compares it with the recent
+        frames; ``fit`` itself where no view was cut (TrackOptions.polish says why).
+        """
+        raw = self.target(frame)
+        views = (raw != target).flatten(2).any(-1)[0]  # (C,) the views the cut at the prediction changed
+        if not bool(views.any()):
+            return fit
+        cut = self.target(erase_forearm(frame, self.cameras, self.hand, fit.state, margin_mm=self.options.polish,
+                                        beside=True, inner=0.0))
+        result = self._sharpen(torch.where(views[:, None, None], cut[0], raw[0])[None], fit.state, anchor,
+                               first=len(self.sharp) - 1)
+        state = result.state
+        with torch.no_grad():
+            cost = float(self.anchored(self.judge, anchor).cost(state, target)[0])
+        return dataclasses.replace(fit, state=state, cost=cost, iterations=fit.iterations + int(result.iterations[0]),
+                                   converged=bool(result.converged[0]), iou=self.iou(target, state))
 
     @torch.no_grad()
     def choose_start(self, target: torch.Tensor, *starts: torch.Tensor) -> torch.Tensor:
@@ -1495,6 +1546,12 @@ def _track_frame(tracker: Tracker, target: torch.Tensor, h: TrackHistory, frame)
             found.starts += fit.starts
             found.suspect = tracker.suspect(found, h.recent_costs, h.recent_ious)
             fit = found
+    if not fit.suspect and tracker.polishes:
+        polished = tracker.polish(frame, target, fit, start)
+        if polished is not fit:
+            polished.suspect = tracker.suspect(polished, h.recent_costs, h.recent_ious)
+            if not polished.suspect:
+                fit = polished
     return fit
 
 
@@ -1571,17 +1628,19 @@ def run_description(data: str, hand, hand_file: Optional[str], options: TrackOpt
 _ADDED_OPTIONS = {"placement": "hull", "recovery": False, "motion": "none", "interpenetration": 0.0,
                   "sharp_saturation": None, "fine_saturation": None, "temporal": 0.0, "forearm": "none",
                   "finger_sweep": False, "finger_check": None, "velocity_gain": 1.0,
-                  "unseen_gain": 1.0, "release": None, "reseed": None}
+                  "unseen_gain": 1.0, "release": None, "reseed": None, "polish": None}
 _FLAG_OPTIONS = ("suspect_iou", "suspect_cost", "suspect_window", "suspect_iou_drop", "search_rotations",
                  "reacquire_rotations", "search_starts",
                  "search_iterations", "recovery_starts", "recovery_keep", "sharp_iterations", "fine_iterations",
                  "reacquire_after", "release_iterations")
 # Options that decide nothing while another is at its idle value, so any values of them match then:
 # the prediction's gains without a motion prediction, the release without the temporal prior, the
-# finger check's re-seeds without the check (all: the paper's tracker).
+# finger check's re-seeds without the check (all: the paper's tracker), the polish without the
+# forearm's default cut.
 _IDLE_OPTIONS = (("motion", "none", ("velocity_gain", "unseen_gain")),
                  ("temporal", 0, ("release", "release_iterations")),
-                 ("finger_check", None, ("reseed",)))
+                 ("finger_check", None, ("reseed",)),
+                 *((("forearm", cut, ("polish",)) for cut in ("erase-plane", "erase-border", "none"))))
 
 
 def _differences(old: Dict[str, Any], new: Dict[str, Any]) -> List[str]:
