@@ -250,19 +250,23 @@ def _track(hand, cameras, masks, init, erase):
 
 
 def test_tracks_a_forearm_sequence(hand, arm):
-    """6 frames at 4 degrees of wrist turn per frame with a flexed forearm, 3 cameras 160x120, the paper's
-    tracker's erasing (at the predicted pose): every joint stays within 2.5 mm (measured 1.2 mm; the same
-    motion without a forearm: 1.5 mm); not erased, the forearm drags the wrist down the arm (measured
-    3.7 mm, 3 times the erased error), so the test can fail."""
+    """6 frames at 4 degrees of wrist turn per frame with a flexed forearm, 3 cameras 160x120, the
+    tracker's erasing (at the predicted pose, then the polish at the fit), against the same motion
+    without a forearm: the issue's bound, the wrist's mean error and the worst joint within 1.5 times
+    those without it (measured 0.27-0.28 against 0.23-0.24 mm, 1.65-2.79 against 2.41 mm: at
+    160x120 a fingertip's error is not set to better than a millimetre, and the kernel's and the
+    torch path's rounding land it 1 mm apart); not erased, the forearm drags the wrist down the arm
+    (its worst error measured 1.23 mm, 3 times the erased 0.38), so the test can fail."""
     cameras = demo_cameras(3, SIZE)
     truth = random_trajectory(hand, 6, 4.0, seed=0)
     masks = _masks(arm, cameras, torch.cat([truth, torch.tensor([[0.2, 0.1]], dtype=truth.dtype).expand(6, 2)], 1))
     errors = {}
-    for erase in (True, False):
-        states = _track(hand, cameras, masks.numpy(), truth[:1], erase)
-        errors[erase] = (hand.joints(states) - hand.joints(truth)).norm(dim=-1).max().item()
-    assert errors[True] < 2.5 and errors[False] > 1.3 * errors[True], errors
-
+    for way, data, erase in (("plain", _masks(hand, cameras, truth), False), ("erased", masks, True), ("arm", masks, False)):
+        states = _track(hand, cameras, data.numpy(), truth[:1], erase)
+        errors[way] = (hand.joints(states) - hand.joints(truth)).norm(dim=-1)  # (frames, joints) mm
+    plain, erased, arm_left = errors["plain"], errors["erased"], errors["arm"]
+    assert erased[:, 0].mean() <= 1.5 * plain[:, 0].mean() and erased.max() <= 1.5 * plain.max(), errors
+    assert arm_left[:, 0].max() > 2.0 * erased[:, 0].max(), errors
 
 def test_at_border_cuts_only_the_views_where_the_data_beyond_leaves_the_image(hand, arm):
     """A forearm reaches the image border; the same hand moved beyond the cut (no forearm) does not:
