@@ -570,6 +570,25 @@ def test_a_suspect_frame_is_refitted_with_every_view_cut_at_its_fit(hand):
     assert max(error.values()) < 12.0, error
 
 
+def test_a_suspect_frames_refit_is_not_polished(hand, monkeypatch):
+    """The refit of the frame above at its own fit (kept: it passes the loss test) was judged on the
+    frame cut at that fit, not on the cut at the prediction that Tracker.polish compares with: it is
+    not polished (the polish runs on the good frames' fits: ``polished`` is not empty)."""
+    polished = []
+    real = Tracker.polish
+
+    def spy(self, frame, target, fit, anchor):
+        polished.append(fit)
+        return real(self, frame, target, fit, anchor)
+
+    monkeypatch.setattr(Tracker, "polish", spy)
+    cameras = demo_cameras(3, SIZE)
+    truth, frame, plain = _arm_inside_view_1(hand, cameras)
+    fit = _after_a_suspect_frame(hand, cameras, TrackOptions(recovery=False), truth, frame, plain)
+    assert not fit.suspect and fit.starts == 2  # the refit, kept
+    assert polished and all(f is not fit for f in polished)
+
+
 def test_a_refit_that_explains_the_views_better_is_kept_while_still_suspect(hand, monkeypatch):
     """The frame above with, in another view, a disc over the hand that no cut removes (an arm seen
     end-on in front of it): the refit on the data cut at the fit stays suspect, but its cut of

@@ -297,9 +297,10 @@ class TrackOptions:
             passed the loss test and whose data the cut at the prediction changed is refined once
             more, on the fine profile, on the frame cut afresh at its own fit with a margin of
             ``polish`` mm and every pixel within the fit's ellipses kept whole
-            (:meth:`Tracker.polish`); kept where it passes the loss test too. The cut at the
-            prediction leaves room for the hand's motion, and so leaves the hand's rim near the
-            arm undecided (1/2): there, at the wrist's end of the hand only, the profile loses its
+            (:meth:`Tracker.polish`); kept where it passes the loss test too. Not a suspect frame's
+            refit at its fit (:func:`_recut`), which was cut there already and judged on that
+            cut. The cut at the prediction leaves room for the hand's motion, and so leaves the
+            hand's rim near the arm undecided (1/2): there, at the wrist's end of the hand only, the profile loses its
             pull outwards, and the fit sits towards the fingers (measured, ``scripts/forearm.py``
             seed 10 at its true poses: LM from the truth ends 0.10 mm up the hand's axis on data cut
             at the truth, 0.01 mm after the polish; over its 23 sequences the wrist 1.42 -> 1.24
@@ -823,7 +824,7 @@ class Tracker:
         """``fit`` refined on ``frame`` (the frame as given, (C, H, W)) cut afresh at ``fit.state``
         (``erase_forearm`` with the margin ``polish`` and ``inner=0``: every pixel within the fit's
         ellipses kept whole) in the views where its cut at the prediction, ``target`` (1, C, H, W),
-        changed the data, the others as given: ``fine_iterations`` of LM on the last sharp profile,
+        the data ``fit`` was fitted and judged on, changed the data, the others as given: ``fine_iterations`` of LM on the last sharp profile,
         the temporal prior towards ``anchor`` (1, D) as the frame's. The result's cost and IoU are
         those on ``target``, as every frame's, so that the loss test compares it with the recent
         frames; ``fit`` itself where no view was cut (TrackOptions.polish says why).
@@ -1530,8 +1531,10 @@ def _track_frame(tracker: Tracker, target: torch.Tensor, h: TrackHistory, frame)
     if not fit.suspect and _drifting(o, fit, h):
         fit = tracker.check(target, fit, start, anchor=start)
         fit.suspect = tracker.suspect(fit, h.recent_costs, h.recent_ious)
+    recut = None  # a refit kept by _recut: judged on the frame cut at its fit, not on `target`
     if fit.suspect and tracker.erases_forearm:
-        fit = _recut(tracker, frame, target, fit, start, h)
+        kept = _recut(tracker, frame, target, fit, start, h)
+        fit, recut = kept, (kept if kept is not fit else None)
     if fit.suspect and o.recovery:
         earlier = [state] * (start is not state) + list(h.good_states)
         fit = tracker.recover(target, fit, start, earlier, anchor=start)
@@ -1546,7 +1549,7 @@ def _track_frame(tracker: Tracker, target: torch.Tensor, h: TrackHistory, frame)
             found.starts += fit.starts
             found.suspect = tracker.suspect(found, h.recent_costs, h.recent_ious)
             fit = found
-    if not fit.suspect and tracker.polishes:
+    if not fit.suspect and tracker.polishes and fit is not recut:
         polished = tracker.polish(frame, target, fit, start)
         if polished is not fit:
             polished.suspect = tracker.suspect(polished, h.recent_costs, h.recent_ious)
