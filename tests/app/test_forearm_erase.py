@@ -261,7 +261,8 @@ def test_tracks_a_forearm_sequence(hand, arm):
     truth = random_trajectory(hand, 6, 4.0, seed=0)
     masks = _masks(arm, cameras, torch.cat([truth, torch.tensor([[0.2, 0.1]], dtype=truth.dtype).expand(6, 2)], 1))
     errors = {}
-    for way, data, erase in (("plain", _masks(hand, cameras, truth), False), ("erased", masks, True), ("arm", masks, False)):
+    ways = (("plain", _masks(hand, cameras, truth), False), ("erased", masks, True), ("arm", masks, False))
+    for way, data, erase in ways:
         states = _track(hand, cameras, data.numpy(), truth[:1], erase)
         errors[way] = (hand.joints(states) - hand.joints(truth)).norm(dim=-1)  # (frames, joints) mm
     plain, erased, arm_left = errors["plain"], errors["erased"], errors["arm"]
@@ -641,7 +642,8 @@ def test_the_polish_takes_the_wrist_back_down_the_hands_axis(hand, arm):
             assert polished is fit
             continue
         _, axis = _backward_axis(hand, truth)
-        offset = [float((hand.joints(f.state.double())[0, 0] - hand.joints(truth)[0, 0]) @ axis) for f in (fit, polished)]
+        wrists = [hand.joints(f.state.double())[0, 0] - hand.joints(truth)[0, 0] for f in (fit, polished)]
+        offset = [float(w @ axis) for w in wrists]
         assert offset[1] > offset[0] + 0.03, offset
         assert polished.iterations > fit.iterations and polished.starts == fit.starts
         assert polished.iou == tracker.iou(target, polished.state)  # judged on the prediction's cut, as every frame

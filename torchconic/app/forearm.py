@@ -29,9 +29,10 @@ tracking, the previous frame's fit):
      are set to 0 and the others get at most ``band``;
    - before the cut, data within the hand's ellipses shrunk by ``INNER`` times the margin (the
      argument ``inner``) is kept whole, in the half-plane's band too: a hand within that distance
-     of ``state`` still covers it, so it is the hand's; everything else near the hand is undecided. So the arm where a
-     finger was at ``state`` is not kept whole once the finger moved away from it (which pulled
-     the finger back onto the arm), and the thumb and palm near the wrist keep their data;
+     of ``state`` still covers it, so it is the hand's; everything else near the hand is
+     undecided. So the arm where a finger was at ``state`` is not kept whole once the finger
+     moved away from it (which pulled the finger back onto the arm), and the thumb and palm near
+     the wrist keep their data;
    - the fingers' ellipsoids (those moved by a joint other than the root's) get ``FINGER`` times
      the margin, in the grown ellipses and in the half-plane's cut (``s`` + the margin, or a
      finger's own extreme + its margin, the farther): a fingertip moves 2-3 times as far as the
@@ -215,8 +216,8 @@ def _lines(cameras: Cameras, hand, state: torch.Tensor, margin_mm: float, min_si
 
     shrink = inner * by[..., None]
     thick = (semi > shrink).all(-1)
-    inner = inverse(torch.where(thick[..., None], semi - shrink, semi))  # unused where not thick
-    ellipses = _Beside(wrist, m0, inner, inverse(semi + grown_by[..., None]), thick)
+    shrunk = inverse(torch.where(thick[..., None], semi - shrink, semi))  # unused where not thick
+    ellipses = _Beside(wrist, m0, shrunk, inverse(semi + grown_by[..., None]), thick)
     return direction, support, offset, active, near, ellipses
 
 
@@ -275,7 +276,7 @@ def erase_forearm(silhouettes: Union[torch.Tensor, np.ndarray], cameras: Cameras
         inner: with ``beside``, data inside the hand's ellipses shrunk by this many times the margin
             is kept whole (``INNER``: room for the hand to move between ``state`` and the data); 0
             keeps every pixel within the ellipses of ``state`` itself (the tracker's polish at a
-            frame's own fit, :data:`~torchconic.app.tracking.POLISH_MM`).
+            frame's own fit, :attr:`~torchconic.app.tracking.TrackOptions.polish`).
 
     Returns:
         the same shape, dtype, device and kind (tensor or numpy) as ``silhouettes``.
@@ -347,8 +348,9 @@ def _in_ellipses(beside: _Beside, inverse: torch.Tensor, cam: torch.Tensor, cols
     """(N,) bool: whether each pixel (N,) of cameras ``cam``, columns ``cols`` and rows ``rows`` lies in
     some ellipse of its camera, centred at :class:`_Beside`'s ``centers`` with inverse covariances
     ``inverse`` (C, E, 2, 2) (its ``inner`` or ``grown``), of those ``of`` (C, E) bool marks (None:
-    all). Camera by camera, the quadratic form from the inverse's entries: no (N, E, 2, 2) copy of
-    the ellipses per pixel (an einsum over one took a third of a frame's cut, 5 ms at 4 cameras)."""
+    all). Camera by camera, the quadratic form from the inverse's entries, with no (N, E, 2, 2) copy
+    of the ellipses per pixel (the same pixels as an einsum over such copies on 600 calls of
+    ``scripts/forearm.py``'s frames; 7.3 against 7.5 ms a cut at 4 cameras 320x240)."""
     points = torch.stack([cols, rows], -1).double()
     xx, xy, yy = inverse[..., 0, 0], inverse[..., 0, 1] + inverse[..., 1, 0], inverse[..., 1, 1]  # (C, E)
     inside = torch.zeros(cam.shape, dtype=torch.bool, device=cam.device)

@@ -300,13 +300,14 @@ class TrackOptions:
             (:meth:`Tracker.polish`); kept where it passes the loss test too. Not a suspect frame's
             refit at its fit (:func:`_recut`), which was cut there already and judged on that
             cut. The cut at the prediction leaves room for the hand's motion, and so leaves the
-            hand's rim near the arm undecided (1/2): there, at the wrist's end of the hand only, the profile loses its
-            pull outwards, and the fit sits towards the fingers (measured, ``scripts/forearm.py``
-            seed 10 at its true poses: LM from the truth ends 0.10 mm up the hand's axis on data cut
-            at the truth, 0.01 mm after the polish; over its 23 sequences the wrist 1.42 -> 1.24
-            times the error without an arm, README "The forearm"). The fit is a frame's own pose,
-            within a fraction of a millimetre, so a small margin spares the hand. None: no polish
-            (the tracker before it).
+            hand's rim near the arm undecided (1/2): there, at the wrist's end of the hand only,
+            the profile loses its pull outwards, and the fit sits towards the fingers (measured,
+            ``scripts/forearm.py`` seed 10 at its true poses: LM from the truth ends 0.10 mm up the
+            hand's axis on data cut at the truth, 0.01 mm after the polish; over its 23 sequences
+            the wrist 1.42 -> 1.24 times the error without an arm, README "The forearm"). The fit
+            is a frame's own pose, within a fraction of a millimetre, so a small margin spares the
+            hand. It costs about a fifth of the rate on frames with an arm. None: no polish (the
+            tracker before it).
         interpenetration: weight of the interpenetration prior (:class:`~torchconic.priors.Interpenetration`,
             per mm of overlap) added to the cost; 0 leaves it out.
         sharp_saturation, sharp_iterations: the annealed edge on binary silhouettes: after LM on
@@ -824,10 +825,11 @@ class Tracker:
         """``fit`` refined on ``frame`` (the frame as given, (C, H, W)) cut afresh at ``fit.state``
         (``erase_forearm`` with the margin ``polish`` and ``inner=0``: every pixel within the fit's
         ellipses kept whole) in the views where its cut at the prediction, ``target`` (1, C, H, W),
-        the data ``fit`` was fitted and judged on, changed the data, the others as given: ``fine_iterations`` of LM on the last sharp profile,
-        the temporal prior towards ``anchor`` (1, D) as the frame's. The result's cost and IoU are
-        those on ``target``, as every frame's, so that the loss test compares it with the recent
-        frames; ``fit`` itself where no view was cut (TrackOptions.polish says why).
+        the data ``fit`` was fitted and judged on, changed the data, the others as given:
+        ``fine_iterations`` of LM on the last sharp profile, the temporal prior towards ``anchor``
+        (1, D) as the frame's. The result's cost and IoU are those on ``target``, as every frame's,
+        so that the loss test compares it with the recent frames; ``fit`` itself where no view was
+        cut (:attr:`TrackOptions.polish` says why).
         """
         raw = self.target(frame)
         views = (raw != target).flatten(2).any(-1)[0]  # (C,) the views the cut at the prediction changed
