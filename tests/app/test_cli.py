@@ -609,29 +609,23 @@ def test_fit_unseen_gain_is_recorded_and_checked(sequence, tmp_path, capsys):
                         "expected a number in [0, 1]")
 
 
-@pytest.mark.parametrize("option, key, other, other_value, also, also_value", [
-    ("--release", "release", "0.03", 0.03, "None", None),  # default none
-    ("--reseed", "reseed", "none", None, "0.1", 0.1),  # default 0.03
+@pytest.mark.parametrize("option, key, other, other_value, also, also_value, bad, expected", [
+    ("--release", "release", "0.03", 0.03, "None", None, ("0", "1", "nan", "-0.5", "some"),
+     "expected 'none' or a number in (0, 1)"),  # default none
+    ("--reseed", "reseed", "none", None, "0.1", 0.1, ("0", "1", "nan", "-0.5", "some"),
+     "expected 'none' or a number in (0, 1)"),  # default 0.03
+    ("--polish", "polish", "2", 2.0, "None", None, ("-1", "inf", "nan", "some"),
+     "expected 'none' or a finite number >= 0 (mm)"),  # default 5 (mm)
 ])
-def test_fit_shares_or_none_are_recorded_and_checked(sequence, tmp_path, capsys, option, key, other, other_value,
-                                                     also, also_value):
-    """--release and --reseed (one parser): a value other than the default is recorded and another run
-    than the default's; "none" in any case, or a share in (0, 1), is taken; anything else refused."""
+def test_fit_numbers_or_none_are_recorded_and_checked(sequence, tmp_path, capsys, option, key, other, other_value,
+                                                      also, also_value, bad, expected):
+    """--release and --reseed (shares in (0, 1)) and --polish (a margin in mm), one parser's ways: a
+    value other than the default is recorded and another run than the default's; "none" in any
+    case, or a number in range, is taken; anything else refused."""
     data, _ = sequence
     _recorded_and_refused(capsys, data, tmp_path / key, option, other, key, other_value)
     assert _fit_two_frames(capsys, data, tmp_path / "also", option, also)[key] == also_value
-    _bad_values_refused(capsys, data, tmp_path, option, ("0", "1", "nan", "-0.5", "some"),
-                        "expected 'none' or a number in (0, 1)")
-
-
-def test_fit_polish_is_recorded_and_checked(sequence, tmp_path, capsys):
-    """--polish MM|none: a margin other than the default is recorded and another run than the
-    default's; "none" in any case, or a finite number of mm >= 0, is taken; anything else refused."""
-    data, _ = sequence
-    _recorded_and_refused(capsys, data, tmp_path / "polish", "--polish", "2", "polish", 2.0)
-    assert _fit_two_frames(capsys, data, tmp_path / "none", "--polish", "None")["polish"] is None
-    _bad_values_refused(capsys, data, tmp_path, "--polish", ("-1", "inf", "nan", "some"),
-                        "expected 'none' or a finite number >= 0 (mm)")
+    _bad_values_refused(capsys, data, tmp_path, option, bad, expected)
 
 
 def test_fit_tracker_paper_records_the_papers_options(sequence, tmp_path, capsys):

@@ -269,6 +269,7 @@ def test_tracks_a_forearm_sequence(hand, arm):
     assert erased[:, 0].mean() <= 1.5 * plain[:, 0].mean() and erased.max() <= 1.5 * plain.max(), errors
     assert arm_left[:, 0].max() > 2.0 * erased[:, 0].max(), errors
 
+
 def test_at_border_cuts_only_the_views_where_the_data_beyond_leaves_the_image(hand, arm):
     """A forearm reaches the image border; the same hand moved beyond the cut (no forearm) does not:
     with ``at_border`` only the first view is cut, the second is returned as it is."""
@@ -631,8 +632,9 @@ def test_the_polish_takes_the_wrist_back_down_the_hands_axis(hand, arm):
     tracker = Tracker(hand, cameras, TrackOptions())
     assert tracker.polishes and not Tracker(hand, cameras, TrackOptions(polish=None)).polishes
     assert not Tracker(hand, cameras, TrackOptions(forearm="erase-plane")).polishes
+    poses = _poses(hand, arm)
     before, after = [], []
-    for x in _poses(hand, arm):
+    for x in poses:
         truth = x[None, :26]
         frame = _masks(arm, cameras, x[None])[0].numpy()
         target = tracker.target(erase_forearm(frame, cameras, hand, truth.float(), at_border=True, all_views=True))
@@ -652,7 +654,7 @@ def test_the_polish_takes_the_wrist_back_down_the_hands_axis(hand, arm):
     assert len(before) >= 2
     mean_before, mean_after = sum(before) / len(before), sum(after) / len(after)
     assert mean_before < -0.05 and abs(mean_after) < 0.5 * abs(mean_before), (before, after)
-    plain = _masks(hand, cameras, _poses(hand, arm)[:1, :26])[0]
+    plain = _masks(hand, cameras, poses[:1, :26])[0]
     target = tracker.target(plain)
-    fit = tracker.fit(target, _poses(hand, arm)[:1, :26].float())
+    fit = tracker.fit(target, poses[:1, :26].float())
     assert tracker.polish(plain, target, fit, None) is fit

@@ -114,19 +114,23 @@ def _unseen_gain(text: str) -> float:
     return _checked_number(text, lambda v: 0 <= v <= 1, "a number in [0, 1]")
 
 
+def _none_or_number(text: str, ok: Callable[[float], bool], expected: str) -> Optional[float]:
+    """``none`` in any case (None: the option off), else :func:`_checked_number` of ``text``, its error
+    ``expected 'none' or <expected>, got '<text>'``."""
+    if text.strip().lower() == "none":
+        return None
+    return _checked_number(text, ok, f"'none' or {expected}")
+
+
 def _share_or_none(text: str) -> Optional[float]:
     """``--release``, ``--reseed``: ``none`` (None: off) or a number in (0, 1) (:attr:`TrackOptions.release`,
     :attr:`TrackOptions.reseed`)."""
-    if text.strip().lower() == "none":
-        return None
-    return _checked_number(text, lambda v: 0 < v < 1, "'none' or a number in (0, 1)")
+    return _none_or_number(text, lambda v: 0 < v < 1, "a number in (0, 1)")
 
 
 def _margin_or_none(text: str) -> Optional[float]:
     """``--polish``: ``none`` (None: off) or a finite number of mm >= 0 (:attr:`TrackOptions.polish`)."""
-    if text.strip().lower() == "none":
-        return None
-    return _checked_number(text, lambda v: math.isfinite(v) and v >= 0, "'none' or a finite number >= 0 (mm)")
+    return _none_or_number(text, lambda v: math.isfinite(v) and v >= 0, "a finite number >= 0 (mm)")
 
 
 def _velocity_gain(text: str) -> float:

@@ -1536,7 +1536,8 @@ def _track_frame(tracker: Tracker, target: torch.Tensor, h: TrackHistory, frame)
     recut = None  # a refit kept by _recut: judged on the frame cut at its fit, not on `target`
     if fit.suspect and tracker.erases_forearm:
         kept = _recut(tracker, frame, target, fit, start, h)
-        fit, recut = kept, (kept if kept is not fit else None)
+        if kept is not fit:
+            fit = recut = kept
     if fit.suspect and o.recovery:
         earlier = [state] * (start is not state) + list(h.good_states)
         fit = tracker.recover(target, fit, start, earlier, anchor=start)
