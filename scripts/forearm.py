@@ -8,7 +8,8 @@ of wrist turn per frame, seeded; with ``--penetration-mm MM`` its fingers kept a
 ``scripts/robustness.py``, whose default that is; here the default is ``inf``, the fingers passing
 through each other, as this script's tables in the README were measured) for its 26 entries, and the wrist slowly flexing (+-``--flexion``
 degrees) and deviating (+-half of it) relative to a ``--length`` mm forearm
-(:func:`torchconic.forearm.with_forearm`); binary masks (``alpha > 0``), ``--size``, from
+(:func:`torchconic.forearm.with_forearm`; its radii across ``--width`` times the default's, a user's arm
+that is not the arm the tracker's arm refit models); binary masks (``alpha > 0``), ``--size``, from
 ``--cameras`` cameras (:func:`~torchconic.cameras.demo_cameras`), rendered beforehand. The script
 reports how many views show the forearm reaching the image border (as in real desk recordings).
 
@@ -57,7 +58,7 @@ from torchconic.app.forearm import erase_forearm
 from torchconic.app.synth import random_trajectory
 from torchconic.app.tracking import TrackOptions, Tracker, track_sequence, use_fit_threads
 from torchconic.cameras import demo_cameras
-from torchconic.forearm import with_forearm
+from torchconic.forearm import WIDER, with_forearm
 
 # the same masks and motions as the robustness measurements (scripts/ is on sys.path)
 from robustness import add_penetration_argument, penetration, render_masks
@@ -165,6 +166,8 @@ def main() -> int:
     parser.add_argument("--speed", type=float, default=2.0, help="degrees of wrist turn per frame")
     parser.add_argument("--flexion", type=float, default=30.0, help="degrees of wrist flexion (+-)")
     parser.add_argument("--length", type=float, default=250.0, help="forearm length in mm")
+    parser.add_argument("--width", type=float, default=1.0,
+                        help="the forearm's radii across, times with_forearm's default (1.2 times the palm's widest)")
     parser.add_argument("--cameras", type=int, default=4)
     parser.add_argument("--size", default="320x240")
     parser.add_argument("--margins", type=float, nargs="+", default=[10.0])
@@ -174,11 +177,15 @@ def main() -> int:
     add_penetration_argument(parser, math.inf)
     parser.add_argument("--out", default="forearm")
     args = parser.parse_args()
+    if not (math.isfinite(args.width) and args.width > 0):
+        parser.error(f"--width: expected a positive number, got {args.width:g}")
     apart = penetration(parser, args)
     use_fit_threads()  # as torchconic fit: torch's ops on one thread, the C kernel on the idle cores
     W, H = (int(v) for v in args.size.split("x"))
     hand = tc.HandModel.default()
-    arm = with_forearm(hand, args.length)
+    own = hand.ellipsoid_radii[hand.ellipsoid_bone == 0]
+    arm = with_forearm(hand, args.length, None if args.width == 1.0 else
+                       [args.width * WIDER * float(own[:, k].max()) for k in (0, 2)])
     cameras = demo_cameras(args.cameras, (H, W))
     os.makedirs(args.out, exist_ok=True)
     rows, borders = [], []
@@ -218,7 +225,8 @@ def main() -> int:
               f"{args.speed:g} deg/frame (seeds {', '.join(map(str, args.seeds))}; fingers "
               f"{'passing through each other' if apart is None else f'kept apart within {apart:g} mm'}), "
               f"wrist flexing +-{args.flexion:g} "
-              f"deg against a {args.length:g} mm forearm; forearm at the image border in "
+              f"deg against a {args.length:g} mm forearm ({args.width:g} times the default width); forearm at "
+              f"the image border in "
               f"{100 * float(np.mean(borders)):.0f}% of the views; default TrackOptions, true first pose; torch "
               f"{torch.__version__}, 1 thread.\ncommand: python scripts/forearm.py {' '.join(sys.argv[1:])}")
     text = markdown(table, header)

@@ -572,9 +572,10 @@ def _default_resume_refused(capsys, data, out) -> str:
 
 
 def _recorded_and_refused(capsys, data, out, option, text, key, value):
-    """``fit DATA OUT option text``: run.json records ``key`` as ``value``, and resuming the run with the
-    default options is refused naming ``key value vs`` the default (another run)."""
-    assert _fit_two_frames(capsys, data, out, option, text)[key] == value
+    """``fit DATA OUT option text`` (a flag without ``text``: None): run.json records ``key`` as
+    ``value``, and resuming the run with the default options is refused naming ``key value vs`` the
+    default (another run)."""
+    assert _fit_two_frames(capsys, data, out, option, *([] if text is None else [text]))[key] == value
     assert f"{key} {value!r} vs {getattr(tracking.TrackOptions, key)!r}" in _default_resume_refused(capsys, data, out)
 
 
@@ -626,6 +627,14 @@ def test_fit_numbers_or_none_are_recorded_and_checked(sequence, tmp_path, capsys
     _recorded_and_refused(capsys, data, tmp_path / key, option, other, key, other_value)
     assert _fit_two_frames(capsys, data, tmp_path / "also", option, also)[key] == also_value
     _bad_values_refused(capsys, data, tmp_path, option, bad, expected)
+
+
+def test_fit_no_arm_refit_is_recorded(sequence, tmp_path, capsys):
+    """--no-arm-refit: run.json records arm_refit False, another run than the default's; without it
+    the default (True) is recorded."""
+    data, _ = sequence
+    _recorded_and_refused(capsys, data, tmp_path / "off", "--no-arm-refit", None, "arm_refit", False)
+    assert _fit_two_frames(capsys, data, tmp_path / "on")["arm_refit"] is True
 
 
 def test_fit_tracker_paper_records_the_papers_options(sequence, tmp_path, capsys):

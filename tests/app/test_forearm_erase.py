@@ -1,5 +1,6 @@
 """torchconic.app.forearm: erasing the forearm from silhouettes, and tracking with it erased."""
 import dataclasses
+import math
 
 import numpy as np
 import pytest
@@ -9,7 +10,8 @@ from torchconic import Cameras, HandModel, ShapeError, SilhouetteRenderer, Torch
 from torchconic.app.forearm import (BORDER_DEPTH, FINGER, _backward_axis, border_pixels, erase_forearm, forearm_lines,
                                     touches_border)
 from torchconic.app.synth import random_trajectory
-from torchconic.app.tracking import TrackHistory, TrackOptions, Tracker, track_sequence
+from torchconic.app.tracking import (FrameFit, TrackHistory, TrackOptions, Tracker, _kept_refit,
+                                     track_sequence)
 from torchconic.cameras import demo_cameras
 from torchconic.forearm import with_forearm
 
@@ -597,24 +599,107 @@ def test_a_refit_that_explains_the_views_better_is_kept_while_still_suspect(hand
     view 1's arm raises the mean camera IoU by more than RECUT_GAIN, so it is kept, flagged (two
     starts). Without that rule (RECUT_GAIN infinite) the frame keeps its first fit (one start). The
     gain is set to 0.01 here: the rule, not the default's value, is under test (the mean rises by
-    about 0.02 in this frame, and a few pixels' difference between CPUs must not decide it)."""
+    about 0.02 in this frame, and a few pixels' difference between CPUs must not decide it). Without the
+    arm refit, which would refit the still suspect frame (tested below)."""
     import torchconic.app.tracking as tracking
 
     cameras = demo_cameras(3, SIZE)
     truth, frame, plain = _arm_inside_view_1(hand, cameras)
-    rows, cols = np.nonzero(frame[0, 2])
-    r0, c0 = rows.mean(), cols.mean()
-    yy, xx = np.mgrid[:SIZE[0], :SIZE[1]]
-    frame[0, 2][(yy - r0) ** 2 + (xx - c0) ** 2 < 25.0 ** 2] = 1.0  # a disc over the middle of the hand in view 2
+    frame = _disc_over_view_2(frame)
     fits = {}
     for gain in (0.01, float("inf")):
         monkeypatch.setattr(tracking, "RECUT_GAIN", gain)
-        fits[gain] = _after_a_suspect_frame(hand, cameras, TrackOptions(recovery=False), truth, frame, plain)
+        fits[gain] = _after_a_suspect_frame(hand, cameras, TrackOptions(recovery=False, arm_refit=False), truth,
+                                            frame, plain)
     kept, first = fits[0.01], fits[float("inf")]
     assert kept.suspect and first.suspect  # view 2's blob keeps both suspect
     assert kept.starts == 2 and first.starts == 1
     assert sum(kept.iou) > sum(first.iou) + 0.01 * len(kept.iou)
     assert kept.iou[1] > first.iou[1]  # view 1's arm cut
+
+
+def _disc_over_view_2(frame):
+    """``frame`` (1, C, H, W) with a disc over the middle of the hand in view 2 (an arm seen end-on)."""
+    rows, cols = np.nonzero(frame[0, 2])
+    yy, xx = np.mgrid[:SIZE[0], :SIZE[1]]
+    frame[0, 2][(yy - rows.mean()) ** 2 + (xx - cols.mean()) ** 2 < 25.0 ** 2] = 1.0
+    return frame
+
+
+def test_the_arm_refit_runs_on_a_frame_the_cut_at_its_fit_leaves_suspect(hand, monkeypatch):
+    """Tracker.arm_refit runs (``TrackOptions.arm_refit``, the default) only on a frame still suspect
+    after the refit at its own fit: not on the frame whose refit passes, nor with ``arm_refit=False``,
+    nor for ``forearm`` other than "erase"; on the frame with view 2's disc, once."""
+    calls = []
+    real = Tracker.arm_refit
+
+    def spy(self, frame, fit, anchor):
+        calls.append(fit.suspect)
+        return real(self, frame, fit, anchor)
+
+    monkeypatch.setattr(Tracker, "arm_refit", spy)
+    cameras = demo_cameras(3, SIZE)
+    truth, frame, plain = _arm_inside_view_1(hand, cameras)
+    assert not _after_a_suspect_frame(hand, cameras, TrackOptions(recovery=False), truth, frame, plain).suspect
+    assert calls == []  # the refit at the fit passed
+    frame = _disc_over_view_2(frame)
+    _after_a_suspect_frame(hand, cameras, TrackOptions(recovery=False, arm_refit=False), truth, frame, plain)
+    assert calls == []
+    assert Tracker(hand, cameras, TrackOptions()).refits_arm
+    assert not Tracker(hand, cameras, TrackOptions(forearm="erase-border")).refits_arm
+    _after_a_suspect_frame(hand, cameras, TrackOptions(recovery=False), truth, frame, plain)
+    assert calls == [True]
+
+
+def test_the_arm_refit_explains_the_arm_that_pulls_the_hand(hand, arm):
+    """Tracker.arm_refit, 3 cameras 160x120: the hand dragged 15 mm down its arm, fitted on the frame
+    as given, stays on the arm (lowest camera IoU below 0.7: the arm's pixels unexplained, measured
+    0.35-0.61; joints 1.6-7.7 mm off). Refitted with the arm modelled (its entries fitted from zero),
+    every view's IoU, the modelled arm's, is above 0.95 (measured 0.984-0.995) and the hand's mean
+    worst-joint error is less than half the first fit's (measured 1.6 against 4.5 mm); the state is
+    the hand's 26 entries, from two starts. A frame without an arm gets no refit (None)."""
+    cameras = demo_cameras(3, SIZE)
+    tracker = Tracker(hand, cameras, TrackOptions())
+    first, refitted = [], []
+    for x in _poses(hand, arm):
+        truth = x[None, :26]
+        frame = _masks(arm, cameras, x[None])[0].numpy()
+        _, axis = _backward_axis(hand, truth)
+        dragged = truth.clone()
+        dragged[0, :3] += 15.0 * axis
+        dragged = dragged.float()
+        fit = tracker.fit(tracker.target(frame), dragged, anchor=dragged)
+        refit = tracker.arm_refit(frame, fit, dragged)
+        assert min(fit.iou) < 0.7 and min(refit.iou) > 0.95, (fit.iou, refit.iou)
+        assert refit.state.shape == (1, 26) and refit.starts == 2
+        first.append((hand.joints(fit.state.double()) - hand.joints(truth)).norm(dim=-1).max().item())
+        refitted.append((hand.joints(refit.state.double()) - hand.joints(truth)).norm(dim=-1).max().item())
+    assert sum(refitted) < 0.5 * sum(first), (first, refitted)
+    still = _poses(hand, arm)[:1, :26]
+    plain = _masks(hand, cameras, still)[0].numpy()
+    fit = tracker.fit(tracker.target(plain), still.float())
+    assert tracker.arm_refit(plain, fit, fit.state) is None
+
+
+def test_an_arm_refit_is_kept_only_where_it_passes_the_loss_test(hand):
+    """_track_frame keeps an arm refit only where it passes the loss test (``gain`` infinite), not,
+    as the refit at the fit, also still suspect where its mean IoU is higher: an arm of another shape
+    than the user's explains more of a view and drags the hand (measured, scripts/forearm.py with a
+    1.25 times wider, 320 mm arm in the data, seed 22: the wrist 0.4-0.7 -> 1.2-3.2 mm on seven
+    frames kept so)."""
+    tracker = Tracker(hand, demo_cameras(2, SIZE), TrackOptions())
+    history = TrackHistory()
+    state = torch.zeros(1, 26)
+    for cost in (100.0, 110.0, 105.0):
+        history.update(FrameFit(state, cost, 5, True, True, iou=(0.97, 0.96)))
+    fit = FrameFit(state, 120.0, 5, True, True, iou=(0.5, 0.6), suspect=True)
+    better = FrameFit(state, 130.0, 9, True, True, starts=3, iou=(0.7, 0.75))  # still suspect, IoU higher
+    assert _kept_refit(tracker, dataclasses.replace(better), fit, history) is not fit  # RECUT_GAIN's rule
+    assert _kept_refit(tracker, dataclasses.replace(better), fit, history, gain=math.inf) is fit
+    good = FrameFit(state, 108.0, 9, True, True, starts=3, iou=(0.96, 0.97))
+    kept = _kept_refit(tracker, good, fit, history, gain=math.inf)
+    assert kept is good and not kept.suspect and kept.starts == 4
+    assert _kept_refit(tracker, None, fit, history) is fit
 
 
 def test_the_polish_takes_the_wrist_back_down_the_hands_axis(hand, arm):

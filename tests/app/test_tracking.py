@@ -267,6 +267,10 @@ def test_options_are_checked():
             TrackOptions(polish=margin)
     assert TrackOptions(polish=None).polish is None and TrackOptions(polish=0.0).polish == 0.0
     assert TrackOptions().polish == 5.0
+    for value in (1, 0, "yes", None):
+        with pytest.raises(TorchconicError, match="arm_refit must be True or False"):
+            TrackOptions(arm_refit=value)
+    assert TrackOptions().arm_refit is True and TrackOptions(arm_refit=False).arm_refit is False
 
 
 def test_read_run_gives_one_line_errors(tmp_path):
@@ -447,6 +451,20 @@ def test_a_run_json_from_before_polish(full_run, sequence, hand, tmp_path):
              (TrackOptions(forearm="erase-plane", polish=2.0), TrackOptions(forearm="erase-plane"), None))
     for k, (before, now, differs) in enumerate(cases):
         _check_older_run(tmp_path / str(k), sequence, hand, frames, before, now, ["polish"] * (k < 3), differs)
+
+
+def test_a_run_json_from_before_arm_refit(full_run, sequence, hand, tmp_path):
+    """An older run.json has no arm_refit: no frame was refitted with the arm modelled (False, not
+    today's default), so another arm_refit is another run, except where the forearm is not cut by the
+    default rule (``forearm`` other than "erase", the paper's tracker too: no refit)."""
+    out, _, records = full_run
+    frames = [r["frame"] for r in records]
+    cases = ((TrackOptions(), TrackOptions(), r"\(arm_refit False vs True\)"),
+             (TrackOptions(), TrackOptions(arm_refit=False), None),
+             (TrackOptions.paper(), TrackOptions.paper(), None),
+             (TrackOptions(forearm="erase-border", arm_refit=False), TrackOptions(forearm="erase-border"), None))
+    for k, (before, now, differs) in enumerate(cases):
+        _check_older_run(tmp_path / str(k), sequence, hand, frames, before, now, ["arm_refit"] * (k < 3), differs)
 
 
 def test_a_run_json_from_before_reseed(full_run, sequence, hand, tmp_path):

@@ -248,7 +248,7 @@ def _track_options(args: argparse.Namespace) -> TrackOptions:
     options = dict(iterations=args.iterations, saturation=args.saturation, dtype=args.dtype,
                    silhouette=args.silhouette, threshold=args.threshold, limits=not args.no_limits,
                    placement=args.placement, velocity_gain=args.velocity_gain, unseen_gain=args.unseen_gain,
-                   release=args.release, reseed=args.reseed, polish=args.polish)
+                   release=args.release, reseed=args.reseed, polish=args.polish, arm_refit=not args.no_arm_refit)
     return TrackOptions.paper(**options) if args.tracker == "paper" else TrackOptions(**options)
 
 
@@ -502,6 +502,9 @@ def _add_fit_options(parser: argparse.ArgumentParser, resume: str, overwrite: st
                         help="where the forearm was cut, the robust tracker's fit refined again on the frame "
                              f"cut afresh at the fit with this margin (default {TrackOptions.polish:g} mm; "
                              "none: no polish, the tracker of before, e.g. to resume its runs: see the README)")
+    parser.add_argument("--no-arm-refit", action="store_true",
+                        help="no refit of a suspect frame with the forearm modelled (the tracker of before, e.g. "
+                             "to resume its runs; default: refitted where the cut leaves an arm: see the README)")
     parser.add_argument("--placement", choices=["search", "hull"], default=TrackOptions.placement,
                         help="first frame without init.json: search the hand's orientation, or move the rest "
                              f"pose to the silhouettes' visual-hull centre (default {TrackOptions.placement})")

@@ -29,7 +29,10 @@ Real silhouettes hold the forearm: before a frame is fitted the data beyond the 
 the expected pose (``forearm="erase"``, :func:`~torchconic.app.forearm.erase_forearm`), and a good
 frame whose data were cut is refined once more on the frame cut afresh at its own fit
 (``polish``, :meth:`Tracker.polish`): the cut at the prediction leaves room for the hand's motion,
-and the undecided rim it leaves at the wrist pulls the fit up the hand.
+and the undecided rim it leaves at the wrist pulls the fit up the hand. A suspect frame is refitted
+on the frame cut at its own fit (:func:`_recut`), and, still suspect where that cut erases an arm,
+with the arm in the model (``arm_refit``, :meth:`Tracker.arm_refit`): no cut removes an arm seen
+end-on in front of the hand.
 
 An optional interpenetration prior (``interpenetration``, :class:`~torchconic.priors.Interpenetration`)
 keeps fingers out of each other; it is off by default (measured: the synthetic fist's own
@@ -91,7 +94,7 @@ from ..cameras import Cameras
 from ..errors import TorchconicError
 from ..jsonfile import read_json
 from ..renderer import SilhouetteRenderer
-from ..forearm import FOREARM_BONES
+from ..forearm import FOREARM_BONES, with_forearm
 from ..hand import HandModel
 from ..rotations import rotvec_to_quat
 from ..multistart import StartSpread, finger_groups, finger_levels, fit_multistart, sweep_fingers
@@ -154,6 +157,17 @@ RELEASE_CAMERAS = 3
 # frees the fit from them (measured, scripts/forearm.py seed 13, 4 cameras: the fingertips 2.44 -> 1.40
 # mm mean; README "The forearm").
 RECUT_GAIN = 0.02
+# Tracker.arm_refit: LM iterations of the modelled arm's two entries alone, from the arm straight on
+# (zero: the hand's axis) with the hand held, before the whole fit. Starting them from zero on every
+# refit gave the same poses as carrying the last refit's entries on (measured on a first version of
+# the refit, scripts/forearm.py's 23 sequences: wrist / fingertips together 1.19 / 1.12 against 1.20 /
+# 1.12 times the error without an arm), and keeps a frame's fit a function of its start and data
+# alone (a resumed run's too).
+ARM_ITERATIONS = 10
+# ... and only where the cut at the fit erases at least this share of some view's pixels: an arm
+# (which covers several percent of a view at 320x240), not speckle beyond the cut (0.2% of the
+# image in scripts/robustness.py's masks) nor the hand's rim that the cut's band halves.
+ARM_SHARE = 0.01
 
 
 class RunError(TorchconicError):
@@ -308,6 +322,25 @@ class TrackOptions:
             is a frame's own pose, within a fraction of a millimetre, so a small margin spares the
             hand. It costs about a fifth of the rate on frames with an arm. None: no polish (the
             tracker before it).
+        arm_refit: with ``forearm="erase"`` on binary silhouettes, a frame still suspect after its
+            refit at its own fit (:func:`_recut`), where the cut at its fit erases data (an arm), is
+            refitted once with the arm in the model: the hand plus
+            :func:`~torchconic.forearm.with_forearm`'s forearm (its defaults: 250 mm, 1.2 times the
+            palm's widest radii; 2 more entries, wrist flexion and deviation), on the frame as
+            given, from the prediction and the fit (:meth:`Tracker.arm_refit`); kept (the hand's 26
+            entries) only where it passes the loss test. No cut removes an arm seen end-on in front
+            of the hand, or the arm where the hand's grown ellipses cover it, and those data pull
+            the fit onto the arm; modelled, the arm explains its own pixels (measured,
+            ``scripts/forearm.py``'s 23 sequences, drawn with that very arm: frames flagged 65 -> 3,
+            seed 13's fingertips 3.54 -> 1.12 times the error without an arm, the wrist and
+            fingertips together 1.24 / 1.28 -> 1.19 / 1.12 times; README "The forearm"). A user's
+            arm is not the model's: with a thinner, shorter or a wider, longer arm in the data it
+            changes little (1.18 / 1.21 and 1.46 / 1.53 -> 1.46 / 1.52 times), and keeping it
+            also still suspect where it explains the views better (:func:`_recut`'s rule) dragged
+            the wider arm's hands (seed 22: the wrist 0.4-0.7 -> 1.2-3.2 mm on seven frames). Its
+            cost and IoU are the modelled arm's on the frame as given. A hand
+            :func:`~torchconic.forearm.with_forearm` refuses (fingers not along its root bone's +y)
+            gets no refit. False: no such refit (the tracker before it).
         interpenetration: weight of the interpenetration prior (:class:`~torchconic.priors.Interpenetration`,
             per mm of overlap) added to the cost; 0 leaves it out.
         sharp_saturation, sharp_iterations: the annealed edge on binary silhouettes: after LM on
@@ -370,6 +403,7 @@ class TrackOptions:
     release: Optional[float] = None
     release_iterations: int = 10
     polish: Optional[float] = 5.0
+    arm_refit: bool = True
 
     @classmethod
     def paper(cls, **options) -> "TrackOptions":
@@ -403,6 +437,8 @@ class TrackOptions:
             raise TorchconicError(f"release must be None or a share in (0, 1), got {self.release}")
         if self.polish is not None and not (math.isfinite(self.polish) and self.polish >= 0):
             raise TorchconicError(f"polish must be None or a finite margin >= 0 (mm), got {self.polish}")
+        if not isinstance(self.arm_refit, bool):
+            raise TorchconicError(f"arm_refit must be True or False, got {self.arm_refit!r}")
         if self.release_iterations < 1:
             raise TorchconicError(f"release_iterations must be >= 1, got {self.release_iterations}")
         if not (math.isfinite(self.temporal) and self.temporal >= 0):
@@ -596,6 +632,7 @@ class Tracker:
         self._scales: Dict[int, Tuple[Cameras, SilhouetteRenderer]] = {}  # the search's, made when needed
         self.lower, self.upper = (self.hand.joint_limits(self.dtype, self.device) if options.limits
                                   else (None, None))
+        self._arm: Union[None, bool, Tracker] = None  # _arm_tracker's, made when needed (False: refused)
 
     def _with_priors(self, renderer: SilhouetteRenderer):
         """``renderer`` plus the options' priors (:mod:`torchconic.priors`), or itself without any."""
@@ -844,6 +881,52 @@ class Tracker:
             cost = float(self.anchored(self.judge, anchor).cost(state, target)[0])
         return dataclasses.replace(fit, state=state, cost=cost, iterations=fit.iterations + int(result.iterations[0]),
                                    converged=bool(result.converged[0]), iou=self.iou(target, state))
+
+    @property
+    def refits_arm(self) -> bool:
+        """Whether a suspect frame gets :meth:`arm_refit`: ``arm_refit`` on, ``forearm="erase"`` on
+        binary silhouettes (:func:`_beside`), and a hand :func:`~torchconic.forearm.with_forearm`
+        takes."""
+        return self.options.arm_refit and _beside(self) and self.erases_forearm and self._arm_tracker() is not None
+
+    def _arm_tracker(self) -> Optional["Tracker"]:
+        """The tracker of the hand with :func:`~torchconic.forearm.with_forearm`'s arm (its defaults),
+        the same cameras, device and options but no cut, recovery, finger check, polish or arm
+        refit; made at the first call; None for a hand it refuses."""
+        if self._arm is None:
+            try:
+                arm = with_forearm(copy.deepcopy(self.hand).cpu())
+            except TorchconicError:
+                self._arm = False
+            else:
+                options = dataclasses.replace(self.options, forearm="none", recovery=False, finger_check=None,
+                                              polish=None, arm_refit=False)
+                self._arm = Tracker(arm, self.cameras, options, binary=self.binary, device=self.device)
+        return self._arm or None
+
+    def arm_refit(self, frame, fit: FrameFit, anchor: torch.Tensor) -> Optional[FrameFit]:
+        """``fit`` (a suspect frame's) refitted with the arm in the model, on ``frame`` (the frame as
+        given, (C, H, W)): the hand of :meth:`_arm_tracker` (``D + 2`` entries) from the prediction
+        ``anchor`` (1, D) and ``fit.state``, the arm's two entries first alone from zero
+        (:data:`ARM_ITERATIONS`), then the frame's fit (:meth:`fit`, all stages, the temporal prior
+        towards ``anchor`` and the arm's entries found from it). The result's state is the hand's
+        ``D`` entries, its cost and IoU the modelled arm's on ``frame``; None where the cut at
+        ``fit.state`` erases less than :data:`ARM_SHARE` of every view's pixels (no arm to model).
+        :attr:`TrackOptions.arm_refit` says why and what was measured."""
+        raw = self.target(frame)
+        erased = (raw > 0.5) & (self.target(erase_forearm(frame, self.cameras, self.hand, fit.state)) <= 0)
+        if not float(erased.flatten(2).float().mean(-1).max()) >= ARM_SHARE:
+            return None
+        arm = self._arm_tracker()
+        D = self.hand.num_dof
+        starts = torch.cat([anchor, fit.state]).to(self.device, self.dtype)  # (2, D)
+        entries = torch.zeros(D + 2, dtype=torch.bool, device=self.device)
+        entries[D:] = True
+        first = fit_staged(arm.model, raw.expand(2, *raw.shape[1:]), torch.cat([starts, starts.new_zeros(2, 2)], 1),
+                           [(entries, ARM_ITERATIONS)], **arm._lm())
+        result = arm.fit(raw, first.state, anchor=first.state[:1])
+        return dataclasses.replace(result, state=result.state[:, :D],
+                                   iterations=result.iterations + int(first.iterations.max()))
 
     @torch.no_grad()
     def choose_start(self, target: torch.Tensor, *starts: torch.Tensor) -> torch.Tensor:
@@ -1533,9 +1616,11 @@ def _track_frame(tracker: Tracker, target: torch.Tensor, h: TrackHistory, frame)
     if not fit.suspect and _drifting(o, fit, h):
         fit = tracker.check(target, fit, start, anchor=start)
         fit.suspect = tracker.suspect(fit, h.recent_costs, h.recent_ious)
-    recut = None  # a refit kept by _recut: judged on the frame cut at its fit, not on `target`
+    recut = None  # a refit kept by _recut or the arm refit: judged on other data than `target`
     if fit.suspect and tracker.erases_forearm:
         kept = _recut(tracker, frame, target, fit, start, h)
+        if kept.suspect and tracker.refits_arm and h.recent_ious:
+            kept = _kept_refit(tracker, tracker.arm_refit(frame, kept, start), kept, h, gain=math.inf)
         if kept is not fit:
             fit = recut = kept
     if fit.suspect and o.recovery:
@@ -1606,9 +1691,20 @@ def _recut(tracker: Tracker, frame, target: torch.Tensor, fit: FrameFit, anchor:
     cut = tracker.target(erase_forearm(frame, tracker.cameras, tracker.hand, fit.state))
     if torch.equal(cut, target):
         return fit
-    refit = tracker.fit(cut, fit.state, anchor=anchor)
+    return _kept_refit(tracker, tracker.fit(cut, fit.state, anchor=anchor), fit, h)
+
+
+def _kept_refit(tracker: Tracker, refit: Optional[FrameFit], fit: FrameFit, h: TrackHistory,
+                gain: Optional[float] = None) -> FrameFit:
+    """A suspect frame's ``refit`` (:func:`_recut`'s, :meth:`Tracker.arm_refit`'s) kept when it passes
+    the loss test against ``h``'s recent frames, or, still suspect, when its mean camera IoU is
+    ``gain`` (None: :data:`RECUT_GAIN`, read at the call) above ``fit``'s (its starts then counting
+    ``fit``'s too); else ``fit`` (also for no refit, None)."""
+    if refit is None:
+        return fit
+    gain = RECUT_GAIN if gain is None else gain
     refit.suspect = tracker.suspect(refit, h.recent_costs, h.recent_ious)
-    if refit.suspect and not sum(refit.iou) > sum(fit.iou) + RECUT_GAIN * len(fit.iou):
+    if refit.suspect and not sum(refit.iou) > sum(fit.iou) + gain * len(fit.iou):
         return fit
     refit.starts += fit.starts
     return refit
@@ -1634,19 +1730,19 @@ def run_description(data: str, hand, hand_file: Optional[str], options: TrackOpt
 _ADDED_OPTIONS = {"placement": "hull", "recovery": False, "motion": "none", "interpenetration": 0.0,
                   "sharp_saturation": None, "fine_saturation": None, "temporal": 0.0, "forearm": "none",
                   "finger_sweep": False, "finger_check": None, "velocity_gain": 1.0,
-                  "unseen_gain": 1.0, "release": None, "reseed": None, "polish": None}
+                  "unseen_gain": 1.0, "release": None, "reseed": None, "polish": None, "arm_refit": False}
 _FLAG_OPTIONS = ("suspect_iou", "suspect_cost", "suspect_window", "suspect_iou_drop", "search_rotations",
                  "reacquire_rotations", "search_starts",
                  "search_iterations", "recovery_starts", "recovery_keep", "sharp_iterations", "fine_iterations",
                  "reacquire_after", "release_iterations")
 # Options that decide nothing while another is at its idle value, so any values of them match then:
 # the prediction's gains without a motion prediction, the release without the temporal prior, the
-# finger check's re-seeds without the check (all: the paper's tracker), the polish without the
-# forearm's default cut.
+# finger check's re-seeds without the check (all: the paper's tracker), the polish and the arm refit
+# without the forearm's default cut.
 _IDLE_OPTIONS = (("motion", "none", ("velocity_gain", "unseen_gain")),
                  ("temporal", 0, ("release", "release_iterations")),
                  ("finger_check", None, ("reseed",)),
-                 *((("forearm", cut, ("polish",)) for cut in ("erase-plane", "erase-border", "none"))))
+                 *((("forearm", cut, ("polish", "arm_refit")) for cut in ("erase-plane", "erase-border", "none"))))
 
 
 def _differences(old: Dict[str, Any], new: Dict[str, Any]) -> List[str]:
