@@ -885,8 +885,8 @@ class Tracker:
     @property
     def refits_arm(self) -> bool:
         """Whether a suspect frame gets :meth:`arm_refit`: ``arm_refit`` on, ``forearm="erase"`` on
-        binary silhouettes (:func:`_beside`), and a hand :func:`~torchconic.forearm.with_forearm`
-        takes."""
+        binary silhouettes (:func:`_beside`), a hand without a forearm of its own, and one
+        :func:`~torchconic.forearm.with_forearm` takes."""
         return self.options.arm_refit and _beside(self) and self.erases_forearm and self._arm_tracker() is not None
 
     def _arm_tracker(self) -> Optional["Tracker"]:
