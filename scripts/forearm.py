@@ -58,7 +58,7 @@ from torchconic.app.forearm import erase_forearm
 from torchconic.app.synth import random_trajectory
 from torchconic.app.tracking import TrackOptions, Tracker, track_sequence, use_fit_threads
 from torchconic.cameras import demo_cameras
-from torchconic.forearm import WIDER, with_forearm
+from torchconic.forearm import with_forearm
 
 # the same masks and motions as the robustness measurements (scripts/ is on sys.path)
 from robustness import add_penetration_argument, penetration, render_masks
@@ -183,9 +183,9 @@ def main() -> int:
     use_fit_threads()  # as torchconic fit: torch's ops on one thread, the C kernel on the idle cores
     W, H = (int(v) for v in args.size.split("x"))
     hand = tc.HandModel.default()
-    own = hand.ellipsoid_radii[hand.ellipsoid_bone == 0]
-    arm = with_forearm(hand, args.length, None if args.width == 1.0 else
-                       [args.width * WIDER * float(own[:, k].max()) for k in (0, 2)])
+    arm = with_forearm(hand, args.length)
+    if args.width != 1.0:  # with_forearm's own default radii across (x, z), scaled
+        arm = with_forearm(hand, args.length, [args.width * float(r) for r in arm.ellipsoid_radii[-1, [0, 2]]])
     cameras = demo_cameras(args.cameras, (H, W))
     os.makedirs(args.out, exist_ok=True)
     rows, borders = [], []
