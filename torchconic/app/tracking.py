@@ -891,17 +891,16 @@ class Tracker:
 
     def _arm_tracker(self) -> Optional["Tracker"]:
         """The tracker of the hand with :func:`~torchconic.forearm.with_forearm`'s arm (its defaults),
-        the same cameras, device and options but no cut, recovery, finger check, polish or arm
-        refit; made at the first call; None for a hand it refuses."""
+        the same cameras, device and options, used for its :meth:`fit` alone (what acts between
+        frames, the cut, recovery, checks and polish, is :func:`track_sequence`'s); made at the first
+        call; None for a hand it refuses."""
         if self._arm is None:
             try:
                 arm = with_forearm(copy.deepcopy(self.hand).cpu())
             except TorchconicError:
                 self._arm = False
             else:
-                options = dataclasses.replace(self.options, forearm="none", recovery=False, finger_check=None,
-                                              polish=None, arm_refit=False)
-                self._arm = Tracker(arm, self.cameras, options, binary=self.binary, device=self.device)
+                self._arm = Tracker(arm, self.cameras, self.options, binary=self.binary, device=self.device)
         return self._arm or None
 
     def arm_refit(self, frame, fit: FrameFit, anchor: torch.Tensor) -> Optional[FrameFit]:
