@@ -169,7 +169,7 @@ def _tracking_fps(dtype, device, frames, num_cameras, size, paper, options):
     options = TrackOptions.paper(**settings) if paper else TrackOptions(**settings)
     tracker = Tracker(hand, cams, options, binary=True, device=device)
     t0 = time.perf_counter()
-    states = [fit.state.double().cpu() for fit in track_sequence(tracker, targets.numpy())]
+    states = [fit.state.double().cpu() for fit in track_sequence(tracker, targets.numpy(), refine=True)]
     seconds = time.perf_counter() - t0
     error = (hand.joints(torch.cat(states)) - hand.joints(truth)).norm(dim=-1).mean().item()
     return frames / seconds, error

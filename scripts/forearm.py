@@ -108,7 +108,8 @@ def track(hand, cameras, masks: np.ndarray, init: torch.Tensor, forearm: str, er
 
     fits = []
     start = time.perf_counter()
-    for fit in track_sequence(tracker, targets(), init=init.to(tracker.dtype)):
+    # The refinement's fits come a window late, too late for a cut at the last pose (erase_with).
+    for fit in track_sequence(tracker, targets(), init=init.to(tracker.dtype), refine=erase_with is None):
         last["state"] = fit.state  # read by targets() for the next frame
         fits.append(fit)
     seconds = time.perf_counter() - start

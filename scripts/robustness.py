@@ -24,8 +24,9 @@ adding one part to the one before: ``paper`` (one start per frame from the previ
 wide profile alone), ``motion`` (the constant-velocity prediction as the start), ``temporal``
 (the temporal prior towards it), ``sharp`` (the annealed sharp profile, saturation 0.2), ``fine``
 (a last stage on the sharper still 0.05 profile, which then judges the frames), ``recovery`` (suspect
-frames refitted from many starts, re-acquisition) and ``robust`` (the default: all of them and
-the forearm's erasing, which should cost nothing here: these masks have no forearm); and
+frames refitted from many starts, re-acquisition) and ``robust`` (the default: all of them, the
+forearm's erasing, which should cost nothing here: these masks have no forearm, and the
+whole-sequence refinement, ``TrackOptions.smoothness``); and
 ``robust-border``, the default with an earlier erasing (only views whose data beyond the cut
 reach the image border: ``forearm="erase-border"``); ``robust-plane``, the default with the erasing
 of two sessions ago (the half-plane cut alone, no refit at the fit: ``forearm="erase-plane"``); and
@@ -35,7 +36,8 @@ interpenetration prior (``interpenetration=1``); ``robust-previous``, the defaul
 prediction was damped for entries the silhouettes do not see (``unseen_gain=1``);
 ``robust-release``, the default with the temporal prior released (``release=0.03``); and
 ``robust-noreseed``, the default without the finger check's re-seeds (``reseed=None``, the default
-before them). (``temporal``
+before them); ``robust-nosmooth``, the default without the whole-sequence refinement
+(``smoothness=None``, the default before it). (``temporal``
 and the trackers after it take the default's ``unseen_gain``.)
 
 Per setting and tracker: the share of frames with every joint within 10 mm, the mean and worst
@@ -79,7 +81,7 @@ TRACKERS = {
               "sharp_saturation": TrackOptions.sharp_saturation},
     "fine": {**PAPER, "motion": "velocity", "temporal": TrackOptions.temporal,
              "sharp_saturation": TrackOptions.sharp_saturation, "fine_saturation": TrackOptions.fine_saturation},
-    "recovery": {"forearm": "none"},
+    "recovery": {"forearm": "none", "smoothness": None},
     "robust": {},
     # The default before the forearm's erasing cut every view after a good frame: the same run's comparison.
     "robust-border": {"forearm": "erase-border"},
@@ -96,9 +98,11 @@ TRACKERS = {
     "robust-release": {"release": 0.03},
     # The default before the finger check's re-seeds (TrackOptions.reseed): the same run's comparison.
     "robust-noreseed": {"reseed": None},
+    # The default before the whole-sequence refinement (TrackOptions.smoothness): the same run's comparison.
+    "robust-nosmooth": {"smoothness": None},
 }
 # Measured only when named in --trackers.
-ON_REQUEST = ("robust-apart", "robust-previous", "robust-release", "robust-noreseed")
+ON_REQUEST = ("robust-apart", "robust-previous", "robust-release", "robust-noreseed", "robust-nosmooth")
 WITHIN_MM = 10.0
 
 
@@ -116,7 +120,7 @@ def track(hand, cameras, masks: np.ndarray, truth: torch.Tensor, options: TrackO
     tracker = Tracker(hand, cameras, options)
     init = truth[:1].to(tracker.dtype)
     start = time.perf_counter()
-    fits = list(track_sequence(tracker, masks, init=init))
+    fits = list(track_sequence(tracker, masks, init=init, refine=True))
     seconds = time.perf_counter() - start
     states = torch.cat([f.state for f in fits]).double()
     errors = (hand.joints(states) - hand.joints(truth)).norm(dim=-1)  # (F, J) mm

@@ -5,8 +5,9 @@ The library, in the order the data flows: state -> :mod:`~torchconic.skeleton` -
 :mod:`~torchconic.raster` (fields, eqs 18-19) -> :mod:`~torchconic.renderer` ->
 :mod:`~torchconic.jacobian` (eqs 21-39) -> :mod:`~torchconic.solvers` (GN / LM, eq. 3) ->
 :mod:`~torchconic.multistart` (the best of several starts, the finger sweep); :mod:`~torchconic.priors` adds
-residuals to any model (interpenetration, a temporal pull), :mod:`~torchconic.calibration` fits
-the hand's shape to many frames at once, :mod:`~torchconic.forearm` adds a forearm to a hand.
+residuals to any model (interpenetration, a temporal pull), :mod:`~torchconic.sequence` fits a
+window of frames at once under a smoothness prior, :mod:`~torchconic.calibration` fits the hand's
+shape to many frames at once, :mod:`~torchconic.forearm` adds a forearm to a hand.
 The tracking application (data folders, the tracker, the ``torchconic`` command) is
 :mod:`torchconic.app`; importing the library does not import it (nor OpenCV).
 """

@@ -107,7 +107,8 @@ def test_killed_run_resumed_gives_the_same_files(recordings, tmp_path, capsys):
     assert_bad_reported(status, errors)
     assert_same_as_fit(out, reference)
     rows = {row["recording"]: row for row in json.loads((out / "summary.json").read_text())["recordings"]}
-    assert sum(rows[name]["new_frames"] for name in GOOD) == 12 - sum(written)
+    # Each 4-frame recording is one window of the refinement: one written in part starts again.
+    assert [rows[name]["new_frames"] for name in GOOD] == [0 if w == 4 else 4 for w in written]
 
 
 def test_a_killed_worker_is_replaced_and_its_recordings_continue(recordings, tmp_path, caplog):

@@ -148,8 +148,20 @@ def test_interrupted_fit_resumes_to_the_same_poses(sequence, tmp_path, capsys, m
     status, text, err = run(capsys, "fit", data, "--out", out)
     assert status == 2 and "already holds this run (3 of 8 frames); use --resume" in error_line(err)
     status, text, err = run(capsys, "fit", data, "--out", out, "--resume")
-    assert status == 0 and "resuming after 3 frames" in err and "(5 new in" in text
+    # The 3 frames were written from the refinement's first window (frames 0-7, emitted at once), so
+    # the resume starts that window again (tests/app/test_tracking.py resumes after a window).
+    assert status == 0 and "(8 new in" in text
     assert read_records(str(out / "poses.jsonl"), POSE_KEYS)[0] == read_records(str(full / "poses.jsonl"), POSE_KEYS)[0]
+    # Without the refinement, the resume goes on after the frames written.
+    status, _, _ = run(capsys, "fit", data, "--out", tmp_path / "plain", "--smoothness", "none")
+    plain = read_records(str(tmp_path / "plain" / "poses.jsonl"), POSE_KEYS)[0]
+    monkeypatch.setattr(ProgressBar, "__call__", interrupt_after_three)
+    status, _, _ = run(capsys, "fit", data, "--out", out, "--smoothness", "none", "--overwrite")
+    assert status == 130
+    monkeypatch.setattr(ProgressBar, "__call__", original)
+    status, text, err = run(capsys, "fit", data, "--out", out, "--smoothness", "none", "--resume")
+    assert status == 0 and "resuming after 3 frames" in err and "(5 new in" in text
+    assert read_records(str(out / "poses.jsonl"), POSE_KEYS)[0] == plain
 
 
 def test_fit_refuses_a_different_run_unless_overwrite(sequence, tmp_path, capsys):
@@ -617,10 +629,13 @@ def test_fit_unseen_gain_is_recorded_and_checked(sequence, tmp_path, capsys):
      "expected 'none' or a number in (0, 1)"),  # default 0.03
     ("--polish", "polish", "2", 2.0, "None", None, ("-1", "inf", "nan", "some"),
      "expected 'none' or a finite number >= 0 (mm)"),  # default 5 (mm)
+    ("--smoothness", "smoothness", "none", None, "30", 30.0, ("0", "-1", "inf", "nan", "some"),
+     "expected 'none' or a finite number > 0"),  # default 100
 ])
 def test_fit_numbers_or_none_are_recorded_and_checked(sequence, tmp_path, capsys, option, key, other, other_value,
                                                       also, also_value, bad, expected):
-    """--release and --reseed (shares in (0, 1)) and --polish (a margin in mm), one parser's ways: a
+    """--release and --reseed (shares in (0, 1)), --polish (a margin in mm) and --smoothness (a weight
+    > 0), one parser's ways: a
     value other than the default is recorded and another run than the default's; "none" in any
     case, or a number in range, is taken; anything else refused."""
     data, _ = sequence
@@ -641,5 +656,8 @@ def test_fit_tracker_paper_records_the_papers_options(sequence, tmp_path, capsys
     data, _ = sequence
     out = tmp_path / "paper"
     options = _fit_two_frames(capsys, data, out, "--tracker", "paper")
-    assert {k: options[k] for k in PAPER_TRACKER} == PAPER_TRACKER
+    assert {k: options[k] for k in PAPER_TRACKER} == PAPER_TRACKER and options["smoothness"] is None
+    # --smoothness given: the paper's tracker takes it too.
+    assert _fit_two_frames(capsys, data, tmp_path / "paper30", "--tracker", "paper", "--smoothness", "30")[
+        "smoothness"] == 30.0
     assert "recovery False vs True" in _default_resume_refused(capsys, data, out)  # the robust default is another run

@@ -216,8 +216,8 @@ def sequence(tmp_path_factory, hand):
 
 def test_resume_of_a_run_written_without_the_new_keys(sequence, hand, tmp_path):
     # unseen_gain 1: the records of before had no seen shares either (a resume without them predicts
-    # as unseen_gain 1 does; test_tracking checks a resume with them)
-    before = dict(unseen_gain=1.0)
+    # as unseen_gain 1 does; test_tracking checks a resume with them); nor any refinement
+    before = dict(unseen_gain=1.0, smoothness=None)
     full = str(tmp_path / "full")
     track_folder(sequence, full, hand, TrackOptions(**before))
     records = read_records(os.path.join(full, "poses.jsonl"), POSE_KEYS)[0]

@@ -1,3 +1,4 @@
+import dataclasses
 import json
 import math
 import os
@@ -9,12 +10,13 @@ import pytest
 import torch
 
 import torchconic as tc
-from torchconic.app.dataset import Dataset
+from torchconic.app import tracking
+from torchconic.app.dataset import DataError, Dataset
 from torchconic.app.gestures import gesture_states
 from torchconic.app.poses import POSE_KEYS, read_records
 from torchconic.app.synth import demo_cameras, synthesize
-from torchconic.app.tracking import RunError, TrackHistory, TrackOptions, Tracker, prepare_run, read_run, run_description, \
-    hull_centres, track_folder, track_sequence, visual_hull_centre
+from torchconic.app.tracking import FrameFit, RunError, TrackHistory, TrackOptions, Tracker, prepare_run, read_run, run_description, \
+    hull_centres, refine_sequence, track_folder, track_sequence, visual_hull_centre
 from torchconic.errors import TorchconicError
 
 FRAMES = 6
@@ -144,23 +146,68 @@ def test_init_json_starts_the_first_frame(sequence, hand, tmp_path):
     wrong[0, :3] += 60.0  # far from the data: visible only if init.json is used
     with open(os.path.join(data, "init.json"), "w") as f:
         json.dump({"state": wrong[0].tolist()}, f)
-    track_folder(data, str(tmp_path / "out"), hand, TrackOptions(iterations=0, first_root_iterations=0, sharp_iterations=0, fine_iterations=0))
+    track_folder(data, str(tmp_path / "out"), hand, TrackOptions(iterations=0, first_root_iterations=0, sharp_iterations=0, fine_iterations=0,
+                                                                   smoothness=None))
     record = read_records(str(tmp_path / "out" / "poses.jsonl"), POSE_KEYS)[0][0]
     assert record["state"] == pytest.approx(wrong[0].tolist(), abs=1e-4)
 
 
-def test_resume_after_an_interruption_gives_the_same_poses(full_run, sequence, hand, tmp_path):
-    out, _, records = full_run
+@pytest.mark.parametrize("kept", [2, 3])
+def test_resume_after_an_interruption_gives_the_same_poses(sequence, hand, tmp_path, monkeypatch, kept):
+    # Windows of 4 refined frames, 2 of them emitted at a time: the full run writes frames 0-1
+    # after frame 3's fit, then 2-5. Killed while writing frame `kept`: after the window (2), or
+    # within the next (3: the resume starts again at that window's first frame, 2).
+    monkeypatch.setattr(tracking, "REFINE_WINDOW", 4)
+    monkeypatch.setattr(tracking, "REFINE_OVERLAP", 2)
+    out = str(tmp_path / "full")
+    track_folder(sequence, out, hand)
+    records = read_records(os.path.join(out, "poses.jsonl"), POSE_KEYS)[0]
+    assert all("tracked_state" in r for r in records)
     part = str(tmp_path / "part")
     shutil.copytree(out, part)
     with open(os.path.join(part, "poses.jsonl")) as f:
         lines = f.readlines()
     with open(os.path.join(part, "poses.jsonl"), "w") as f:
-        f.writelines(lines[:2])
-        f.write(lines[2][:40])  # killed in the middle of writing frame 2
+        f.writelines(lines[:kept])
+        f.write(lines[kept][:40])  # killed in the middle of writing frame `kept`
     summary = track_folder(sequence, part, hand, resume=True)
     assert summary["new_frames"] == FRAMES - 2
     assert read_records(os.path.join(part, "poses.jsonl"), POSE_KEYS)[0] == records
+
+
+def test_a_bad_file_mid_run_keeps_the_refined_frames_before_it_and_resumes_to_the_same_poses(
+        full_run, sequence, hand, tmp_path):
+    _, _, records = full_run
+    data = str(tmp_path / "data")
+    shutil.copytree(sequence, data)
+    bad = os.path.join(data, "cam1", "000003.png")
+    good = open(bad, "rb").read()
+    with open(bad, "wb") as f:
+        f.write(b"not a png")
+    out = str(tmp_path / "out")
+    with pytest.raises(DataError, match="the 3 frames before it are kept"):
+        track_folder(data, out, hand)
+    kept = read_records(os.path.join(out, "poses.jsonl"), POSE_KEYS)[0]
+    assert len(kept) == 3 and all("tracked_state" in r for r in kept)  # refined with the frames read
+    with open(bad, "wb") as f:
+        f.write(good)
+    track_folder(data, out, hand, resume=True)  # their window starts again at frame 0
+    assert read_records(os.path.join(out, "poses.jsonl"), POSE_KEYS)[0] == records
+
+
+def test_resume_without_the_refinement_continues_after_the_last_frame(sequence, hand, tmp_path):
+    out = str(tmp_path / "full")
+    options = TrackOptions(smoothness=None)
+    track_folder(sequence, out, hand, options)
+    records = read_records(os.path.join(out, "poses.jsonl"), POSE_KEYS)[0]
+    assert not any("tracked_state" in r for r in records)
+    with open(os.path.join(out, "poses.jsonl")) as f:
+        lines = f.readlines()
+    with open(os.path.join(out, "poses.jsonl"), "w") as f:
+        f.writelines(lines[:3])
+    summary = track_folder(sequence, out, hand, options, resume=True)
+    assert summary["new_frames"] == FRAMES - 3
+    assert read_records(os.path.join(out, "poses.jsonl"), POSE_KEYS)[0] == records
 
 
 def test_output_folder_checks(full_run, sequence, hand, tmp_path):
@@ -271,6 +318,13 @@ def test_options_are_checked():
         with pytest.raises(TorchconicError, match="arm_refit must be True or False"):
             TrackOptions(arm_refit=value)
     assert TrackOptions().arm_refit is True and TrackOptions(arm_refit=False).arm_refit is False
+    for weight in (0.0, -1.0, math.inf, math.nan):
+        with pytest.raises(TorchconicError, match="smoothness must be None or a finite weight > 0"):
+            TrackOptions(smoothness=weight)
+    with pytest.raises(TorchconicError, match="smooth_iterations must be >= 1"):
+        TrackOptions(smooth_iterations=0)
+    assert TrackOptions().smoothness == 100.0 and TrackOptions(smoothness=None).smoothness is None
+    assert TrackOptions.paper().smoothness is None
 
 
 def test_read_run_gives_one_line_errors(tmp_path):
@@ -307,7 +361,7 @@ def test_track_sequence_gives_track_folders_poses(full_run, sequence, hand):
     dataset = Dataset.open(sequence)
     targets = [dataset.silhouettes(k)[0] for k in range(FRAMES)]  # in memory: the policy sees no folder
     tracker = Tracker(hand, dataset.cameras, TrackOptions(), binary=True)
-    fits = list(track_sequence(tracker, targets))
+    fits = list(track_sequence(tracker, targets, refine=True))
     assert _states(fits) == [r["state"] for r in records]
     assert [tracker.record(r["frame"], fit) for r, fit in zip(records, fits)] == records
 
@@ -465,6 +519,95 @@ def test_a_run_json_from_before_arm_refit(full_run, sequence, hand, tmp_path):
              (TrackOptions(forearm="erase-border", arm_refit=False), TrackOptions(forearm="erase-border"), None))
     for k, (before, now, differs) in enumerate(cases):
         _check_older_run(tmp_path / str(k), sequence, hand, frames, before, now, ["arm_refit"] * (k < 3), differs)
+
+
+def test_a_run_json_from_before_smoothness(full_run, sequence, hand, tmp_path):
+    """An older run.json has no smoothness nor smooth_iterations: no frame was refined (None, not
+    today's default), so another smoothness is another run; its iterations decide nothing then."""
+    out, _, records = full_run
+    frames = [r["frame"] for r in records]
+    both = ["smoothness", "smooth_iterations"]
+    cases = ((TrackOptions(), TrackOptions(), r"\(smoothness None vs 100.0\)"),
+             (TrackOptions(), TrackOptions(smoothness=None), None),
+             (TrackOptions(smoothness=None, smooth_iterations=3), TrackOptions(smoothness=None), None),
+             (TrackOptions.paper(), TrackOptions.paper(), None))
+    for k, (before, now, differs) in enumerate(cases):
+        _check_older_run(tmp_path / str(k), sequence, hand, frames, before, now, both * (k != 2), differs)
+
+
+class _Refiner:
+    """A stand-in :class:`Tracker` for :func:`refine_sequence`: records each window and marks its fits."""
+
+    device, dtype = torch.device("cpu"), torch.float64
+
+    def __init__(self):
+        self.calls = []
+
+    def refine(self, targets, fits, fixed, end):
+        self.calls.append(([int(t[0, 0, 0, 0]) for t in targets.split(1)],
+                           None if fixed is None else fixed[:, 0].tolist(), end))
+        return [dataclasses.replace(f, state=f.state + 1000, tracked_state=f.state) for f in fits]
+
+
+def _frame(k, tracked=True):
+    target = torch.full((1, 1, 2, 2), float(k), dtype=torch.float64)
+    state = torch.full((1, 3), float(k), dtype=torch.float64)
+    return target, FrameFit(state, 0.0, 1, True, tracked)
+
+
+def test_refine_sequence_windows(monkeypatch):
+    """Windows of REFINE_WINDOW frames, the last REFINE_OVERLAP refined again with the next and emitted
+    then; the two refined poses before a window held; an untracked frame ends the window (its last
+    frame then held at its own fit, ``end``), carries the refined pose over, and holds nothing after
+    it; every frame comes out once, in order."""
+    monkeypatch.setattr(tracking, "REFINE_WINDOW", 4)
+    monkeypatch.setattr(tracking, "REFINE_OVERLAP", 1)
+    frames = [_frame(k) for k in range(8)]
+    frames[5][1].state = frames[4][1].state.clone()  # frame 5 carries frame 4's pose over
+    frames[5] = (frames[5][0], dataclasses.replace(frames[5][1], tracked=False))
+    refiner = _Refiner()
+    out = list(refine_sequence(refiner, iter(frames), fixed=torch.tensor([[-7.0, 0, 0]], dtype=torch.float64)))
+    assert refiner.calls == [([0, 1, 2, 3], [-7.0], False),         # emits 0-2, keeps 3
+                             ([3, 4], [1001.0, 1002.0], True),  # ended by the untracked frame 5
+                             ([6, 7], None, True)]              # nothing held across it; the end emits all
+    assert [float(f.state[0, 0]) for f in out] == [1000, 1001, 1002, 1003, 1004, 1004, 1006, 1007]
+    assert out[5].tracked_state is not None and float(out[5].tracked_state[0, 0]) == 4  # what tracking carried
+
+
+def test_refine_sequence_without_refinement_passes_the_fits_through(in_memory, hand):
+    cams, targets = in_memory
+    for options in (TrackOptions.paper(), TrackOptions(smoothness=None)):
+        tracker = Tracker(hand, cams, options)
+        assert not tracker.refines
+        plain = list(track_sequence(tracker, targets))
+        assert _states(list(track_sequence(tracker, targets, refine=True))) == _states(plain)
+        assert all(f.tracked_state is None for f in plain)
+    assert not Tracker(hand, cams, TrackOptions(), binary=False).refines  # field images: as the temporal prior
+
+
+def test_the_last_frame_of_a_stream_keeps_its_own_fit(in_memory, hand):
+    cams, targets = in_memory
+    tracker = Tracker(hand, cams, TrackOptions())
+    refined = list(track_sequence(tracker, targets, refine=True))
+    assert torch.equal(refined[-1].state, refined[-1].tracked_state)
+    assert not torch.equal(refined[-2].state, refined[-2].tracked_state)
+
+
+def test_refined_frames_report_their_own_cost_and_iou(in_memory, hand):
+    cams, targets = in_memory
+    tracker = Tracker(hand, cams, TrackOptions())
+    assert tracker.refines
+    own = list(track_sequence(tracker, targets))
+    refined = list(track_sequence(tracker, targets, refine=True))
+    assert _states([f for f in own]) == [f.tracked_state[0].tolist() for f in refined]
+    assert any(not torch.equal(a.state, b.state) for a, b in zip(own, refined))
+    for target, fit in zip(targets, refined):
+        t = tracker.target(target)
+        assert fit.cost == pytest.approx(float(tracker.judge.cost(fit.state, t)[0]), rel=1e-4)
+        assert fit.iou == tracker.iou(t, fit.state)
+        assert fit.seconds > 0
+        record = tracker.record("f", fit)
+        assert record["tracked_state"] == fit.tracked_state[0].tolist()
 
 
 def test_a_run_json_from_before_reseed(full_run, sequence, hand, tmp_path):

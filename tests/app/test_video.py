@@ -192,7 +192,8 @@ def _video_data(root, capsys):
 def test_fit_runs_on_a_video_data_folder_and_resumes(tmp_path, capsys):
     images, data = _video_data(tmp_path, capsys)
     out = tmp_path / "fit"
-    status = cli.main(["fit", str(data), str(out), "--iterations", "2"])
+    # Frame by frame (no refinement: its windows resume whole, tests/app/test_tracking.py).
+    status = cli.main(["fit", str(data), str(out), "--iterations", "2", "--smoothness", "none"])
     _, err = capsys.readouterr()
     assert status == 0, err
     assert "silhouettes of cam0: threshold by Otsu's method" in err
@@ -202,7 +203,7 @@ def test_fit_runs_on_a_video_data_folder_and_resumes(tmp_path, capsys):
     # Resume: the first two frames kept, the third fitted again, the same poses as the whole run.
     full = (out / "poses.jsonl").read_text()
     (out / "poses.jsonl").write_text("".join(full.splitlines(keepends=True)[:2]))
-    status = cli.main(["fit", str(data), str(out), "--iterations", "2", "--resume"])
+    status = cli.main(["fit", str(data), str(out), "--iterations", "2", "--smoothness", "none", "--resume"])
     _, err = capsys.readouterr()
     assert status == 0 and "resuming after 2 frames" in err
     assert (out / "poses.jsonl").read_text() == full

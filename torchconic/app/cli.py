@@ -133,6 +133,16 @@ def _margin_or_none(text: str) -> Optional[float]:
     return _none_or_number(text, lambda v: math.isfinite(v) and v >= 0, "a finite number >= 0 (mm)")
 
 
+def _weight_or_none(text: str) -> Optional[float]:
+    """``--smoothness``: ``none`` (None: off) or a finite number > 0 (:attr:`TrackOptions.smoothness`)."""
+    return _none_or_number(text, lambda v: math.isfinite(v) and v > 0, "a finite number > 0")
+
+
+# --smoothness not given: the tracker's own (the robust tracker's default, the paper's none).
+# (Not a string: argparse would parse a string default with the option's type.)
+_TRACKER_DEFAULT = object()
+
+
 def _velocity_gain(text: str) -> float:
     """``--velocity-gain``: a finite number >= 0 (:attr:`TrackOptions.velocity_gain`)."""
     return _checked_number(text, lambda v: math.isfinite(v) and v >= 0, "a finite number >= 0")
@@ -249,6 +259,8 @@ def _track_options(args: argparse.Namespace) -> TrackOptions:
                    silhouette=args.silhouette, threshold=args.threshold, limits=not args.no_limits,
                    placement=args.placement, velocity_gain=args.velocity_gain, unseen_gain=args.unseen_gain,
                    release=args.release, reseed=args.reseed, polish=args.polish, arm_refit=not args.no_arm_refit)
+    if args.smoothness is not _TRACKER_DEFAULT:
+        options["smoothness"] = args.smoothness
     return TrackOptions.paper(**options) if args.tracker == "paper" else TrackOptions(**options)
 
 
@@ -505,6 +517,11 @@ def _add_fit_options(parser: argparse.ArgumentParser, resume: str, overwrite: st
     parser.add_argument("--no-arm-refit", action="store_true",
                         help="no refit of a suspect frame with the forearm modelled (the tracker of before, e.g. "
                              "to resume its runs; default: refitted where the cut leaves an arm: see the README)")
+    parser.add_argument("--smoothness", type=_weight_or_none, default=_TRACKER_DEFAULT, metavar="S",
+                        help="the whole-sequence refinement: windows of frames refitted together with a prior "
+                             "on every entry's acceleration of this strength (default "
+                             f"{TrackOptions.smoothness:g} for the robust tracker, none for the paper's; none: each "
+                             "frame's own fit, the tracker of before, e.g. to resume its runs: see the README)")
     parser.add_argument("--placement", choices=["search", "hull"], default=TrackOptions.placement,
                         help="first frame without init.json: search the hand's orientation, or move the rest "
                              f"pose to the silhouettes' visual-hull centre (default {TrackOptions.placement})")

@@ -58,6 +58,12 @@ measured better on seeded turned hands (``scripts/placement.py``, README). The f
 model and data silhouettes (``iou``, one extra render) and the loss test's flag (``suspect``,
 :meth:`Tracker.suspect`, after any recovery): a frame still suspect is the one to distrust.
 
+**The whole-sequence refinement** (``smoothness``, :func:`refine_sequence`). The tracked frames
+are refitted in windows of :data:`REFINE_WINDOW` at once (:func:`~torchconic.sequence.fit_sequence`:
+the judging profile plus a prior on every entry's acceleration), so that frames that pin an entry
+again pull it back in the frames before them that left it open. The tracking carries on from each
+frame's own fit; the refined poses come out a window late.
+
 **Empty silhouettes.** A frame where some camera sees no hand is not fitted: it is written
 with ``"tracked": false``, the previous pose carried over (its cost is that pose's; before any
 frame: the given start or the rest pose), and the next frame starts from it. Until a frame is
@@ -65,8 +71,9 @@ tracked, each frame starts as the first one.
 
 **Run folder.** ``OUT/run.json`` records the data folder, the hand and every option that
 changes the result; ``OUT/poses.jsonl`` gets one line per frame, flushed and synced as soon
-as the frame is done. ``resume=True`` continues a run that stopped (any partial last line is
-dropped) from its last pose, giving the same poses as an uninterrupted run; an ``OUT`` that
+as the frame is done (refined: as soon as its window is). ``resume=True`` continues a run that
+stopped (any partial last line is dropped; with the refinement, the lines after the last whole
+window too) from its last pose, giving the same poses as an uninterrupted run; an ``OUT`` that
 holds a different run is refused unless ``overwrite``.
 """
 from __future__ import annotations
@@ -99,6 +106,7 @@ from ..hand import HandModel
 from ..rotations import rotvec_to_quat
 from ..multistart import StartSpread, finger_groups, finger_levels, fit_multistart, sweep_fingers
 from ..priors import Interpenetration, PenalizedModel, TemporalPrior
+from ..sequence import default_weights, fit_sequence
 from ..solvers import fit_staged
 from .dataset import PREFETCH_FRAMES, DataError, Dataset
 from .forearm import MARGIN_MM, erase_forearm, touches_border
@@ -118,7 +126,7 @@ FOREARMS = ("erase", "erase-plane", "erase-border", "none")
 FIRST_CUT_SHARE = 0.01  # the first frame: a view is also cut where the cut takes 1% of the image (_erased)
 # The fields that make TrackOptions the paper's single-start tracker (TrackOptions.paper).
 PAPER_TRACKER = dict(recovery=False, motion="none", temporal=0.0, sharp_saturation=None, fine_saturation=None,
-                     interpenetration=0.0, forearm="none", finger_sweep=False, finger_check=None)
+                     interpenetration=0.0, forearm="none", finger_sweep=False, finger_check=None, smoothness=None)
 TRACKERS = ("robust", "paper")
 RECOVERY_MEMORY = 3  # earlier good poses the recovery also starts from
 # The recovery's generated starts: root turns and shifts of the size of a brisk frame's motion,
@@ -168,6 +176,18 @@ ARM_ITERATIONS = 10
 # (which covers several percent of a view at 320x240), not speckle beyond the cut (0.2% of the
 # image in scripts/robustness.py's masks) nor the hand's rim that the cut's band halves.
 ARM_SHARE = 0.01
+# The whole-sequence refinement (TrackOptions.smoothness, refine_sequence): frames fitted together,
+# and of them the last REFINE_OVERLAP refitted again with the next window (emitted only then), so
+# that every emitted frame had frames after it in its fit.
+REFINE_WINDOW = 60
+REFINE_OVERLAP = 10
+# The refinement's LM stops on a relative fall of its energy below this (the frames' ftol, 1e-3, stopped
+# it after about five iterations of ten, before it had moved the frames that needed it: measured,
+# brisk 3-camera seeds 4 and 9, 82.5% and 97.5% of the frames within 10 mm against 87.5% and 100%).
+SMOOTH_FTOL = 1e-6
+# A frame the refinement's step moves by less than this (radians; 0.05 mm of root position) keeps its
+# pose in that iteration and is not rendered again (fit_sequence's settle).
+SMOOTH_SETTLE = 2e-3
 
 
 class RunError(TorchconicError):
@@ -341,6 +361,20 @@ class TrackOptions:
             cost and IoU are the modelled arm's on the frame as given. A hand
             :func:`~torchconic.forearm.with_forearm` refuses (fingers not along its root bone's +y)
             gets no refit. False: no such refit (the tracker before it).
+        smoothness: on binary silhouettes with the sharp profiles, the whole-sequence refinement's
+            strength ``s`` (:func:`~torchconic.sequence.fit_sequence`): each window of
+            :data:`REFINE_WINDOW` consecutive tracked frames is refitted at once on the judging
+            profile, the frames as the tracker cut them, with the prior ``s^2 |W (x_{t-1} - 2 x_t +
+            x_{t+1})|^2`` on every entry's acceleration (:func:`refine_sequence`). Where the
+            silhouettes leave an entry open, the frame-by-frame fit keeps the pose it reached first
+            and the later frames, which pin the entry again, cannot move it back; fitted together,
+            they can (measured, ``scripts/robustness.py`` seeds 0-15, brisk motion: 97.2% -> 98.3%
+            of the frames within 10 mm with 3 cameras, 99.2% -> 100% with 4; it loses at 10
+            deg/frame, whose own acceleration the prior holds back: README "The whole-sequence
+            refinement"). The poses then come out up to :data:`REFINE_WINDOW` frames late, and
+            cost about 5 ms a frame more. None: no refinement (the tracker before it).
+        smooth_iterations: the refinement's LM iterations per window (each one batched
+            linearisation of the window's frames).
         interpenetration: weight of the interpenetration prior (:class:`~torchconic.priors.Interpenetration`,
             per mm of overlap) added to the cost; 0 leaves it out.
         sharp_saturation, sharp_iterations: the annealed edge on binary silhouettes: after LM on
@@ -404,6 +438,8 @@ class TrackOptions:
     release_iterations: int = 10
     polish: Optional[float] = 5.0
     arm_refit: bool = True
+    smoothness: Optional[float] = 100.0
+    smooth_iterations: int = 10
 
     @classmethod
     def paper(cls, **options) -> "TrackOptions":
@@ -439,6 +475,10 @@ class TrackOptions:
             raise TorchconicError(f"polish must be None or a finite margin >= 0 (mm), got {self.polish}")
         if not isinstance(self.arm_refit, bool):
             raise TorchconicError(f"arm_refit must be True or False, got {self.arm_refit!r}")
+        if self.smoothness is not None and not (math.isfinite(self.smoothness) and self.smoothness > 0):
+            raise TorchconicError(f"smoothness must be None or a finite weight > 0, got {self.smoothness}")
+        if self.smooth_iterations < 1:
+            raise TorchconicError(f"smooth_iterations must be >= 1, got {self.smooth_iterations}")
         if self.release_iterations < 1:
             raise TorchconicError(f"release_iterations must be >= 1, got {self.release_iterations}")
         if not (math.isfinite(self.temporal) and self.temporal >= 0):
@@ -481,6 +521,11 @@ class FrameFit:
         seen: per state entry (D,), the share of it the frame's silhouettes see at ``state``
             (:meth:`Tracker.seen`), which sets the next prediction's per-entry gain; () when the
             options do not weigh it (``unseen_gain`` 1, the default) or the frame was not tracked.
+        tracked_state: (1, D) after the whole-sequence refinement (:func:`refine_sequence`), the
+            frame's own fit, which the tracking carried on from (``state`` is then the refined
+            pose, ``cost`` and ``iou`` its own); None for a frame not refined.
+        seconds: the time the tracker spent on the frame (from the end of the frame before:
+            waiting for its silhouettes and fitting it), plus its share of its window's refinement.
     """
 
     state: torch.Tensor
@@ -493,6 +538,8 @@ class FrameFit:
     iou: Tuple[float, ...] = ()
     suspect: bool = False
     seen: Tuple[float, ...] = ()
+    tracked_state: Optional[torch.Tensor] = None
+    seconds: float = 0.0
 
 
 def rotation_candidates(count: int, dtype: torch.dtype = torch.float64) -> torch.Tensor:
@@ -633,6 +680,7 @@ class Tracker:
         self.lower, self.upper = (self.hand.joint_limits(self.dtype, self.device) if options.limits
                                   else (None, None))
         self._arm: Union[None, bool, Tracker] = None  # _arm_tracker's, made when needed (False: refused)
+        self._polished: Optional[Tuple[torch.Tensor, torch.Tensor]] = None  # the last polish: (state, its data)
 
     def _with_priors(self, renderer: SilhouetteRenderer):
         """``renderer`` plus the options' priors (:mod:`torchconic.priors`), or itself without any."""
@@ -767,10 +815,13 @@ class Tracker:
         with torch.no_grad():
             model = self._outline(state.to(self.device, self.dtype))[0] > 0
         data, decided = self._iou_data(target)
-        inter = (model & data).flatten(1).sum(-1)
-        union = ((model | data) & decided).flatten(1).sum(-1)
-        ratio = torch.where(union > 0, inter.double() / union.clamp_min(1).double(), torch.ones_like(union).double())
-        return tuple(ratio.tolist())
+        return tuple(_iou(model, data, decided).tolist())
+
+    def ious(self, targets: torch.Tensor, states: torch.Tensor) -> List[Tuple[float, ...]]:
+        """:meth:`iou` of each frame: ``targets`` (F, C, H, W), ``states`` (F, D)."""
+        # Frame by frame: a frame's images stay in the CPU's cache (the whole batch's thresholds and
+        # counts at once measured 4 times slower, 3 cameras 320x240).
+        return [self.iou(targets[k:k + 1], states[k:k + 1]) for k in range(states.shape[0])]
 
     def _iou_data(self, target: torch.Tensor) -> Tuple[torch.Tensor, torch.Tensor]:
         """:meth:`iou`'s data silhouette and decided pixels of ``target`` (1, C, H, W), both (C, H, W) bool;
@@ -868,19 +919,40 @@ class Tracker:
         so that the loss test compares it with the recent frames; ``fit`` itself where no view was
         cut (:attr:`TrackOptions.polish` says why).
         """
-        raw = self.target(frame)
-        views = (raw != target).flatten(2).any(-1)[0]  # (C,) the views the cut at the prediction changed
-        if not bool(views.any()):
+        data = self.cut_at(frame, target, fit.state)
+        if data is target:
             return fit
-        cut = self.target(erase_forearm(frame, self.cameras, self.hand, fit.state, margin_mm=self.options.polish,
-                                        beside=True, inner=0.0))
-        result = self._sharpen(torch.where(views[:, None, None], cut[0], raw[0])[None], fit.state, anchor,
-                               first=len(self.sharp) - 1)
+        result = self._sharpen(data, fit.state, anchor, first=len(self.sharp) - 1)
         state = result.state
+        self._polished = (state, data)
         with torch.no_grad():
             cost = float(self.anchored(self.judge, anchor).cost(state, target)[0])
         return dataclasses.replace(fit, state=state, cost=cost, iterations=fit.iterations + int(result.iterations[0]),
                                    converged=bool(result.converged[0]), iou=self.iou(target, state))
+
+    def cut_at(self, frame, target: torch.Tensor, state: torch.Tensor) -> torch.Tensor:
+        """``frame`` (as given, (C, H, W)) cut afresh at ``state`` (1, D) (``erase_forearm`` with the margin
+        ``polish``, every pixel within the ellipses at ``state`` kept whole) in the views where its cut
+        at the prediction, ``target`` (1, C, H, W), changed the data, the others as given: (1, C, H, W);
+        ``target`` itself where no view was cut. The polish's data, and the whole-sequence
+        refinement's for a frame whose forearm was cut."""
+        raw = self.target(frame)
+        views = (raw != target).flatten(2).any(-1)[0]  # (C,) the views the cut at the prediction changed
+        if not bool(views.any()):
+            return target
+        cut = self.target(erase_forearm(frame, self.cameras, self.hand, state, margin_mm=self.options.polish,
+                                        beside=True, inner=0.0))
+        return torch.where(views[:, None, None], cut[0], raw[0])[None]
+
+    def refined_data(self, frame, target: torch.Tensor, fit: FrameFit) -> torch.Tensor:
+        """The data the whole-sequence refinement fits ``fit``'s frame to: with the forearm cut as the
+        polish cuts it (:meth:`cut_at`, at the frame's own fit: the polish's data where it polished the
+        frame), else ``target``, the data the frame was fitted and judged on."""
+        if not (self.polishes and fit.tracked):
+            return target
+        if self._polished is not None and self._polished[0] is fit.state:
+            return self._polished[1]
+        return self.cut_at(frame, target, fit.state)
 
     @property
     def refits_arm(self) -> bool:
@@ -926,6 +998,42 @@ class Tracker:
         result = arm.fit(raw, first.state, anchor=first.state[:1])
         return dataclasses.replace(result, state=result.state[:, :D],
                                    iterations=result.iterations + int(first.iterations.max()))
+
+    @property
+    def refines(self) -> bool:
+        """Whether :func:`refine_sequence` refits the tracked frames: ``smoothness`` set, on binary
+        silhouettes with the sharp profiles (on field images the model's own profile pins every
+        entry it sees, as for the temporal prior: :meth:`anchored`)."""
+        return self.options.smoothness is not None and self.binary and bool(self.sharp)
+
+    @torch.no_grad()
+    def refine(self, targets: torch.Tensor, fits: Sequence[FrameFit], fixed: Optional[torch.Tensor] = None,
+               end: bool = False) -> List[FrameFit]:
+        """The frames ``fits`` (consecutive and tracked, their targets (F, C, H, W)) refitted at once
+        on the judging profile with the smoothness prior (:func:`~torchconic.sequence.fit_sequence`,
+        ``smoothness``, ``smooth_iterations``, the joint limits), from their own fits; ``fixed`` (K, D),
+        K <= 2: the refined poses just before them, held. ``end``: no frame follows the last one, so it
+        keeps its own fit and is held too: the prior would carry the motion on past it where the
+        silhouettes leave an entry open (measured, the demo's closing fist: its last frame 3.79 ->
+        15.20 mm at worst, a steady closing carried on past the fist's stop; held, 3.79). Each frame
+        keeps its own fit as ``tracked_state``; its cost is the judging profile's at the refined
+        pose, and its IoU is measured there."""
+        o = self.options
+        targets = targets.to(self.device, self.dtype)
+        init = torch.cat([f.state for f in fits]).to(self.device, self.dtype)
+        free = init.shape[0] - end
+        states, costs = init, []
+        if free > 0:
+            result = fit_sequence(self.judge, targets[:free], init[:free], o.smoothness,
+                                  default_weights(self.hand.num_dof, torch.float64, self.device), fixed=fixed,
+                                  after=init[free:], iterations=o.smooth_iterations, lower=self.lower,
+                                  upper=self.upper, ftol=SMOOTH_FTOL, settle=SMOOTH_SETTLE)
+            states, costs = torch.cat([result.state, init[free:]]), result.cost.tolist()
+        if end:  # the held last frame's cost, on the same data and profile as the others'
+            costs.append(float(self.judge.cost(init[-1:], targets[-1:])[0]))
+        ious = self.ious(targets, states)
+        return [dataclasses.replace(f, state=states[i:i + 1], cost=float(costs[i]), iou=ious[i], tracked_state=f.state)
+                for i, f in enumerate(fits)]
 
     @torch.no_grad()
     def choose_start(self, target: torch.Tensor, *starts: torch.Tensor) -> torch.Tensor:
@@ -1341,7 +1449,9 @@ class Tracker:
         return {"frame": frame, "state": state.tolist(), "joints": joints.tolist(), "cost": fit.cost,
                 "iterations": fit.iterations, "converged": fit.converged, "tracked": fit.tracked,
                 "starts": fit.starts, "iou": list(fit.iou), "suspect": fit.suspect,
-                **({"seen": list(fit.seen)} if fit.seen else {})}
+                **({"seen": list(fit.seen)} if fit.seen else {}),
+                **({"tracked_state": fit.tracked_state[0].detach().cpu().tolist()}
+                   if fit.tracked_state is not None else {})}
 
 
 def idle_threads(limit: int) -> int:
@@ -1476,7 +1586,8 @@ class TrackHistory:
         """
         history = cls(window)
         for r in records:
-            state = torch.tensor([r["state"]], dtype=dtype, device=device)
+            # The tracking carried on from a refined frame's own fit (FrameFit.tracked_state).
+            state = torch.tensor([r.get("tracked_state", r["state"])], dtype=dtype, device=device)
             history.update(FrameFit(state, r["cost"], r["iterations"], r["converged"], r["tracked"],
                                     iou=tuple(r.get("iou") or ()), suspect=r.get("suspect", False),
                                     seen=tuple(r.get("seen") or ())))
@@ -1484,8 +1595,8 @@ class TrackHistory:
 
 
 def track_sequence(tracker: Tracker, targets: Iterable[Union[np.ndarray, torch.Tensor]],
-                   init: Optional[torch.Tensor] = None, history: Optional[TrackHistory] = None
-                   ) -> Iterator[FrameFit]:
+                   init: Optional[torch.Tensor] = None, history: Optional[TrackHistory] = None,
+                   refine: bool = False, fixed: Optional[torch.Tensor] = None) -> Iterator[FrameFit]:
     """The tracking policy (see the module docstring) over ``targets``, one :class:`FrameFit` per frame.
 
     A generator: it takes the next target only after yielding the previous frame's fit, so
@@ -1502,6 +1613,10 @@ def track_sequence(tracker: Tracker, targets: Iterable[Union[np.ndarray, torch.T
             at the silhouettes' visual-hull centre (:meth:`Tracker.place`).
         history: a :class:`TrackHistory`, updated in place after every frame; None: a new one
             (the start of a sequence).
+        refine: pass the fits through :func:`refine_sequence` where the tracker refines
+            (:attr:`Tracker.refines`): each fit then comes out up to :data:`REFINE_WINDOW` frames
+            after its target was read, refined. ``fixed``: the refined poses of the (at most two)
+            tracked frames just before ``targets`` (a resumed run's), held by the refinement.
 
     Yields:
         :class:`FrameFit` per target: fitted (``tracked``), or the previous pose carried over (before
@@ -1513,12 +1628,29 @@ def track_sequence(tracker: Tracker, targets: Iterable[Union[np.ndarray, torch.T
         >>> for fit in track_sequence(tracker, masks(), history=history):
         ...     joints = tracker.hand.joints(fit.state)  # (1, J, 3) mm
     """
+    tracked = _tracked(tracker, targets, init, history)
+    try:
+        if refine and tracker.refines:
+            yield from refine_sequence(tracker, tracked, fixed)
+        else:
+            for _, fit in tracked:
+                yield fit
+    finally:
+        tracked.close()  # closes `targets` now (e.g. a reading thread), not when collected
+
+
+def _tracked(tracker: Tracker, targets: Iterable[Union[np.ndarray, torch.Tensor]], init: Optional[torch.Tensor],
+             history: Optional[TrackHistory]) -> Iterator[Tuple[torch.Tensor, FrameFit]]:
+    """:func:`track_sequence`'s policy: per target, the (1, C, H, W) target the frame was fitted to
+    (the forearm cut) and its :class:`FrameFit`, ``seconds`` set."""
     o = tracker.options
     h = TrackHistory(o.suspect_window) if history is None else history
+    last = time.perf_counter()
     for frame in targets:
         # `frame` stays as given: a suspect frame's refit cuts it afresh at its fit (_recut).
         silhouettes = _erased(tracker, frame, h, init) if tracker.erases_forearm else frame
         target = tracker.target(silhouettes)
+        fitted = target
         seen = target[0].flatten(1).any(-1).tolist()  # one device sync for all cameras
         empty = tuple(c for c, any_pixel in enumerate(seen) if not any_pixel)
         if empty:
@@ -1538,14 +1670,106 @@ def track_sequence(tracker: Tracker, targets: Iterable[Union[np.ndarray, torch.T
                                                           at_border=True, beside=_beside(tracker)))
                     if not torch.equal(erased, target):
                         refit = tracker.fit(erased, fit.state, first=True)
-                        fit = dataclasses.replace(refit, starts=fit.starts + 1)
+                        fit, fitted = dataclasses.replace(refit, starts=fit.starts + 1), erased
             else:
                 fit = tracker.fit(target, tracker.place(target), first=True)
             fit.suspect = tracker.suspect(fit, h.recent_costs, h.recent_ious)
         if fit.tracked and tracker.weighs_seen:
             fit.seen = tracker.seen(target, fit.state)
         h.update(fit)
-        yield fit
+        if tracker.refines and tracker.erases_forearm:
+            fitted = tracker.refined_data(frame, fitted, fit)
+        fit.seconds = time.perf_counter() - last
+        yield fitted, fit
+        last = time.perf_counter()
+
+
+def refine_sequence(tracker: Tracker, tracked: Iterable[Tuple[torch.Tensor, FrameFit]],
+                    fixed: Optional[torch.Tensor] = None) -> Iterator[FrameFit]:
+    """The whole-sequence refinement (``TrackOptions.smoothness``) of a stream of fitted frames.
+
+    Consecutive tracked frames are gathered into windows of :data:`REFINE_WINDOW` and each window
+    is refitted at once (:meth:`Tracker.refine`), from the frames' own fits, with the refined poses
+    of the two frames before it held; its last :data:`REFINE_OVERLAP` frames are not emitted but
+    refitted again, from their own fits, with the next window. An untracked frame ends a window
+    (emitted as it is, and nothing is held across it), and so does the end of the stream. Windows
+    start at the first frame and after each emission, so a run resumed after its last emitted frame
+    (with ``fixed``, the refined poses of the last two tracked frames before it) refines exactly
+    as the uninterrupted one. A :class:`~torchconic.app.dataset.DataError` from ``tracked`` (a file
+    that cannot be read) ends the window too: its frames come out, then the error.
+
+    Args:
+        tracker: the :class:`Tracker`.
+        tracked: (target (1, C, H, W), :class:`FrameFit`) per frame, in order.
+        fixed: (K, D), K <= 2, the refined poses just before the stream; None: none.
+
+    Yields:
+        every frame's :class:`FrameFit`, in order, each once its window is refined; ``seconds``
+        includes its share of the refinement (split over the frames the window emits).
+    """
+    held: Deque[torch.Tensor] = collections.deque(maxlen=2)
+    if fixed is not None:
+        held.extend(fixed.to(tracker.device, tracker.dtype).split(1))
+    window: List[Tuple[torch.Tensor, FrameFit]] = []
+    window_last: Optional[torch.Tensor] = None  # the window's last frame's own fit
+
+    def emit(keep: int) -> List[FrameFit]:
+        start = time.perf_counter()
+        fits = tracker.refine(torch.cat([t for t, _ in window]), [f for _, f in window],
+                              torch.cat(list(held)) if held else None, end=keep == 0)
+        emitted = fits[:len(fits) - keep]
+        share = (time.perf_counter() - start) / len(emitted)
+        for fit in emitted:
+            fit.seconds += share
+            held.append(fit.state)
+        del window[:len(emitted)]
+        return emitted
+
+    try:
+        for target, fit in tracked:
+            if not fit.tracked:
+                if window:
+                    yield from emit(0)
+                    if torch.equal(fit.state, window_last):  # the carried pose: the refined one
+                        fit = dataclasses.replace(fit, state=held[-1], tracked_state=fit.state)
+                held.clear()
+                yield fit
+                continue
+            window_last = fit.state
+            window.append((target, fit))
+            if len(window) == REFINE_WINDOW:
+                yield from emit(REFINE_OVERLAP)
+    except DataError:
+        # A file that cannot be read mid-run: the frames fitted before it are refined and given out
+        # first, so that they are kept (track_folder writes them); a resume starts again at their window.
+        if window:
+            yield from emit(0)
+        raise
+    if window:
+        yield from emit(0)
+
+
+def _window_start(records: Sequence[Dict[str, Any]]) -> int:
+    """How many of ``records`` precede the start of the :func:`refine_sequence` window the next frame
+    belongs to: windows start after an untracked frame and every ``REFINE_WINDOW - REFINE_OVERLAP``
+    tracked frames after it."""
+    start = 0
+    for i, r in enumerate(records):
+        if not r["tracked"]:
+            start = i + 1
+    step = REFINE_WINDOW - REFINE_OVERLAP
+    return start + (len(records) - start) // step * step
+
+
+def _held_states(records: Sequence[Dict[str, Any]], tracker: Tracker) -> Optional[torch.Tensor]:
+    """(K, D), K <= 2: the poses of the tracked frames that end ``records`` (after the last untracked
+    one), which :func:`refine_sequence` holds when a run resumes; None without any."""
+    tail: List[List[float]] = []
+    for r in reversed(records[-2:]):
+        if not r["tracked"]:
+            break
+        tail.insert(0, r["state"])
+    return torch.tensor(tail, dtype=tracker.dtype, device=tracker.device) if tail else None
 
 
 def _erased(tracker: Tracker, silhouettes, h: TrackHistory, init: Optional[torch.Tensor]):
@@ -1645,6 +1869,14 @@ def _track_frame(tracker: Tracker, target: torch.Tensor, h: TrackHistory, frame)
     return fit
 
 
+def _iou(model: torch.Tensor, data: torch.Tensor, decided: torch.Tensor) -> torch.Tensor:
+    """Per image (..., H, W) of bool silhouettes: intersection over the union's decided pixels, 1
+    where that union is empty; (...,) float64."""
+    inter = (model & data).flatten(-2).sum(-1)
+    union = ((model | data) & decided).flatten(-2).sum(-1)
+    return torch.where(union > 0, inter.double() / union.clamp_min(1).double(), torch.ones_like(union).double())
+
+
 def _iou_fell(fit: FrameFit, recent_ious: Sequence[float], drop: float) -> bool:
     """Whether ``fit``'s lowest camera IoU is more than ``drop`` below the median of ``recent_ious`` (False
     without either): the loss test's relative IoU rule (``suspect_iou_drop``) and the finger check's
@@ -1729,16 +1961,18 @@ def run_description(data: str, hand, hand_file: Optional[str], options: TrackOpt
 _ADDED_OPTIONS = {"placement": "hull", "recovery": False, "motion": "none", "interpenetration": 0.0,
                   "sharp_saturation": None, "fine_saturation": None, "temporal": 0.0, "forearm": "none",
                   "finger_sweep": False, "finger_check": None, "velocity_gain": 1.0,
-                  "unseen_gain": 1.0, "release": None, "reseed": None, "polish": None, "arm_refit": False}
+                  "unseen_gain": 1.0, "release": None, "reseed": None, "polish": None, "arm_refit": False,
+                  "smoothness": None}
 _FLAG_OPTIONS = ("suspect_iou", "suspect_cost", "suspect_window", "suspect_iou_drop", "search_rotations",
                  "reacquire_rotations", "search_starts",
                  "search_iterations", "recovery_starts", "recovery_keep", "sharp_iterations", "fine_iterations",
-                 "reacquire_after", "release_iterations")
+                 "reacquire_after", "release_iterations", "smooth_iterations")
 # Options that decide nothing while another is at its idle value, so any values of them match then:
 # the prediction's gains without a motion prediction, the release without the temporal prior, the
 # finger check's re-seeds without the check (all: the paper's tracker), the polish and the arm refit
-# without the forearm's default cut.
+# without the forearm's default cut, the refinement's iterations without the refinement.
 _IDLE_OPTIONS = (("motion", "none", ("velocity_gain", "unseen_gain")),
+                 ("smoothness", None, ("smooth_iterations",)),
                  ("temporal", 0, ("release", "release_iterations")),
                  ("finger_check", None, ("reseed",)),
                  *((("forearm", cut, ("polish", "arm_refit")) for cut in ("erase-plane", "erase-border", "none"))))
@@ -1846,8 +2080,8 @@ def track_folder(data: str, out: str, hand, options: TrackOptions = TrackOptions
         frames_per_second (new frames / seconds, None when there were none: the whole loop's rate,
         reading, the first frame's search, recoveries and writing included), steady_frames (new frames
         tracked from one LM start: no search, recovery or re-acquisition), steady_seconds (their time
-        in the loop, each from the previous frame's end to its own: waiting for its silhouettes,
-        fitting, writing), steady_frames_per_second (steady_frames / steady_seconds, None without
+        in the loop, :attr:`FrameFit.seconds`: from the previous frame's end, waiting for its
+        silhouettes and fitting it, and its share of the whole-sequence refinement), steady_frames_per_second (steady_frames / steady_seconds, None without
         any) and poses (the file).
 
     Raises:
@@ -1861,6 +2095,10 @@ def track_folder(data: str, out: str, hand, options: TrackOptions = TrackOptions
     done = prepare_run(out, description, dataset.frames, resume, overwrite)
     methods = dataset.choose_methods(options.silhouette, options.threshold)
     tracker = Tracker(hand, dataset.cameras, options, binary=dataset.binary, device=device)
+    if tracker.refines and len(done) < len(dataset):
+        # Resumed within a window of the refinement (interrupted while it wrote a window's frames):
+        # from that window's start, so that its frames are refined as in the uninterrupted run.
+        done = done[:_window_start(done)]
     log.info("tracking %d frames of %d cameras (%dx%d) on %s in %s, saturation %g%s", len(dataset),
              len(dataset.cameras), dataset.cameras.width, dataset.cameras.height, device, options.dtype,
              tracker.saturation, f"; resuming after {len(done)} frames" if done else "")
@@ -1886,12 +2124,13 @@ def track_folder(data: str, out: str, hand, options: TrackOptions = TrackOptions
 
     # The policy's history, as the uninterrupted run had it (older records: no "suspect", not flagged).
     history = TrackHistory.from_records(done, options.suspect_window, tracker.dtype, tracker.device)
-    fits = track_sequence(tracker, targets(), init=dataset.init_state(tracker.hand, tracker.dtype), history=history)
+    fits = track_sequence(tracker, targets(), init=dataset.init_state(tracker.hand, tracker.dtype), history=history,
+                          refine=True, fixed=_held_states(done, tracker))
     records = list(done)
     start = time.perf_counter()
     if progress:
         progress(len(done), len(dataset))
-    steady_frames, steady_seconds, last = 0, 0.0, start
+    steady_frames, steady_seconds = 0, 0.0
     try:
         with open(poses_path, "a", encoding="utf-8") as f:
             for index, fit in enumerate(fits, start=len(done)):
@@ -1905,11 +2144,9 @@ def track_folder(data: str, out: str, hand, options: TrackOptions = TrackOptions
                 records.append(record)
                 if progress:
                     progress(index + 1, len(dataset))
-                now = time.perf_counter()
                 if fit.tracked and fit.starts == 1:  # one LM start: no search, recovery or re-acquisition
                     steady_frames += 1
-                    steady_seconds += now - last
-                last = now
+                    steady_seconds += fit.seconds
     finally:
         fits.close()  # on any error (or Ctrl-C): closes targets(), which stops the reading thread now
     seconds = time.perf_counter() - start
