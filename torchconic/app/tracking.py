@@ -368,13 +368,15 @@ class TrackOptions:
             x_{t+1})|^2`` on every entry's acceleration (:func:`refine_sequence`). Where the
             silhouettes leave an entry open, the frame-by-frame fit keeps the pose it reached first
             and the later frames, which pin the entry again, cannot move it back; fitted together,
-            they can (measured, ``scripts/robustness.py`` seeds 0-15, brisk motion: 97.2% -> 98.3%
-            of the frames within 10 mm with 3 cameras, 99.2% -> 100% with 4; it loses at 10
-            deg/frame, whose own acceleration the prior holds back: README "The whole-sequence
-            refinement"). The poses then come out up to :data:`REFINE_WINDOW` frames late, and
-            cost about 5 ms a frame more. None: no refinement (the tracker before it).
-        smooth_iterations: the refinement's LM iterations per window (each one batched
-            linearisation of the window's frames).
+            they can (measured, ``scripts/robustness.py`` seeds 0-15, brisk motion: 97.2% -> 98.9%
+            of the frames within 10 mm with 3 cameras, 99.2% -> 100% with 4; 6 of 147 sequences
+            lose, all at 10 deg/frame, whose own acceleration the prior holds back: README "The
+            whole-sequence refinement"). The poses then come out up to :data:`REFINE_WINDOW` frames
+            late, and cost about 5 ms a frame more. None: no refinement (the tracker before it).
+        smooth_iterations: the refinement's LM iterations per window at most (each one batched
+            linearisation of the window's frames); most windows stop on their own tolerance long
+            before 40, and the hardest gain from the rest (brisk 3-camera seed 4: 87.5% of its frames
+            within 10 mm at 10, 100% at 40).
         interpenetration: weight of the interpenetration prior (:class:`~torchconic.priors.Interpenetration`,
             per mm of overlap) added to the cost; 0 leaves it out.
         sharp_saturation, sharp_iterations: the annealed edge on binary silhouettes: after LM on
@@ -439,7 +441,7 @@ class TrackOptions:
     polish: Optional[float] = 5.0
     arm_refit: bool = True
     smoothness: Optional[float] = 100.0
-    smooth_iterations: int = 10
+    smooth_iterations: int = 40
 
     @classmethod
     def paper(cls, **options) -> "TrackOptions":
