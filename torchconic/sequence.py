@@ -29,6 +29,7 @@ import torch
 from torch import Tensor
 
 from .errors import TorchconicError
+from .solvers import FitOptions
 
 __all__ = ["SequenceFit", "default_weights", "fit_sequence", "prior_cost", "second_difference_gram",
            "solve_banded", "solve_dense"]
@@ -37,8 +38,8 @@ __all__ = ["SequenceFit", "default_weights", "fit_sequence", "prior_cost", "seco
 POSITION_MM = 50.0
 # LM's rejected trials in a row that end the fit (the damping has then grown 4^6 = 4096 times).
 MAX_REJECTED = 6
-# Marquardt's scaling is clamped below by this share of its largest entry (as FitOptions.diag_floor).
-DIAG_FLOOR = 1e-6
+# Marquardt's scaling is clamped below by this share of its largest entry: the solver's own floor.
+DIAG_FLOOR = FitOptions.diag_floor
 # fit_sequence's settled frames between two that moved, at most, rendered again with them in one call.
 RUN_GAP = 2
 
@@ -182,9 +183,9 @@ def _runs(mask: Tensor, gap: int = RUN_GAP) -> list:
 
 
 def fit_sequence(model, targets: Tensor, init: Tensor, smoothness: float, weights: Optional[Tensor] = None,
-                 fixed: Optional[Tensor] = None, after: Optional[Tensor] = None, iterations: int = 10, lower: Optional[Tensor] = None,
-                 upper: Optional[Tensor] = None, ftol: float = 1e-6, settle: float = 0.0,
-                 solver: str = "banded") -> SequenceFit:
+                 fixed: Optional[Tensor] = None, after: Optional[Tensor] = None, iterations: int = 10,
+                 lower: Optional[Tensor] = None, upper: Optional[Tensor] = None, ftol: float = 1e-6,
+                 settle: float = 0.0, solver: str = "banded") -> SequenceFit:
     """Levenberg-Marquardt on a window's poses at once, with the smoothness prior (module docstring).
 
     Args:

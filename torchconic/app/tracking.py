@@ -106,7 +106,7 @@ from ..hand import HandModel
 from ..rotations import rotvec_to_quat
 from ..multistart import StartSpread, finger_groups, finger_levels, fit_multistart, sweep_fingers
 from ..priors import Interpenetration, PenalizedModel, TemporalPrior
-from ..sequence import default_weights, fit_sequence
+from ..sequence import fit_sequence
 from ..solvers import fit_staged
 from .dataset import PREFETCH_FRAMES, DataError, Dataset
 from .forearm import MARGIN_MM, erase_forearm, touches_border
@@ -1026,15 +1026,15 @@ class Tracker:
         free = init.shape[0] - end
         states, costs = init, []
         if free > 0:
-            result = fit_sequence(self.judge, targets[:free], init[:free], o.smoothness,
-                                  default_weights(self.hand.num_dof, torch.float64, self.device), fixed=fixed,
+            result = fit_sequence(self.judge, targets[:free], init[:free], o.smoothness, fixed=fixed,
                                   after=init[free:], iterations=o.smooth_iterations, lower=self.lower,
                                   upper=self.upper, ftol=SMOOTH_FTOL, settle=SMOOTH_SETTLE)
             states, costs = torch.cat([result.state, init[free:]]), result.cost.tolist()
         if end:  # the held last frame's cost, on the same data and profile as the others'
             costs.append(float(self.judge.cost(init[-1:], targets[-1:])[0]))
         ious = self.ious(targets, states)
-        return [dataclasses.replace(f, state=states[i:i + 1], cost=float(costs[i]), iou=ious[i], tracked_state=f.state)
+        return [dataclasses.replace(f, state=states[i:i + 1], cost=float(costs[i]), iou=ious[i],
+                                    tracked_state=f.state)
                 for i, f in enumerate(fits)]
 
     @torch.no_grad()
@@ -1713,7 +1713,6 @@ def refine_sequence(tracker: Tracker, tracked: Iterable[Tuple[torch.Tensor, Fram
     if fixed is not None:
         held.extend(fixed.to(tracker.device, tracker.dtype).split(1))
     window: List[Tuple[torch.Tensor, FrameFit]] = []
-    window_last: Optional[torch.Tensor] = None  # the window's last frame's own fit
 
     def emit(keep: int) -> List[FrameFit]:
         start = time.perf_counter()
@@ -1731,13 +1730,13 @@ def refine_sequence(tracker: Tracker, tracked: Iterable[Tuple[torch.Tensor, Fram
         for target, fit in tracked:
             if not fit.tracked:
                 if window:
+                    last = window[-1][1].state  # the window's last frame's own fit
                     yield from emit(0)
-                    if torch.equal(fit.state, window_last):  # the carried pose: the refined one
+                    if torch.equal(fit.state, last):  # the carried pose: the refined one
                         fit = dataclasses.replace(fit, state=held[-1], tracked_state=fit.state)
                 held.clear()
                 yield fit
                 continue
-            window_last = fit.state
             window.append((target, fit))
             if len(window) == REFINE_WINDOW:
                 yield from emit(REFINE_OVERLAP)
@@ -2083,8 +2082,9 @@ def track_folder(data: str, out: str, hand, options: TrackOptions = TrackOptions
         reading, the first frame's search, recoveries and writing included), steady_frames (new frames
         tracked from one LM start: no search, recovery or re-acquisition), steady_seconds (their time
         in the loop, :attr:`FrameFit.seconds`: from the previous frame's end, waiting for its
-        silhouettes and fitting it, and its share of the whole-sequence refinement), steady_frames_per_second (steady_frames / steady_seconds, None without
-        any) and poses (the file).
+        silhouettes and fitting it, and its share of the whole-sequence refinement),
+        steady_frames_per_second (steady_frames / steady_seconds, None without any) and poses (the
+        file).
 
     Raises:
         DataError, CameraFileError, PoseFileError, RunError: one-line messages.
