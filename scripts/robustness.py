@@ -37,7 +37,8 @@ prediction was damped for entries the silhouettes do not see (``unseen_gain=1``)
 ``robust-release``, the default with the temporal prior released (``release=0.03``); and
 ``robust-noreseed``, the default without the finger check's re-seeds (``reseed=None``, the default
 before them); ``robust-nosmooth``, the default without the whole-sequence refinement
-(``smoothness=None``, the default before it). (``temporal``
+(``smoothness=None``, the default before it); ``robust-noretrack``, the default without the
+refinement's backward chains (``retrack=None``, the default before them). (``temporal``
 and the trackers after it take the default's ``unseen_gain``.)
 
 Per setting and tracker: the share of frames with every joint within 10 mm, the mean and worst
@@ -100,9 +101,12 @@ TRACKERS = {
     "robust-noreseed": {"reseed": None},
     # The default before the whole-sequence refinement (TrackOptions.smoothness): the same run's comparison.
     "robust-nosmooth": {"smoothness": None},
+    # The default without the refinement's backward chains (TrackOptions.retrack): the same run's comparison.
+    "robust-noretrack": {"retrack": None},
 }
 # Measured only when named in --trackers.
-ON_REQUEST = ("robust-apart", "robust-previous", "robust-release", "robust-noreseed", "robust-nosmooth")
+ON_REQUEST = ("robust-apart", "robust-previous", "robust-release", "robust-noreseed", "robust-nosmooth",
+              "robust-noretrack")
 WITHIN_MM = 10.0
 
 

@@ -94,6 +94,7 @@ def test_fit_sequence_reaches_the_joint_minimiser(fixed, after, solver):
     assert torch.allclose(result.state, expected, atol=1e-7)
     assert result.converged and result.iterations < 50
     energy = result.cost.sum() + result.prior
+    assert result.energy == pytest.approx(float(energy), rel=1e-12)  # SequenceFit.energy: the same sum
     assert float(energy) <= float(Quadratic(A).normal_equations(expected, b)[2].sum()
                                   + prior_cost(torch.cat([before, expected, later]), w, 2.0)) * (1 + 1e-9)
 

@@ -62,6 +62,11 @@ class SequenceFit:
     iterations: int
     converged: bool
 
+    @property
+    def energy(self) -> float:
+        """``E`` at ``state``: the frames' data costs plus the prior's."""
+        return float(self.cost.sum()) + self.prior
+
 
 def default_weights(num_dof: int, dtype: torch.dtype = torch.float64, device=None) -> Tensor:
     """(D,) the prior's per-entry weights: 1 per radian (rotations, joint angles), ``1/50`` per mm

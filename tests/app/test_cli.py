@@ -631,11 +631,13 @@ def test_fit_unseen_gain_is_recorded_and_checked(sequence, tmp_path, capsys):
      "expected 'none' or a finite number >= 0 (mm)"),  # default 5 (mm)
     ("--smoothness", "smoothness", "none", None, "30", 30.0, ("0", "-1", "inf", "nan", "some"),
      "expected 'none' or a finite number > 0"),  # default 100
+    ("--retrack", "retrack", "none", None, "2.5", 2.5, ("0", "-1", "inf", "nan", "some"),
+     "expected 'none' or a finite number > 0 (mm)"),  # default 4 (mm)
 ])
 def test_fit_numbers_or_none_are_recorded_and_checked(sequence, tmp_path, capsys, option, key, other, other_value,
                                                       also, also_value, bad, expected):
-    """--release and --reseed (shares in (0, 1)), --polish (a margin in mm) and --smoothness (a weight
-    > 0), one parser's ways: a
+    """--release and --reseed (shares in (0, 1)), --polish (a margin in mm), --smoothness (a weight
+    > 0) and --retrack (a distance in mm > 0), one parser's ways: a
     value other than the default is recorded and another run than the default's; "none" in any
     case, or a number in range, is taken; anything else refused."""
     data, _ = sequence

@@ -14,7 +14,7 @@ from torchconic.app import tracking
 from torchconic.app.dataset import DataError, Dataset
 from torchconic.app.gestures import gesture_states
 from torchconic.app.poses import POSE_KEYS, read_records
-from torchconic.app.synth import demo_cameras, synthesize
+from torchconic.app.synth import demo_cameras, random_trajectory, synthesize
 from torchconic.app.tracking import FrameFit, RunError, TrackHistory, TrackOptions, Tracker, prepare_run, read_run, run_description, \
     hull_centres, refine_sequence, track_folder, track_sequence, visual_hull_centre
 from torchconic.errors import TorchconicError
@@ -325,6 +325,10 @@ def test_options_are_checked():
         TrackOptions(smooth_iterations=0)
     assert TrackOptions().smoothness == 100.0 and TrackOptions(smoothness=None).smoothness is None
     assert TrackOptions.paper().smoothness is None
+    for distance in (0.0, -1.0, math.inf, math.nan):
+        with pytest.raises(TorchconicError, match=r"retrack must be None or a finite distance > 0 \(mm\)"):
+            TrackOptions(retrack=distance)
+    assert TrackOptions().retrack == 4.0 and TrackOptions(retrack=None).retrack is None
 
 
 def test_read_run_gives_one_line_errors(tmp_path):
@@ -535,6 +539,19 @@ def test_a_run_json_from_before_smoothness(full_run, sequence, hand, tmp_path):
         _check_older_run(tmp_path / str(k), sequence, hand, frames, before, now, both * (k != 2), differs)
 
 
+def test_a_run_json_from_before_retrack(full_run, sequence, hand, tmp_path):
+    """An older run.json has no retrack: its refinement ran no backward chains (None, not today's
+    default), so another retrack is another run, except without the refinement (the paper's tracker)."""
+    out, _, records = full_run
+    frames = [r["frame"] for r in records]
+    cases = ((TrackOptions(), TrackOptions(), r"\(retrack None vs 4.0\)"),
+             (TrackOptions(), TrackOptions(retrack=None), None),
+             (TrackOptions(smoothness=None, retrack=2.0), TrackOptions(smoothness=None), None),
+             (TrackOptions.paper(), TrackOptions.paper(), None))
+    for k, (before, now, differs) in enumerate(cases):
+        _check_older_run(tmp_path / str(k), sequence, hand, frames, before, now, ["retrack"] * (k != 2), differs)
+
+
 class _Refiner:
     """A stand-in :class:`Tracker` for :func:`refine_sequence`: records each window and marks its fits."""
 
@@ -543,7 +560,8 @@ class _Refiner:
     def __init__(self):
         self.calls = []
 
-    def refine(self, targets, fits, fixed, end):
+    def refine(self, targets, fits, fixed, end, frames=None):
+        assert frames is None  # the stream gave no frames as given
         self.calls.append(([int(t[0, 0, 0, 0]) for t in targets.split(1)],
                            None if fixed is None else fixed[:, 0].tolist(), end))
         return [dataclasses.replace(f, state=f.state + 1000, tracked_state=f.state) for f in fits]
@@ -585,12 +603,153 @@ def test_refine_sequence_without_refinement_passes_the_fits_through(in_memory, h
     assert not Tracker(hand, cams, TrackOptions(), binary=False).refines  # field images: as the temporal prior
 
 
-def test_the_last_frame_of_a_stream_keeps_its_own_fit(in_memory, hand):
+def test_the_last_frame_of_a_stream_takes_its_refined_pose_where_that_fits_it_better(in_memory, hand):
+    """The closing fist's own fits: the refined last frame fits its silhouettes better than its own fit
+    (the rule's free branch), so it is not held; the frames are refined all at once."""
     cams, targets = in_memory
     tracker = Tracker(hand, cams, TrackOptions())
+    own = list(track_sequence(tracker, targets))
     refined = list(track_sequence(tracker, targets, refine=True))
-    assert torch.equal(refined[-1].state, refined[-1].tracked_state)
-    assert not torch.equal(refined[-2].state, refined[-2].tracked_state)
+    last = tracker.target(targets[-1])
+    assert refined[-1].cost <= float(tracker.judge.cost(own[-1].state, last)[0])
+    assert not torch.equal(refined[-1].state, refined[-1].tracked_state)
+
+
+def test_the_last_frame_of_a_stream_is_held_where_its_refined_pose_fits_it_worse(in_memory, hand, monkeypatch):
+    """Where the refinement leaves the last frame with a higher cost than its own fit, the window is
+    refitted with that frame held at its own fit (``after``), its cost its own; a window that is not
+    the stream's end is never held."""
+    cams, targets = in_memory
+    tracker = Tracker(hand, cams, TrackOptions(retrack=None))
+    own = list(track_sequence(tracker, targets))
+    T = torch.cat([tracker.target(t) for t in targets])
+    init = torch.cat([f.state for f in own])
+    real, calls = tracker._refit, []
+
+    def worse_last(targets, init, fixed, after=None):
+        result = real(targets, init, fixed, after)
+        if after is None:  # the free refit: its last frame made to fit worse than any own fit
+            result.cost[-1] = 1e9
+        calls.append((init.clone(), after, result))
+        return result
+
+    monkeypatch.setattr(tracker, "_refit", worse_last)
+    fits = tracker.refine(T, own, end=True)
+    assert len(calls) == 2 and calls[0][1] is None and torch.equal(calls[1][1], init[-1:])
+    assert torch.equal(calls[1][0], calls[0][2].state[:-1])  # the held refit starts from the free one
+    assert torch.equal(fits[-1].state, init[-1:]) and torch.equal(fits[-1].tracked_state, init[-1:])
+    assert fits[-1].cost == pytest.approx(float(tracker.judge.cost(init[-1:], T[-1:])[0]))
+    for k, fit in enumerate(fits[:-1]):
+        assert torch.equal(fit.state[0], calls[1][2].state[k]) and fit.cost == float(calls[1][2].cost[k])
+    calls.clear()
+    middle = tracker.refine(T, own, end=False)
+    assert len(calls) == 1 and not torch.equal(middle[-1].state, init[-1:])
+
+
+def _retracker(hand, monkeypatch):
+    """A :class:`Tracker` whose frame fit is a stand-in that returns its start: a chain then carries
+    the pose it starts from down the frames it refits."""
+    tracker = Tracker(hand, demo_cameras(1, (8, 8)), TrackOptions())
+    monkeypatch.setattr(tracker, "fit", lambda target, init: FrameFit(init.clone(), 0.0, 1, True, True))
+    return tracker
+
+
+def test_retrack_runs_back_from_each_run_of_moved_frames_until_a_frame_agrees(hand, monkeypatch):
+    """Frames 1-2 and 4 moved more than ``retrack`` (4 mm) by the refinement. A chain starts from the
+    refined pose after each run of moved frames: from frame 5's it refits 4, then 3, which the
+    refinement left in place. Where 3's refit lands within RETRACK_AGREE_MM of its refined pose the
+    chain ends there (3 keeps its own fit) and the next starts from 3's refined pose, refitting 2
+    and 1, and ends at 0; where it lands farther off, the chain goes on through 3, 2, 1 to 0."""
+    tracker = _retracker(hand, monkeypatch)
+    tracked = hand.rest_state(6, dtype=torch.float32)
+    for shift, agrees in ((1.0, True), (3.0, False)):
+        refined = tracked.clone()
+        refined[1:3, 0] += 10.0  # moved: every joint 10 mm
+        refined[4, 0] += 6.0
+        refined[3, 0] += shift  # left in place (under 4 mm): 1 or 3 mm from frame 5's pose (its own fit)
+        starts, fitted, _ = tracker.retrack(torch.zeros(6, 1, 8, 8), tracked, refined, torch.full((6,), math.inf))
+        assert fitted.tolist() == [1, 1, 1, 1, 1, 0]
+        assert torch.equal(starts[4], refined[5]) and torch.equal(starts[0], tracked[0])
+        assert torch.equal(starts[5], tracked[5])
+        if agrees:
+            assert torch.equal(starts[3], tracked[3])
+            assert torch.equal(starts[2], refined[3]) and torch.equal(starts[1], refined[3])
+        else:
+            assert all(torch.equal(starts[k], refined[5]) for k in (1, 2, 3))
+
+
+def test_retrack_ends_a_chain_where_its_fit_explains_the_frame_worse_than_the_refined_pose(hand, monkeypatch):
+    """A backward fit whose cost on its frame exceeds the refined pose's there has lost the hand: the
+    chain ends without taking it (frame 1 here; frame 2, before it, is taken), and the data given
+    back is the targets as they were (no frame cut)."""
+    tracker = _retracker(hand, monkeypatch)
+    tracked = hand.rest_state(4, dtype=torch.float32)
+    refined = tracked.clone()
+    refined[:3, 0] += 10.0  # frames 0-2 moved; the chain starts from frame 3's refined pose
+    costs = torch.full((4,), math.inf)
+    costs[1] = -1.0  # below any cost: frame 1's backward fit explains it worse
+    targets = torch.rand(4, 1, 8, 8)
+    starts, fitted, data = tracker.retrack(targets, tracked, refined, costs)
+    assert fitted.tolist() == [0, 1, 1, 0]
+    assert torch.equal(starts[2], refined[3]) and torch.equal(starts[1], tracked[1])
+    assert torch.equal(starts[0], tracked[0]) and torch.equal(data, targets)
+
+
+def test_retrack_cuts_the_frames_as_given_afresh_at_each_backward_fit(hand, monkeypatch):
+    """With the frames as given (the forearm cut): each backward fit fits its frame cut at its start,
+    and the frame cut at the fit becomes that frame's data; a frame given as None keeps its target."""
+    tracker = _retracker(hand, monkeypatch)
+    tracked = hand.rest_state(3, dtype=torch.float32)
+    refined = tracked.clone()
+    refined[:2, 0] += 10.0
+    targets = torch.zeros(3, 1, 8, 8)
+    cuts, fitted_on = [], []
+
+    def cut_at(frame, target, state):
+        cuts.append((frame, float(state[0, 0])))
+        return torch.full_like(target, float(frame) + len(cuts))
+
+    monkeypatch.setattr(tracker, "cut_at", cut_at)
+    monkeypatch.setattr(tracker, "fit", lambda target, init: (fitted_on.append(float(target.max())),
+                                                              FrameFit(init.clone(), 0.0, 1, True, True))[1])
+    starts, fitted, data = tracker.retrack(targets, tracked, refined, torch.full((3,), math.inf), [10, None, None])
+    assert fitted.tolist() == [1, 1, 0]
+    assert cuts == [(10, float(refined[2, 0])), (10, float(refined[2, 0]))]  # frame 0 only: at its start, its fit
+    assert fitted_on == [0.0, 11.0]  # frame 1 on its target; frame 0 on the first cut
+    assert float(data[0].max()) == 12.0 and float(data[1].max()) == 0.0 and torch.equal(data[2], targets[2])
+
+
+def test_retrack_runs_nothing_where_no_frame_moved_far_or_none_follows_it(hand, monkeypatch):
+    tracker = _retracker(hand, monkeypatch)
+    tracked = hand.rest_state(4, dtype=torch.float32)
+    refined = tracked.clone()
+    refined[:, 0] += 3.9  # under retrack (4 mm)
+    starts, fitted, _ = tracker.retrack(torch.zeros(4, 1, 8, 8), tracked, refined, torch.full((4,), math.inf))
+    assert starts is None and fitted.tolist() == [0, 0, 0, 0]
+    refined[-1, 0] += 10.0  # moved, but the window's last frame: no refined frame after it to start from
+    starts, fitted, _ = tracker.retrack(torch.zeros(4, 1, 8, 8), tracked, refined, torch.full((4,), math.inf))
+    assert starts is None and fitted.tolist() == [0, 0, 0, 0]
+
+
+def test_retrack_finds_first_frames_the_forward_tracking_lost(hand):
+    """Brisk random motion (seed 9, 3 cameras): from the true first pose the forward tracking keeps a
+    thumb 20 mm off in its first frames, which the refinement alone pulls only part of the way back;
+    the backward chains from the frames that see it bring them within 5 mm, and count a start more."""
+    truth = random_trajectory(hand, 40, 5.0, seed=9, penetration_mm=1.0)[:16]
+    cams = demo_cameras(3, (240, 320))
+    with torch.no_grad():
+        masks = torch.cat([tc.SilhouetteRenderer(hand, cams)(x) > 0 for x in truth.split(8)]).float().numpy()
+    worst = {}
+    for retrack in (None, TrackOptions.retrack):
+        tracker = Tracker(hand, cams, TrackOptions(retrack=retrack))
+        fits = list(track_sequence(tracker, list(masks), init=truth[:1].float(), refine=True))
+        states = torch.cat([f.state for f in fits]).double()
+        worst[retrack] = (hand.joints(states) - hand.joints(truth)).norm(dim=-1).amax(-1)
+        if retrack is not None:
+            plain = [f.starts for f in track_sequence(tracker, list(masks), init=truth[:1].float())]
+            assert [f.starts for f in fits][:3] == [k + 1 for k in plain[:3]]
+    assert float(worst[None][0]) > 10.0
+    assert float(worst[TrackOptions.retrack].max()) < 5.0
 
 
 def test_refined_frames_report_their_own_cost_and_iou(in_memory, hand):

@@ -138,6 +138,11 @@ def _weight_or_none(text: str) -> Optional[float]:
     return _none_or_number(text, lambda v: math.isfinite(v) and v > 0, "a finite number > 0")
 
 
+def _distance_or_none(text: str) -> Optional[float]:
+    """``--retrack``: ``none`` (None: off) or a finite number of mm > 0 (:attr:`TrackOptions.retrack`)."""
+    return _none_or_number(text, lambda v: math.isfinite(v) and v > 0, "a finite number > 0 (mm)")
+
+
 # --smoothness not given: the tracker's own (the robust tracker's default, the paper's none).
 # (Not a string: argparse would parse a string default with the option's type.)
 _TRACKER_DEFAULT = object()
@@ -258,7 +263,8 @@ def _track_options(args: argparse.Namespace) -> TrackOptions:
     options = dict(iterations=args.iterations, saturation=args.saturation, dtype=args.dtype,
                    silhouette=args.silhouette, threshold=args.threshold, limits=not args.no_limits,
                    placement=args.placement, velocity_gain=args.velocity_gain, unseen_gain=args.unseen_gain,
-                   release=args.release, reseed=args.reseed, polish=args.polish, arm_refit=not args.no_arm_refit)
+                   release=args.release, reseed=args.reseed, polish=args.polish, arm_refit=not args.no_arm_refit,
+                   retrack=args.retrack)
     if args.smoothness is not _TRACKER_DEFAULT:
         options["smoothness"] = args.smoothness
     return TrackOptions.paper(**options) if args.tracker == "paper" else TrackOptions(**options)
@@ -522,6 +528,11 @@ def _add_fit_options(parser: argparse.ArgumentParser, resume: str, overwrite: st
                              "on every entry's acceleration of this strength (default "
                              f"{TrackOptions.smoothness:g} for the robust tracker, none for the paper's; none: each "
                              "frame's own fit, the tracker of before, e.g. to resume its runs: see the README)")
+    parser.add_argument("--retrack", type=_distance_or_none, default=TrackOptions.retrack, metavar="MM",
+                        help="the refinement's backward chains: frames it moved by more than this from their own "
+                             f"fits are tracked again backwards from the frames after them (default "
+                             f"{TrackOptions.retrack:g} mm; none: no chains, the tracker of before, e.g. to resume "
+                             "its runs: see the README)")
     parser.add_argument("--placement", choices=["search", "hull"], default=TrackOptions.placement,
                         help="first frame without init.json: search the hand's orientation, or move the rest "
                              f"pose to the silhouettes' visual-hull centre (default {TrackOptions.placement})")

@@ -61,8 +61,11 @@ model and data silhouettes (``iou``, one extra render) and the loss test's flag 
 **The whole-sequence refinement** (``smoothness``, :func:`refine_sequence`). The tracked frames
 are refitted in windows of :data:`REFINE_WINDOW` at once (:func:`~torchconic.sequence.fit_sequence`:
 the judging profile plus a prior on every entry's acceleration), so that frames that pin an entry
-again pull it back in the frames before them that left it open. The tracking carries on from each
-frame's own fit; the refined poses come out a window late.
+again pull it back in the frames before them that left it open. Where the refinement moves a frame
+far from its own fit (``retrack``), the frames are tracked again backwards from the refined frame
+after them and the window refitted from those fits, kept where its energy is lower
+(:meth:`Tracker.retrack`). The tracking carries on from each frame's own fit; the refined poses
+come out a window late.
 
 **Empty silhouettes.** A frame where some camera sees no hand is not fitted: it is written
 with ``"tracked": false``, the previous pose carried over (its cost is that pose's; before any
@@ -188,6 +191,9 @@ SMOOTH_FTOL = 1e-6
 # A frame the refinement's step moves by less than this (radians; 0.05 mm of root position) keeps its
 # pose in that iteration and is not rendered again (fit_sequence's settle).
 SMOOTH_SETTLE = 2e-3
+# A backward chain (TrackOptions.retrack) ends at a frame the refinement left within this of its own
+# fit (mm, every joint) whose backward fit lands within this of the refined pose: the two agree there.
+RETRACK_AGREE_MM = 2.0
 
 
 class RunError(TorchconicError):
@@ -377,6 +383,17 @@ class TrackOptions:
             linearisation of the window's frames); most windows stop on their own tolerance long
             before 40, and the hardest gain from the rest (brisk 3-camera seed 4: 87.5% of its frames
             within 10 mm at 10, 100% at 40).
+        retrack: the refinement's backward chains (:meth:`Tracker.retrack`): where the refinement
+            moves a frame by more than this (mm, some joint) from its own fit, the forward tracking
+            kept a wrong pose there that the prior pulls only part of the way back; the frames are
+            then tracked again backwards from the refined frame after them, the window refitted from
+            those fits, and the refit kept where its energy is lower (measured, ``scripts/robustness.py``
+            brisk motion, seeds 0-15, 3 cameras: 99.1% -> 100% of the frames within 10 mm, seed 9's
+            first six frames 13-27 mm off refined alone; seeds 16-31 99.8% -> 100%; 2 cameras 88.9%
+            -> 91.9%; ``scripts/forearm.py`` seed 9, a thumb lost with the arm in the data, whole
+            again: README "Backward chains"). 4 mm is above what the refinement moves frames the
+            tracking had right (at most 3.5 mm on those brisk sequences). None: no chains (the
+            tracker before them).
         interpenetration: weight of the interpenetration prior (:class:`~torchconic.priors.Interpenetration`,
             per mm of overlap) added to the cost; 0 leaves it out.
         sharp_saturation, sharp_iterations: the annealed edge on binary silhouettes: after LM on
@@ -442,6 +459,7 @@ class TrackOptions:
     arm_refit: bool = True
     smoothness: Optional[float] = 100.0
     smooth_iterations: int = 40
+    retrack: Optional[float] = 4.0
 
     @classmethod
     def paper(cls, **options) -> "TrackOptions":
@@ -481,6 +499,8 @@ class TrackOptions:
             raise TorchconicError(f"smoothness must be None or a finite weight > 0, got {self.smoothness}")
         if self.smooth_iterations < 1:
             raise TorchconicError(f"smooth_iterations must be >= 1, got {self.smooth_iterations}")
+        if self.retrack is not None and not (math.isfinite(self.retrack) and self.retrack > 0):
+            raise TorchconicError(f"retrack must be None or a finite distance > 0 (mm), got {self.retrack}")
         if self.release_iterations < 1:
             raise TorchconicError(f"release_iterations must be >= 1, got {self.release_iterations}")
         if not (math.isfinite(self.temporal) and self.temporal >= 0):
@@ -1010,32 +1030,114 @@ class Tracker:
 
     @torch.no_grad()
     def refine(self, targets: torch.Tensor, fits: Sequence[FrameFit], fixed: Optional[torch.Tensor] = None,
-               end: bool = False) -> List[FrameFit]:
+               end: bool = False, frames: Optional[Sequence[Any]] = None) -> List[FrameFit]:
         """The frames ``fits`` (consecutive and tracked, their targets (F, C, H, W)) refitted at once
         on the judging profile with the smoothness prior (:func:`~torchconic.sequence.fit_sequence`,
         ``smoothness``, ``smooth_iterations``, the joint limits), from their own fits; ``fixed`` (K, D),
-        K <= 2: the refined poses just before them, held. ``end``: no frame follows the last one, so it
-        keeps its own fit and is held too: the prior would carry the motion on past it where the
-        silhouettes leave an entry open (measured, the demo's closing fist: its last frame 3.79 ->
-        15.20 mm at worst, a steady closing carried on past the fist's stop; held, 3.79). Each frame
-        keeps its own fit as ``tracked_state``; its cost is the judging profile's at the refined
-        pose, and its IoU is measured there."""
-        o = self.options
+        K <= 2: the refined poses just before them, held. With ``retrack``, the frames the refinement
+        moved far get backward chains and a second refinement from them (:meth:`retrack`; ``frames``:
+        the frames as given, where the forearm was cut, for the chains to cut afresh), kept where its
+        energy is lower; each frame fitted again counts one start more.
+
+        ``end``: no frame follows the last one, so the prior can carry the motion on past it where
+        the silhouettes leave an entry open (measured, the demo's closing fist: its last frame 3.79
+        -> 15.20 mm at worst, a steady closing carried on past the fist's stop). The last frame's
+        refined pose is then kept only where it fits its silhouettes at least as well as its own
+        fit; else the window is refitted with the last frame held at its own fit (the fist: 3.79 mm;
+        brisk 3-camera seed 3, fingers pressed together in the last frame: 11.27 -> 2.06 mm).
+
+        Each frame keeps its own fit as ``tracked_state``; its cost is the judging profile's at the
+        refined pose, and its IoU is measured there."""
         targets = targets.to(self.device, self.dtype)
         init = torch.cat([f.state for f in fits]).to(self.device, self.dtype)
-        free = init.shape[0] - end
-        states, costs = init, []
-        if free > 0:
-            result = fit_sequence(self.judge, targets[:free], init[:free], o.smoothness, fixed=fixed,
-                                  after=init[free:], iterations=o.smooth_iterations, lower=self.lower,
-                                  upper=self.upper, ftol=SMOOTH_FTOL, settle=SMOOTH_SETTLE)
-            states, costs = torch.cat([result.state, init[free:]]), result.cost.tolist()
-        if end:  # the held last frame's cost, on the same data and profile as the others'
-            costs.append(float(self.judge.cost(init[-1:], targets[-1:])[0]))
+        result = self._refit(targets, init, fixed)
+        refitted = torch.zeros(init.shape[0], dtype=torch.long)
+        if self.options.retrack is not None:
+            starts, refitted, data = self.retrack(targets, init, result.state, result.cost, frames)
+            if starts is not None:
+                second = self._refit(data, starts, fixed)
+                if second.energy < result.energy:  # each on its own data: the frames cut at its poses
+                    result, targets = second, data
+        states, costs = result.state, result.cost
+        if end:
+            own = self.judge.cost(init[-1:], targets[-1:])[0]
+            if costs[-1] > own:  # the prior carried the last frame off: held at its own fit
+                if init.shape[0] > 1:
+                    held = self._refit(targets[:-1], states[:-1], fixed, after=init[-1:])
+                    states, costs = torch.cat([held.state, init[-1:]]), torch.cat([held.cost, own[None]])
+                else:
+                    states, costs = init, own[None]
         ious = self.ious(targets, states)
+        costs = costs.tolist()
         return [dataclasses.replace(f, state=states[i:i + 1], cost=float(costs[i]), iou=ious[i],
-                                    tracked_state=f.state)
+                                    starts=f.starts + int(refitted[i]), tracked_state=f.state)
                 for i, f in enumerate(fits)]
+
+    def _refit(self, targets: torch.Tensor, init: torch.Tensor, fixed: Optional[torch.Tensor],
+               after: Optional[torch.Tensor] = None):
+        """:func:`~torchconic.sequence.fit_sequence` of ``init`` (F, D) on ``targets`` (F, C, H, W) with the
+        options' smoothness prior, ``fixed`` and ``after`` held before and after."""
+        o = self.options
+        return fit_sequence(self.judge, targets, init, o.smoothness, fixed=fixed, after=after,
+                            iterations=o.smooth_iterations, lower=self.lower, upper=self.upper,
+                            ftol=SMOOTH_FTOL, settle=SMOOTH_SETTLE)
+
+    def retrack(self, targets: torch.Tensor, tracked: torch.Tensor, refined: torch.Tensor, costs: torch.Tensor,
+                frames: Optional[Sequence[Any]] = None
+                ) -> Tuple[Optional[torch.Tensor], torch.Tensor, torch.Tensor]:
+        """Backward chains over the frames that the refinement moved by more than ``retrack`` (mm, some
+        joint) from their own fits ``tracked`` (F, D) to ``refined`` (F, D), on ``targets`` (F, C, H, W);
+        ``costs`` (F,): the refined poses' data costs there.
+
+        A frame the refinement moves far is one whose own fit the later frames disagree with: the
+        forward tracking kept a wrong pose there (a finger flexed while hidden, the first frames'
+        ambiguity), and the prior pulls it only part of the way back, into the valley between the two
+        (measured, brisk 3-camera seed 9: frames 0-5 19-27 mm off after the refinement). So the
+        frames are tracked again backwards, each fitted (:meth:`fit`) from the pose of the frame
+        after it, starting from the refined pose after a run of moved frames and going on past the
+        run until a frame the refinement left in place is fitted back where it is refined (within
+        :data:`RETRACK_AGREE_MM`), or until a backward fit explains its frame worse than the refined
+        pose does: the chain has lost the hand there (one fit from one start, without the forward
+        tracking's prediction and recovery; measured, ``scripts/forearm.py`` seed 9: a chain on
+        past that point went 28-90 mm off over 26 frames). Neither frame is taken.
+
+        With the forearm cut, ``targets`` are the frames cut at their own fits (:meth:`refined_data`),
+        and a wrong fit's cut can take the very finger it lost off the data (measured,
+        ``scripts/forearm.py`` seed 9, frames 1-3: a thumb 19-53 mm off costs 224-328 on its own
+        cut, the truth there 390-496; the truth's fit on the truth's cut 172-227). So where
+        ``frames[t]`` (the frame as given, None: not cut) is there, a backward fit fits the frame
+        cut afresh at its start and then gives the frame cut at the fit (:meth:`cut_at`) to the
+        second refinement, whose energy is then its own frames' (each cut at its pose).
+
+        Returns:
+            ``(starts, fitted, data)``: starts (F, D), the backward fits where there are any and the own
+            fits elsewhere, for a second refinement (None: no chain ran, nothing to refit); fitted
+            (F,) int64, 1 where a frame was fitted again; data (F, C, H, W), ``targets`` with the
+            frames cut afresh at their backward fits.
+        """
+        F = tracked.shape[0]
+        joints = self.hand.joints
+        moved = (joints(refined) - joints(tracked)).norm(dim=-1).amax(-1) > self.options.retrack
+        fitted = torch.zeros(F, dtype=torch.long)
+        starts, data = tracked.clone(), targets.clone()
+        t = F - 2
+        while t >= 0:
+            if moved[t] and not moved[t + 1]:
+                x = refined[t + 1:t + 2]
+                while t >= 0:
+                    frame = None if frames is None else frames[t]
+                    target = targets[t:t + 1] if frame is None else self.cut_at(frame, targets[t:t + 1], x)
+                    x = self.fit(target, x).state
+                    fitted[t] = 1
+                    if not moved[t] and (joints(x) - joints(refined[t:t + 1])).norm(dim=-1).amax() <= RETRACK_AGREE_MM:
+                        break
+                    own = targets[t:t + 1] if frame is None else self.cut_at(frame, targets[t:t + 1], x)
+                    if float(self.judge.cost(x, own)[0]) > float(costs[t]):
+                        break
+                    starts[t], data[t] = x[0], own[0]
+                    t -= 1
+            t -= 1
+        return (starts if bool(fitted.any()) else None), fitted, data
 
     @torch.no_grad()
     def choose_start(self, target: torch.Tensor, *starts: torch.Tensor) -> torch.Tensor:
@@ -1635,7 +1737,7 @@ def track_sequence(tracker: Tracker, targets: Iterable[Union[np.ndarray, torch.T
         if refine and tracker.refines:
             yield from refine_sequence(tracker, tracked, fixed)
         else:
-            for _, fit in tracked:
+            for _, fit, _ in tracked:
                 yield fit
     finally:
         tracked.close()  # closes `targets` now (e.g. a reading thread), not when collected
@@ -1644,7 +1746,8 @@ def track_sequence(tracker: Tracker, targets: Iterable[Union[np.ndarray, torch.T
 def _tracked(tracker: Tracker, targets: Iterable[Union[np.ndarray, torch.Tensor]], init: Optional[torch.Tensor],
              history: Optional[TrackHistory]) -> Iterator[Tuple[torch.Tensor, FrameFit]]:
     """:func:`track_sequence`'s policy: per target, the (1, C, H, W) target the frame was fitted to
-    (the forearm cut) and its :class:`FrameFit`, ``seconds`` set."""
+    (the forearm cut), its :class:`FrameFit`, ``seconds`` set, and the frame as given where the
+    refinement's data is cut at the fit (:meth:`Tracker.refined_data`), else None."""
     o = tracker.options
     h = TrackHistory(o.suspect_window) if history is None else history
     last = time.perf_counter()
@@ -1679,14 +1782,16 @@ def _tracked(tracker: Tracker, targets: Iterable[Union[np.ndarray, torch.Tensor]
         if fit.tracked and tracker.weighs_seen:
             fit.seen = tracker.seen(target, fit.state)
         h.update(fit)
+        cut = None
         if tracker.refines and tracker.erases_forearm:
             fitted = tracker.refined_data(frame, fitted, fit)
+            cut = frame if tracker.polishes else None  # for the refinement's chains to cut afresh
         fit.seconds = time.perf_counter() - last
-        yield fitted, fit
+        yield fitted, fit, cut
         last = time.perf_counter()
 
 
-def refine_sequence(tracker: Tracker, tracked: Iterable[Tuple[torch.Tensor, FrameFit]],
+def refine_sequence(tracker: Tracker, tracked: Iterable[Tuple[Any, ...]],
                     fixed: Optional[torch.Tensor] = None) -> Iterator[FrameFit]:
     """The whole-sequence refinement (``TrackOptions.smoothness``) of a stream of fitted frames.
 
@@ -1702,7 +1807,9 @@ def refine_sequence(tracker: Tracker, tracked: Iterable[Tuple[torch.Tensor, Fram
 
     Args:
         tracker: the :class:`Tracker`.
-        tracked: (target (1, C, H, W), :class:`FrameFit`) per frame, in order.
+        tracked: (target (1, C, H, W), :class:`FrameFit`) per frame, in order, or (target, fit,
+            frame) with the frame as given (C, H, W) where ``target`` is its forearm cut at the fit
+            (None where it is not), for :meth:`Tracker.retrack`'s chains to cut afresh.
         fixed: (K, D), K <= 2, the refined poses just before the stream; None: none.
 
     Yields:
@@ -1712,12 +1819,14 @@ def refine_sequence(tracker: Tracker, tracked: Iterable[Tuple[torch.Tensor, Fram
     held: Deque[torch.Tensor] = collections.deque(maxlen=2)
     if fixed is not None:
         held.extend(fixed.to(tracker.device, tracker.dtype).split(1))
-    window: List[Tuple[torch.Tensor, FrameFit]] = []
+    window: List[Tuple[torch.Tensor, FrameFit, Any]] = []
 
     def emit(keep: int) -> List[FrameFit]:
         start = time.perf_counter()
-        fits = tracker.refine(torch.cat([t for t, _ in window]), [f for _, f in window],
-                              torch.cat(list(held)) if held else None, end=keep == 0)
+        frames = [frame for _, _, frame in window]
+        fits = tracker.refine(torch.cat([t for t, _, _ in window]), [f for _, f, _ in window],
+                              torch.cat(list(held)) if held else None, end=keep == 0,
+                              frames=frames if any(frame is not None for frame in frames) else None)
         emitted = fits[:len(fits) - keep]
         share = (time.perf_counter() - start) / len(emitted)
         for fit in emitted:
@@ -1727,7 +1836,7 @@ def refine_sequence(tracker: Tracker, tracked: Iterable[Tuple[torch.Tensor, Fram
         return emitted
 
     try:
-        for target, fit in tracked:
+        for target, fit, *frame in tracked:
             if not fit.tracked:
                 if window:
                     last = window[-1][1].state  # the window's last frame's own fit
@@ -1737,7 +1846,7 @@ def refine_sequence(tracker: Tracker, tracked: Iterable[Tuple[torch.Tensor, Fram
                 held.clear()
                 yield fit
                 continue
-            window.append((target, fit))
+            window.append((target, fit, frame[0] if frame else None))
             if len(window) == REFINE_WINDOW:
                 yield from emit(REFINE_OVERLAP)
     except DataError:
@@ -1963,7 +2072,7 @@ _ADDED_OPTIONS = {"placement": "hull", "recovery": False, "motion": "none", "int
                   "sharp_saturation": None, "fine_saturation": None, "temporal": 0.0, "forearm": "none",
                   "finger_sweep": False, "finger_check": None, "velocity_gain": 1.0,
                   "unseen_gain": 1.0, "release": None, "reseed": None, "polish": None, "arm_refit": False,
-                  "smoothness": None}
+                  "smoothness": None, "retrack": None}
 _FLAG_OPTIONS = ("suspect_iou", "suspect_cost", "suspect_window", "suspect_iou_drop", "search_rotations",
                  "reacquire_rotations", "search_starts",
                  "search_iterations", "recovery_starts", "recovery_keep", "sharp_iterations", "fine_iterations",
@@ -1971,9 +2080,9 @@ _FLAG_OPTIONS = ("suspect_iou", "suspect_cost", "suspect_window", "suspect_iou_d
 # Options that decide nothing while another is at its idle value, so any values of them match then:
 # the prediction's gains without a motion prediction, the release without the temporal prior, the
 # finger check's re-seeds without the check (all: the paper's tracker), the polish and the arm refit
-# without the forearm's default cut, the refinement's iterations without the refinement.
+# without the forearm's default cut, the refinement's iterations and backward chains without the refinement.
 _IDLE_OPTIONS = (("motion", "none", ("velocity_gain", "unseen_gain")),
-                 ("smoothness", None, ("smooth_iterations",)),
+                 ("smoothness", None, ("smooth_iterations", "retrack")),
                  ("temporal", 0, ("release", "release_iterations")),
                  ("finger_check", None, ("reseed",)),
                  *((("forearm", cut, ("polish", "arm_refit")) for cut in ("erase-plane", "erase-border", "none"))))
