@@ -1119,7 +1119,7 @@ class Tracker:
         joints = self.hand.joints
         moved = (joints(refined) - joints(tracked)).norm(dim=-1).amax(-1) > self.options.retrack
         fitted = torch.zeros(F, dtype=torch.long)
-        starts, data = tracked.clone(), targets.clone()
+        starts, data = tracked.clone(), targets  # copied only once a frame is cut afresh
         t = F - 2
         while t >= 0:
             if moved[t] and not moved[t + 1]:
@@ -1134,7 +1134,10 @@ class Tracker:
                     own = targets[t:t + 1] if frame is None else self.cut_at(frame, targets[t:t + 1], x)
                     if float(self.judge.cost(x, own)[0]) > float(costs[t]):
                         break
-                    starts[t], data[t] = x[0], own[0]
+                    starts[t] = x[0]
+                    if frame is not None:
+                        data = targets.clone() if data is targets else data
+                        data[t] = own[0]
                     t -= 1
             t -= 1
         return (starts if bool(fitted.any()) else None), fitted, data
