@@ -112,6 +112,32 @@ def test_an_entry_no_frame_sees_runs_straight_between_the_frames_that_pin_it():
     assert torch.allclose(result.state[:, 4], truth[:, 4], atol=1e-3)  # 0.06 rad per frame: found to 1e-3
 
 
+def test_a_step_that_moves_no_frame_ends_the_fit_converged():
+    """``settle``: frames whose step is below it keep their poses; once no frame moves, the fit ends
+    there, converged (LM would only reject the unchanged trial and damp further), its poses the
+    last accepted ones; with a settle no step reaches, the start itself."""
+    g = torch.Generator().manual_seed(3)
+    F = 6
+    A = torch.randn(F, 3, D, dtype=torch.float64, generator=g)
+    b = torch.randn(F, 3, dtype=torch.float64, generator=g)
+    targets = torch.cat([b, torch.arange(F, dtype=torch.float64)[:, None]], 1)  # each frame's index last
+
+    class Indexed(Quadratic):
+        """Quadratic for any run of frames: a target's last entry names its frame."""
+
+        def normal_equations(self, x, target):
+            return Quadratic(self.A[target[:, -1].long()]).normal_equations(x, target[:, :-1])
+
+    start = torch.zeros(F, D, dtype=torch.float64)
+    still = fit_sequence(Indexed(A), targets, start, 2.0, iterations=30, settle=1e9, ftol=0.0)
+    assert still.iterations == 1 and still.converged and torch.equal(still.state, start)
+    plain = fit_sequence(Indexed(A), targets, start, 2.0, iterations=30, ftol=0.0)
+    settled = fit_sequence(Indexed(A), targets, start, 2.0, iterations=30, settle=1e-6, ftol=0.0)
+    assert settled.converged and settled.iterations < 30
+    # Stopped once every weighted step is below 1e-6 (a root position's below 5e-5 mm), near the minimum.
+    assert torch.allclose(settled.state, plain.state, atol=1e-3)
+
+
 def test_fit_sequence_keeps_the_bounds():
     F = 5
     A = torch.eye(D, dtype=torch.float64).expand(F, D, D).clone()

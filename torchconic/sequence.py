@@ -210,7 +210,10 @@ def fit_sequence(model, targets: Tensor, init: Tensor, smoothness: float, weight
         settle: a frame whose step moves no entry by more than this (weighted, as the prior:
             radians, or 50 mm of root position per unit) keeps its pose in that iteration, and its
             normal equations are not computed again; 0: every frame moves (plain LM). The
-            acceptance test stays exact; only rendering is saved where little moves.
+            acceptance test stays exact; only rendering is saved where little moves. A step that
+            moves no frame ends the fit, converged: LM would only reject it and damp the next
+            step further, which then moves no frame either (measured: 4 of 12 brisk 3-camera
+            windows ended on six such rejections).
         solver: ``"banded"`` (:func:`solve_banded`) or ``"dense"`` (:func:`solve_dense`, the reference).
 
     Returns:
@@ -271,6 +274,9 @@ def fit_sequence(model, targets: Tensor, init: Tensor, smoothness: float, weight
         moved = None
         if settle > 0:  # frames the step barely moves stay, and are not rendered again
             moved = (step.abs() * w.to(step)).amax(-1) >= settle
+            if not bool(moved.any()):
+                converged = True
+                break
             step = step * moved[:, None]
         trial = x + step
         if bounds[0] is not None or bounds[1] is not None:
