@@ -1092,7 +1092,7 @@ class Tracker:
         A frame the refinement moves far is one whose own fit the later frames disagree with: the
         forward tracking kept a wrong pose there (a finger flexed while hidden, the first frames'
         ambiguity), and the prior pulls it only part of the way back, into the valley between the two
-        (measured, brisk 3-camera seed 9: frames 0-5 19-27 mm off after the refinement). So the
+        (measured, brisk 3-camera seed 9: frames 0-5 13-27 mm off after the refinement). So the
         frames are tracked again backwards, each fitted (:meth:`fit`) from the pose of the frame
         after it, starting from the refined pose after a run of moved frames and going on past the
         run until a frame the refinement left in place is fitted back where it is refined (within
@@ -1747,7 +1747,7 @@ def track_sequence(tracker: Tracker, targets: Iterable[Union[np.ndarray, torch.T
 
 
 def _tracked(tracker: Tracker, targets: Iterable[Union[np.ndarray, torch.Tensor]], init: Optional[torch.Tensor],
-             history: Optional[TrackHistory]) -> Iterator[Tuple[torch.Tensor, FrameFit]]:
+             history: Optional[TrackHistory]) -> Iterator[Tuple[torch.Tensor, FrameFit, Any]]:
     """:func:`track_sequence`'s policy: per target, the (1, C, H, W) target the frame was fitted to
     (the forearm cut), its :class:`FrameFit`, ``seconds`` set, and the frame as given where the
     refinement's data is cut at the fit (:meth:`Tracker.refined_data`), else None."""
