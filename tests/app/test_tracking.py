@@ -616,9 +616,10 @@ def test_the_last_frame_of_a_stream_takes_its_refined_pose_where_that_fits_it_be
 
 
 def test_the_last_frame_of_a_stream_is_held_where_its_refined_pose_fits_it_worse(in_memory, hand, monkeypatch):
-    """Where the refinement leaves the last frame with a higher cost than its own fit, the window is
-    refitted with that frame held at its own fit (``after``), its cost its own; a window that is not
-    the stream's end is never held."""
+    """The stream's last frame is first held at its own fit (``after``) while the window is refitted;
+    then the frames before it are refitted with it free, which is taken only where the last frame
+    fits its silhouettes at least as well as its own fit (here made to fit worse: held, its cost its
+    own). A window that is not the stream's end is refitted once, all its frames free."""
     cams, targets = in_memory
     tracker = Tracker(hand, cams, TrackOptions(retrack=None))
     own = list(track_sequence(tracker, targets))
@@ -626,31 +627,51 @@ def test_the_last_frame_of_a_stream_is_held_where_its_refined_pose_fits_it_worse
     init = torch.cat([f.state for f in own])
     real, calls = tracker._refit, []
 
-    def worse_last(targets, init, fixed, after=None):
+    def worse_free_end(targets, init, fixed, after=None):
         result = real(targets, init, fixed, after)
-        if after is None:  # the free refit: its last frame made to fit worse than any own fit
+        if after is None:  # the free end: its last frame made to fit worse than any own fit
             result.cost[-1] = 1e9
         calls.append((init.clone(), after, result))
         return result
 
-    monkeypatch.setattr(tracker, "_refit", worse_last)
+    monkeypatch.setattr(tracker, "_refit", worse_free_end)
     fits = tracker.refine(T, own, end=True)
-    assert len(calls) == 2 and calls[0][1] is None and torch.equal(calls[1][1], init[-1:])
-    assert torch.equal(calls[1][0], calls[0][2].state[:-1])  # the held refit starts from the free one
+    assert len(calls) == 2 and torch.equal(calls[0][0], init[:-1]) and torch.equal(calls[0][1], init[-1:])
+    assert calls[1][1] is None and torch.equal(calls[1][0], torch.cat([calls[0][2].state, init[-1:]]))
     assert torch.equal(fits[-1].state, init[-1:]) and torch.equal(fits[-1].tracked_state, init[-1:])
     assert fits[-1].cost == pytest.approx(float(tracker.judge.cost(init[-1:], T[-1:])[0]))
     for k, fit in enumerate(fits[:-1]):
-        assert torch.equal(fit.state[0], calls[1][2].state[k]) and fit.cost == float(calls[1][2].cost[k])
+        assert torch.equal(fit.state[0], calls[0][2].state[k]) and fit.cost == float(calls[0][2].cost[k])
     calls.clear()
     middle = tracker.refine(T, own, end=False)
-    assert len(calls) == 1 and not torch.equal(middle[-1].state, init[-1:])
+    assert len(calls) == 1 and calls[0][1] is None and not torch.equal(middle[-1].state, init[-1:])
+
+
+def test_the_free_end_refits_only_the_frames_just_before_the_last(hand, monkeypatch):
+    """On a long window the free end refits the last REFINE_OVERLAP + 1 frames, the two before them held."""
+    cams = demo_cameras(2, (24, 32))
+    tracker = Tracker(hand, cams, TrackOptions(retrack=None))
+    F = tracking.REFINE_OVERLAP + 5
+    states = hand.rest_state(F, dtype=torch.float32) + torch.linspace(0, 1, F)[:, None]
+    calls = []
+
+    def record(targets, init, fixed, after=None):
+        calls.append((init.shape[0], None if fixed is None else fixed.clone(), after))
+        return tc.sequence.SequenceFit(init, torch.zeros(init.shape[0]), 0.0, 1, True)
+
+    monkeypatch.setattr(tracker, "_refit", record)
+    out, costs = tracker._free_end(torch.zeros(F, 2, 24, 32), states, torch.zeros(F), None)
+    start = F - 1 - tracking.REFINE_OVERLAP
+    assert calls == [(tracking.REFINE_OVERLAP + 1, calls[0][1], None)]
+    assert torch.equal(calls[0][1], states[start - 2:start])
+    assert torch.equal(out, states)  # the tail's last cost (0) is within its own (0): taken, here unchanged
 
 
 def _retracker(hand, monkeypatch):
     """A :class:`Tracker` whose frame fit is a stand-in that returns its start: a chain then carries
     the pose it starts from down the frames it refits."""
     tracker = Tracker(hand, demo_cameras(1, (8, 8)), TrackOptions())
-    monkeypatch.setattr(tracker, "fit", lambda target, init: FrameFit(init.clone(), 0.0, 1, True, True))
+    monkeypatch.setattr(tracker, "fit", lambda target, init: FrameFit(init[:1].clone(), 0.0, 1, True, True))
     return tracker
 
 
@@ -711,12 +732,28 @@ def test_retrack_cuts_the_frames_as_given_afresh_at_each_backward_fit(hand, monk
 
     monkeypatch.setattr(tracker, "cut_at", cut_at)
     monkeypatch.setattr(tracker, "fit", lambda target, init: (fitted_on.append(float(target.max())),
-                                                              FrameFit(init.clone(), 0.0, 1, True, True))[1])
+                                                              FrameFit(init[:1].clone(), 0.0, 1, True, True))[1])
     starts, fitted, data = tracker.retrack(targets, tracked, refined, torch.full((3,), math.inf), [10, None, None])
     assert fitted.tolist() == [1, 1, 0]
     assert cuts == [(10, float(refined[2, 0])), (10, float(refined[2, 0]))]  # frame 0 only: at its start, its fit
     assert fitted_on == [0.0, 11.0]  # frame 1 on its target; frame 0 on the first cut
     assert float(data[0].max()) == 12.0 and float(data[1].max()) == 0.0 and torch.equal(data[2], targets[2])
+
+
+def test_retrack_fits_each_frame_from_the_pose_after_it_and_the_backward_prediction(hand, monkeypatch):
+    """A backward fit's starts: the pose of the frame after it and the constant-velocity prediction
+    backwards from the two after it (the refined ones where the chain starts)."""
+    tracker = _retracker(hand, monkeypatch)
+    starts_seen = []
+    monkeypatch.setattr(tracker, "fit", lambda target, init: (starts_seen.append(init.clone()),
+                                                              FrameFit(init[:1].clone(), 0.0, 1, True, True))[1])
+    tracked = hand.rest_state(5, dtype=torch.float32)
+    refined = tracked.clone()
+    refined[:, 0] += torch.tensor([10.0, 10.0, 0.5, 1.0, 1.5])  # frames 0-1 moved; 2-4 a steady drift
+    tracker.retrack(torch.zeros(5, 1, 8, 8), tracked, refined, torch.full((5,), math.inf))
+    assert [s.shape[0] for s in starts_seen] == [2, 2]
+    assert torch.equal(starts_seen[0][0], refined[2]) and torch.equal(starts_seen[0][1], 2 * refined[2] - refined[3])
+    assert torch.equal(starts_seen[1][0], refined[2]) and torch.equal(starts_seen[1][1], refined[2])  # stood still
 
 
 def test_retrack_runs_nothing_where_no_frame_moved_far_or_none_follows_it(hand, monkeypatch):

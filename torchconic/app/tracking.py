@@ -388,11 +388,12 @@ class TrackOptions:
             kept a wrong pose there that the prior pulls only part of the way back; the frames are
             then tracked again backwards from the refined frame after them, the window refitted from
             those fits, and the refit kept where its energy is lower (measured, ``scripts/robustness.py``
-            brisk motion, seeds 0-15, 3 cameras: 99.1% -> 100% of the frames within 10 mm, seed 9's
-            first six frames 13-27 mm off refined alone; seeds 16-31 99.8% -> 100%; 2 cameras 88.9%
-            -> 91.9%; ``scripts/forearm.py`` seed 9, a thumb lost with the arm in the data, whole
-            again: README "Backward chains"). 4 mm is above what the refinement moves frames the
-            tracking had right (at most 3.5 mm on those brisk sequences). None: no chains (the
+            seeds 0-15, brisk motion, 3 cameras: 98.9% -> 99.8% of the frames within 10 mm, seed 9's
+            first six frames 13-27 mm off refined alone; held-out seeds 16-31 99.8% -> 100%; 2
+            cameras 89.5% -> 93.2%; 10 deg/frame with 4 cameras 96.1% -> 99.4%; none of the 147
+            sequences loses; ``scripts/forearm.py`` seed 9, a thumb lost with the arm in the data,
+            whole again: README "Backward chains"). 4 mm is above what the refinement moves frames
+            the tracking had right (at most 3.5 mm on those brisk sequences). None: no chains (the
             tracker before them).
         interpenetration: weight of the interpenetration prior (:class:`~torchconic.priors.Interpenetration`,
             per mm of overlap) added to the cost; 0 leaves it out.
@@ -1041,37 +1042,56 @@ class Tracker:
 
         ``end``: no frame follows the last one, so the prior can carry the motion on past it where
         the silhouettes leave an entry open (measured, the demo's closing fist: its last frame 3.79
-        -> 15.20 mm at worst, a steady closing carried on past the fist's stop). The last frame's
-        refined pose is then kept only where it fits its silhouettes at least as well as its own
-        fit; else the window is refitted with the last frame held at its own fit (the fist: 3.79 mm;
-        brisk 3-camera seed 3, fingers pressed together in the last frame: 11.27 -> 2.06 mm).
+        -> 15.20 mm at worst, a steady closing carried on past the fist's stop). The last frame is
+        held at its own fit, and then the frames just before it are refitted with it free,
+        kept where it then fits its silhouettes at least as well as its own fit (:meth:`_free_end`;
+        the demo's fist: held; brisk 3-camera seed 3, fingers pressed together in the last frame:
+        refined, 11.27 -> 2.06 mm).
 
         Each frame keeps its own fit as ``tracked_state``; its cost is the judging profile's at the
         refined pose, and its IoU is measured there."""
         targets = targets.to(self.device, self.dtype)
         init = torch.cat([f.state for f in fits]).to(self.device, self.dtype)
-        result = self._refit(targets, init, fixed)
-        refitted = torch.zeros(init.shape[0], dtype=torch.long)
-        if self.options.retrack is not None:
-            starts, refitted, data = self.retrack(targets, init, result.state, result.cost, frames)
-            if starts is not None:
-                second = self._refit(data, starts, fixed)
-                if second.energy < result.energy:  # each on its own data: the frames cut at its poses
-                    result, targets = second, data
-        states, costs = result.state, result.cost
-        if end:
-            own = self.judge.cost(init[-1:], targets[-1:])[0]
-            if costs[-1] > own:  # the prior carried the last frame off: held at its own fit
-                if init.shape[0] > 1:
-                    held = self._refit(targets[:-1], states[:-1], fixed, after=init[-1:])
-                    states, costs = torch.cat([held.state, init[-1:]]), torch.cat([held.cost, own[None]])
-                else:
-                    states, costs = init, own[None]
+        F = init.shape[0]
+        free = F - end  # the stream's last frame held at its own fit first: see _free_end
+        after = init[free:] if end else None
+        refitted = torch.zeros(F, dtype=torch.long)
+        # (end,) the held last frame's cost, on the same data and profile as the others'
+        own = self.judge.cost(init[-1:], targets[-1:]) if end else init.new_zeros(0)
+        states, costs = init, own
+        if free > 0:
+            result = self._refit(targets[:free], init[:free], fixed, after)
+            states, costs = torch.cat([result.state, init[free:]]), torch.cat([result.cost, own])
+            if self.options.retrack is not None:  # a held last frame can start a chain too
+                starts, refitted, data = self.retrack(targets, init, states, costs, frames)
+                if starts is not None:
+                    second = self._refit(data[:free], starts[:free], fixed, after)
+                    if second.energy < result.energy:  # each on its own data: the frames cut at its poses
+                        targets = data
+                        states, costs = torch.cat([second.state, init[free:]]), torch.cat([second.cost, own])
+        if end and F > 1:
+            states, costs = self._free_end(targets, states, costs, fixed)
         ious = self.ious(targets, states)
         costs = costs.tolist()
         return [dataclasses.replace(f, state=states[i:i + 1], cost=float(costs[i]), iou=ious[i],
                                     starts=f.starts + int(refitted[i]), tracked_state=f.state)
                 for i, f in enumerate(fits)]
+
+    def _free_end(self, targets: torch.Tensor, states: torch.Tensor, costs: torch.Tensor,
+                  fixed: Optional[torch.Tensor]) -> Tuple[torch.Tensor, torch.Tensor]:
+        """The refined window ``states`` (F, D), its last frame held at its own fit, and its ``costs``
+        (F,) on ``targets``, with the last :data:`REFINE_OVERLAP` + 1 frames refitted with that frame
+        free (the two before them held as refined, or ``fixed``); taken where the last frame then
+        fits its silhouettes at least as well as its own fit does, else as they were. The last
+        frame's pull reaches only a few frames back through the prior; the whole window refitted
+        with it free ran to ``smooth_iterations`` on a 200-frame fist's last window (1.2 s)."""
+        F = states.shape[0]
+        start = max(F - 1 - REFINE_OVERLAP, 0)
+        before = states[:start] if fixed is None else torch.cat([fixed, states[:start]])
+        tail = self._refit(targets[start:], states[start:], before[-2:] if before.shape[0] else None)
+        if tail.cost[-1] > costs[-1]:
+            return states, costs
+        return torch.cat([states[:start], tail.state]), torch.cat([costs[:start], tail.cost])
 
     def _refit(self, targets: torch.Tensor, init: torch.Tensor, fixed: Optional[torch.Tensor],
                after: Optional[torch.Tensor] = None):
@@ -1094,12 +1114,13 @@ class Tracker:
         ambiguity), and the prior pulls it only part of the way back, into the valley between the two
         (measured, brisk 3-camera seed 9: frames 0-5 13-27 mm off after the refinement). So the
         frames are tracked again backwards, each fitted (:meth:`fit`) from the pose of the frame
-        after it, starting from the refined pose after a run of moved frames and going on past the
-        run until a frame the refinement left in place is fitted back where it is refined (within
-        :data:`RETRACK_AGREE_MM`), or until a backward fit explains its frame worse than the refined
-        pose does: the chain has lost the hand there (one fit from one start, without the forward
-        tracking's prediction and recovery; measured, ``scripts/forearm.py`` seed 9: a chain on
-        past that point went 28-90 mm off over 26 frames). Neither frame is taken.
+        after it and from the constant-velocity prediction backwards from the two after it (the
+        lower cost kept), starting from the refined poses after a run of moved frames and going on
+        past the run until a frame the refinement left in place is fitted back where it is refined
+        (within :data:`RETRACK_AGREE_MM`), or until a backward fit explains its frame worse than the
+        refined pose does: the chain has lost the hand there (no recovery, no loss test; measured,
+        ``scripts/forearm.py`` seed 9: a chain from one start on past that point went 28-90 mm off
+        over 26 frames). Neither frame is taken.
 
         With the forearm cut, ``targets`` are the frames cut at their own fits (:meth:`refined_data`),
         and a wrong fit's cut can take the very finger it lost off the data (measured,
@@ -1124,10 +1145,13 @@ class Tracker:
         while t >= 0:
             if moved[t] and not moved[t + 1]:
                 x = refined[t + 1:t + 2]
+                later = refined[t + 2:t + 3] if t + 2 < F else x  # the pose after x, for the velocity
                 while t >= 0:
                     frame = None if frames is None else frames[t]
                     target = targets[t:t + 1] if frame is None else self.cut_at(frame, targets[t:t + 1], x)
-                    x = self.fit(target, x).state
+                    # From the pose after it and from the constant-velocity prediction backwards, as the
+                    # forward tracking starts from its prediction (the lower cost kept).
+                    later, x = x, self.fit(target, torch.cat([x, 2 * x - later])).state
                     fitted[t] = 1
                     if not moved[t] and (joints(x) - joints(refined[t:t + 1])).norm(dim=-1).amax() <= RETRACK_AGREE_MM:
                         break
