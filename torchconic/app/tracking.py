@@ -1059,16 +1059,19 @@ class Tracker:
         # (end,) the held last frame's cost, on the same data and profile as the others'
         own = self.judge.cost(init[-1:], targets[-1:]) if end else init.new_zeros(0)
         states, costs = init, own
+
+        def whole(refit):  # the refitted frames' poses and costs, and the held last frame's
+            return torch.cat([refit.state, init[free:]]), torch.cat([refit.cost, own])
+
         if free > 0:
             result = self._refit(targets[:free], init[:free], fixed, after)
-            states, costs = torch.cat([result.state, init[free:]]), torch.cat([result.cost, own])
+            states, costs = whole(result)
             if self.options.retrack is not None:  # a held last frame can start a chain too
                 starts, refitted, data = self.retrack(targets, init, states, costs, frames)
                 if starts is not None:
                     second = self._refit(data[:free], starts[:free], fixed, after)
                     if second.energy < result.energy:  # each on its own data: the frames cut at its poses
-                        targets = data
-                        states, costs = torch.cat([second.state, init[free:]]), torch.cat([second.cost, own])
+                        targets, (states, costs) = data, whole(second)
         if end and F > 1:
             states, costs = self._free_end(targets, states, costs, fixed)
         ious = self.ious(targets, states)
@@ -1811,8 +1814,9 @@ def _tracked(tracker: Tracker, targets: Iterable[Union[np.ndarray, torch.Tensor]
         h.update(fit)
         cut = None
         if tracker.refines and tracker.erases_forearm:
-            fitted = tracker.refined_data(frame, fitted, fit)
-            cut = frame if tracker.polishes else None  # for the refinement's chains to cut afresh
+            refined = tracker.refined_data(frame, fitted, fit)
+            cut = frame if refined is not fitted else None  # cut at the fit: the chains cut it afresh
+            fitted = refined
         fit.seconds = time.perf_counter() - last
         yield fitted, fit, cut
         last = time.perf_counter()
