@@ -138,6 +138,39 @@ def test_a_step_that_moves_no_frame_ends_the_fit_converged():
     assert torch.allclose(settled.state, plain.state, atol=1e-3)
 
 
+@pytest.mark.parametrize("solver", ["banded", "dense"])
+def test_a_system_that_is_not_positive_definite_is_a_rejected_step(solver):
+    """A frame's ``J^T J`` slightly indefinite on an entry nothing pins (float32 rounding): the solves
+    give None, and LM damps more, as after a rejected step, instead of failing; two frames have no
+    prior. At the first damping the entry's floor (1e-3 of 1e-6 of the largest diagonal) is below the
+    dent; once damped four times more it is above it, and LM goes on to the data's minimiser."""
+    g = torch.Generator().manual_seed(5)
+    F = 2
+    A = torch.randn(F, 8, D, dtype=torch.float64, generator=g)
+    A[:, :, -1] = 0.0  # the last entry: no frame sees it
+    b = torch.randn(F, 8, dtype=torch.float64, generator=g)
+
+    class Dented(Quadratic):
+        def normal_equations(self, x, target):
+            JtJ, Jtr, cost = super().normal_equations(x, target)
+            JtJ = JtJ.clone()
+            JtJ[:, -1, -1] = -2e-9 * JtJ.diagonal(dim1=-2, dim2=-1).amax()
+            return JtJ, Jtr, cost
+
+    model = Dented(A)
+    JtJ = model.normal_equations(torch.zeros(F, D, dtype=torch.float64), b)[0]
+    solve = solve_banded if solver == "banded" else solve_dense
+    gram = second_difference_gram(F)
+    rhs = torch.ones(F, D, dtype=torch.float64)
+    assert solve(JtJ, gram, default_weights(D), 1.0, rhs, 1e-3) is None
+    assert solve(JtJ, gram, default_weights(D), 1.0, rhs, 4e-3) is not None
+    result = fit_sequence(model, b, torch.zeros(F, D, dtype=torch.float64), 1.0, iterations=40, ftol=1e-15,
+                          solver=solver)
+    expected = torch.linalg.lstsq(A[:, :, :-1], b[..., None]).solution[..., 0]  # the seen entries
+    assert torch.allclose(result.state[:, :-1], expected, atol=1e-6)
+    assert torch.equal(result.state[:, -1], torch.zeros(F, dtype=torch.float64))
+
+
 def test_fit_sequence_keeps_the_bounds():
     F = 5
     A = torch.eye(D, dtype=torch.float64).expand(F, D, D).clone()

@@ -100,7 +100,7 @@ def prior_cost(states: Tensor, weights: Tensor, smoothness: float) -> Tensor:
 
 
 def solve_dense(blocks: Tensor, gram: Tensor, weights: Tensor, smoothness: float, rhs: Tensor,
-                damping: float) -> Tensor:
+                damping: float) -> Optional[Tensor]:
     """Solve ``(A + damping * diag(A)) d = rhs``, ``A = blockdiag(blocks) + s^2 gram kron diag(W^2)``.
 
     The plain reference of :func:`solve_banded` (a dense ``(F D, F D)`` solve).
@@ -114,12 +114,17 @@ def solve_dense(blocks: Tensor, gram: Tensor, weights: Tensor, smoothness: float
         damping: LM's ``lambda`` (Marquardt's scaling by the diagonal).
 
     Returns:
-        (F, D) the step.
+        (F, D) the step; None where the damped system is not positive definite (its Cholesky
+        factorisation fails: a frame's ``J^T J`` rounded in float32 can be slightly indefinite
+        where neither its data nor the prior pins an entry, and a small damping leaves it so).
     """
     F, D = rhs.shape
     A = torch.block_diag(*blocks) + smoothness ** 2 * torch.kron(gram, torch.diag(weights * weights))
     A = A + damping * torch.diag(_scaling(torch.diagonal(A)))
-    return torch.linalg.solve(A, rhs.reshape(F * D)).reshape(F, D)
+    L, info = torch.linalg.cholesky_ex(A)
+    if bool(info):
+        return None
+    return torch.cholesky_solve(rhs.reshape(F * D, 1), L).reshape(F, D)
 
 
 def _scaling(diagonal: Tensor) -> Tensor:
@@ -129,11 +134,12 @@ def _scaling(diagonal: Tensor) -> Tensor:
 
 
 def solve_banded(blocks: Tensor, gram: Tensor, weights: Tensor, smoothness: float, rhs: Tensor,
-                 damping: float) -> Tensor:
+                 damping: float) -> Optional[Tensor]:
     """The system of :func:`solve_dense` by a block Cholesky of bandwidth two (``gram`` pentadiagonal).
 
     ``A``'s off-diagonal blocks are ``s^2 gram[t, u] W^2`` (diagonal), so each frame's factor
-    needs the two before it: ``O(F D^3)`` instead of ``O(F^3 D^3)``.
+    needs the two before it: ``O(F D^3)`` instead of ``O(F^3 D^3)``. None where a block's
+    factorisation fails, as :func:`solve_dense` (checked once, after the loop: one sync).
     """
     F, D = rhs.shape
     w2 = smoothness ** 2 * weights * weights
@@ -144,6 +150,7 @@ def solve_banded(blocks: Tensor, gram: Tensor, weights: Tensor, smoothness: floa
     G: list = [None] * F
     L1: list = [None] * F
     L2: list = [None] * F
+    failed = None
     for t in range(F):
         a = diag[t]
         if t >= 2:  # L_{t,t-2} = A_{t,t-2} L_{t-2,t-2}^{-T}, A_{t,t-2} = s^2 gram[t, t-2] W^2 (diagonal)
@@ -155,7 +162,11 @@ def solve_banded(blocks: Tensor, gram: Tensor, weights: Tensor, smoothness: floa
                 b = b - L2[t] @ L1[t - 1].T
             L1[t] = b @ G[t - 1].T
             a = a - L1[t] @ L1[t].T
-        G[t] = torch.linalg.solve_triangular(torch.linalg.cholesky(a), eye, upper=False)
+        L, info = torch.linalg.cholesky_ex(a)
+        failed = info if failed is None else failed | info
+        G[t] = torch.linalg.solve_triangular(L, eye, upper=False)
+    if bool(failed):
+        return None
     y: list = [None] * F
     for t in range(F):  # L y = rhs
         v = rhs[t]
@@ -270,7 +281,11 @@ def fit_sequence(model, targets: Tensor, init: Tensor, smoothness: float, weight
     # usual case, then needs no second render. A minimum shows as MAX_REJECTED rejections in a row.
     while steps < iterations and not converged and rejected < MAX_REJECTED:
         steps += 1
-        step = solve(frames[0], free_gram, w, smoothness, frames[1] - prior_grad, damping).to(x)
+        step = solve(frames[0], free_gram, w, smoothness, frames[1] - prior_grad, damping)
+        if step is None:  # not positive definite at this damping: a rejected step, as the frames' LM
+            damping, rejected = damping * 4, rejected + 1
+            continue
+        step = step.to(x)
         moved = None
         if settle > 0:  # frames the step barely moves stay, and are not rendered again
             moved = (step.abs() * w.to(step)).amax(-1) >= settle
