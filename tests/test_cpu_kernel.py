@@ -3,6 +3,7 @@
 The two paths are compared by tolerances derived from rounding, not bitwise, so that either
 may be refactored: see :func:`_pair_bounds` for the derivation.
 """
+import contextlib
 import logging
 import threading
 import warnings
@@ -499,6 +500,53 @@ def test_an_exact_tie_gives_the_gradient_to_the_first_conic():
     assert torch.allclose(v.reshape(3, 5), v_ref, rtol=1e-12, atol=1e-12 * v_ref.abs().max().item())
 
 
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+@pytest.mark.parametrize("edge,sat", [(0.0, 1.0), (0.3, 0.5)])
+def test_silhouette_overlap_counts_the_renders_positive_pixels(hand, dtype, edge, sat):
+    """The counts are those of field_raster's own image (alpha > 0), exactly: the kernel evaluates each
+    pixel by the render's operations. Binary data with an undecided band, and field data (no band)."""
+    settings = RenderSettings(edge_width=edge, saturation=sat)
+    cams, x, target = _scene(hand, dtype, batch=2, seed=8)
+    conics = _conics(hand, cams, x)
+    args = (conics.center, conics.precision, conics.valid)
+    model = cpu_kernel.field_raster(*args, (H, W), settings).image > 0
+    gen = torch.Generator().manual_seed(9)
+    band = torch.rand(target.shape, generator=gen) < 0.05  # some pixels at 1/2 (a cut's band)
+    data = torch.where(band, torch.full_like(target, 0.5), target)
+    for above, width in ((0.5, 0.25), (0.0, None), (0.5, None)):
+        counts = cpu_kernel.silhouette_overlap(*args, (H, W), settings, data, above, width)
+        inside = data > above
+        decided = (data - 0.5).abs() > width if width is not None else torch.ones_like(inside)
+        assert counts.shape == (2, 3, 2) and counts.dtype == torch.int64
+        assert torch.equal(counts[..., 0], (model & inside).flatten(2).sum(-1))
+        assert torch.equal(counts[..., 1], ((model | inside) & decided).flatten(2).sum(-1))
+        assert (counts[..., 0] > 0).all() and (counts[..., 0] < counts[..., 1]).all()  # not vacuous
+    for threads in (1, 4):
+        assert torch.equal(cpu_kernel.silhouette_overlap(*args, (H, W), settings, data, 0.5, 0.25, threads=threads),
+                           cpu_kernel.silhouette_overlap(*args, (H, W), settings, data, 0.5, 0.25, threads=2))
+    with pytest.raises(TorchconicError, match="hard min"):
+        cpu_kernel.silhouette_overlap(*args, (H, W), RenderSettings(tau=0.05), data, 0.5, 0.25)
+
+
+def test_renderer_overlap_counts_each_paths_render(hand):
+    """SilhouetteRenderer.overlap counts the positive pixels of the render of the path it runs on; the two
+    paths' renders differ in positivity only where alpha is within rounding of 0 (the silhouette's rim)."""
+    cams, x, target = _scene(hand, torch.float64, batch=2, seed=10)
+    renderer = tc.SilhouetteRenderer(hand, cams)
+    images, counts = [], []
+    for torch_path in (False, True):
+        with backend.torch_only() if torch_path else contextlib.nullcontext():
+            images.append(renderer(x))
+            counts.append(renderer.overlap(x, target, 0.5, 0.25))
+        model, data = images[-1] > 0, target > 0.5
+        decided = (target - 0.5).abs() > 0.25
+        assert torch.equal(counts[-1], torch.stack([(model & data).flatten(2).sum(-1),
+                                                    ((model | data) & decided).flatten(2).sum(-1)], -1))
+    differ = (images[0] > 0) != (images[1] > 0)
+    assert (torch.maximum(*images)[differ] < 1e-9).all()  # alpha = s here: rounding of s ~ 1e-14
+    assert (counts[0][..., 0] > 0).all()
+
+
 def test_threads_give_the_same_results(hand):
     """Each image is one thread's, in the same order: any thread count gives the same bits."""
     low, _ = _learning_conics(hand, torch.float32, batch=3, seed=6)
@@ -718,6 +766,7 @@ def _problem(hand, dtype=torch.float64):
         "hard_raster": raster,
         "field_raster": raster,
         "hard_moments": dict(raster, target=target),
+        "silhouette_overlap": dict(raster, target=target),
         "project_twists": dict(centers=centers, shapes=shapes, K=K, R=R, t=t),
         "hand_twists": dict(x=x),
     }
@@ -730,6 +779,8 @@ def _call(hand, entry, args):
     if entry == "field_raster":  # soft: image, top and den
         return tuple(t for t in fn(args["center"], args["precision"], args["valid"], (H, W),
                                    RenderSettings(tau=0.05)) if t is not None)
+    if entry == "silhouette_overlap":
+        return fn(args["center"], args["precision"], args["valid"], (H, W), RenderSettings(), args["target"], 0.5, 0.25)
     if entry.startswith("hard_"):
         return fn(args["center"], args["precision"], args["valid"], (H, W), RenderSettings(),
                   *([args["target"]] if "target" in args else []))
@@ -740,6 +791,7 @@ _ARGUMENTS = [(entry, name) for entry, names in [
     ("hard_raster", ["center", "precision", "valid"]),
     ("field_raster", ["center", "precision", "valid"]),
     ("hard_moments", ["center", "precision", "valid", "target"]),
+    ("silhouette_overlap", ["center", "precision", "valid", "target"]),
     ("project_twists", ["centers", "shapes", "K", "R", "t"]),
     ("hand_twists", ["x"])] for name in names]
 _SHOWN = {"x": "state"}  # how an argument is called in the messages

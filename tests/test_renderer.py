@@ -370,9 +370,29 @@ def test_wrongly_shaped_target_names_target(hand, bad):
     target = {"batch": torch.zeros(1, 2, 24, 32), "cameras": torch.zeros(2, 3, 24, 32),
               "size": torch.zeros(2, 2, 32, 24), "flat": torch.zeros(2, 2 * 24 * 32)}[bad].to(F64)
     for call in (lambda: r.cost(x, target), lambda: r.normal_equations(x, target),
-                 lambda: tc.fit(r, target, x, max_iters=2)):
+                 lambda: tc.fit(r, target, x, max_iters=2), lambda: r.overlap(x, target)):
         with pytest.raises(ValueError, match="target"):
             call()
+
+
+@pytest.mark.parametrize("tau", [0.0, 0.05], ids=["hard", "soft"])
+def test_overlap_counts_the_rendered_silhouettes_against_the_data(hand, tau):
+    """overlap: per image the pixels in both silhouettes (render > 0, data > above) and the decided ones
+    in either, on the path that renders (the kernel counts hard renders without the image)."""
+    cams = cameras_around(hand, num=2, size=(48, 64))
+    r = tc.SilhouetteRenderer(hand, cams, tau=tau, edge_width=0.2)
+    x = random_poses(hand, 2, seed=3)
+    data = (r(random_poses(hand, 2, seed=4)) > 0.3).to(F64)
+    data[:, :, ::7] = 0.5  # undecided rows
+    model = r(x) > 0
+    for above, band in ((0.5, 0.25), (0.0, None)):
+        got = r.overlap(x, data, above, band)
+        inside = data > above
+        decided = (data - 0.5).abs() > band if band is not None else torch.ones_like(inside)
+        assert got.dtype == torch.int64 and got.shape == (2, 2, 2)
+        assert torch.equal(got[..., 0], (model & inside).flatten(2).sum(-1))
+        assert torch.equal(got[..., 1], ((model | inside) & decided).flatten(2).sum(-1))
+        assert (got[..., 0] > 0).all() and (got[..., 0] < got[..., 1]).all()
 
 
 def test_target_of_any_real_dtype_is_accepted(hand):

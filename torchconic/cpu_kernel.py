@@ -28,7 +28,8 @@ torch ops over pixel pairs. Both field kernels split the batch and cameras by im
 calls; the result does not depend on the count).
 
 **Entry points.** :func:`hard_raster`, :func:`hard_moments`, :func:`project_twists`,
-:func:`hand_twists`, :func:`field_raster`, :func:`field_vjp` and :func:`tangent_vjp`;
+:func:`hand_twists`, :func:`field_raster`, :func:`field_vjp`, :func:`tangent_vjp` and
+:func:`silhouette_overlap` (the render's silhouette against the data's, counted without the image);
 :func:`hand_equations`, the tracker's normal equations as one call (:func:`hand_twists`,
 :func:`project_twists`, :func:`hard_moments` and :func:`moment_equations` inside the C, the same
 bits as :func:`hand_equations_in_parts`, their calls from Python); :func:`lm_step` and
@@ -93,9 +94,9 @@ if TYPE_CHECKING:  # raster imports this module: no import cycle at run time
 
 __all__ = ["FieldRaster", "HandTwists", "HardMoments", "ProjectedTwists", "available", "field_raster", "field_vjp",
            "get_threads", "hand_ellipsoids", "hand_equations", "hand_equations_in_parts", "hand_twists", "hard_moments",
-           "hard_raster", "lm_step", "lm_trial", "moment_equations", "moment_threads", "one_thread", "project_conics",
-           "project_twists", "render_threads",
-           "set_threads", "soft_margin", "sum_layout", "tangent_vjp", "threads_setting"]
+           "hard_raster", "lm_step", "lm_trial",
+           "moment_equations", "moment_threads", "one_thread", "project_conics", "project_twists", "render_threads",
+           "set_threads", "silhouette_overlap", "soft_margin", "sum_layout", "tangent_vjp", "threads_setting"]
 
 log = logging.getLogger(__name__)
 
@@ -237,6 +238,7 @@ def _declare(lib: ctypes.CDLL) -> ctypes.CDLL:
         "hand_twists": [i64] * 4 + [ptr] * 9 + [f64, ptr, i64] + [ptr] * 4 + [i64],
         "field_raster": [i64] * 4 + [ptr] * 3 + [f64] * 5 + [i64] + [ptr] * 3,
         "field_vjp": [i64] * 4 + [ptr] * 3 + [f64] * 5 + [i64] + [ptr] * 5,
+        "silhouette_overlap": [i64] * 4 + [ptr] * 3 + [f64] * 3 + [ptr] + [f64] * 2 + [i64, ptr],
         "tangent_vjp": [i64] * 5 + [ptr] * 5,
         "moment_equations": [i64] * 6 + [ptr] * 8,
         "lm_step": [i64] * 2 + [ptr] * 4 + [f64] + [ptr] * 3,
@@ -813,11 +815,50 @@ def field_vjp(center: torch.Tensor, precision: torch.Tensor, valid: torch.Tensor
     status = fn(B * C, E, H, W, c.data_ptr(), A.data_ptr(), ok.data_ptr(), *scalars,
                 render_threads(B * C) if threads is None else max(1, int(threads)), image.data_ptr(),
                 *(_ptr(t) for t in extra), g.data_ptr(), out.data_ptr())
-    if status == 2:
-        raise MemoryError(f"torchconic CPU kernel field_vjp: no memory for a {H}x{W} byte work buffer")
-    if status != 0:
-        raise RuntimeError(f"torchconic CPU kernel field_vjp refused its arguments (status {status})")
+    _image_status("field_vjp", status, H, W)
     return out
+
+
+def silhouette_overlap(center: torch.Tensor, precision: torch.Tensor, valid: torch.Tensor,
+                       image_size: Tuple[int, int], settings: "RenderSettings", target: torch.Tensor,
+                       above: float, band: Optional[float], threads: Optional[int] = None) -> torch.Tensor:
+    """How the hard render's silhouette (alpha > 0) of normalised conics overlaps the data's, per image,
+    without the image: the pixels :func:`field_raster` would make positive, found by its own operations
+    (the same pixels to the bit), counted against ``target > above``.
+
+    Args:
+        center, precision, valid, image_size: as :func:`field_raster`; settings: hard (tau = 0).
+        target: (B, C, H, W) in the conics' dtype.
+        above: the data's silhouette is ``target > above``.
+        band: pixels with ``|target - 1/2| <= band`` are undecided (counted in neither union);
+            None: every pixel is decided.
+        threads: None: :func:`render_threads`.
+
+    Returns:
+        (B, C, 2) int64: the pixels in both silhouettes, and the decided pixels in either.
+
+    Raises:
+        as :func:`field_raster`, for ``target`` too; TorchconicError for soft settings.
+    """
+    ops, c, A, ok, (B, C, E, H, W), scalars = _field_operands(center, precision, valid, image_size,
+                                                              _hard_settings(settings))
+    t = ops.take(target, ["B", "C", "H", "W"], "target")
+    counts = torch.empty(B, C, 2, dtype=torch.int64)
+    fn = getattr(_lib(), "silhouette_overlap" + ("_f32" if c.dtype == torch.float32 else "_f64"))
+    status = fn(B * C, E, H, W, c.data_ptr(), A.data_ptr(), ok.data_ptr(), *scalars[:3], t.data_ptr(), float(above),
+                -1.0 if band is None else float(band), render_threads(B * C) if threads is None else max(1, int(threads)),
+                counts.data_ptr())
+    _image_status("silhouette_overlap", status, H, W)
+    return counts
+
+
+def _image_status(fn_name: str, status: int, H: int, W: int) -> None:
+    """A field kernel's status: 2, its H x W byte work buffer could not be allocated (MemoryError); any
+    other nonzero status is an internal error (the checks missed it)."""
+    if status == 2:
+        raise MemoryError(f"torchconic CPU kernel {fn_name}: no memory for a {H}x{W} byte work buffer")
+    if status != 0:
+        raise RuntimeError(f"torchconic CPU kernel {fn_name} refused its arguments (status {status})")
 
 
 def tangent_vjp(v: torch.Tensor, tangents: torch.Tensor, directions: Optional[torch.Tensor] = None) -> torch.Tensor:

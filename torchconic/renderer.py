@@ -393,6 +393,43 @@ class SilhouetteRenderer(nn.Module):
         r = self._check_target(x, target) - self._render(x)
         return (r * r).flatten(1).sum(-1)
 
+    @torch.no_grad()
+    def overlap(self, x: torch.Tensor, target: torch.Tensor, above: float = 0.5,
+                band: Optional[float] = None) -> torch.Tensor:
+        """How the silhouettes of ``x`` (alpha > 0) overlap the data's, ``target > above``, per image.
+
+        Args:
+            x: (B, num_dof) states.
+            target: (B, C, H, W) as for :meth:`normal_equations`.
+            above: the data's silhouette threshold.
+            band: pixels with ``|target - 1/2| <= band`` count in neither union (undecided); None:
+                every pixel is decided.
+
+        Returns:
+            (B, C, 2) int64: the pixels in both silhouettes, and the decided pixels in either
+            (their IoU is the first over the second).
+
+        The C kernel counts the render's positive pixels without writing the image (the same
+        pixels to the bit, ``cpu_kernel.silhouette_overlap``); the torch path renders and counts.
+        """
+        target = self._check_target(x, target)
+        cams = self._cameras_like(x)
+        if self.settings.hard and self._kernel_renders(x, cams):
+            center, precision, valid = cpu_kernel.project_conics(*cpu_kernel.hand_ellipsoids(self.hand, x), *cams)
+            return cpu_kernel.silhouette_overlap(center, precision, valid, self.image_size, self.settings, target,
+                                                 above, band)
+        return _overlap_reference(self._render(x) > 0, target, above, band)
+
     def extra_repr(self) -> str:
         return f"cameras={len(self.cameras)}, image_size={self.image_size}, {self.settings}, " \
                f"derivative={self.derivative!r}"
+
+
+def _overlap_reference(model: torch.Tensor, target: torch.Tensor, above: float, band: Optional[float]) -> torch.Tensor:
+    """:meth:`SilhouetteRenderer.overlap` from the model's silhouettes ``model`` (B, C, H, W) bool: (B, C, 2) int64."""
+    data = target > above
+    decided = (target - 0.5).abs() > band if band is not None else torch.ones_like(data)
+    both = (model & data).flatten(-2).sum(-1)
+    either = ((model | data) & decided).flatten(-2).sum(-1)
+    return torch.stack([both, either], -1)
+

@@ -697,7 +697,6 @@ class Tracker:
                                             device=self.device)
         self._temporal_weights[:3] /= 50.0
         self._outline = SilhouetteRenderer(self.hand, self.cameras)  # model silhouettes (alpha > 0)
-        self._iou_cache: Optional[Tuple[torch.Tensor, int, torch.Tensor, torch.Tensor]] = None  # see _iou_data
         self.root_mask = self.hand.root_mask()
         self._scales: Dict[int, Tuple[Cameras, SilhouetteRenderer]] = {}  # the search's, made when needed
         self.lower, self.upper = (self.hand.joint_limits(self.dtype, self.device) if options.limits
@@ -832,30 +831,17 @@ class Tracker:
         (binary silhouettes: > 0.5; field images: > 0).
 
         On binary silhouettes, pixels of undecided value (within 0.25 of 1/2: the band the forearm's
-        erasing leaves) count for neither. One render (the C kernel on the CPU). Returns a C-tuple;
-        a camera where both are empty gets 1.
+        erasing leaves) count for neither. Counted by :meth:`~torchconic.renderer.SilhouetteRenderer.overlap`
+        (on the CPU in C, without the image). Returns a C-tuple; a camera where both are empty gets 1.
         """
-        with torch.no_grad():
-            model = self._outline(state.to(self.device, self.dtype))[0] > 0
-        data, decided = self._iou_data(target)
-        return tuple(_iou(model, data, decided).tolist())
+        binary = self.binary
+        counts = self._outline.overlap(state.to(self.device, self.dtype), target, 0.5 if binary else 0.0,
+                                       0.25 if binary else None)[0]
+        return tuple(_iou(counts).tolist())
 
     def ious(self, targets: torch.Tensor, states: torch.Tensor) -> List[Tuple[float, ...]]:
         """:meth:`iou` of each frame: ``targets`` (F, C, H, W), ``states`` (F, D)."""
-        # Frame by frame: a frame's images stay in the CPU's cache (the whole batch's thresholds and
-        # counts at once measured 4 times slower, 3 cameras 320x240).
         return [self.iou(targets[k:k + 1], states[k:k + 1]) for k in range(states.shape[0])]
-
-    def _iou_data(self, target: torch.Tensor) -> Tuple[torch.Tensor, torch.Tensor]:
-        """:meth:`iou`'s data silhouette and decided pixels of ``target`` (1, C, H, W), both (C, H, W) bool;
-        remembered for the last target (a frame's fit, its recovery and its record ask for the same one;
-        a tensor written in place since counts as another)."""
-        cache = self._iou_cache
-        if cache is None or cache[0] is not target or cache[1] != target._version:
-            data = target[0] > (0.5 if self.binary else 0.0)  # a field image's silhouette is where it is > 0
-            decided = (target[0] - 0.5).abs() > 0.25 if self.binary else torch.ones_like(data)
-            self._iou_cache = cache = (target, target._version, data, decided)
-        return cache[2], cache[3]
 
     def suspect(self, fit: FrameFit, recent_costs: Sequence[float], recent_ious: Sequence[float] = ()) -> bool:
         """The loss test: is a tracked frame likely lost?
@@ -2010,11 +1996,10 @@ def _track_frame(tracker: Tracker, target: torch.Tensor, h: TrackHistory, frame)
     return fit
 
 
-def _iou(model: torch.Tensor, data: torch.Tensor, decided: torch.Tensor) -> torch.Tensor:
-    """Per image (..., H, W) of bool silhouettes: intersection over the union's decided pixels, 1
-    where that union is empty; (...,) float64."""
-    inter = (model & data).flatten(-2).sum(-1)
-    union = ((model | data) & decided).flatten(-2).sum(-1)
+def _iou(counts: torch.Tensor) -> torch.Tensor:
+    """Per image, from :meth:`~torchconic.renderer.SilhouetteRenderer.overlap`'s counts (..., 2): the
+    intersection over the union's decided pixels, 1 where that union is empty; (...,) float64."""
+    inter, union = counts[..., 0], counts[..., 1]
     return torch.where(union > 0, inter.double() / union.clamp_min(1).double(), torch.ones_like(union).double())
 
 

@@ -246,3 +246,67 @@ int SUFFIX(tangent_vjp)(int64_t B, int64_t C, int64_t E, int64_t T, int64_t D, c
     }
     return 0;
 }
+
+typedef struct {
+    SUFFIX(field_job) raster; /* the render's arguments (image, top and den unused) */
+    const real *target;       /* (num_images, H, W) */
+    real above, band;         /* data: target > above; decided: band < 0, or |target - 1/2| > band */
+    int64_t *counts;          /* (num_images, 2) */
+    int *failed;              /* set where a work buffer could not be allocated */
+} SUFFIX(overlap_job);
+
+static void SUFFIX(overlap_image)(const void *arg, int64_t i) {
+    const SUFFIX(overlap_job) *O = (const SUFFIX(overlap_job) *)arg;
+    const SUFFIX(field_job) *J = &O->raster;
+    const int64_t E = J->E, H = J->H, W = J->W, HW = H * W, first = i * HW;
+    const real edge = J->edge, sat = J->sat, reach = J->reach, above = O->above, band = O->band;
+    const real *target = O->target + first;
+    /* The model's silhouette, alpha > 0: the pixels where some conic's profile is positive, each
+     * evaluated by the render's own operations (field_image), so the same pixels to the bit. */
+    uint8_t *restrict model = (uint8_t *)calloc((size_t)HW, 1);
+    if (model == 0) {
+        __atomic_store_n(O->failed, 1, __ATOMIC_RELAXED);
+        return;
+    }
+    for (int64_t k = i * E; k < (i + 1) * E; ++k) {
+        const SUFFIX(conic) q = SUFFIX(setup)(J->center, J->prec, J->valid, k, E, H, W, reach);
+        for (int64_t v = q.v_lo; v <= q.v_hi; ++v) {
+            int64_t u_lo, u_hi;
+            real dv;
+            SUFFIX(row_span)(&q, v, W, &u_lo, &u_hi, &dv);
+            uint8_t *restrict row = model + v * W;
+            for (int64_t u = u_lo; u <= u_hi; ++u) {
+                if (row[u]) continue;
+                real du, slope;
+                const real s = SUFFIX(pixel_s)(&q, u, dv, &du);
+                if (SUFFIX(profile)(s, edge, sat, &slope) > (real)0) row[u] = 1;
+            }
+        }
+    }
+    int64_t inter = 0, either = 0;
+    for (int64_t p = 0; p < HW; ++p) {
+        const real t = target[p], off = t - (real)0.5;
+        const int data = t > above, decided = band < (real)0 || (off < (real)0 ? -off : off) > band;
+        inter += model[p] & data;
+        either += (model[p] | data) & decided;
+    }
+    O->counts[2 * i] = inter;
+    O->counts[2 * i + 1] = either;
+    free(model);
+}
+
+/* Per image, how the silhouette of num_images images of E conics (alpha > 0, as field_raster
+ * renders them) overlaps the data's: counts (num_images, 2) = the pixels in both, and the pixels
+ * in either that are decided; the data are target > above, decided where band < 0 or
+ * |target - 1/2| > band (target (num_images, H, W)). threads >= 1. Returns 0, or 2 where a work
+ * buffer (H * W bytes per image) could not be allocated. */
+int SUFFIX(silhouette_overlap)(int64_t num_images, int64_t E, int64_t H, int64_t W, const real *center,
+                               const real *prec, const uint8_t *valid, double reach, double edge, double sat,
+                               const real *target, double above, double band, int64_t threads, int64_t *counts) {
+    int failed = 0;
+    const SUFFIX(overlap_job) job = {{E, H, W, center, prec, valid, (real)reach, (real)edge, (real)sat, (real)0,
+                                      (real)0, 0, 0, 0},
+                                     target, (real)above, (real)band, counts, &failed};
+    for_each_image(num_images, threads, SUFFIX(overlap_image), &job);
+    return failed ? 2 : 0;
+}
