@@ -459,6 +459,7 @@ def _tracking_only(dtype, device, kernel_threads=None, repeats: int = 3) -> int:
     runs = {"default": dict(kernel_threads=threads), "default, 1 kernel thread": dict(kernel_threads=1),
             "default, kernel calls as before": dict(kernel_threads=threads, path="parts"),
             "default, torch reduction + step": dict(kernel_threads=threads, path="torch tail"),
+            "default, IoU by the render": dict(kernel_threads=threads, path="iou render"),
             "default with the release": dict(kernel_threads=threads, options=dict(release=0.03)),
             "previous default (no re-seeds)": dict(kernel_threads=threads, options=dict(reseed=None)),
             "paper": dict(paper=True, kernel_threads=threads)}
@@ -478,7 +479,9 @@ def _tracking_only(dtype, device, kernel_threads=None, repeats: int = 3) -> int:
           f"{fastest / best['default, 1 kernel thread'][0]:.2f}x; against the normal equations as four kernel "
           f"calls and the trial in torch ops around the kernel's step: "
           f"{fastest / best['default, kernel calls as before'][0]:.2f}x; against their reduction and "
-          f"the LM step in torch ops: {fastest / best['default, torch reduction + step'][0]:.2f}x; against "
+          f"the LM step in torch ops: {fastest / best['default, torch reduction + step'][0]:.2f}x; against the "
+          f"IoU counted from the render's image in torch ops: {fastest / best['default, IoU by the render'][0]:.2f}x; "
+          f"against "
           f"itself with the release: {fastest / best['default with the release'][0]:.2f}x, and the "
           f"previous default (without the finger check's re-seeds): "
           f"{fastest / best['previous default (no re-seeds)'][0]:.2f}x)")
@@ -530,13 +533,29 @@ def _kernel_path(path: Optional[str]):
     (``solvers._trial`` instead of ``cpu_kernel.lm_trial``): the path before both;
     ``"torch tail"``: that with the reduction as its torch reference
     (``jacobian.moments_from_sums`` + ``reduced_normal_equations``) and the solver's own LM step ops instead of
-    the kernel's ``moment_equations`` and ``lm_step``; None: as it is."""
+    the kernel's ``moment_equations`` and ``lm_step``; ``"iou render"``: the IoU's counts from the render's
+    image in torch ops (``renderer._overlap_reference``) instead of ``cpu_kernel.silhouette_overlap``, the path
+    before it; None: as it is."""
     if path is None:
         yield
         return
     from torchconic import cpu_kernel, jacobian, solvers
 
-    saved = cpu_kernel.hand_equations, cpu_kernel.lm_trial, cpu_kernel.moment_equations, cpu_kernel.lm_step
+    saved = (cpu_kernel.hand_equations, cpu_kernel.lm_trial, cpu_kernel.moment_equations, cpu_kernel.lm_step,
+             cpu_kernel.silhouette_overlap)
+    if path == "iou render":
+        from torchconic.renderer import _overlap_reference
+
+        def overlap(center, precision, valid, image_size, settings, target, above, band, threads=None):
+            image = cpu_kernel.field_raster(center, precision, valid, image_size, settings).image
+            return _overlap_reference(image > 0, target, above, band)
+
+        cpu_kernel.silhouette_overlap = overlap
+        try:
+            yield
+        finally:
+            cpu_kernel.silhouette_overlap = saved[4]
+        return
 
     def reduction(sums, tangents, directions):
         moments, g = jacobian.moments_from_sums(sums.to(tangents.dtype))
@@ -555,7 +574,7 @@ def _kernel_path(path: Optional[str]):
     try:
         yield
     finally:
-        cpu_kernel.hand_equations, cpu_kernel.lm_trial, cpu_kernel.moment_equations, cpu_kernel.lm_step = saved
+        cpu_kernel.hand_equations, cpu_kernel.lm_trial, cpu_kernel.moment_equations, cpu_kernel.lm_step = saved[:4]
 
 
 def _learning_only(args, dtype, device):

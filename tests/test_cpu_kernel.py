@@ -261,12 +261,23 @@ def test_the_one_call_equals_its_four_calls_to_the_bit(hand, dtype, edge, sat):
     cams, x, target = _scene(hand, dtype, batch=3, seed=4)
     settings = RenderSettings(edge_width=edge, saturation=sat)
     K, R, t = cams.K.to(dtype), cams.R.to(dtype), cams.t.to(dtype)
+    banded = target.clone()
+    banded[..., ::4] *= 0.5  # undecided pixels (the forearm cut's band)
     for threads in (1, 2):
         one = cpu_kernel.hand_equations(hand, x, K, R, t, (H, W), settings, target, threads)
         parts = cpu_kernel.hand_equations_in_parts(hand, x, K, R, t, (H, W), settings, target, threads)
         assert [v.shape for v in one] == [(3, 26, 26), (3, 26), (3,)] and all(v.dtype == torch.float64 for v in one)
         assert all(torch.equal(a, b) for a, b in zip(one, parts))
         assert one[2].min() > 0 and one[1].abs().max() > 0
+        # undecided: the same bits both ways, and where no pixel has that value, those of before
+        one = cpu_kernel.hand_equations(hand, x, K, R, t, (H, W), settings, banded, threads, undecided=0.5)
+        parts = cpu_kernel.hand_equations_in_parts(hand, x, K, R, t, (H, W), settings, banded, threads, undecided=0.5)
+        assert all(torch.equal(a, b) for a, b in zip(one, parts))
+        counted = cpu_kernel.hand_equations(hand, x, K, R, t, (H, W), settings, banded, threads)
+        assert (one[2] < counted[2]).all()
+        assert all(torch.equal(a, b) for a, b in zip(
+            cpu_kernel.hand_equations(hand, x, K, R, t, (H, W), settings, target, threads, undecided=0.5),
+            cpu_kernel.hand_equations(hand, x, K, R, t, (H, W), settings, target, threads)))
 
 
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])

@@ -108,6 +108,28 @@ def test_normal_equations_equal_dense_products(hand, cams, tau, edge, sat):
     assert torch.allclose(renderer.cost(x, target), cost)
 
 
+@pytest.mark.parametrize("tau,edge", [(0.0, 0.0), (0.05, 0.0), (0.0, 0.3)])
+def test_undecided_pixels_add_nothing_to_the_normal_equations(hand, cams, tau, edge):
+    """undecided: the pixels whose target is 1/2 leave the data term: the normal equations and the cost
+    are the dense products over the other pixels' rows (and without undecided, 1/2 is data)."""
+    renderer = tc.SilhouetteRenderer(hand, cams, tau=tau, edge_width=edge, undecided=0.5)
+    x = _poses(hand, "overlapping")
+    target = (renderer(_poses(hand, "random")) > 0.2).to(DTYPE)
+    model = renderer(x)
+    target[..., ::3] = torch.where(target[..., ::3] > 0, 0.5, 0.0)  # a band on every third column
+    target[(model > 0) & (model < 1)] = 0.5  # and on some of the model's own edge
+    decided = (target != 0.5).reshape(2, -1)
+    assert (~decided).sum() > 50 and ((model.reshape(2, -1) > 0) & ~decided).sum() > 20  # not vacuous
+    JtJ, Jtr, cost = renderer.normal_equations(x, target)
+    J = renderer.jacobian(x) * decided[..., None]
+    r = (target - model).reshape(2, -1) * decided
+    assert torch.allclose(JtJ, J.transpose(1, 2) @ J, rtol=1e-10, atol=1e-10 * JtJ.abs().max().item())
+    assert torch.allclose(Jtr, (J.transpose(1, 2) @ r[..., None])[..., 0], rtol=1e-10, atol=1e-9)
+    assert torch.allclose(cost, (r * r).sum(-1)) and torch.allclose(renderer.cost(x, target), cost)
+    counted = tc.SilhouetteRenderer(hand, cams, tau=tau, edge_width=edge)
+    assert (counted.cost(x, target) > cost).all() and counted.undecided is None and renderer.undecided == 0.5
+
+
 @pytest.mark.parametrize("tau", [0.0, 0.05])
 def test_twist_reduced_normal_equations_equal_per_conic_ones(hand, cams, tau):
     from torchconic import jacobian as _jac

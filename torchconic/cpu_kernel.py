@@ -233,7 +233,7 @@ def _declare(lib: ctypes.CDLL) -> ctypes.CDLL:
     """ctypes signatures of the C entry points (see hard_raster_impl.h for their documentation)."""
     i64, ptr, f64, i32 = ctypes.c_int64, ctypes.c_void_p, ctypes.c_double, ctypes.c_int
     signatures = {
-        "hard_raster": [i64] * 4 + [ptr] * 3 + [f64] * 3 + [ptr] * 3 + [i64] + [ptr] * 3 + [i64],
+        "hard_raster": [i64] * 4 + [ptr] * 3 + [f64] * 4 + [ptr] * 3 + [i64] + [ptr] * 3 + [i64],
         "project_twists": [i64] * 3 + [ptr] * 5 + [f64] + [ptr] * 4,
         "hand_twists": [i64] * 4 + [ptr] * 9 + [f64, ptr, i64] + [ptr] * 4 + [i64],
         "field_raster": [i64] * 4 + [ptr] * 3 + [f64] * 5 + [i64] + [ptr] * 3,
@@ -244,7 +244,7 @@ def _declare(lib: ctypes.CDLL) -> ctypes.CDLL:
         "lm_step": [i64] * 2 + [ptr] * 4 + [f64] + [ptr] * 3,
         "lm_trial": [i64] * 2 + [ptr] * 8 + [f64, i64] + [ptr] * 3,
         "hand_equations": [i64] * 4 + [ptr] * 9 + [f64, ptr, i64] + [i64] + [ptr] * 3 + [f64] + [i64] * 2
-                          + [f64] * 3 + [ptr, i64] + [ptr] * 2 + [i64] + [ptr] * 4 + [i64],
+                          + [f64] * 4 + [ptr, i64] + [ptr] * 2 + [i64] + [ptr] * 4 + [i64],
     }
     for name, args in signatures.items():
         for suffix in ("_f32", "_f64"):
@@ -310,6 +310,11 @@ def _call(fn_name: str, dtype: torch.dtype, *args) -> None:
 def _ptr(t: Optional[torch.Tensor]) -> Optional[int]:
     """A tensor's address for C, or None (NULL) for an output not wanted."""
     return None if t is None else t.data_ptr()
+
+
+def _undecided(value: Optional[float]) -> float:
+    """The moment kernels' undecided target value: ``value``, or NaN (equal to no pixel) for None."""
+    return math.nan if value is None else float(value)
 
 
 # ------------------------------------------------------------------------ checked boundary
@@ -440,7 +445,8 @@ def _check_conic_count(count: int, name: str) -> None:
         raise TorchconicError(f"{name}: too many conics for the CPU kernel ({count})")
 
 
-def _moments(center, precision, valid, image_size, settings, target, threads) -> Tuple[torch.Tensor, ...]:
+def _moments(center, precision, valid, image_size, settings, target, threads,
+             undecided: Optional[float] = None) -> Tuple[torch.Tensor, ...]:
     """The body of :func:`hard_moments`: image (B, C, H, W); winner (B * C * H * W) int32, the index of each
     pixel's winning conic in the flattened (B * C * E) conics, -1 where none covers it (the first to reach
     the max, as the torch path); sums (B * C * E, 17) and cost (B * C,) float64."""
@@ -460,7 +466,8 @@ def _moments(center, precision, valid, image_size, settings, target, threads) ->
     sums = torch.empty(B * C * E, layout.shape[0], dtype=torch.float64)
     cost = torch.empty(B * C, dtype=torch.float64)
     _call("hard_raster", c.dtype, B * C, E, H, W, c.data_ptr(), A.data_ptr(), ok.data_ptr(),
-          1.0 + settings.edge_width, settings.edge_width, settings.saturation, t.data_ptr(), image.data_ptr(),
+          1.0 + settings.edge_width, settings.edge_width, settings.saturation, _undecided(undecided), t.data_ptr(),
+          image.data_ptr(),
           winner.data_ptr(), layout.shape[0], layout.data_ptr(), sums.data_ptr(), cost.data_ptr(),
           moment_threads(B * C) if threads is None else max(1, int(threads)))
     return image, winner, sums, cost
@@ -488,7 +495,8 @@ def hard_raster(center: torch.Tensor, precision: torch.Tensor, valid: torch.Tens
 
 
 def hard_moments(center: torch.Tensor, precision: torch.Tensor, valid: torch.Tensor, image_size: Tuple[int, int],
-                 settings: "RenderSettings", target: torch.Tensor, threads: Optional[int] = None) -> HardMoments:
+                 settings: "RenderSettings", target: torch.Tensor, threads: Optional[int] = None,
+                 undecided: Optional[float] = None) -> HardMoments:
     """Hard-min render, the winners' moment sums and the cost against ``target``.
 
     Args:
@@ -496,6 +504,8 @@ def hard_moments(center: torch.Tensor, precision: torch.Tensor, valid: torch.Ten
         target: (B, C, H, W) in the inputs' dtype.
         threads: None: :func:`moment_threads`. The work is split by tiles of rows, and every sum
             is its tiles' sums added in a fixed order: the result does not depend on the count.
+        undecided: pixels whose target equals it add nothing to the sums and the cost (as
+            :func:`torchconic.jacobian.normal_equations`); None: every pixel counts.
 
     Returns:
         :class:`HardMoments` ``(image (B, C, H, W), sums (B * C * E, 17) float64, cost (B,) float64)``.
@@ -505,7 +515,7 @@ def hard_moments(center: torch.Tensor, precision: torch.Tensor, valid: torch.Ten
     """
     if target is None:
         raise TorchconicError("target: expected a tensor, got None (hard_raster renders without one)")
-    image, _, sums, cost = _moments(center, precision, valid, image_size, settings, target, threads)
+    image, _, sums, cost = _moments(center, precision, valid, image_size, settings, target, threads, undecided)
     return HardMoments(image, sums, cost.view(image.shape[0], -1).sum(1))
 
 
@@ -1035,7 +1045,8 @@ def _series() -> torch.Tensor:
 
 def hand_equations(hand: "HandModel", x: torch.Tensor, K: torch.Tensor, R: torch.Tensor, t: torch.Tensor,
                    image_size: Tuple[int, int], settings: "RenderSettings", target: torch.Tensor,
-                   threads: Optional[int] = None) -> Tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+                   threads: Optional[int] = None,
+                   undecided: Optional[float] = None) -> Tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """A hand's normal equations on hard-min silhouettes, as one call into C.
 
     :func:`hand_twists`, :func:`project_twists`, :func:`hard_moments` and :func:`moment_equations`
@@ -1050,7 +1061,7 @@ def hand_equations(hand: "HandModel", x: torch.Tensor, K: torch.Tensor, R: torch
         K, R: (C, 3, 3); t: (C, 3) the cameras, in ``x``'s dtype.
         image_size, settings: as :func:`hard_raster` (hard settings only).
         target: (B, C, H, W) in ``x``'s dtype.
-        threads: as :func:`hard_moments`.
+        threads, undecided: as :func:`hard_moments`.
 
     Returns:
         JtJ (B, D, D), Jtr (B, D) and cost (B,) ``sum (target - image)^2``, float64.
@@ -1078,8 +1089,8 @@ def hand_equations(hand: "HandModel", x: torch.Tensor, K: torch.Tensor, R: torch
     _call("hand_equations", dtype, B, NB, D, E, xc.data_ptr(), rest.data_ptr(), mobile.data_ptr(),
           parents.data_ptr(), lengths.data_ptr(), ebone.data_ptr(), etrans.data_ptr(), eshape.data_ptr(),
           moves.data_ptr(), _SERIES_BELOW, series.data_ptr(), series.shape[0], C, *(v.data_ptr() for v in cams),
-          _MIN_KAPPA, H, W, 1.0 + settings.edge_width, settings.edge_width, settings.saturation, tc.data_ptr(),
-          layout.shape[0], layout.data_ptr(), _moment_map().data_ptr(),
+          _MIN_KAPPA, H, W, 1.0 + settings.edge_width, settings.edge_width, settings.saturation, _undecided(undecided),
+          tc.data_ptr(), layout.shape[0], layout.data_ptr(), _moment_map().data_ptr(),
           moment_threads(B * C) if threads is None else max(1, int(threads)),
           JtJ.data_ptr(), Jtr.data_ptr(), cost.data_ptr(), work.data_ptr(), size)
     return JtJ, Jtr, cost.sum(1)
@@ -1087,11 +1098,12 @@ def hand_equations(hand: "HandModel", x: torch.Tensor, K: torch.Tensor, R: torch
 
 def hand_equations_in_parts(hand: "HandModel", x: torch.Tensor, K: torch.Tensor, R: torch.Tensor, t: torch.Tensor,
                             image_size: Tuple[int, int], settings: "RenderSettings", target: torch.Tensor,
-                            threads: Optional[int] = None) -> Tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+                            threads: Optional[int] = None,
+                            undecided: Optional[float] = None) -> Tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """:func:`hand_equations` as its four calls from Python (the same arguments, the same results to the
     bit): the reference it is tested against, and the benchmark's path before the one call."""
     centers, shapes, twists = hand_twists(hand, x)
     center, precision, valid, tangents = project_twists(centers, shapes, K, R, t)
-    _, sums, cost = hard_moments(center, precision, valid, image_size, settings, target, threads)
+    _, sums, cost = hard_moments(center, precision, valid, image_size, settings, target, threads, undecided)
     JtJ, Jtr = moment_equations(sums, tangents, twists)
     return JtJ, Jtr, cost

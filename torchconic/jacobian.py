@@ -204,17 +204,24 @@ def dense_jacobian(lin: Linearization) -> torch.Tensor:
     return J.view(B, -1, D)
 
 
-def normal_equations(lin: Linearization, target: torch.Tensor, settings: RenderSettings):
+def normal_equations(lin: Linearization, target: torch.Tensor, settings: RenderSettings,
+                     undecided: Optional[float] = None):
     """``J^T J``, ``J^T r`` and ``sum r^2`` for ``r = target - alpha``, without a dense Jacobian.
 
     Args:
         lin: a shared-parameter linearisation (a hand state).
         target: (B, C, H, W).
         settings: the settings ``lin`` was rendered with (hard mode: per-conic moments suffice).
+        undecided: pixels whose target equals it are left out (their rows of ``J`` and ``r``
+            are 0): data of unknown value, as the forearm cut's band; None: every pixel counts.
 
     Returns:
         JtJ (B, D, D), Jtr (B, D), cost (B,).
     """
+    if undecided is not None:
+        decided = target != undecided
+        target = torch.where(decided, target, lin.image)
+        lin = lin._replace(coeff=lin.coeff * decided.reshape(-1)[lin.pairs.pixel])
     B = lin.image.shape[0]
     K, D, _ = lin.tangents.shape
     r = (target - lin.image).reshape(B, -1)

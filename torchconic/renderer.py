@@ -230,6 +230,11 @@ class SilhouetteRenderer(nn.Module):
         saturation: flat-top profile below 1, closer to binary silhouettes (1 = the paper's field).
         settings: tau, edge_width, saturation and method as one :class:`~torchconic.raster.RenderSettings`
             (instead of the loose arguments).
+        undecided: a target value that means "unknown" (a mask's regions of no information): pixels
+            whose target equals it add nothing to :meth:`cost` and :meth:`normal_equations` (their
+            rows of ``J`` and ``r`` are 0). As data, a value of 1/2 draws the model's edge onto it
+            (its cost ``(1/2 - alpha)^2`` is least at alpha = 1/2); docs/forearm.md measures both
+            on the tracker's forearm cut, whose band is 1/2. None: every pixel counts.
 
     On the CPU the compiled kernel computes the same images (hard and soft), the hard-mode
     normal equations (:func:`torchconic.backend.kernel_applies` decides) and, for autograd's
@@ -246,7 +251,7 @@ class SilhouetteRenderer(nn.Module):
 
     def __init__(self, hand: nn.Module, cameras: Cameras, tau: float = 0.0, edge_width: float = 0.0,
                  method: Method = "culled", derivative: Derivative = "analytic", saturation: float = 1.0, *,
-                 settings: Optional[RenderSettings] = None):
+                 settings: Optional[RenderSettings] = None, undecided: Optional[float] = None):
         super().__init__()
         if derivative not in ("analytic", "autograd"):
             raise TorchconicError(f"derivative must be 'analytic' or 'autograd', got {derivative!r}")
@@ -254,6 +259,7 @@ class SilhouetteRenderer(nn.Module):
         self.hand = hand
         self.cameras = cameras
         self.derivative = derivative
+        self.undecided = None if undecided is None else float(undecided)
 
     # The settings' fields, read-only (a renderer with other settings is a new renderer).
     tau = property(lambda self: self.settings.tau)
@@ -382,15 +388,20 @@ class SilhouetteRenderer(nn.Module):
         # the conics, their pixels' moments and the reduction in one call into C, equal to the torch
         # path to rounding (tests/test_cpu_kernel.py; the reduction in double instead of x's dtype).
         if self.settings.hard and self._kernel_renders(x, cams):
-            JtJ, Jtr, cost = cpu_kernel.hand_equations(self.hand, x, *cams, self.image_size, self.settings, target)
+            JtJ, Jtr, cost = cpu_kernel.hand_equations(self.hand, x, *cams, self.image_size, self.settings, target,
+                                                       undecided=self.undecided)
             return JtJ.to(x.dtype), Jtr.to(x.dtype), cost.to(x.dtype)
-        return _jac.normal_equations(self.linearize(x), target, self.settings)
+        return _jac.normal_equations(self.linearize(x), target, self.settings, self.undecided)
 
     @outside_autocast
     @torch.no_grad()
     def cost(self, x: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
-        """``sum (target - renderer(x))^2`` per batch item, (B,); ``target`` as for :meth:`normal_equations`."""
-        r = self._check_target(x, target) - self._render(x)
+        """``sum (target - renderer(x))^2`` per batch item, (B,), over the decided pixels (``undecided``);
+        ``target`` as for :meth:`normal_equations`."""
+        target = self._check_target(x, target)
+        r = target - self._render(x)
+        if self.undecided is not None:
+            r = torch.where(target == self.undecided, torch.zeros_like(r), r)
         return (r * r).flatten(1).sum(-1)
 
     @torch.no_grad()
@@ -422,7 +433,7 @@ class SilhouetteRenderer(nn.Module):
 
     def extra_repr(self) -> str:
         return f"cameras={len(self.cameras)}, image_size={self.image_size}, {self.settings}, " \
-               f"derivative={self.derivative!r}"
+               f"derivative={self.derivative!r}" + (f", undecided={self.undecided}" if self.undecided is not None else "")
 
 
 def _overlap_reference(model: torch.Tensor, target: torch.Tensor, above: float, band: Optional[float]) -> torch.Tensor:

@@ -101,6 +101,7 @@ typedef struct {
     const uint8_t *valid;
     real reach, edge, sat;
     const real *target;
+    real undecided;    /* target pixels of this value add nothing (NaN: none) */
     real *image;       /* (num_images, H, W), or 0: each tile renders into its own scratch rows */
     int32_t *winner;   /* as image */
     const int64_t *layout;
@@ -118,7 +119,7 @@ static void SUFFIX(moment_tile)(const void *arg, int64_t t) {
     const int64_t E = J->E, H = J->H, W = J->W, num_sums = J->num_sums;
     const int64_t i = J->first_image + t / J->bands, band = t % J->bands;
     const int64_t r0 = band * BAND_ROWS, r1 = r0 + BAND_ROWS < H ? r0 + BAND_ROWS : H; /* rows [r0, r1) */
-    const real reach = J->reach, w = J->edge, sat = J->sat;
+    const real reach = J->reach, w = J->edge, sat = J->sat, undecided = J->undecided;
     const real *center = J->center, *prec = J->prec, *target = J->target;
     const uint8_t *valid = J->valid;
     const int64_t *layout = J->layout;
@@ -174,7 +175,7 @@ static void SUFFIX(moment_tile)(const void *arg, int64_t t) {
              * and c r du^a in r_a, a = 0..SUM_MAX_POWER. */
             double s0 = 0, s1 = 0, s2 = 0, s3 = 0, s4 = 0, r0_ = 0, r1_ = 0, r2 = 0, r3 = 0, r4 = 0;
             for (int64_t u = u_lo; u <= u_hi; ++u) {
-                if (winner[row + u] != k) continue;
+                if (winner[row + u] != k || target[pixel + u] == undecided) continue;
                 real du;
                 const real s = SUFFIX(pixel_s)(&q, u, dv, &du);
                 real slope;
@@ -199,11 +200,11 @@ static void SUFFIX(moment_tile)(const void *arg, int64_t t) {
     int64_t p = 0;
     for (; p + 4 <= count; p += 4)
         for (int j = 0; j < 4; ++j) {
-            double r = (double)ti[p + j] - (double)ai[p + j];
+            double r = ti[p + j] == undecided ? 0.0 : (double)ti[p + j] - (double)ai[p + j];
             part[j] += r * r;
         }
     for (; p < count; ++p) {
-        double r = (double)ti[p] - (double)ai[p];
+        double r = ti[p] == undecided ? 0.0 : (double)ti[p] - (double)ai[p];
         part[0] += r * r;
     }
     J->tile_cost[t] = (part[0] + part[1]) + (part[2] + part[3]);
@@ -213,7 +214,8 @@ static void SUFFIX(moment_tile)(const void *arg, int64_t t) {
 /* Render: image = per-pixel max of the conics' alpha, winner = first conic reaching it;
  * sums (K, num_sums) of the winners' moments, sum j being layout[j] = {weight, a, b, factor}:
  * factor * sum over conic k's winning pixels of (c^2 if weight == 0 else c r) du^a dv^b (c the
- * profile slope, r = target - image), and cost (num_images) = sum (target - image)^2 per image.
+ * profile slope, r = target - image), and cost (num_images) = sum (target - image)^2 per image;
+ * pixels whose target equals `undecided` (NaN: none) are left out of both (r = 0, no moments).
  * center (K, 2), prec (K, 2, 2), valid (K), image and target (num_images, H, W),
  * winner (num_images * H * W) with K = num_images * E; image and winner may both be 0 (no image
  * wanted: the sums and costs alone, each tile on scratch rows). threads >= 1.
@@ -227,7 +229,7 @@ static void SUFFIX(moment_tile)(const void *arg, int64_t t) {
  * be allocated (nothing written for 1; for 2 the outputs are undefined). */
 int SUFFIX(hard_raster)(int64_t num_images, int64_t E, int64_t H, int64_t W, const real *center,
                         const real *prec, const uint8_t *valid, double reach_d, double edge_d,
-                        double sat_d, const real *target, real *image, int32_t *winner,
+                        double sat_d, double undecided, const real *target, real *image, int32_t *winner,
                         int64_t num_sums, const int64_t *layout, double *sums, double *cost,
                         int64_t threads) {
     if (!sum_layout_ok(num_sums, layout)) return 1;
@@ -243,7 +245,7 @@ int SUFFIX(hard_raster)(int64_t num_images, int64_t E, int64_t H, int64_t W, con
         return 2;
     }
     SUFFIX(moment_job) job = {E, H, W, bands, 0, num_sums, center, prec, valid, (real)reach_d, (real)edge_d,
-                              (real)sat_d, target, image, winner, layout, partial, tile_cost, 0};
+                              (real)sat_d, target, (real)undecided, image, winner, layout, partial, tile_cost, 0};
     for (int64_t g = 0; g < num_images; g += group) {
         const int64_t n = group < num_images - g ? group : num_images - g;
         job.first_image = g;
@@ -617,7 +619,8 @@ int SUFFIX(hand_equations)(int64_t B, int64_t NB, int64_t D, int64_t E, const re
                            const int64_t *ebone, const real *etrans, const real *eshape, const uint8_t *moves,
                            double series_below, const double *series, int64_t series_terms,
                            int64_t C, const real *Kc, const real *Rc, const real *tc, double min_kappa,
-                           int64_t H, int64_t W, double reach, double edge, double sat, const real *target,
+                           int64_t H, int64_t W, double reach, double edge, double sat, double undecided,
+                           const real *target,
                            int64_t num_sums, const int64_t *layout, const double *map, int64_t threads,
                            double *JtJ, double *Jtr, double *cost, void *work, int64_t work_bytes) {
     const SUFFIX(equations_work) at = SUFFIX(equations_layout)(B, C, E, NB, D, num_sums);
@@ -634,7 +637,7 @@ int SUFFIX(hand_equations)(int64_t B, int64_t NB, int64_t D, int64_t E, const re
         status = SUFFIX(project_twists)(B, C, E, centers, shapes, Kc, Rc, tc, min_kappa, center, prec, valid,
                                         tangents);
     if (status == 0)
-        status = SUFFIX(hard_raster)(B * C, E, H, W, center, prec, valid, reach, edge, sat, target,
+        status = SUFFIX(hard_raster)(B * C, E, H, W, center, prec, valid, reach, edge, sat, undecided, target,
                                      0, 0, num_sums, layout,
                                      (double *)(base + at.sums), cost, threads);
     if (status == 0)
