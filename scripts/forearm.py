@@ -24,6 +24,8 @@ true first pose (``forearm`` as said):
   :func:`torchconic.app.forearm.erase_forearm` at the expected pose, in every view after a good
   frame, else in the views where the data beyond the cut reach the border; the arm beside the hand
   too, and a suspect frame refitted once cut at its own fit);
+* ``erase-counted`` (not in the default): the default with the cut's undecided pixels counted where a
+  frame is refined (``ignore_undecided=False``, the default before this session);
 * ``erase-plane``: the same with the half-plane cut alone and no refit (``forearm="erase-plane"``,
   the default two sessions ago);
 * ``erase-border``: the half-plane with the border rule always (``forearm="erase-border"``, the
@@ -47,7 +49,7 @@ import math
 import os
 import sys
 import time
-from typing import Dict, List
+from typing import Dict, List, Optional
 
 import numpy as np
 import torch
@@ -89,11 +91,11 @@ def border_share(arm_masks: np.ndarray, hand_masks: np.ndarray) -> float:
 
 
 def track(hand, cameras, masks: np.ndarray, init: torch.Tensor, forearm: str, erase_with=None,
-          margin: float = 0.0, band: float = 0.5) -> Dict:
-    """Fits (F, D) of ``masks`` from ``init`` (1, D) with ``TrackOptions(forearm=forearm)``; with
-    ``erase_with`` (the plain hand) the script first erases each frame's masks at the previous frame's
-    fit itself (and times it)."""
-    tracker = Tracker(hand, cameras, TrackOptions(forearm=forearm))
+          margin: float = 0.0, band: float = 0.5, options: Optional[Dict] = None) -> Dict:
+    """Fits (F, D) of ``masks`` from ``init`` (1, D) with ``TrackOptions(forearm=forearm, **options)``;
+    with ``erase_with`` (the plain hand) the script first erases each frame's masks at the previous
+    frame's fit itself (and times it)."""
+    tracker = Tracker(hand, cameras, TrackOptions(forearm=forearm, **(options or {})))
     last = {"state": init.to(tracker.dtype), "ms": []}
 
     def targets():
@@ -173,7 +175,8 @@ def main() -> int:
     parser.add_argument("--size", default="320x240")
     parser.add_argument("--margins", type=float, nargs="+", default=[10.0])
     parser.add_argument("--ways", nargs="+",
-                        choices=["plain", "plain-erase", "arm", "erase", "erase-plane", "erase-border", "cut", "model"],
+                        choices=["plain", "plain-erase", "arm", "erase", "erase-counted", "erase-plane", "erase-border",
+                                 "cut", "model"],
                         default=["plain", "plain-erase", "arm", "erase", "erase-plane", "erase-border", "model"])
     add_penetration_argument(parser, math.inf)
     parser.add_argument("--out", default="forearm")
@@ -204,6 +207,9 @@ def main() -> int:
             runs.append(("arm, no handling", hand, masks, truth[:1], "none", None, 0.0, 0.5))
         if "erase" in args.ways:
             runs.append(("arm, erased (default)", hand, masks, truth[:1], "erase", None, 0.0, 0.5))
+        if "erase-counted" in args.ways:
+            runs.append(("arm, erased, undecided counted", hand, masks, truth[:1], "erase", None, 0.0, 0.5,
+                         {"ignore_undecided": False}))
         if "erase-plane" in args.ways:
             runs.append(("arm, erased by the half-plane alone", hand, masks, truth[:1], "erase-plane", None, 0.0, 0.5))
         if "erase-border" in args.ways:
@@ -212,8 +218,8 @@ def main() -> int:
             runs += [(f"arm, hard cut {m:g} mm", hand, masks, truth[:1], "none", hand, m, 1.0) for m in args.margins]
         if "model" in args.ways:
             runs.append(("arm, model (28 DOF)", arm, masks, truth_arm[:1], "erase", None, 0.0, 0.5))
-        for way, model, data, init, forearm, erase_with, margin, band in runs:
-            result = track(model, cameras, data, init, forearm, erase_with, margin, band)
+        for way, model, data, init, forearm, erase_with, margin, band, *options in runs:
+            result = track(model, cameras, data, init, forearm, erase_with, margin, band, *options)
             row = {"way": way, "seed": seed, **score(hand, result["states"], truth), "fps": result["fps"],
                    "suspect": result["suspect"], "erase_ms": result["erase_ms"]}
             rows.append(row)

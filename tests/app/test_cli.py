@@ -646,12 +646,13 @@ def test_fit_numbers_or_none_are_recorded_and_checked(sequence, tmp_path, capsys
     _bad_values_refused(capsys, data, tmp_path, option, bad, expected)
 
 
-def test_fit_no_arm_refit_is_recorded(sequence, tmp_path, capsys):
-    """--no-arm-refit: run.json records arm_refit False, another run than the default's; without it
-    the default (True) is recorded."""
+@pytest.mark.parametrize("flag,key", [("--no-arm-refit", "arm_refit"), ("--count-undecided", "ignore_undecided")])
+def test_fit_flag_turning_a_default_off_is_recorded(sequence, tmp_path, capsys, flag, key):
+    """--no-arm-refit, --count-undecided: run.json records arm_refit / ignore_undecided False, another
+    run than the default's; without the flag the default (True) is recorded."""
     data, _ = sequence
-    _recorded_and_refused(capsys, data, tmp_path / "off", "--no-arm-refit", None, "arm_refit", False)
-    assert _fit_two_frames(capsys, data, tmp_path / "on")["arm_refit"] is True
+    _recorded_and_refused(capsys, data, tmp_path / "off", flag, None, key, False)
+    assert _fit_two_frames(capsys, data, tmp_path / "on")[key] is True
 
 
 def test_fit_tracker_paper_records_the_papers_options(sequence, tmp_path, capsys):

@@ -702,6 +702,33 @@ def test_an_arm_refit_is_kept_only_where_it_passes_the_loss_test(hand):
     assert _kept_refit(tracker, None, fit, history) is fit
 
 
+def test_the_refiner_leaves_the_cuts_undecided_pixels_out_and_the_forward_fits_count_them(hand, arm):
+    """ignore_undecided (the default): the polish's and the refinement's model (Tracker.refiner) is the
+    judging profile with the band (1/2) left out of its data term, the forward fits' models count it;
+    the refiner is the judge itself without the option, without a cut, on field images and for a hand
+    with its own forearm. On a frame cut at its pose, the refiner's cost is the judge's over the pixels
+    outside the band."""
+    from torchconic.app.forearm import BAND
+    cameras = demo_cameras(3, SIZE)
+    tracker = Tracker(hand, cameras, TrackOptions())
+    assert tracker.refiner is not tracker.judge and tracker.refiner.undecided == BAND
+    assert tracker.refiner.settings == tracker.judge.settings
+    assert all(m.undecided is None for m in (tracker.renderer, tracker.judge, *(s[0] for s in tracker.sharp)))
+    for other in (Tracker(hand, cameras, TrackOptions(ignore_undecided=False)),
+                  Tracker(hand, cameras, TrackOptions(forearm="none")), Tracker(hand, cameras, TrackOptions(), binary=False),
+                  Tracker(arm, cameras, TrackOptions())):
+        assert other.refiner is other.judge
+    x = _poses(hand, arm)[:1]
+    frame = _masks(arm, cameras, x)[0].numpy()
+    target = tracker.target(erase_forearm(frame, cameras, hand, x[:, :26].float(), at_border=True, all_views=True))
+    band = target == BAND
+    assert band.sum() > 20
+    state = x[:, :26].float()
+    outside = torch.where(band, SilhouetteRenderer(hand, tracker.cameras, saturation=tracker.judge.saturation)(state),
+                          target)
+    torch.testing.assert_close(tracker.refiner.cost(state, target), tracker.judge.cost(state, outside))
+
+
 def test_the_polish_takes_the_wrist_back_down_the_hands_axis(hand, arm):
     """Tracker.polish (TrackOptions.polish), 3 cameras 320x240: a frame cut at its true pose as the
     prediction, as the tracker cuts it, leaves the hand's rim near the arm undecided, the profile's

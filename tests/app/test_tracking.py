@@ -552,6 +552,20 @@ def test_a_run_json_from_before_retrack(full_run, sequence, hand, tmp_path):
         _check_older_run(tmp_path / str(k), sequence, hand, frames, before, now, ["retrack"] * (k != 2), differs)
 
 
+def test_a_run_json_from_before_ignore_undecided(full_run, sequence, hand, tmp_path):
+    """An older run.json has no ignore_undecided: the forearm cut's undecided pixels were counted (False,
+    not today's default), so another value is another run, except without any cut (forearm "none",
+    the paper's tracker too)."""
+    out, _, records = full_run
+    frames = [r["frame"] for r in records]
+    cases = ((TrackOptions(), TrackOptions(), r"\(ignore_undecided False vs True\)"),
+             (TrackOptions(), TrackOptions(ignore_undecided=False), None),
+             (TrackOptions(forearm="none"), TrackOptions(forearm="none"), None),
+             (TrackOptions.paper(), TrackOptions.paper(), None))
+    for k, (before, now, differs) in enumerate(cases):
+        _check_older_run(tmp_path / str(k), sequence, hand, frames, before, now, ["ignore_undecided"], differs)
+
+
 class _Refiner:
     """A stand-in :class:`Tracker` for :func:`refine_sequence`: records each window and marks its fits."""
 

@@ -264,7 +264,7 @@ def _track_options(args: argparse.Namespace) -> TrackOptions:
                    silhouette=args.silhouette, threshold=args.threshold, limits=not args.no_limits,
                    placement=args.placement, velocity_gain=args.velocity_gain, unseen_gain=args.unseen_gain,
                    release=args.release, reseed=args.reseed, polish=args.polish, arm_refit=not args.no_arm_refit,
-                   retrack=args.retrack)
+                   retrack=args.retrack, ignore_undecided=not args.count_undecided)
     if args.smoothness is not _TRACKER_DEFAULT:
         options["smoothness"] = args.smoothness
     return TrackOptions.paper(**options) if args.tracker == "paper" else TrackOptions(**options)
@@ -523,6 +523,10 @@ def _add_fit_options(parser: argparse.ArgumentParser, resume: str, overwrite: st
     parser.add_argument("--no-arm-refit", action="store_true",
                         help="no refit of a suspect frame with the forearm modelled (the tracker of before, e.g. "
                              "to resume its runs; default: refitted where the cut leaves an arm: see the README)")
+    parser.add_argument("--count-undecided", action="store_true",
+                        help="the polish and the refinement count the pixels the forearm's cut leaves undecided "
+                             "(1/2) in their data term, as the tracker of before did, e.g. to resume its runs "
+                             "(default: left out there: see the README)")
     parser.add_argument("--smoothness", type=_weight_or_none, default=_TRACKER_DEFAULT, metavar="S",
                         help="the whole-sequence refinement: windows of frames refitted together with a prior "
                              "on every entry's acceleration of this strength (default "

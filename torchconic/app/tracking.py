@@ -112,7 +112,7 @@ from ..priors import Interpenetration, PenalizedModel, TemporalPrior
 from ..sequence import fit_sequence
 from ..solvers import fit_staged
 from .dataset import PREFETCH_FRAMES, DataError, Dataset
-from .forearm import MARGIN_MM, erase_forearm, touches_border
+from .forearm import BAND, MARGIN_MM, erase_forearm, touches_border
 from .gestures import gesture_states
 from .poses import POSE_KEYS, append_record, read_records, write_records
 
@@ -395,6 +395,15 @@ class TrackOptions:
             whole again: README "Backward chains"). 4 mm is above what the refinement moves frames
             the tracking had right (at most 3.5 mm on those brisk sequences). None: no chains (the
             tracker before them).
+        ignore_undecided: where the forearm is erased from binary silhouettes, what refines a frame
+            found already (the polish, the whole-sequence refinement: :attr:`Tracker.refiner`)
+            leaves the pixels the cut left undecided (1/2) out of its data term
+            (``SilhouetteRenderer(undecided=...)``); the IoU counts them for neither already. As data
+            of value 1/2 they draw the model's edge onto them, and where the arm bends away from the
+            hand's axis the wrist towards the arm (measured, ``scripts/forearm.py`` seed 13: the
+            wrist's error along the palm's normal 0.33 mm rms, 0.15 without an arm). The forward
+            fits count them: there a finger in the band (seed 9's thumb along the arm) is held by
+            nothing else (README "The forearm"). False: counted everywhere (the tracker before).
         interpenetration: weight of the interpenetration prior (:class:`~torchconic.priors.Interpenetration`,
             per mm of overlap) added to the cost; 0 leaves it out.
         sharp_saturation, sharp_iterations: the annealed edge on binary silhouettes: after LM on
@@ -461,6 +470,7 @@ class TrackOptions:
     smoothness: Optional[float] = 100.0
     smooth_iterations: int = 40
     retrack: Optional[float] = 4.0
+    ignore_undecided: bool = True
 
     @classmethod
     def paper(cls, **options) -> "TrackOptions":
@@ -691,6 +701,13 @@ class Tracker:
                                                                             saturation=saturation)), iterations))
                     previous = saturation
         self.judge = self.sharp[-1][0] if self.sharp else self.model
+        # What refines a frame found already, on data cut at its fit (the polish, the whole-sequence
+        # refinement): the judging profile, with the cut's undecided pixels left out (ignore_undecided).
+        self.refiner = self.judge
+        if self.erases_forearm and binary and options.ignore_undecided:
+            judging = self.judge.model if isinstance(self.judge, PenalizedModel) else self.judge
+            self.refiner = self._with_priors(SilhouetteRenderer(self.hand, self.cameras, settings=judging.settings,
+                                                                undecided=BAND))
         # The temporal prior's weights: `temporal` per half-angle radian, and per 50 mm of root position
         # (a hand's size: a turn of one radian moves its fingertips about that far).
         self._temporal_weights = torch.full((self.hand.num_dof,), float(options.temporal), dtype=self.dtype,
@@ -931,7 +948,8 @@ class Tracker:
         data = self.cut_at(frame, target, fit.state)
         if data is target:
             return fit
-        result = self._sharpen(data, fit.state, anchor, first=len(self.sharp) - 1)
+        result = fit_staged(self.anchored(self.refiner, anchor), data, fit.state, [(None, self.sharp[-1][1])],
+                            **self._lm())
         state = result.state
         self._polished = (state, data)
         with torch.no_grad():
@@ -1035,7 +1053,8 @@ class Tracker:
         refined, 11.27 -> 2.06 mm).
 
         Each frame keeps its own fit as ``tracked_state``; its cost is the judging profile's at the
-        refined pose, and its IoU is measured there."""
+        refined pose (the refiner's: without the cut's undecided pixels, ``ignore_undecided``), and its
+        IoU is measured there."""
         targets = targets.to(self.device, self.dtype)
         init = torch.cat([f.state for f in fits]).to(self.device, self.dtype)
         F = init.shape[0]
@@ -1043,7 +1062,7 @@ class Tracker:
         after = init[free:] if end else None
         refitted = torch.zeros(F, dtype=torch.long)
         # (end,) the held last frame's cost, on the same data and profile as the others'
-        own = self.judge.cost(init[-1:], targets[-1:]) if end else init.new_zeros(0)
+        own = self.refiner.cost(init[-1:], targets[-1:]) if end else init.new_zeros(0)
         states, costs = init, own
 
         def whole(refit):  # the refitted frames' poses and costs, and the held last frame's
@@ -1053,7 +1072,8 @@ class Tracker:
             result = self._refit(targets[:free], init[:free], fixed, after)
             states, costs = whole(result)
             if self.options.retrack is not None:  # a held last frame can start a chain too
-                starts, refitted, data = self.retrack(targets, init, states, costs, frames)
+                starts, refitted, data = self.retrack(targets, init, states, self._judged(states, targets, costs),
+                                                      frames)
                 if starts is not None:
                     second = self._refit(data[:free], starts[:free], fixed, after)
                     if second.energy < result.energy:  # each on its own data: the frames cut at its poses
@@ -1065,6 +1085,21 @@ class Tracker:
         return [dataclasses.replace(f, state=states[i:i + 1], cost=float(costs[i]), iou=ious[i],
                                     starts=f.starts + int(refitted[i]), tracked_state=f.state)
                 for i, f in enumerate(fits)]
+
+    def _judged(self, states: torch.Tensor, targets: torch.Tensor, costs: torch.Tensor) -> torch.Tensor:
+        """The refined ``states``' (F, D) ``costs`` (F,) on ``targets`` (F, C, H, W), the refiner's, as the
+        judge has them: on the frames with undecided pixels (a cut's band), the judge's own cost, which
+        counts them as the forward fits do (left out, a finger lying in the band costs the same anywhere
+        in it: measured, ``scripts/forearm.py`` seed 9 kept apart, a chain that judged its fits so left
+        the first frame's thumb 11 mm off). The other frames' costs are the same either way."""
+        if self.refiner is self.judge:
+            return costs
+        banded = (targets == BAND).flatten(1).any(1)
+        if not bool(banded.any()):
+            return costs
+        judged = costs.clone()
+        judged[banded] = self.judge.cost(states[banded], targets[banded]).to(costs)
+        return judged
 
     def _free_end(self, targets: torch.Tensor, states: torch.Tensor, costs: torch.Tensor,
                   fixed: Optional[torch.Tensor]) -> Tuple[torch.Tensor, torch.Tensor]:
@@ -1087,7 +1122,7 @@ class Tracker:
         """:func:`~torchconic.sequence.fit_sequence` of ``init`` (F, D) on ``targets`` (F, C, H, W) with the
         options' smoothness prior, ``fixed`` and ``after`` held before and after."""
         o = self.options
-        return fit_sequence(self.judge, targets, init, o.smoothness, fixed=fixed, after=after,
+        return fit_sequence(self.refiner, targets, init, o.smoothness, fixed=fixed, after=after,
                             iterations=o.smooth_iterations, lower=self.lower, upper=self.upper,
                             ftol=SMOOTH_FTOL, settle=SMOOTH_SETTLE)
 
@@ -1096,7 +1131,8 @@ class Tracker:
                 ) -> Tuple[Optional[torch.Tensor], torch.Tensor, torch.Tensor]:
         """Backward chains over the frames that the refinement moved by more than ``retrack`` (mm, some
         joint) from their own fits ``tracked`` (F, D) to ``refined`` (F, D), on ``targets`` (F, C, H, W);
-        ``costs`` (F,): the refined poses' data costs there.
+        ``costs`` (F,): the refined poses' data costs there, the judge's (the cut's undecided pixels
+        counted, as the forward fits count them).
 
         A frame the refinement moves far is one whose own fit the later frames disagree with: the
         forward tracking kept a wrong pose there (a finger flexed while hidden, the first frames'
@@ -2088,7 +2124,7 @@ _ADDED_OPTIONS = {"placement": "hull", "recovery": False, "motion": "none", "int
                   "sharp_saturation": None, "fine_saturation": None, "temporal": 0.0, "forearm": "none",
                   "finger_sweep": False, "finger_check": None, "velocity_gain": 1.0,
                   "unseen_gain": 1.0, "release": None, "reseed": None, "polish": None, "arm_refit": False,
-                  "smoothness": None, "retrack": None}
+                  "smoothness": None, "retrack": None, "ignore_undecided": False}
 _FLAG_OPTIONS = ("suspect_iou", "suspect_cost", "suspect_window", "suspect_iou_drop", "search_rotations",
                  "reacquire_rotations", "search_starts",
                  "search_iterations", "recovery_starts", "recovery_keep", "sharp_iterations", "fine_iterations",
@@ -2096,12 +2132,14 @@ _FLAG_OPTIONS = ("suspect_iou", "suspect_cost", "suspect_window", "suspect_iou_d
 # Options that decide nothing while another is at its idle value, so any values of them match then:
 # the prediction's gains without a motion prediction, the release without the temporal prior, the
 # finger check's re-seeds without the check (all: the paper's tracker), the polish and the arm refit
-# without the forearm's default cut, the refinement's iterations and backward chains without the refinement.
+# without the forearm's default cut, the undecided pixels without any cut, the refinement's iterations
+# and backward chains without the refinement.
 _IDLE_OPTIONS = (("motion", "none", ("velocity_gain", "unseen_gain")),
                  ("smoothness", None, ("smooth_iterations", "retrack")),
                  ("temporal", 0, ("release", "release_iterations")),
                  ("finger_check", None, ("reseed",)),
-                 *((("forearm", cut, ("polish", "arm_refit")) for cut in ("erase-plane", "erase-border", "none"))))
+                 *((("forearm", cut, ("polish", "arm_refit")) for cut in ("erase-plane", "erase-border"))),
+                 ("forearm", "none", ("polish", "arm_refit", "ignore_undecided")))
 
 
 def _differences(old: Dict[str, Any], new: Dict[str, Any]) -> List[str]:
