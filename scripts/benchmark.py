@@ -540,22 +540,10 @@ def _kernel_path(path: Optional[str]):
         yield
         return
     from torchconic import cpu_kernel, jacobian, solvers
+    from torchconic.renderer import _overlap_reference
 
     saved = (cpu_kernel.hand_equations, cpu_kernel.lm_trial, cpu_kernel.moment_equations, cpu_kernel.lm_step,
              cpu_kernel.silhouette_overlap)
-    if path == "iou render":
-        from torchconic.renderer import _overlap_reference
-
-        def overlap(center, precision, valid, image_size, settings, target, above, band, threads=None):
-            image = cpu_kernel.field_raster(center, precision, valid, image_size, settings).image
-            return _overlap_reference(image > 0, target, above, band)
-
-        cpu_kernel.silhouette_overlap = overlap
-        try:
-            yield
-        finally:
-            cpu_kernel.silhouette_overlap = saved[4]
-        return
 
     def reduction(sums, tangents, directions):
         moments, g = jacobian.moments_from_sums(sums.to(tangents.dtype))
@@ -568,13 +556,21 @@ def _kernel_path(path: Optional[str]):
         return solvers._trial(solvers._METHODS["lm"], JtJ, Jtr, x, lower, upper, mask, running, lam,
                               solvers.FitOptions(diag_floor=diag_floor), bounded)
 
-    cpu_kernel.hand_equations, cpu_kernel.lm_trial = cpu_kernel.hand_equations_in_parts, trial
-    if path == "torch tail":
-        cpu_kernel.moment_equations, cpu_kernel.lm_step = reduction, step
+    def overlap(center, precision, valid, image_size, settings, target, above, band, threads=None):
+        image = cpu_kernel.field_raster(center, precision, valid, image_size, settings).image
+        return _overlap_reference(image > 0, target, above, band)
+
+    if path == "iou render":
+        cpu_kernel.silhouette_overlap = overlap
+    else:
+        cpu_kernel.hand_equations, cpu_kernel.lm_trial = cpu_kernel.hand_equations_in_parts, trial
+        if path == "torch tail":
+            cpu_kernel.moment_equations, cpu_kernel.lm_step = reduction, step
     try:
         yield
     finally:
-        cpu_kernel.hand_equations, cpu_kernel.lm_trial, cpu_kernel.moment_equations, cpu_kernel.lm_step = saved[:4]
+        (cpu_kernel.hand_equations, cpu_kernel.lm_trial, cpu_kernel.moment_equations, cpu_kernel.lm_step,
+         cpu_kernel.silhouette_overlap) = saved
 
 
 def _learning_only(args, dtype, device):

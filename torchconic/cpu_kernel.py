@@ -94,9 +94,9 @@ if TYPE_CHECKING:  # raster imports this module: no import cycle at run time
 
 __all__ = ["FieldRaster", "HandTwists", "HardMoments", "ProjectedTwists", "available", "field_raster", "field_vjp",
            "get_threads", "hand_ellipsoids", "hand_equations", "hand_equations_in_parts", "hand_twists", "hard_moments",
-           "hard_raster", "lm_step", "lm_trial",
-           "moment_equations", "moment_threads", "one_thread", "project_conics", "project_twists", "render_threads",
-           "set_threads", "silhouette_overlap", "soft_margin", "sum_layout", "tangent_vjp", "threads_setting"]
+           "hard_raster", "lm_step", "lm_trial", "moment_equations", "moment_threads", "one_thread", "project_conics",
+           "project_twists", "render_threads", "set_threads", "silhouette_overlap", "soft_margin", "sum_layout",
+           "tangent_vjp", "threads_setting"]
 
 log = logging.getLogger(__name__)
 
@@ -467,8 +467,7 @@ def _moments(center, precision, valid, image_size, settings, target, threads,
     cost = torch.empty(B * C, dtype=torch.float64)
     _call("hard_raster", c.dtype, B * C, E, H, W, c.data_ptr(), A.data_ptr(), ok.data_ptr(),
           1.0 + settings.edge_width, settings.edge_width, settings.saturation, _undecided(undecided), t.data_ptr(),
-          image.data_ptr(),
-          winner.data_ptr(), layout.shape[0], layout.data_ptr(), sums.data_ptr(), cost.data_ptr(),
+          image.data_ptr(), winner.data_ptr(), layout.shape[0], layout.data_ptr(), sums.data_ptr(), cost.data_ptr(),
           moment_threads(B * C) if threads is None else max(1, int(threads)))
     return image, winner, sums, cost
 

@@ -401,7 +401,7 @@ class SilhouetteRenderer(nn.Module):
         target = self._check_target(x, target)
         r = target - self._render(x)
         if self.undecided is not None:
-            r = torch.where(target == self.undecided, torch.zeros_like(r), r)
+            r = r.masked_fill(target == self.undecided, 0.0)
         return (r * r).flatten(1).sum(-1)
 
     @torch.no_grad()

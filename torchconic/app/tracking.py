@@ -1091,7 +1091,8 @@ class Tracker:
         judge has them: on the frames with undecided pixels (a cut's band), the judge's own cost, which
         counts them as the forward fits do (left out, a finger lying in the band costs the same anywhere
         in it: measured, ``scripts/forearm.py`` seed 9 kept apart, a chain that judged its fits so left
-        the first frame's thumb 11 mm off). The other frames' costs are the same either way."""
+        the first frame's thumb 11 mm off). The other frames keep the refiner's: without a band it counts
+        the same pixels as the judge."""
         if self.refiner is self.judge:
             return costs
         banded = (targets == BAND).flatten(1).any(1)
