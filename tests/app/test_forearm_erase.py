@@ -105,7 +105,8 @@ def test_removes_the_forearm(hand, arm):
     than the margin (f * margin / depth of the wrist, in pixels) are zero, and those nearer are halved:
     the hand's extreme is taken from the hand's own rendered pixels (its ellipses' support lies at most
     a pixel beyond them). Forearm pixels beside the hand, before the band, are kept (the half-plane
-    alone, ``beside=False``). With the cut beside the hand (the default) a finger's extreme gets
+    alone, ``beside=False``). A view that sees the axis edge-on gets no half-plane, and beside the hand
+    only data beyond the grown ellipses are set to 0. With the cut beside the hand (the default) a finger's extreme gets
     ``FINGER`` times its own margin, so the cut lies at most that far beyond the hand's extreme (the
     margin at the nearest ellipsoid's depth)."""
     cameras = demo_cameras(3, SIZE)
@@ -128,8 +129,9 @@ def test_removes_the_forearm(hand, arm):
         for c in range(3):
             along = direction[c, 0] * u + direction[c, 1] * v
             extreme = along[plain[c]].max()
-            if not active[c]:
-                assert torch.equal(out[c], data[c]) and torch.equal(full[c], data[c])
+            if not active[c]:  # edge-on: no half-plane; beside the hand only 0 beyond the grown ellipses
+                assert torch.equal(out[c], data[c]) and torch.equal(full[c][plain[c]], data[c][plain[c]])
+                assert ((full[c] == data[c]) | (full[c] == 0)).all()
                 continue
             far = forearm[c] & (along > extreme + pixels[c] + 1.0)
             if i == 0:  # upright, seen from the side: the 10 mm band is a small part of the visible forearm
@@ -193,8 +195,12 @@ def test_a_hand_within_the_margin_keeps_its_pixels_and_no_arm_pixel_whole(hand, 
     assert kept_half > 50  # the shifted poses' grown ellipses do reach the arm
 
 
-def test_nothing_for_an_edge_on_axis(hand):
-    """A camera looking along the forearm at the wrist: the projected axis is degenerate, nothing is erased."""
+def test_an_edge_on_axis_gets_no_half_plane_but_a_cut_beyond_the_grown_ellipses_all_around(hand):
+    """A camera looking along the forearm at the wrist: the projected axis is degenerate, so no
+    half-plane is cut there (``forearm_lines`` leaves it alone), and with ``beside=False`` nothing
+    is erased. With ``beside`` (the default) the data outside every grown ellipse of the hand are
+    set to 0 all around it (the arm, seen end-on, may lie on any side of the wrist): here a patch in
+    the image's far corner; every pixel of the hand in the pose cut at is kept whole there."""
     x = hand.rest_state(1)
     wrist = hand.joints(x.double())[0, 0]
     eye = wrist - torch.tensor([0.0, 500.0, 0.0], dtype=torch.float64)  # below the wrist, on the axis
@@ -203,10 +209,23 @@ def test_nothing_for_an_edge_on_axis(hand):
                       torch.cat([Cameras.look_at(eye[None], wrist[None], image_size=SIZE).R, side.R]),
                       torch.cat([Cameras.look_at(eye[None], wrist[None], image_size=SIZE).t, side.t]), SIZE)
     data = _masks(hand, cameras, x)[0]
-    assert data[0].sum() > 0
-    out = erase_forearm(data, cameras, hand, x)
-    assert torch.equal(out[0], data[0])
+    hand_pixels = data[0] > 0
+    assert hand_pixels.any()
     assert forearm_lines(cameras, hand, x)[3].tolist() == [False, True]
+    assert torch.equal(erase_forearm(data, cameras, hand, x, beside=False)[0], data[0])
+    rows, cols = hand_pixels.nonzero(as_tuple=True)
+    far_corner = (0 if rows.float().mean() > SIZE[0] / 2 else SIZE[0] - 8,
+                  0 if cols.float().mean() > SIZE[1] / 2 else SIZE[1] - 8)
+    patch = torch.zeros_like(hand_pixels)
+    patch[far_corner[0] + 2:far_corner[0] + 6, far_corner[1] + 2:far_corner[1] + 6] = True
+    # far from the hand: more than 3 times the fingers' margin (2 mm) at the nearest ellipsoid's depth
+    distance = torch.cdist(patch.nonzero().float(), hand_pixels.nonzero().float()).min()
+    assert distance > 3 * FINGER * _nearest_margin(cameras, hand, x, 2.0)[0]
+    marked = data.clone()
+    marked[0][patch] = 1.0
+    out = erase_forearm(marked, cameras, hand, x, margin_mm=2.0)
+    assert torch.equal(out[0][hand_pixels], marked[0][hand_pixels]) and (out[0][patch] == 0).all()
+    assert (out[1][marked[1] > 0] > 0).all()  # the side view: the hand's pixels kept there too
 
 
 def test_kinds_and_shapes(hand):
@@ -483,7 +502,8 @@ def test_all_views_cuts_every_view_once_an_arm_leaves_one_and_nothing_for_a_hand
 @pytest.mark.parametrize("at_border", [False, True])
 def test_the_sparse_pixel_work_is_the_dense_reference(dtype, at_border):
     """_scaled (nonzero pixels only) equals _scaled_dense (every pixel) bit for bit: masks with speckle,
-    grey levels, a camera left alone (lines at +inf), integer masks, the border rule (and every view
+    grey levels, a camera left alone (lines at +inf; or cut beside the hand all around it, its wrist
+    line at -inf), integer masks, the border rule (and every view
     cut once the arm leaves one), with and without the cut beside the hand."""
     from torchconic.app.forearm import _Beside, _scaled, _scaled_dense
 
@@ -505,8 +525,13 @@ def test_the_sparse_pixel_work_is_the_dense_reference(dtype, at_border):
     thick = torch.tensor([True, False]).expand(3, 2)  # the second is thinner than its shrinking: no inner ellipse
     beside = _Beside(torch.tensor([18.0, 20.0, float("inf")], dtype=torch.float64), centers,
                      inverse(-1.5).expand(3, 2, 2, 2), inverse(3.0).expand(3, 2, 2, 2), thick)
+    # camera 2 left alone by the half-plane but cut beside the hand all around it (wrist line -inf)
+    around = beside._replace(wrist=torch.tensor([18.0, 20.0, -float("inf")], dtype=torch.float64))
     border = border_pixels(data) if at_border else None  # the border rule's pixels, or none
-    for ellipses in (None, beside):
+    all_around = _scaled(data, direction, far, near, 0.5, None, around)[2]
+    assert not torch.equal(all_around, data[2]) and ((all_around == 0) | (all_around == data[2])).all()  # no band
+    assert torch.equal(_scaled(data, direction, far, near, 0.5, None, beside)[2], data[2])
+    for ellipses in (None, beside, around):
         for x in (data, data[None]):
             for share in (0.0, 0.002, 0.5):  # the share of the image a view's cut takes, that cuts it
                 for every in (False, True) if at_border and ellipses is not None else (False,):
@@ -572,6 +597,51 @@ def test_a_suspect_frame_is_refitted_with_every_view_cut_at_its_fit(hand):
     assert fits["erase-border"].suspect and min(fits["erase-border"].iou) < 0.95
     assert not fits["erase"].suspect and fits["erase"].starts == 2 and min(fits["erase"].iou) > 0.95
     assert max(error.values()) < 12.0, error
+
+
+@pytest.mark.parametrize("seed", [0, 3])
+def test_a_suspect_first_frame_is_refitted_with_every_view_cut_at_its_given_start(hand, monkeypatch, seed):
+    """The first frame's cut at its given start cuts view 1, where a 100 mm arm ends inside the image,
+    only when that cut takes FIRST_CUT_SHARE of the image: set beyond reach here (as for a short arm),
+    the arm stays and the frame is suspect (its IoU there below ``suspect_iou``, the only rule
+    without recent frames). forearm="erase" then cuts every view at the given start and refits from
+    it: the refit passes the loss test and is kept (one start more). "erase-border" keeps the frame
+    as fitted: suspect. The hand is held (seed 3: refitted from the suspect fit instead, on the cut
+    at the fit, the thumb's tip ended 25 mm off at IoU 0.99; from the start 3 mm)."""
+    import torchconic.app.tracking as tracking
+
+    monkeypatch.setattr(tracking, "FIRST_CUT_SHARE", 1.0)
+    cameras = demo_cameras(3, SIZE)
+    truth = random_trajectory(hand, 3, 2.0, seed=seed)[2:]
+    flexed = torch.cat([truth, torch.tensor([[0.3, 0.2]], dtype=truth.dtype)], 1)
+    frame = _masks(with_forearm(hand, 100.0), cameras, flexed).numpy()
+    fits = {forearm: next(track_sequence(Tracker(hand, cameras, TrackOptions(recovery=False, forearm=forearm)),
+                                         frame, init=truth.float()))
+            for forearm in ("erase", "erase-border")}
+    fit, kept = fits["erase"], fits["erase-border"]
+    assert kept.suspect and min(kept.iou) < TrackOptions.suspect_iou and kept.starts == 1
+    assert not fit.suspect and min(fit.iou) > 0.95 and fit.starts == 2
+    error = {k: (hand.joints(f.state.double()) - hand.joints(truth)).norm(dim=-1).max().item() for k, f in fits.items()}
+    assert max(error.values()) < 12.0, error
+
+
+def test_a_suspect_first_frame_found_by_the_search_is_not_refitted_at_its_fit(hand, monkeypatch):
+    """Without a given start the first frame's fit is the only pose known: a suspect one is not cut
+    and refitted at itself (tracking._recut is not called; the search is replaced by a fit from the
+    truth here, suspect as above)."""
+    import torchconic.app.tracking as tracking
+
+    monkeypatch.setattr(tracking, "FIRST_CUT_SHARE", 1.0)
+    cameras = demo_cameras(3, SIZE)
+    truth = random_trajectory(hand, 3, 2.0, seed=0)[2:]
+    frame = _masks(with_forearm(hand, 100.0), cameras,
+                   torch.cat([truth, torch.tensor([[0.3, 0.2]], dtype=truth.dtype)], 1)).numpy()
+    calls = []
+    monkeypatch.setattr(tracking, "_recut", lambda *args, **kwargs: calls.append(args) or (args[3], args[2]))
+    monkeypatch.setattr(Tracker, "search", lambda self, target, rotations=None: self.fit(target, truth.float(),
+                                                                                          first=True))
+    fit = next(track_sequence(Tracker(hand, cameras, TrackOptions(recovery=False)), frame))
+    assert fit.suspect and not calls
 
 
 def test_a_suspect_frames_refit_is_not_polished(hand, monkeypatch):

@@ -65,11 +65,17 @@ Measured (``scripts/forearm.py``, README; 3 sequences, 4 cameras, 5 deg/frame): 
 10 mm, fingertips 19 mm at worst); with the band, 100% and 7.6 mm, as without a forearm.
 
 A camera that sees the axis within ``asin(min_sin)`` of its viewing ray (the hand turned edge-on:
-``a`` is then ill-defined and the forearm lies behind the hand in the image anyway) or for which an
-ellipsoid does not project to an ellipse keeps its silhouette as it is. No connected components:
-steps 2 and 4 already spare every pixel the hand can explain at that pose (tried for step 4, the
-arm beside the hand cut only where it joins the data beyond the cut: as good on 9 sequences
-overall, better on two, worse on one; not kept). With ``beside=False`` the cut is the half-plane
+``a`` is then ill-defined) gets no half-plane cut. With ``beside`` its data outside every grown
+ellipse of the hand (step 4's) are set to 0 all around the hand, and the rest is kept whole: with
+the wrist flexed or deviated, the arm seen end-on lies beside the hand on any side, not behind it,
+and such a view kept up to 1,700 pixels of arm whole (measured, ``scripts/forearm.py``'s sequences
+drawn for this check, seeds 46-68: seed 59's wrist 1.64 -> 1.12 times the error without an arm, and
+its 4 flagged frames none; ``docs/forearm.md``). Not step 4's band there: all around the hand it
+takes the rim of every finger and of the palm, and the wrist lost its hold (seed 24: 1.27 -> 1.70
+times). A camera for which an ellipsoid does not project to an ellipse keeps its silhouette as it is.
+No connected components: steps 2 and 4 already spare every pixel the hand can explain at that pose
+(tried for step 4, the arm beside the hand cut only where it joins the data beyond the cut: as good
+on 9 sequences overall, better on two, worse on one; not kept). With ``beside=False`` the cut is the half-plane
 of steps 1-3 alone (``TrackOptions(forearm="erase-plane")``), and :func:`forearm_lines` always
 gives its lines.
 """
@@ -125,7 +131,9 @@ def _backward_axis(hand, x: torch.Tensor):
 
 class _Beside(NamedTuple):
     """Per camera, what the cut beside the hand needs (:func:`_beside_scale`): ``wrist`` (C,) ``a . w``
-    at the projected wrist (+inf for a camera left alone), the hand's image ellipses' ``centers``
+    at the projected wrist (-inf for a camera the half-plane leaves alone at an edge-on axis, its
+    data outside the grown ellipses set to 0 all around the hand; +inf for one left alone whole),
+    the hand's image ellipses' ``centers``
     (C, E, 2), the inverse covariances (C, E, 2, 2) of those ellipses with both semi-axes shorter by
     ``INNER`` times the margin (``inner``) and longer by the margin, ``FINGER`` times it for a
     finger's (``grown``), in pixels at the ellipsoid's depth, all float64; ``thick`` (C, E) bool,
@@ -198,7 +206,12 @@ def _lines(cameras: Cameras, hand, state: torch.Tensor, margin_mm: float, min_si
     near = support - pixels
     if not beside:
         return direction, support, offset, active, near, None
-    wrist = torch.where(active, (direction * project(cam)).sum(-1), torch.full_like(offset, math.inf))
+    # A view left alone by the half-plane (the axis within asin(min_sin) of its viewing ray) but whose
+    # ellipses are ellipses is cut beside the hand all around it: its wrist line at -inf (every
+    # pixel lies beyond it). The others left alone never reach the ellipses: their line is at +inf.
+    around = ~active & conics.valid[0].all(-1) & (cam[:, 2] > 0)
+    wrist = torch.where(active, (direction * project(cam)).sum(-1),
+                        torch.where(around, -math.inf, math.inf).to(offset))
     # The margin in pixels at each ellipsoid's own depth (a finger nearer the camera than the wrist
     # moves more pixels for the same millimetres), FINGER times it for the fingers' ellipsoids.
     depth = torch.einsum("cij,ej->ce", R, centers[0]) + t[:, None, 2]  # (C, E)
@@ -206,9 +219,10 @@ def _lines(cameras: Cameras, hand, state: torch.Tensor, margin_mm: float, min_si
     grown_by = torch.where(_finger_ellipsoids(hand).to(x.device), FINGER * by, by)
     offset = torch.maximum(offset, (extremes + grown_by).amax(-1))  # a finger's extreme + its margin
     # The ellipses shrunk by INNER times the margin and grown by theirs, by the eigen form
-    # cov = V diag(l) V^T: semi-axes sqrt(l) - INNER m and sqrt(l) + m. A camera left alone (no
-    # ellipse) never reaches them: its wrist line is at +inf.
-    values, vectors = torch.linalg.eigh(torch.where(active[:, None, None, None], cov, torch.eye(2, dtype=f64)))
+    # cov = V diag(l) V^T: semi-axes sqrt(l) - INNER m and sqrt(l) + m (the identity's where a view
+    # has no ellipses: its wrist line at +inf never reaches them).
+    values, vectors = torch.linalg.eigh(torch.where((active | around)[:, None, None, None], cov,
+                                                    torch.eye(2, dtype=f64)))
     semi = values.clamp_min(1e-12).sqrt()
 
     def inverse(axes):  # (C, E, 2) semi-axes along the eigenvectors -> (C, E, 2, 2) inverse covariances
@@ -245,8 +259,9 @@ def erase_forearm(silhouettes: Union[torch.Tensor, np.ndarray], cameras: Cameras
         state: (1, D) a pose of the hand near the data's (when tracking: the previous frame's fit).
         margin_mm: half-width of the band around the hand's own silhouette's extreme, in mm at the
             wrist's depth: room for the hand's motion between ``state`` and the data.
-        min_sin: a camera whose viewing ray is within ``asin(min_sin)`` of the backward axis keeps its
-            silhouette.
+        min_sin: a camera whose viewing ray is within ``asin(min_sin)`` of the backward axis gets no
+            half-plane cut: with ``beside=False`` it keeps its silhouette, with ``beside`` its data
+            outside every grown ellipse of the hand are set to 0, all around the hand.
         band: the factor of the data within the band (0.5: undecided; 1: a hard cut at ``s + m``).
         at_border: cut only the views where the data beyond the cut reaches the image border (a
             forearm leaves the image; a hand that moved more than the margin does not), and leave
@@ -336,9 +351,11 @@ def _beside_scale(beside: _Beside, cam: torch.Tensor, cols: torch.Tensor, rows: 
         c, u, v = cam[near_hand], cols[near_hand], rows[near_hand]
         inside = _in_ellipses(beside, beside.inner, c, u, v, of=beside.thick)
         behind = along[near_hand] > beside.wrist[c].float()
-        # beyond the wrist line: band near the hand, 0 beyond the grown ellipses
+        # beyond the wrist line: band near the hand, 0 beyond the grown ellipses; in a view cut all
+        # around the hand (its wrist line at -inf) only the 0 beyond them
         grown = _in_ellipses(beside, beside.grown, c, u, v)
-        lateral = torch.where(behind, torch.where(grown, band, 0.0), 1.0).to(scale.dtype)
+        near_hand_value = torch.where(torch.isneginf(beside.wrist[c]), 1.0, band)
+        lateral = torch.where(behind, torch.where(grown, near_hand_value, 0.0), 1.0).to(scale.dtype)
         scale[near_hand] = torch.where(inside, torch.ones_like(lateral), torch.minimum(plane[near_hand], lateral))
     return scale
 

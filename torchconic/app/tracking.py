@@ -1832,6 +1832,8 @@ def _tracked(tracker: Tracker, targets: Iterable[Union[np.ndarray, torch.Tensor]
             else:
                 fit = tracker.fit(target, tracker.place(target), first=True)
             fit.suspect = tracker.suspect(fit, h.recent_costs, h.recent_ious)
+            if fit.suspect and tracker.erases_forearm and init is not None:
+                fit, fitted = _recut(tracker, frame, fitted, fit, None, h, at=init)
         if fit.tracked and tracker.weighs_seen:
             fit.seen = tracker.seen(target, fit.state)
         h.update(fit)
@@ -2005,7 +2007,7 @@ def _track_frame(tracker: Tracker, target: torch.Tensor, h: TrackHistory, frame)
         fit.suspect = tracker.suspect(fit, h.recent_costs, h.recent_ious)
     recut = None  # a refit kept by _recut or the arm refit: judged on other data than `target`
     if fit.suspect and tracker.erases_forearm:
-        kept = _recut(tracker, frame, target, fit, start, h)
+        kept, _ = _recut(tracker, frame, target, fit, start, h)
         if kept.suspect and tracker.refits_arm and h.recent_ious:
             kept = _kept_refit(tracker, tracker.arm_refit(frame, kept, start), kept, h, gain=math.inf)
         if kept is not fit:
@@ -2054,13 +2056,31 @@ def _drifting(o: TrackOptions, fit: FrameFit, h: TrackHistory) -> bool:
     return o.finger_check is not None and h.last_good and _iou_fell(fit, h.recent_ious, o.finger_check)
 
 
-def _recut(tracker: Tracker, frame, target: torch.Tensor, fit: FrameFit, anchor: torch.Tensor,
-           h: TrackHistory) -> FrameFit:
+def _recut(tracker: Tracker, frame, target: torch.Tensor, fit: FrameFit, anchor: Optional[torch.Tensor],
+           h: TrackHistory, at: Optional[torch.Tensor] = None) -> Tuple[FrameFit, torch.Tensor]:
     """A suspect frame's fit refitted on its data cut in every view at the fit itself, with the arm
     beside the hand (:func:`_beside`: ``forearm="erase"``, binary silhouettes; and some view's data
     leave the image, :func:`~torchconic.app.forearm.touches_border`); kept when the loss test then
     passes, or, still suspect (and flagged so), when its mean camera IoU is :data:`RECUT_GAIN`
-    above the fit's; else ``fit`` as it is. Not :func:`_erased`'s rule for every view (data on the border
+    above the fit's; else ``fit`` as it is. Returns the fit kept and the data it was fitted and
+    judged on (``target`` (1, C, H, W) for ``fit``, the cut for a refit). ``anchor`` (1, D): the
+    frame's prediction, for the temporal prior.
+
+    ``at`` (1, D): the first frame's given start (``anchor`` None): cut there and refitted from there
+    (as a first frame, ``first_root_iterations``), not at the fit. That start is the frame's own
+    pose, while the suspect fit may have a finger pulled away: measured on a test's frame (a 100 mm
+    arm flexed, 3 cameras 160x120, ``tests/app/test_forearm_erase.py``), refitted from the fit on
+    the cut at the fit the thumb's tip went from 11 to 25 mm off at IoU 0.99 (its data lie in the
+    cut's undecided band, which the IoU counts for neither), from the start 3 mm. No recent frames
+    are known there, so the refit is kept only where it passes the loss test, by its absolute IoU
+    bound alone. Measured (``scripts/forearm.py`` seed 36 kept apart, a held-out sequence): the
+    first frame's cut at its given start left a short arm in one view, under its 1% rule
+    (:data:`FIRST_CUT_SHARE`); the frame was suspect at IoU 0.799, and so was every frame after it,
+    each cut only in the views whose arm reaches the border (none here), until frame 24: 24 frames
+    flagged, a fingertip 18 mm off; with this refit none flagged, the fingertips 2.45 -> 1.04 times
+    the error without an arm. The first frame found by the search (or placed) gets no such refit:
+    its fit is the only pose known, and the refit at a fit judged by the absolute bound alone is
+    the risk described below. Not :func:`_erased`'s rule for every view (data on the border
     outside the hand's grown ellipses): measured with it, ``scripts/forearm.py`` seed 3 lost the hand
     (70% of frames within 10 mm instead of 100%); a suspect frame's fit may be the hand dragged down
     the arm, and its grown ellipses then cover the arm's border pixels.
@@ -2080,12 +2100,16 @@ def _recut(tracker: Tracker, frame, target: torch.Tensor, fit: FrameFit, anchor:
     (measured, seed 0: a refit just after a suspect first frame kept a lost finger, 23 mm off, at
     IoU 0.9, where the recovery found it).
     """
-    if not (_beside(tracker) and h.recent_ious and touches_border(torch.as_tensor(frame))):
-        return fit
-    cut = tracker.target(erase_forearm(frame, tracker.cameras, tracker.hand, fit.state))
+    first = at is not None
+    if not (_beside(tracker) and (first or h.recent_ious) and touches_border(torch.as_tensor(frame))):
+        return fit, target
+    pose = fit.state if at is None else at.to(fit.state)
+    cut = tracker.target(erase_forearm(frame, tracker.cameras, tracker.hand, pose))
     if torch.equal(cut, target):
-        return fit
-    return _kept_refit(tracker, tracker.fit(cut, fit.state, anchor=anchor), fit, h)
+        return fit, target
+    refit = tracker.fit(cut, pose, first=True) if first else tracker.fit(cut, pose, anchor=anchor)
+    kept = _kept_refit(tracker, refit, fit, h, gain=math.inf if first else None)
+    return (kept, cut) if kept is refit else (fit, target)
 
 
 def _kept_refit(tracker: Tracker, refit: Optional[FrameFit], fit: FrameFit, h: TrackHistory,
