@@ -75,9 +75,9 @@ takes the rim of every finger and of the palm, and the wrist lost its hold (seed
 times). A camera for which an ellipsoid does not project to an ellipse keeps its silhouette as it is.
 No connected components: steps 2 and 4 already spare every pixel the hand can explain at that pose
 (tried for step 4, the arm beside the hand cut only where it joins the data beyond the cut: as good
-on 9 sequences overall, better on two, worse on one; not kept). With ``beside=False`` the cut is the half-plane
-of steps 1-3 alone (``TrackOptions(forearm="erase-plane")``), and :func:`forearm_lines` always
-gives its lines.
+on 9 sequences overall, better on two, worse on one; not kept). With ``beside=False`` the cut is
+the half-plane of steps 1-3 alone (``TrackOptions(forearm="erase-plane")``), and
+:func:`forearm_lines` always gives its lines.
 """
 from __future__ import annotations
 
