@@ -206,9 +206,9 @@ def _lines(cameras: Cameras, hand, state: torch.Tensor, margin_mm: float, min_si
     near = support - pixels
     if not beside:
         return direction, support, offset, active, near, None
-    # A view left alone by the half-plane (the axis within asin(min_sin) of its viewing ray) but whose
-    # ellipses are ellipses is cut beside the hand all around it: its wrist line at -inf (every
-    # pixel lies beyond it). The others left alone never reach the ellipses: their line is at +inf.
+    # A view left alone by the half-plane (the axis within asin(min_sin) of its viewing ray) whose
+    # ellipses are ellipses gets the 0 beyond the grown ellipses all around the hand: its wrist line
+    # at -inf (every pixel lies beyond it). The others left alone never reach the ellipses: +inf.
     around = ~active & conics.valid[0].all(-1) & (cam[:, 2] > 0)
     wrist = torch.where(active, (direction * project(cam)).sum(-1),
                         torch.where(around, -math.inf, math.inf).to(offset))
@@ -343,7 +343,8 @@ def _beside_scale(beside: _Beside, cam: torch.Tensor, cols: torch.Tensor, rows: 
     ``plane`` (N,) the half-plane's factor there, ``near``, ``far`` (C,) its lines: 0 beyond ``far``;
     before it, 1 within the hand's ellipses shrunk by ``INNER`` times the margin (the hand's, as long
     as it moved less than that), else the half-plane's factor and, beyond the wrist line, at most
-    ``band`` within the grown ellipses and 0 outside them."""
+    ``band`` within the grown ellipses and 0 outside them; in a view whose wrist line is at -inf
+    (edge-on: every pixel beyond it), 0 outside the grown ellipses and the data kept within them."""
     scale = plane.clone()
     start = torch.minimum(beside.wrist.float(), near)
     near_hand = ((along > start[cam]) & (along <= far[cam])).nonzero(as_tuple=True)[0]

@@ -30,9 +30,9 @@ the expected pose (``forearm="erase"``, :func:`~torchconic.app.forearm.erase_for
 frame whose data were cut is refined once more on the frame cut afresh at its own fit
 (``polish``, :meth:`Tracker.polish`): the cut at the prediction leaves room for the hand's motion,
 and the undecided rim it leaves at the wrist pulls the fit up the hand. A suspect frame is refitted
-on the frame cut at its own fit (:func:`_recut`), and, still suspect where that cut erases an arm,
-with the arm in the model (``arm_refit``, :meth:`Tracker.arm_refit`): no cut removes an arm seen
-end-on in front of the hand.
+on the frame cut at its own fit (:func:`_recut`; a first frame at its given start), and, still
+suspect where that cut erases an arm, with the arm in the model (``arm_refit``,
+:meth:`Tracker.arm_refit`): no cut removes an arm seen end-on in front of the hand.
 
 An optional interpenetration prior (``interpenetration``, :class:`~torchconic.priors.Interpenetration`)
 keeps fingers out of each other; it is off by default (measured: the synthetic fist's own
@@ -292,8 +292,10 @@ class TrackOptions:
             the border count when :data:`~torchconic.app.forearm.BORDER_DEPTH` pixels deep, not speckle);
             a first frame found by the search is refitted once erased at its pose. Each cut also
             takes the arm beside the hand beyond the wrist (``erase_forearm(beside=True)``; the
-            fingers get twice the margin), and a suspect frame is refitted once with every view
-            cut at its own fit (kept when it then passes the loss test). Nothing is erased for a
+            fingers get twice the margin; a view that sees the axis edge-on gets only the 0 beyond
+            the hand's grown ellipses, all around it), and a suspect frame is refitted once with
+            every view cut at its own fit (a suspect first frame with a given start: at that start;
+            kept when it then passes the loss test). Nothing is erased for a
             hand with its own forearm (:func:`~torchconic.forearm.with_forearm`).
             ``"erase-plane"``: the half-plane cut alone and no refit at the fit (the default until
             the cut beside the hand and the refit were measured better: ``scripts/forearm.py``,
