@@ -599,6 +599,14 @@ def test_a_suspect_frame_is_refitted_with_every_view_cut_at_its_fit(hand):
     assert max(error.values()) < 12.0, error
 
 
+def _first_frame_with_arm(hand, cameras, seed):
+    """A pose of ``random_trajectory(hand, 3, 2.0, seed)`` (its last, (1, 26)) and its frame (1, C, H, W)
+    with a 100 mm forearm flexed: the first frames of the tests below."""
+    truth = random_trajectory(hand, 3, 2.0, seed=seed)[2:]
+    flexed = torch.cat([truth, torch.tensor([[0.3, 0.2]], dtype=truth.dtype)], 1)
+    return truth, _masks(with_forearm(hand, 100.0), cameras, flexed).numpy()
+
+
 @pytest.mark.parametrize("seed", [0, 3])
 def test_a_suspect_first_frame_is_refitted_with_every_view_cut_at_its_given_start(hand, monkeypatch, seed):
     """The first frame's cut at its given start cuts view 1, where a 100 mm arm ends inside the image,
@@ -612,9 +620,7 @@ def test_a_suspect_first_frame_is_refitted_with_every_view_cut_at_its_given_star
 
     monkeypatch.setattr(tracking, "FIRST_CUT_SHARE", 1.0)
     cameras = demo_cameras(3, SIZE)
-    truth = random_trajectory(hand, 3, 2.0, seed=seed)[2:]
-    flexed = torch.cat([truth, torch.tensor([[0.3, 0.2]], dtype=truth.dtype)], 1)
-    frame = _masks(with_forearm(hand, 100.0), cameras, flexed).numpy()
+    truth, frame = _first_frame_with_arm(hand, cameras, seed)
     fits = {forearm: next(track_sequence(Tracker(hand, cameras, TrackOptions(recovery=False, forearm=forearm)),
                                          frame, init=truth.float()))
             for forearm in ("erase", "erase-border")}
@@ -633,9 +639,7 @@ def test_a_suspect_first_frame_found_by_the_search_is_not_refitted_at_its_fit(ha
 
     monkeypatch.setattr(tracking, "FIRST_CUT_SHARE", 1.0)
     cameras = demo_cameras(3, SIZE)
-    truth = random_trajectory(hand, 3, 2.0, seed=0)[2:]
-    frame = _masks(with_forearm(hand, 100.0), cameras,
-                   torch.cat([truth, torch.tensor([[0.3, 0.2]], dtype=truth.dtype)], 1)).numpy()
+    truth, frame = _first_frame_with_arm(hand, cameras, 0)
     calls = []
     monkeypatch.setattr(tracking, "_recut", lambda *args, **kwargs: calls.append(args) or (args[3], args[2]))
     monkeypatch.setattr(Tracker, "search", lambda self, target, rotations=None: self.fit(target, truth.float(),

@@ -384,7 +384,8 @@ def _in_ellipses(beside: _Beside, inverse: torch.Tensor, cam: torch.Tensor, cols
 def _arm_leaves(beside: _Beside, on: torch.Tensor, cam: torch.Tensor, cols: torch.Tensor,
                 rows: torch.Tensor) -> torch.Tensor:
     """() bool: whether some of the pixels (N,) marked ``on`` (data on the border, deep enough) lie
-    outside every grown ellipse of the hand, in a view that is not left alone: the arm's."""
+    outside every grown ellipse of the hand, in a view that is not left alone: the arm's. An edge-on
+    view (its wrist line at -inf, cut beyond the grown ellipses all the same) does not count either."""
     on = (on & torch.isfinite(beside.wrist)[cam]).nonzero(as_tuple=True)[0]
     if not on.numel():
         return torch.zeros((), dtype=torch.bool, device=cam.device)
